@@ -40,9 +40,9 @@ class SparseOutput:
     patches: torch.Tensor  # N x 1 x 32 x 32 polar patches
 
 
-def to_grayscale(rgb: torch.Tensor) -> torch.Tensor:
-    """B x 3 x H x W in [0, 1] -> B x 1 x H x W, the plain channel mean the network expects."""
-    return rgb.mean(dim=1, keepdim=True)
+def parameter_dtype(module: nn.Module) -> torch.dtype:
+    """The dtype a module computes in (that of its first parameter)."""
+    return next(module.parameters()).dtype
 
 
 def detect(
@@ -84,17 +84,34 @@ class DALF(nn.Module):
         self.fusion_layer = FusionLayer()
 
     def dense(self, gray: torch.Tensor) -> DenseOutput:
-        """Run the backbone on a 1 x 1 x H x W grayscale image in [0, 1]."""
-        heatmap, features = self.net(gray)
-        return DenseOutput(heatmap, features, self.tps_net.fcn(features))
+        """Run the backbone on a 1 x 1 x H x W grayscale image in [0, 1].
 
-    def describe(self, gray: torch.Tensor, dense: DenseOutput, keypoints: torch.Tensor) -> SparseOutput:
-        """Descriptors for N x 2 pixel keypoints of ``gray`` (1 x 1 x H x W)."""
+        Runs in the backbone's own dtype (float32, or bfloat16 in fast mode); the outputs
+        are float32.
+        """
+        heatmap, features = self.net(gray.to(parameter_dtype(self.net)))
+        tps_features = self.tps_net.fcn(features)
+        return DenseOutput(heatmap.float(), features.float(), tps_features.float())
+
+    def describe(
+        self,
+        gray: torch.Tensor,
+        dense: DenseOutput,
+        keypoints: torch.Tensor,
+        patch_batch: int | None = None,
+    ) -> SparseOutput:
+        """Descriptors for N x 2 pixel keypoints of ``gray`` (1 x 1 x H x W).
+
+        ``patch_batch`` runs the polar HardNet over that many patches at a time: chunks that
+        stay in the CPU cache are several times faster than one huge batch.
+        """
         size = gray.shape[-2:]
         distinct = sample_at_keypoints(dense.features, keypoints, size, mode="bicubic")
         param_features = sample_at_keypoints(dense.tps_features, keypoints, size, mode="bilinear")
         theta = self.tps_net.theta(param_features)
-        patches = self.tps_net.sample_patches(gray, keypoints, theta)
-        invariant = self.hardnet(patches).float()
-        descriptors = self.fusion_layer(invariant, distinct.float())
-        return SparseOutput(descriptors, invariant, distinct.float(), patches)
+        patches = self.tps_net.sample_patches(gray.float(), keypoints, theta)
+        hardnet_input = patches.to(parameter_dtype(self.hardnet))
+        chunks = hardnet_input.split(patch_batch) if patch_batch else [hardnet_input]
+        invariant = torch.cat([self.hardnet(chunk) for chunk in chunks]).float()
+        descriptors = self.fusion_layer(invariant, distinct)
+        return SparseOutput(descriptors, invariant, distinct, patches)

@@ -1,0 +1,219 @@
+"""``DALFExtractor``: images in, keypoints and descriptors out.
+
+Wraps the network with everything a user needs around it: image and mask handling,
+optional downscaling of large images, masking before top-k, empty results instead of
+failures, a bfloat16 fast mode, and an OpenCV-style ``detectAndCompute``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from .descriptor import DESCRIPTOR_DIM
+from .errors import DALFError, ImageError
+from .image_io import MIN_SIDE, ImageSource, load_image, load_mask, to_gray_tensor
+from .inference import fold_batchnorm
+from .network import DALF, DETECTION_THRESHOLD, detect
+from .warper import MAX_RADIUS
+from .weights import WEIGHTS_SHA256, file_sha256, load_state, resolve_weights
+
+logger = logging.getLogger(__name__)
+
+PRECISIONS = ("float32", "bfloat16")
+PATCH_BATCH = 64  # polar patches per HardNet call; small chunks stay in cache
+MaskSource = ImageSource
+
+
+@dataclass(frozen=True)
+class Features:
+    """Local features of one image, in original-image pixel coordinates."""
+
+    keypoints: np.ndarray  # float32 (N, 2) pixel (x, y), by descending score
+    scores: np.ndarray  # float32 (N,) raw heat-map logit at each keypoint
+    descriptors: np.ndarray  # float32 (N, 128), L2-normalised
+    image_size: tuple[int, int] = field(default=(0, 0))  # (height, width) of the input image
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+    @classmethod
+    def empty(cls, image_size: tuple[int, int]) -> Features:
+        return cls(
+            np.zeros((0, 2), np.float32),
+            np.zeros(0, np.float32),
+            np.zeros((0, DESCRIPTOR_DIM), np.float32),
+            image_size,
+        )
+
+
+def bfloat16_supported() -> bool:
+    """Whether this CPU runs oneDNN bfloat16 kernels (AVX-512 BF16 or AMX)."""
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+class DALFExtractor:
+    """DALF keypoints and descriptors, inside an optional object mask.
+
+    Args:
+        network: a ``DALF`` with weights loaded.
+        precision: "float32" reproduces the reference exactly; "bfloat16" is the fast mode
+            (BatchNorm folded everywhere, bfloat16 polar HardNet), close but not identical.
+        max_side: downscale images whose longer side exceeds this before extraction;
+            keypoints are still reported in original-image pixels. None keeps full size.
+        threshold: minimum heat-map logit of a keypoint.
+        device: torch device to run on.
+        weights_sha256: the checkpoint's checksum, recorded by indexes built with it.
+    """
+
+    def __init__(
+        self,
+        network: DALF,
+        *,
+        precision: str = "float32",
+        max_side: int | None = None,
+        threshold: float = DETECTION_THRESHOLD,
+        device: str | torch.device = "cpu",
+        weights_sha256: str | None = None,
+    ) -> None:
+        if precision not in PRECISIONS:
+            raise DALFError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
+        if max_side is not None and max_side < 32:
+            raise DALFError(f"max_side must be at least 32 pixels, got {max_side}")
+        self.device = torch.device(device)
+        self.precision = precision
+        self.max_side = max_side
+        self.threshold = threshold
+        self.weights_sha256 = weights_sha256
+        self.network = network.eval().to(self.device)
+        folded = fold_batchnorm(self.network)
+        if precision == "bfloat16":
+            if self.device.type == "cpu" and not bfloat16_supported():
+                logger.warning("this CPU has no native bfloat16 kernels; the fast mode may be slow")
+            # bfloat16 only where it cannot move keypoints: upstream of the heat map it shifts
+            # logits by several units and changes which keypoints are detected.
+            folded.net.to(memory_format=torch.channels_last)
+            folded.hardnet.to(dtype=torch.bfloat16, memory_format=torch.channels_last)
+            self._dense_network = folded
+        else:
+            # The heat map comes from the unfolded backbone so keypoints match the reference
+            # bit for bit; folding elsewhere only moves descriptors by float rounding.
+            self._dense_network = self.network
+        self._sparse_network = folded
+
+    @torch.inference_mode()
+    def extract(
+        self, image: ImageSource, mask: MaskSource | None = None, top_k: int = 1024
+    ) -> Features:
+        """Detect and describe up to ``top_k`` keypoints.
+
+        Args:
+            image: a path, or an H x W (gray), H x W x 3 (RGB) or H x W x 4 (RGBA) array,
+                uint8, uint16 or float in [0, 1].
+            mask: a path or H x W array, non-zero = object; keypoints outside are dropped
+                before ``top_k`` is applied.
+            top_k: the most keypoints to return.
+
+        Returns:
+            ``Features`` sorted by descending score; empty arrays when nothing is detected.
+        """
+        if top_k < 0:
+            raise DALFError(f"top_k must be >= 0, got {top_k}")
+        pixels = load_image(image)
+        gray = to_gray_tensor(pixels)
+        size = tuple(gray.shape[-2:])
+        keep = None if mask is None else load_mask(mask, size)
+        gray, keep, scale = self._fit(gray, keep)
+        gray = gray.to(self.device)
+        dense = self._dense_network.dense(gray)
+        keep_tensor = None if keep is None else torch.from_numpy(keep).to(self.device)
+        keypoints, scores = detect(dense.heatmap[0, 0], top_k, self.threshold, keep_tensor)
+        if len(keypoints) == 0:
+            return Features.empty(size)
+        sparse = self._sparse_network.describe(gray, dense, keypoints, patch_batch=PATCH_BATCH)
+        xy = keypoints.cpu().numpy()
+        if scale is not None:
+            xy = (xy + 0.5) * scale - 0.5
+        return Features(
+            xy.astype(np.float32),
+            scores.float().cpu().numpy(),
+            sparse.descriptors.cpu().numpy().astype(np.float32),
+            size,
+        )
+
+    def extract_batch(
+        self,
+        images: Sequence[ImageSource],
+        masks: Sequence[MaskSource | None] | None = None,
+        top_k: int = 1024,
+    ) -> list[Features]:
+        """``extract`` over a list of images (and optional masks, one per image or None)."""
+        if masks is not None and len(masks) != len(images):
+            raise DALFError(f"got {len(masks)} masks for {len(images)} images")
+        masks = masks if masks is not None else [None] * len(images)
+        return [self.extract(image, mask, top_k) for image, mask in zip(images, masks)]
+
+    def detectAndCompute(  # noqa: N802 - OpenCV's name, so it drops into OpenCV code
+        self, image: ImageSource, mask: MaskSource | None = None, top_k: int = 1024
+    ) -> tuple[list[cv2.KeyPoint], np.ndarray]:
+        """OpenCV-style: a list of ``cv2.KeyPoint`` and an N x 128 float32 descriptor array."""
+        features = self.extract(image, mask, top_k)
+        size = 2.0 * MAX_RADIUS * self._downscale_factor(*features.image_size)  # patch diameter
+        keypoints = [
+            cv2.KeyPoint(float(x), float(y), size, -1.0, float(score))
+            for (x, y), score in zip(features.keypoints, features.scores)
+        ]
+        return keypoints, features.descriptors
+
+    def _downscale_factor(self, height: int, width: int) -> float:
+        """How much ``max_side`` shrinks an image of this size (1.0 when it fits)."""
+        longer = max(height, width)
+        return longer / self.max_side if self.max_side and longer > self.max_side else 1.0
+
+    def _fit(
+        self, gray: torch.Tensor, mask: np.ndarray | None
+    ) -> tuple[torch.Tensor, np.ndarray | None, np.ndarray | None]:
+        """Downscale to ``max_side`` if needed; returns the image, the mask and the per-axis
+        factors (x, y) mapping new pixel coordinates back to the original (None: unchanged)."""
+        height, width = gray.shape[-2:]
+        factor = self._downscale_factor(height, width)
+        if factor == 1.0:
+            return gray, mask, None
+        new_size = (round(width / factor), round(height / factor))
+        if min(new_size) < MIN_SIDE:
+            raise ImageError(
+                f"image of {width} x {height} pixels would be {new_size[0]} x {new_size[1]} at "
+                f"max_side={self.max_side}, too small for DALF"
+            )
+        small = cv2.resize(gray[0, 0].numpy(), new_size, interpolation=cv2.INTER_AREA)
+        if mask is not None:
+            mask = cv2.resize(mask.astype(np.uint8), new_size, interpolation=cv2.INTER_NEAREST) > 0
+        scale = np.array([width / new_size[0], height / new_size[1]], np.float32)
+        return torch.from_numpy(small)[None, None], mask, scale
+
+
+def load_dalf(
+    weights: str | os.PathLike | None = None,
+    device: str | torch.device = "cpu",
+    *,
+    precision: str = "float32",
+    max_side: int | None = None,
+    sha256: str | None = WEIGHTS_SHA256,
+) -> DALFExtractor:
+    """Build the network, load the released weights and wrap them in an extractor.
+
+    Weights resolve as ``weights`` > $DALF_WEIGHTS > user cache > checked download; pass
+    ``sha256=None`` to load a checkpoint you trained yourself.
+    """
+    path = resolve_weights(weights, sha256=sha256)
+    network = DALF()
+    load_state(network, path)
+    return DALFExtractor(
+        network, precision=precision, max_side=max_side, device=device, weights_sha256=file_sha256(path)
+    )

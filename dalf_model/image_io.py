@@ -1,0 +1,98 @@
+"""Reading images and masks, and turning them into what the network sees.
+
+Every image, for indexing and for querying alike, passes through ``load_image``: files are
+decoded with OpenCV with their EXIF orientation applied (the picture as a viewer shows
+it), alpha dropped, 16-bit depth kept. The network input is the plain mean of the RGB
+channels in [0, 1].
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Union
+
+import cv2
+import numpy as np
+import torch
+
+from .errors import ImageError, MaskError
+
+ImageSource = Union[str, os.PathLike, np.ndarray]
+MIN_SIDE = 32  # the 1/8 feature map must keep a few cells after the warper's unpadded conv
+
+
+def _decode(path: Path, flags: int) -> np.ndarray:
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as err:
+        raise ImageError(f"{path}: cannot read file ({err.strerror or err})") from None
+    decoded = cv2.imdecode(data, flags) if data.size else None
+    if decoded is None:
+        raise ImageError(f"{path}: not a readable image")
+    return decoded
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Decode an image file to H x W x 3 RGB (uint8, or uint16 for 16-bit files)."""
+    bgr = _decode(Path(path), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def load_image(image: ImageSource) -> np.ndarray:
+    """A path is decoded with ``read_image``; an array is checked and returned as is."""
+    if isinstance(image, (str, os.PathLike)):
+        return read_image(image)
+    if not isinstance(image, np.ndarray):
+        raise ImageError(f"expected an image path or a numpy array, got {type(image).__name__}")
+    return image
+
+
+def to_gray_tensor(image: np.ndarray) -> torch.Tensor:
+    """H x W, H x W x 1, H x W x 3 (RGB) or H x W x 4 (RGBA) -> 1 x 1 x H x W float32 in [0, 1].
+
+    uint8 is divided by 255, uint16 by 65535, floats are taken as already in [0, 1].
+    """
+    if image.ndim == 2:
+        image = image[:, :, None]
+    if image.ndim != 3 or image.shape[2] not in (1, 3, 4):
+        raise ImageError(f"expected an H x W, H x W x 3 or H x W x 4 image, got shape {image.shape}")
+    if image.shape[2] == 4:
+        image = image[:, :, :3]
+    height, width = image.shape[:2]
+    if min(height, width) < MIN_SIDE:
+        raise ImageError(f"image of {width} x {height} pixels is too small for DALF (at least {MIN_SIDE} per side)")
+    if image.dtype == np.uint8:
+        scale = 255.0
+    elif image.dtype == np.uint16:
+        scale = 65535.0
+    elif np.issubdtype(image.dtype, np.floating):
+        scale = 1.0
+        if not np.isfinite(image).all():
+            raise ImageError("image contains NaN or infinite values")
+    else:
+        raise ImageError(f"unsupported image dtype {image.dtype} (use uint8, uint16 or float in [0, 1])")
+    pixels = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float()
+    return (pixels / scale).mean(dim=1, keepdim=True)
+
+
+def read_mask(path: str | os.PathLike) -> np.ndarray:
+    """Decode a mask file to H x W bool (non-zero = object)."""
+    try:
+        return _decode(Path(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH) > 0
+    except ImageError as err:
+        raise MaskError(str(err)) from None
+
+
+def load_mask(mask: str | os.PathLike | np.ndarray, image_shape: tuple[int, int]) -> np.ndarray:
+    """A mask path or array -> H x W bool, checked against the image's (H, W)."""
+    name = f"{mask}: " if isinstance(mask, (str, os.PathLike)) else ""
+    array = read_mask(mask) if isinstance(mask, (str, os.PathLike)) else np.asarray(mask)
+    if array.ndim == 3 and array.shape[2] in (1, 3, 4):
+        array = array.any(axis=2) if array.dtype == bool else array.max(axis=2)
+    if array.shape != tuple(image_shape):
+        raise MaskError(
+            f"{name}mask is {array.shape[1] if array.ndim > 1 else '?'} x {array.shape[0]} pixels "
+            f"but the image is {image_shape[1]} x {image_shape[0]}"
+        )
+    return array != 0
