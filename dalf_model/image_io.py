@@ -72,7 +72,7 @@ def to_gray_tensor(image: np.ndarray) -> torch.Tensor:
             raise ImageError("image contains NaN or infinite values")
     else:
         raise ImageError(f"unsupported image dtype {image.dtype} (use uint8, uint16 or float in [0, 1])")
-    pixels = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float()
+    pixels = torch.from_numpy(np.require(image, requirements=["C", "W"])).permute(2, 0, 1)[None].float()
     return (pixels / scale).mean(dim=1, keepdim=True)
 
 

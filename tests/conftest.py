@@ -1,0 +1,57 @@
+"""Shared fixtures: where ../shared lives, the released weights, and a private cache dir."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED = REPO_ROOT.parent / "shared"
+WEIGHTS = SHARED / "weights" / "dalf_ts-fl_final.pth"
+REFERENCE_DIR = SHARED / "reference"
+
+if WEIGHTS.is_file():
+    os.environ.setdefault("DALF_WEIGHTS", str(WEIGHTS))
+
+
+def require(path: Path) -> Path:
+    """Skip the test with a clear reason when a ../shared file is genuinely absent."""
+    if not path.exists():
+        pytest.skip(f"{path} is not there (tests expect ../shared beside the repo)")
+    return path
+
+
+@pytest.fixture(autouse=True)
+def private_cache(tmp_path_factory, monkeypatch):
+    """Never touch the user's real cache directory."""
+    monkeypatch.setenv("DALF_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+
+
+@pytest.fixture(scope="session")
+def weights_path() -> Path:
+    return require(WEIGHTS)
+
+
+@pytest.fixture(scope="session")
+def extractor(weights_path):
+    from dalf_model import load_dalf
+
+    return load_dalf(weights_path)
+
+
+@pytest.fixture(scope="session")
+def fast_extractor(weights_path):
+    from dalf_model import load_dalf
+
+    return load_dalf(weights_path, precision="bfloat16")
+
+
+@pytest.fixture(scope="session")
+def photo() -> np.ndarray:
+    """A real 427 x 640 RGB photograph shipped with scikit-learn."""
+    from sklearn.datasets import load_sample_image
+
+    return load_sample_image("china.jpg")
