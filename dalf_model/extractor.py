@@ -70,6 +70,11 @@ class DALFExtractor:
         threshold: minimum heat-map logit of a keypoint.
         device: torch device to run on.
         weights_sha256: the checkpoint's checksum, recorded by indexes built with it.
+
+    Attributes:
+        network: the network as loaded (BatchNorm unfolded, float32).
+        backbone_network: the copy that computes heat map and dense features.
+        descriptor_network: the copy that computes descriptors (BatchNorm folded).
     """
 
     def __init__(
@@ -100,12 +105,12 @@ class DALFExtractor:
             # logits by several units and changes which keypoints are detected.
             folded.net.to(memory_format=torch.channels_last)
             folded.hardnet.to(dtype=torch.bfloat16, memory_format=torch.channels_last)
-            self._dense_network = folded
+            self.backbone_network = folded
         else:
             # The heat map comes from the unfolded backbone so keypoints match the reference
             # bit for bit; folding elsewhere only moves descriptors by float rounding.
-            self._dense_network = self.network
-        self._sparse_network = folded
+            self.backbone_network = self.network
+        self.descriptor_network = folded
 
     @torch.inference_mode()
     def extract(
@@ -131,12 +136,12 @@ class DALFExtractor:
         keep = None if mask is None else load_mask(mask, size)
         gray, keep, scale = self._fit(gray, keep)
         gray = gray.to(self.device)
-        dense = self._dense_network.dense(gray)
+        dense = self.backbone_network.dense(gray)
         keep_tensor = None if keep is None else torch.from_numpy(keep).to(self.device)
         keypoints, scores = detect(dense.heatmap[0, 0], top_k, self.threshold, keep_tensor)
         if len(keypoints) == 0:
             return Features.empty(size)
-        sparse = self._sparse_network.describe(gray, dense, keypoints, patch_batch=PATCH_BATCH)
+        sparse = self.descriptor_network.describe(gray, dense, keypoints, patch_batch=PATCH_BATCH)
         xy = keypoints.cpu().numpy()
         if scale is not None:
             xy = (xy + 0.5) * scale - 0.5

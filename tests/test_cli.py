@@ -1,0 +1,52 @@
+"""The command line through typer's CliRunner."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from dalf_retrieval.cli import app
+
+runner = CliRunner()
+
+
+@pytest.fixture
+def photo_file(photo, tmp_path):
+    path = tmp_path / "photo.png"
+    cv2.imwrite(str(path), cv2.cvtColor(photo, cv2.COLOR_RGB2BGR))
+    return path
+
+
+def test_every_command_has_help():
+    for command in app.registered_commands:
+        assert command.callback.__doc__, f"{command.name} has no help"
+        result = runner.invoke(app, [command.name or command.callback.__name__.replace("_", "-"), "--help"])
+        assert result.exit_code == 0
+
+
+def test_extract_writes_npz_and_json(weights_path, photo_file, tmp_path):
+    out = tmp_path / "f.npz"
+    result = runner.invoke(app, ["extract", str(photo_file), "-k", "50", "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["keypoints"] == 50 and summary["width"] == 640 and summary["height"] == 427
+    stored = np.load(out)
+    assert stored["descriptors"].shape == (50, 128) and stored["keypoints"].shape == (50, 2)
+
+
+def test_extract_bad_file_is_one_line_error(weights_path, tmp_path):
+    result = runner.invoke(app, ["extract", str(tmp_path / "missing.png")])
+    assert result.exit_code == 1
+    assert result.output.strip().count("\n") == 0
+    assert "missing.png: cannot read file" in result.output
+    assert "Traceback" not in result.output
+
+
+def test_extract_wrong_mask_size(weights_path, photo_file, tmp_path):
+    cv2.imwrite(str(tmp_path / "m.png"), np.zeros((10, 10), np.uint8))
+    result = runner.invoke(app, ["extract", str(photo_file), "--mask", str(tmp_path / "m.png")])
+    assert result.exit_code == 1 and "m.png: mask is 10 x 10 pixels" in result.output
