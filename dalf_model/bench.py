@@ -17,7 +17,9 @@ import cv2
 import numpy as np
 import torch
 
-from .extractor import load_dalf
+from .extractor import PATCH_BATCH, load_dalf
+from .image_io import to_gray_tensor
+from .network import detect
 
 SAMPLE_PHOTOS = ("china.jpg", "flower.jpg")
 
@@ -59,9 +61,6 @@ def time_precision(
     precision: str, images: list[np.ndarray], repeats: int, top_k: int, weights: str | None = None
 ) -> StageTimes:
     """Median per-image seconds of the whole extraction and of its two halves."""
-    from .image_io import to_gray_tensor
-    from .network import detect
-
     extractor = load_dalf(weights, precision=precision)
     dense_net, sparse_net = extractor.backbone_network, extractor.descriptor_network
     totals, backbones, describes, counts = [], [], [], []
@@ -72,7 +71,7 @@ def time_precision(
         backbones.append(_median_seconds(lambda: dense_net.dense(gray), repeats))
         dense = dense_net.dense(gray)
         keypoints, _ = detect(dense.heatmap[0, 0], top_k, extractor.threshold)
-        describes.append(_median_seconds(lambda: sparse_net.describe(gray, dense, keypoints, 64), repeats))
+        describes.append(_median_seconds(lambda: sparse_net.describe(gray, dense, keypoints, PATCH_BATCH), repeats))
         counts.append(len(keypoints))
     return StageTimes(
         precision,

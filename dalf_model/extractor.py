@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -38,7 +38,7 @@ class Features:
     keypoints: np.ndarray  # float32 (N, 2) pixel (x, y), by descending score
     scores: np.ndarray  # float32 (N,) raw heat-map logit at each keypoint
     descriptors: np.ndarray  # float32 (N, 128), L2-normalised
-    image_size: tuple[int, int] = field(default=(0, 0))  # (height, width) of the input image
+    image_size: tuple[int, int]  # (height, width) of the input image
 
     def __len__(self) -> int:
         return len(self.keypoints)
