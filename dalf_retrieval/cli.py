@@ -90,3 +90,105 @@ def bench_extract(
     with console.status("timing DALF extraction..."):
         results = bench.run(width=width, height=height, repeats=repeats, top_k=top_k, threads=threads, weights=weights)
     typer.echo(bench.format_report(results, width, height))
+
+
+def _progress_bar(description: str, quiet: bool):
+    """A rich progress bar (rate, ETA) and the callback the engine reports to."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    bar = Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+        console=console, disable=quiet,
+    )
+    task = bar.add_task(description, total=None, rate="")
+    start = time.perf_counter()
+
+    def update(done: int, total: int, key: str) -> None:
+        rate = done / max(time.perf_counter() - start, 1e-9)
+        bar.update(task, completed=done, total=total, rate=f"{rate:.2f} img/s")
+
+    return bar, update
+
+
+INDEX_DIR = typer.Option(Path("index_data"), "--index-dir", help="Index directory.")
+
+
+@app.command()
+@cli_errors
+def index(
+    db_dir: Path = typer.Argument(..., help="Folder of images to index (recursively)."),
+    index_dir: Path = INDEX_DIR,
+    vocab_size: int = typer.Option(300, help="Visual words in the vocabulary."),
+    sample: int = typer.Option(10_000, help="Descriptors sampled evenly over the images to train it."),
+    encoding: str = typer.Option("tfidf", help="Histogram encoding: tfidf or paper."),
+    rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
+    prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Index (or update the index of) every image under DB_DIR."""
+    from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+
+    start = time.perf_counter()
+    engine = RetrievalEngine.create(index_dir, IndexConfig(vocab_size=vocab_size, sample=sample, encoding=encoding))
+    bar, update = _progress_bar("indexing", quiet)
+    with bar:
+        report = engine.index_folder(db_dir, prune=prune, progress=update)
+    if rebuild_vocab:
+        engine.rebuild_vocabulary()
+    seconds = time.perf_counter() - start
+    for key, reason in report.skipped.items():
+        console.print(f"[yellow]skipped[/yellow] {key}: {reason}", highlight=False)
+    typer.echo(
+        f"{len(report.added)} indexed, {len(report.unchanged)} unchanged, {len(report.skipped)} skipped, "
+        f"{len(report.removed)} removed in {seconds:.1f} s -> {index_dir}"
+    )
+
+
+@app.command()
+@cli_errors
+def query(
+    image: Path = typer.Argument(..., help="Query image."),
+    k: int = typer.Option(20, "-k", help="How many results."),
+    mask: Optional[Path] = typer.Option(None, help="Object mask of the query image."),
+    index_dir: Path = INDEX_DIR,
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+) -> None:
+    """The K indexed images most similar to IMAGE."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    if k <= 0:
+        raise DALFError(f"-k must be positive, got {k}")
+    if not image.is_file():
+        raise DALFError(f"{image}: no such file")
+    engine = RetrievalEngine.open(index_dir)
+    hits = engine.query(image, k=k, mask=mask)
+    if as_json:
+        typer.echo(json.dumps([{"rank": h.rank, "id": h.id, "score": round(h.score, 6), "path": h.path, "label": h.label} for h in hits]))
+        return
+    for h in hits:
+        typer.echo(f"{h.rank:>3}  {h.score:.4f}  {h.path}  [{h.label}]")
+
+
+@app.command()
+@cli_errors
+def info(index_dir: Path = INDEX_DIR, as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """What is in an index: images, labels, vocabulary, encoding, sizes."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    summary = RetrievalEngine.open(index_dir).summary()
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    for key, value in summary.items():
+        typer.echo(f"{key:<26} {value}")
+
+
+@app.command()
+@cli_errors
+def remove(paths: list[str] = typer.Argument(..., help="Image files (or their indexed keys) to forget."), index_dir: Path = INDEX_DIR) -> None:
+    """Remove images from the index; other images keep their ids."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    removed = RetrievalEngine.open(index_dir, read_only=False).remove(paths)
+    typer.echo(f"{len(removed)} removed")

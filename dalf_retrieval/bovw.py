@@ -1,0 +1,34 @@
+"""Bag-of-Visual-Words encodings of word histograms.
+
+- ``paper``: raw counts, L2-normalised (the DALF paper's retrieval application);
+- ``tfidf``: counts weighted by ``idf = log((1 + N) / (1 + df))``, L2-normalised.
+A zero histogram stays a zero vector (never NaN).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+ENCODINGS = ("paper", "tfidf")
+
+
+def inverse_document_frequency(counts: np.ndarray) -> np.ndarray:
+    """idf per word over the rows of an (images x words) count matrix."""
+    documents = len(counts)
+    frequency = (counts > 0).sum(axis=0)
+    return np.log((1.0 + documents) / (1.0 + frequency)).astype(np.float32)
+
+
+def l2_normalise(vectors: np.ndarray) -> np.ndarray:
+    norms = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return np.divide(vectors, norms, out=np.zeros_like(vectors), where=norms > 0)
+
+
+def encode(counts: np.ndarray, encoding: str, idf: np.ndarray | None = None) -> np.ndarray:
+    """(n x words) counts -> (n x words) float32 unit vectors for inner-product search."""
+    if encoding not in ENCODINGS:
+        raise ValueError(f"unknown encoding {encoding!r}")
+    vectors = np.atleast_2d(counts).astype(np.float32)
+    if encoding == "tfidf":
+        vectors = vectors * idf
+    return np.ascontiguousarray(l2_normalise(vectors))

@@ -1,0 +1,358 @@
+"""``RetrievalEngine``: build, update and query a DALF Bag-of-Visual-Words index.
+
+An index directory holds ``index.sqlite`` (metadata, histograms, description),
+``vocabulary.npy`` (words x 128 centroids), ``vectors.faiss`` (encoded histograms) and
+``features/`` (per-image keypoints and descriptors). SQLite is the source of truth: every
+image is committed on its own, so a crash loses at most the image in flight, and the FAISS
+file, which is derived data, is rebuilt whenever its generation lags the database's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from dalf_model import DALFExtractor, ImageError, MaskError, load_dalf
+from dalf_model.image_io import load_image
+
+from . import __version__
+from .atomic import write_atomically
+from .bovw import ENCODINGS, encode, inverse_document_frequency
+from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
+from .features_store import FeatureStore
+from .scan import ImageEntry, entry_for, scan_images
+from .store import FORMAT_VERSION, Store, now
+from .vector_index import VectorIndex
+from .vocabulary import Quantiser, sample_evenly, train_vocabulary
+
+logger = logging.getLogger(__name__)
+
+DB_FILE, VOCAB_FILE, VECTORS_FILE, FEATURES_DIR = "index.sqlite", "vocabulary.npy", "vectors.faiss", "features"
+Progress = Callable[[int, int, str], None]
+
+
+@dataclass(frozen=True)
+class IndexConfig:
+    """How an index is built; stored in ``index_info`` and checked when it is opened."""
+
+    vocab_size: int = 300  # visual words
+    sample: int = 10_000  # descriptors sampled evenly over the images to train them
+    encoding: str = "tfidf"  # "paper" (L2-normalised counts) or "tfidf"
+    top_k: int = 1024  # keypoints per image
+    seed: int = 0  # K-Means and sampling seed
+
+
+@dataclass
+class AddReport:
+    """What one ``add`` / ``index_folder`` call did."""
+
+    added: list[str]
+    unchanged: list[str]
+    skipped: dict[str, str]  # key -> reason
+    removed: list[str]
+
+
+@dataclass(frozen=True)
+class Hit:
+    """One query result."""
+
+    id: int
+    path: str
+    label: str
+    score: float
+    rank: int = 0
+
+
+def save_array(path: Path, array: np.ndarray) -> None:
+    with open(path, "wb") as out:
+        np.save(out, array)
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+class RetrievalEngine:
+    """An index directory and the operations on it."""
+
+    def __init__(self, directory: Path, store: Store, config: IndexConfig, extractor: DALFExtractor | None, read_only: bool):
+        self.directory = directory
+        self.store = store
+        self.config = config
+        self.read_only = read_only
+        self._extractor = extractor
+        self.features = FeatureStore(directory / FEATURES_DIR)
+        self._quantiser: Quantiser | None = None
+        self._vectors: tuple[VectorIndex, np.ndarray] | None = None
+
+    # opening ---------------------------------------------------------------------------
+    @classmethod
+    def create(cls, directory: str | os.PathLike, config: IndexConfig = IndexConfig(), extractor: DALFExtractor | None = None) -> RetrievalEngine:
+        """Create an empty index (or open the existing one, which must use ``config``)."""
+        directory = Path(directory)
+        if config.encoding not in ENCODINGS:
+            raise RetrievalError(f"unknown encoding {config.encoding!r}; choose one of {', '.join(ENCODINGS)}")
+        if config.vocab_size < 2 or config.sample < config.vocab_size:
+            raise RetrievalError(f"--sample ({config.sample}) must be at least --vocab-size ({config.vocab_size}) >= 2")
+        if (directory / DB_FILE).is_file():
+            engine = cls.open(directory, extractor=extractor, read_only=False)
+            if engine.config != config:
+                raise IncompatibleIndexError(f"{directory}: exists with another configuration ({engine.config}); use a new directory")
+            return engine
+        directory.mkdir(parents=True, exist_ok=True)
+        extractor = extractor or load_dalf()
+        store = Store(directory / DB_FILE)
+        store.set_info(
+            format_version=FORMAT_VERSION,
+            package_version=__version__,
+            created_at=now(),
+            weights_sha256=extractor.weights_sha256,
+            precision=extractor.precision,
+            generation=0,
+            vectors_generation=-1,
+            **asdict(config),
+        )
+        return cls(directory, store, config, extractor, read_only=False)
+
+    @classmethod
+    def open(cls, directory: str | os.PathLike, extractor: DALFExtractor | None = None, read_only: bool = True) -> RetrievalEngine:
+        """Open an existing index; ``read_only`` (the default) never writes to it."""
+        directory = Path(directory)
+        if not (directory / DB_FILE).is_file():
+            raise IndexNotFoundError(f"{directory}: no index here; build one with 'dalf-retrieve index DB_DIR'")
+        store = Store(directory / DB_FILE, read_only=read_only)
+        info = store.info()
+        version = int(info.get("format_version", -1))
+        if version != FORMAT_VERSION:
+            raise IncompatibleIndexError(f"{directory}: index format {version}, this version reads format {FORMAT_VERSION}")
+        config = IndexConfig(**{f.name: type(getattr(IndexConfig, f.name))(info[f.name]) for f in fields(IndexConfig)})
+        if extractor is not None and extractor.weights_sha256 != info["weights_sha256"]:
+            raise IncompatibleIndexError(
+                f"{directory}: built with model weights {info['weights_sha256'][:12]}..., "
+                f"not {str(extractor.weights_sha256)[:12]}...; rebuild the index or use those weights"
+            )
+        return cls(directory, store, config, extractor, read_only)
+
+    @property
+    def extractor(self) -> DALFExtractor:
+        """The DALF extractor, loaded on first use and checked against the index's model."""
+        if self._extractor is None:
+            info = self.store.info()
+            extractor = load_dalf(precision=info.get("precision", "float32"))
+            if extractor.weights_sha256 != info["weights_sha256"]:
+                raise IncompatibleIndexError(f"{self.directory}: built with other model weights ({info['weights_sha256'][:12]}...)")
+            self._extractor = extractor
+        return self._extractor
+
+    # vocabulary --------------------------------------------------------------------------
+    @property
+    def quantiser(self) -> Quantiser | None:
+        if self._quantiser is None and (self.directory / VOCAB_FILE).is_file():
+            self._quantiser = Quantiser(np.load(self.directory / VOCAB_FILE))
+        return self._quantiser
+
+    def rebuild_vocabulary(self, progress: Progress | None = None) -> None:
+        """Train the vocabulary from the stored features and re-histogram every image."""
+        self._writable()
+        rows = self.store.images()
+        descriptor_sets = [self.features.descriptors(r["sha256"]) for r in rows]
+        samples = sample_evenly(descriptor_sets, self.config.sample, self.config.seed)
+        centroids = train_vocabulary(samples, self.config.vocab_size, self.config.seed)
+        write_atomically(self.directory / VOCAB_FILE, lambda tmp: save_array(tmp, centroids))
+        self._quantiser = Quantiser(centroids)
+        words = {}
+        for done, (row, descriptors) in enumerate(zip(rows, descriptor_sets), 1):
+            words[row["id"]] = self._quantiser.counts(descriptors)
+            if progress:
+                progress(done, len(rows), row["path"])
+        self.store.set_words(words)
+        self._bump_generation()
+        self.save_vectors()
+
+    # adding and removing ---------------------------------------------------------------
+    def add(self, paths: Iterable[str | os.PathLike], root: str | os.PathLike | None = None, progress: Progress | None = None) -> AddReport:
+        """Index image files (masks ``<stem>.mask.png`` beside them are used); unchanged
+        files are skipped, changed ones re-indexed. Keys are relative to ``root`` (default:
+        the common folder of the files)."""
+        files = [Path(p).resolve() for p in paths]
+        if not files:
+            return AddReport([], [], {}, [])
+        base = Path(root).resolve() if root is not None else Path(os.path.commonpath([f.parent for f in files]))
+        return self._add_entries([entry_for(f, base) for f in files], base, progress)
+
+    def index_folder(self, folder: str | os.PathLike, prune: bool = True, progress: Progress | None = None) -> AddReport:
+        """Index every image under ``folder``; with ``prune``, forget files that disappeared."""
+        root = Path(folder).resolve()
+        if not root.is_dir():
+            raise RetrievalError(f"{folder}: not a directory")
+        entries = scan_images(root)
+        removed = []
+        if prune:
+            present = {e.key for e in entries}
+            gone = [r for r in self.store.images(str(root)) if r["path"] not in present]
+            removed = self._remove_rows(gone)
+        report = self._add_entries(entries, root, progress)
+        report.removed = removed
+        return report
+
+    def remove(self, paths: Iterable[str | os.PathLike]) -> list[str]:
+        """Forget images (by file path, or by their key relative to their root)."""
+        self._writable()
+        rows, missing = [], []
+        for p in paths:
+            absolute = Path(p).resolve()
+            matches = [r for r in self.store.images() if Path(r["root"], r["path"]) == absolute or r["path"] == str(p)]
+            (rows.extend(matches) if matches else missing.append(str(p)))
+        if missing:
+            raise RetrievalError(f"not in the index: {', '.join(missing)}")
+        return self._remove_rows(rows)
+
+    def _remove_rows(self, rows: list[dict]) -> list[str]:
+        if not rows:
+            return []
+        self.store.remove_images([r["id"] for r in rows])
+        for r in rows:
+            if self.store.image_with_sha(r["sha256"]) is None:
+                self.features.remove(r["sha256"])
+        self._bump_generation()
+        self.save_vectors()
+        return [r["path"] for r in rows]
+
+    def _add_entries(self, entries: list[ImageEntry], root: Path, progress: Progress | None) -> AddReport:
+        self._writable()
+        report = AddReport([], [], {}, [])
+        for done, entry in enumerate(entries, 1):
+            outcome = self._add_one(entry, str(root))
+            if outcome == "added":
+                report.added.append(entry.key)
+            elif outcome == "unchanged":
+                report.unchanged.append(entry.key)
+            else:
+                report.skipped[entry.key] = outcome
+                self.store.record_skip(str(root), entry.key, outcome)
+                logger.warning("%s: skipped: %s", entry.path, outcome)
+            if progress:
+                progress(done, len(entries), entry.key)
+        if self.quantiser is None and self.store.images():
+            self.rebuild_vocabulary()
+        elif report.added:
+            self.save_vectors()
+        return report
+
+    def _add_one(self, entry: ImageEntry, root: str) -> str:
+        """Index one file; returns "added", "unchanged" or the reason it was skipped."""
+        try:
+            sha = file_sha256(entry.path)
+        except OSError as err:
+            return f"cannot read file ({err.strerror})"
+        existing = self.store.image(root, entry.key)
+        if existing is not None and existing["sha256"] == sha:
+            return "unchanged"
+        twin = self.store.image_with_sha(sha)
+        if twin is not None and (existing is None or twin["id"] != existing["id"]):
+            return f"duplicate of {twin['path']}"
+        try:
+            pixels = load_image(entry.path)
+            features = self.extractor.extract(pixels, mask=entry.mask, top_k=self.config.top_k)
+        except (ImageError, MaskError) as err:
+            return str(err).removeprefix(f"{entry.path}: ")
+        if existing is not None:
+            self._remove_rows([existing])
+        self.features.save(sha, features)
+        height, width = features.image_size
+        quantiser = self.quantiser
+        self.store.add_image(
+            {
+                "path": entry.key,
+                "root": root,
+                "label": entry.label,
+                "width": width,
+                "height": height,
+                "n_keypoints": len(features),
+                "sha256": sha,
+                "mask_path": entry.mask.relative_to(root).as_posix() if entry.mask else None,
+                "indexed_at": now(),
+                "words": None if quantiser is None else quantiser.counts(features.descriptors).astype("<u4").tobytes(),
+            }
+        )
+        self._bump_generation()
+        return "added"
+
+    # vectors -------------------------------------------------------------------------------
+    def _encoded(self) -> tuple[VectorIndex, np.ndarray]:
+        """The FAISS index and the idf in force, from the file when it is current."""
+        if self._vectors is None:
+            ids, counts = self.store.word_matrix(self.config.vocab_size)
+            idf = inverse_document_frequency(counts)
+            info = self.store.info()
+            path = self.directory / VECTORS_FILE
+            if path.is_file() and info["vectors_generation"] == info["generation"]:
+                index = VectorIndex.load(path)
+            else:
+                index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf))
+            self._vectors = (index, idf)
+        return self._vectors
+
+    def save_vectors(self) -> None:
+        """Re-encode every histogram (idf changes with the collection) and write the FAISS file."""
+        self._vectors = None
+        ids, counts = self.store.word_matrix(self.config.vocab_size)
+        idf = inverse_document_frequency(counts)
+        index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf))
+        index.save(self.directory / VECTORS_FILE)
+        self.store.set_info(vectors_generation=self.store.info()["generation"])
+        self._vectors = (index, idf)
+
+    def _bump_generation(self) -> None:
+        self.store.set_info(generation=int(self.store.info()["generation"]) + 1)
+        self._vectors = None
+
+    def _writable(self) -> None:
+        if self.read_only:
+            raise RetrievalError(f"{self.directory}: opened read-only")
+
+    # querying --------------------------------------------------------------------------------
+    def query(self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None) -> list[Hit]:
+        """The ``k`` most similar indexed images (fewer if the index holds fewer)."""
+        if k <= 0:
+            raise RetrievalError(f"k must be positive, got {k}")
+        quantiser = self.quantiser
+        if quantiser is None:
+            raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")
+        features = self.extractor.extract(image, mask=mask, top_k=self.config.top_k)
+        if len(features) == 0:
+            name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
+            raise NoFeaturesError(f"{name}no DALF keypoints found (inside the mask); cannot query")
+        index, idf = self._encoded()
+        vector = encode(quantiser.counts(features.descriptors)[None], self.config.encoding, idf)
+        scores, ids = index.search(vector, k)
+        rows = self.store.images_by_id([int(i) for i in ids])
+        return [
+            Hit(int(i), rows[int(i)]["path"], rows[int(i)]["label"], float(s), rank)
+            for rank, (i, s) in enumerate(zip(ids, scores), 1)
+        ]
+
+    def summary(self) -> dict:
+        """What is in the index, for ``dalf-retrieve info``."""
+        rows = self.store.images()
+        size = sum(f.stat().st_size for f in self.directory.rglob("*") if f.is_file())
+        return {
+            "directory": str(self.directory),
+            "images": len(rows),
+            "labels": len({r["label"] for r in rows}),
+            "keypoints": int(sum(r["n_keypoints"] for r in rows)),
+            "images_without_keypoints": sum(1 for r in rows if r["n_keypoints"] == 0),
+            "skipped": len(self.store.skipped()),
+            "vocabulary": self.quantiser.size if self.quantiser else None,
+            "disk_bytes": size,
+            **{k: v for k, v in self.store.info().items() if k not in ("generation", "vectors_generation")},
+        }
+
+    def close(self) -> None:
+        self.store.close()

@@ -1,0 +1,23 @@
+"""Exceptions of the retrieval engine; all are ``DALFError``s so the CLI reports them alike."""
+
+from dalf_model.errors import DALFError
+
+
+class RetrievalError(DALFError):
+    """Base class of the engine's errors."""
+
+
+class IndexNotFoundError(RetrievalError):
+    """No index exists in the given directory."""
+
+
+class IncompatibleIndexError(RetrievalError):
+    """The index was built with another model, format or configuration."""
+
+
+class NoFeaturesError(RetrievalError):
+    """An image yielded no keypoints where some are required."""
+
+
+class VocabularyError(RetrievalError):
+    """The vocabulary cannot be trained or is missing."""

@@ -1,0 +1,35 @@
+"""Per-image local features on disk: ``features/<sha[:2]>/<sha256>.npz``, keyed by the
+image's content hash, holding ``keypoints`` (N x 2 float32, pixel x, y), ``scores`` (N,)
+and ``descriptors`` (N x 128 float32). Written atomically; shared by identical files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dalf_model import Features
+
+from .atomic import write_atomically
+
+
+class FeatureStore:
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+
+    def path(self, sha256: str) -> Path:
+        return self.folder / sha256[:2] / f"{sha256}.npz"
+
+    def save(self, sha256: str, features: Features) -> None:
+        def write(tmp: Path) -> None:
+            with open(tmp, "wb") as out:
+                np.savez(out, keypoints=features.keypoints, scores=features.scores, descriptors=features.descriptors)
+
+        write_atomically(self.path(sha256), write)
+
+    def descriptors(self, sha256: str) -> np.ndarray:
+        with np.load(self.path(sha256)) as stored:
+            return stored["descriptors"]
+
+    def remove(self, sha256: str) -> None:
+        self.path(sha256).unlink(missing_ok=True)

@@ -1,0 +1,65 @@
+"""The visual vocabulary: K-Means centroids over descriptors sampled evenly per image."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import faiss
+import numpy as np
+from sklearn.cluster import KMeans
+
+from .errors import VocabularyError
+
+logger = logging.getLogger(__name__)
+
+MIN_SAMPLES_PER_WORD = 5  # fewer descriptors per word than this gives a warning
+
+
+def sample_evenly(descriptor_sets: Sequence[np.ndarray], total: int, seed: int = 0) -> np.ndarray:
+    """About ``total`` descriptors, the same number from every image (fewer from images that
+    have fewer); images with no descriptors contribute nothing."""
+    non_empty = [d for d in descriptor_sets if len(d)]
+    if not non_empty:
+        return np.zeros((0, 128), np.float32)
+    rng = np.random.default_rng(seed)
+    per_image = max(1, int(np.ceil(total / len(non_empty))))
+    picks = [d[rng.choice(len(d), min(per_image, len(d)), replace=False)] for d in non_empty]
+    return np.ascontiguousarray(np.concatenate(picks).astype(np.float32))
+
+
+def train_vocabulary(samples: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
+    """K-Means centroids (size x 128, float32) of the sampled descriptors."""
+    if len(samples) < size:
+        raise VocabularyError(
+            f"only {len(samples)} descriptors for a vocabulary of {size} words; add images or lower --vocab-size"
+        )
+    if len(samples) < MIN_SAMPLES_PER_WORD * size:
+        logger.warning("only %.1f descriptors per visual word; the vocabulary may be poor", len(samples) / size)
+    kmeans = KMeans(n_clusters=size, n_init=1, random_state=seed, max_iter=100)
+    kmeans.fit(samples)
+    return kmeans.cluster_centers_.astype(np.float32)
+
+
+class Quantiser:
+    """Assigns descriptors to their nearest visual word."""
+
+    def __init__(self, centroids: np.ndarray) -> None:
+        self.centroids = np.ascontiguousarray(centroids, dtype=np.float32)
+        self._index = faiss.IndexFlatL2(self.centroids.shape[1])
+        self._index.add(self.centroids)
+
+    @property
+    def size(self) -> int:
+        return len(self.centroids)
+
+    def words(self, descriptors: np.ndarray) -> np.ndarray:
+        """Nearest word id per descriptor (N,) int64."""
+        if len(descriptors) == 0:
+            return np.zeros(0, np.int64)
+        _, ids = self._index.search(np.ascontiguousarray(descriptors, dtype=np.float32), 1)
+        return ids[:, 0]
+
+    def counts(self, descriptors: np.ndarray) -> np.ndarray:
+        """Word occurrence histogram (size,) uint32."""
+        return np.bincount(self.words(descriptors), minlength=self.size).astype(np.uint32)
