@@ -8,6 +8,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 
+def current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def write_atomically(target: Path, write: Callable[[Path], None], suffix: str = "") -> None:
     """Call ``write(tmp_path)`` and move the result onto ``target`` only once it is complete."""
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -16,6 +22,7 @@ def write_atomically(target: Path, write: Callable[[Path], None], suffix: str = 
     tmp = Path(name)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~current_umask())
         with open(tmp, "rb") as written:
             os.fsync(written.fileno())
         os.replace(tmp, target)

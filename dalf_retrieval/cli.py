@@ -119,18 +119,19 @@ INDEX_DIR = typer.Option(Path("index_data"), "--index-dir", help="Index director
 def index(
     db_dir: Path = typer.Argument(..., help="Folder of images to index (recursively)."),
     index_dir: Path = INDEX_DIR,
-    vocab_size: int = typer.Option(300, help="Visual words in the vocabulary."),
-    sample: int = typer.Option(10_000, help="Descriptors sampled evenly over the images to train it."),
-    encoding: str = typer.Option("tfidf", help="Histogram encoding: tfidf or paper."),
+    vocab_size: Optional[int] = typer.Option(None, help="Visual words in the vocabulary (new index: 300)."),
+    sample: Optional[int] = typer.Option(None, help="Descriptors sampled evenly over the images to train it (new index: 10000)."),
+    encoding: Optional[str] = typer.Option(None, help="Histogram encoding, tfidf or paper (new index: tfidf)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Index (or update the index of) every image under DB_DIR."""
-    from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+    from dalf_retrieval.engine import RetrievalEngine
 
     start = time.perf_counter()
-    engine = RetrievalEngine.create(index_dir, IndexConfig(vocab_size=vocab_size, sample=sample, encoding=encoding))
+    given = {"vocab_size": vocab_size, "sample": sample, "encoding": encoding}
+    engine = RetrievalEngine.open_or_create(index_dir, **{k: v for k, v in given.items() if v is not None})
     bar, update = _progress_bar("indexing", quiet)
     with bar:
         report = engine.index_folder(db_dir, prune=prune, progress=update)

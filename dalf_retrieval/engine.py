@@ -69,6 +69,18 @@ class Hit:
     rank: int = 0
 
 
+def validate(config: IndexConfig) -> None:
+    """Reject configurations that cannot work, with the option to change."""
+    if config.encoding not in ENCODINGS:
+        raise RetrievalError(f"unknown encoding {config.encoding!r}; choose one of {', '.join(ENCODINGS)}")
+    if config.vocab_size < 2:
+        raise RetrievalError(f"--vocab-size must be at least 2, got {config.vocab_size}")
+    if config.sample < config.vocab_size:
+        raise RetrievalError(f"--sample ({config.sample}) must be at least --vocab-size ({config.vocab_size})")
+    if config.top_k < 1:
+        raise RetrievalError(f"top_k must be positive, got {config.top_k}")
+
+
 def save_array(path: Path, array: np.ndarray) -> None:
     with open(path, "wb") as out:
         np.save(out, array)
@@ -94,19 +106,13 @@ class RetrievalEngine:
     # opening ---------------------------------------------------------------------------
     @classmethod
     def create(cls, directory: str | os.PathLike, config: IndexConfig = IndexConfig(), extractor: DALFExtractor | None = None) -> RetrievalEngine:
-        """Create an empty index (or open the existing one, which must use ``config``)."""
+        """Create a new, empty index in ``directory``."""
         directory = Path(directory)
-        if config.encoding not in ENCODINGS:
-            raise RetrievalError(f"unknown encoding {config.encoding!r}; choose one of {', '.join(ENCODINGS)}")
-        if config.vocab_size < 2 or config.sample < config.vocab_size:
-            raise RetrievalError(f"--sample ({config.sample}) must be at least --vocab-size ({config.vocab_size}) >= 2")
+        validate(config)
         if (directory / DB_FILE).is_file():
-            engine = cls.open(directory, extractor=extractor, read_only=False)
-            if engine.config != config:
-                raise IncompatibleIndexError(f"{directory}: exists with another configuration ({engine.config}); use a new directory")
-            return engine
-        directory.mkdir(parents=True, exist_ok=True)
+            raise RetrievalError(f"{directory}: an index exists here already; open it instead")
         extractor = extractor or load_dalf()
+        directory.mkdir(parents=True, exist_ok=True)
         store = Store(directory / DB_FILE)
         store.set_info(
             format_version=FORMAT_VERSION,
@@ -119,6 +125,22 @@ class RetrievalEngine:
             **asdict(config),
         )
         return cls(directory, store, config, extractor, read_only=False)
+
+    @classmethod
+    def open_or_create(cls, directory: str | os.PathLike, extractor: DALFExtractor | None = None, **options: object) -> RetrievalEngine:
+        """Open the index in ``directory`` for writing, or create it. ``options`` are
+        ``IndexConfig`` fields; for an existing index they must agree with its own."""
+        directory = Path(directory)
+        if not (directory / DB_FILE).is_file():
+            return cls.create(directory, IndexConfig(**options), extractor)
+        engine = cls.open(directory, extractor=extractor, read_only=False)
+        clashes = {k: v for k, v in options.items() if getattr(engine.config, k) != v}
+        if clashes:
+            stored = ", ".join(f"{k}={getattr(engine.config, k)}" for k in clashes)
+            raise IncompatibleIndexError(
+                f"{directory}: this index was built with {stored}; use a new --index-dir for other settings"
+            )
+        return engine
 
     @classmethod
     def open(cls, directory: str | os.PathLike, extractor: DALFExtractor | None = None, read_only: bool = True) -> RetrievalEngine:
@@ -202,16 +224,22 @@ class RetrievalEngine:
         return report
 
     def remove(self, paths: Iterable[str | os.PathLike]) -> list[str]:
-        """Forget images (by file path, or by their key relative to their root)."""
+        """Forget images, given as file paths or as their keys relative to their root."""
         self._writable()
-        rows, missing = [], []
+        rows = self.store.images()
+        by_file = {Path(r["root"], r["path"]).as_posix(): r for r in rows}
+        by_key: dict[str, list[dict]] = {}
+        for r in rows:
+            by_key.setdefault(r["path"], []).append(r)
+        chosen, missing = {}, []
         for p in paths:
-            absolute = Path(p).resolve()
-            matches = [r for r in self.store.images() if Path(r["root"], r["path"]) == absolute or r["path"] == str(p)]
-            (rows.extend(matches) if matches else missing.append(str(p)))
+            matches = [by_file[Path(p).resolve().as_posix()]] if Path(p).resolve().as_posix() in by_file else by_key.get(str(p), [])
+            if not matches:
+                missing.append(str(p))
+            chosen.update((r["id"], r) for r in matches)
         if missing:
             raise RetrievalError(f"not in the index: {', '.join(missing)}")
-        return self._remove_rows(rows)
+        return self._remove_rows(list(chosen.values()))
 
     def _remove_rows(self, rows: list[dict]) -> list[str]:
         if not rows:
@@ -258,8 +286,7 @@ class RetrievalEngine:
         if twin is not None and (existing is None or twin["id"] != existing["id"]):
             return f"duplicate of {twin['path']}"
         try:
-            pixels = load_image(entry.path)
-            features = self.extractor.extract(pixels, mask=entry.mask, top_k=self.config.top_k)
+            features = self.extractor.extract(load_image(entry.path), mask=entry.mask, top_k=self.config.top_k)
         except (ImageError, MaskError) as err:
             return str(err).removeprefix(f"{entry.path}: ")
         if existing is not None:

@@ -1,0 +1,245 @@
+"""The retrieval engine: round trip, incremental updates, removal, vocabulary, edge cases."""
+
+from __future__ import annotations
+
+import shutil
+import sqlite3
+
+import cv2
+import numpy as np
+import pytest
+
+from collection import make_collection
+from dalf_retrieval.bovw import inverse_document_frequency
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.errors import (
+    IncompatibleIndexError,
+    IndexNotFoundError,
+    NoFeaturesError,
+    RetrievalError,
+    VocabularyError,
+)
+
+CONFIG = IndexConfig(vocab_size=40, sample=2000)
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory):
+    root = tmp_path_factory.mktemp("db")
+    make_collection(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def built(collection, extractor, tmp_path_factory):
+    """An index of the whole collection, built once; tests get a copy."""
+    directory = tmp_path_factory.mktemp("index") / "idx"
+    engine = RetrievalEngine.create(directory, CONFIG, extractor)
+    engine.index_folder(collection)
+    engine.close()
+    return directory
+
+
+@pytest.fixture
+def engine(built, extractor, tmp_path):
+    directory = tmp_path / "idx"
+    shutil.copytree(built, directory)
+    return RetrievalEngine.open(directory, extractor=extractor, read_only=False)
+
+
+def test_own_view_ranks_first(engine, collection):
+    for path in sorted(collection.rglob("*.png")):
+        hits = engine.query(path, k=3)
+        assert hits[0].path == path.relative_to(collection).as_posix()
+        assert hits[0].score == pytest.approx(1.0, abs=1e-5)
+        assert [h.rank for h in hits] == [1, 2, 3]
+
+
+def test_other_views_of_the_object_rank_high(engine, collection):
+    correct = 0
+    for path in sorted(collection.rglob("view0.png")):
+        hits = engine.query(path, k=3)
+        correct += all(h.label == path.parent.name for h in hits)
+    assert correct >= 5  # of 6 objects: the two other views follow the query itself
+
+
+def test_k_larger_than_index(engine):
+    hits = engine.query(_any_image(engine), k=500)
+    assert len(hits) == 18 and all(h.id > 0 for h in hits)
+    assert len({h.id for h in hits}) == 18
+
+
+def _any_image(engine):
+    row = engine.store.images()[0]
+    return f"{row['root']}/{row['path']}"
+
+
+def test_sqlite_contents(engine, collection):
+    db = sqlite3.connect(engine.directory / "index.sqlite")
+    db.row_factory = sqlite3.Row
+    rows = db.execute("select * from images order by id").fetchall()
+    assert len(rows) == 18
+    first = rows[0]
+    assert first["path"] == "china_0/view0.png" and first["label"] == "china_0"
+    assert first["root"] == str(collection.resolve())
+    assert (first["width"], first["height"]) == (256, 192)
+    assert 0 < first["n_keypoints"] <= 1024
+    import hashlib
+
+    assert first["sha256"] == hashlib.sha256((collection / first["path"]).read_bytes()).hexdigest()
+    assert first["mask_path"] is None and first["indexed_at"]
+    info = dict(db.execute("select key, value from index_info").fetchall())
+    assert info["vocab_size"] == "40" and info["encoding"] == "tfidf" and info["format_version"] == "1"
+    assert len(info["weights_sha256"]) == 64 and info["package_version"]
+
+
+def test_incremental_add_and_change(engine, collection, tmp_path):
+    extra = tmp_path / "extra" / "flower_9"
+    extra.mkdir(parents=True)
+    shutil.copy(collection / "flower_0" / "view1.png", extra / "a.png")
+    # the copy is the same photo: reported as a duplicate, not indexed twice
+    report = engine.add([extra / "a.png"], root=tmp_path / "extra")
+    assert report.skipped == {"flower_9/a.png": "duplicate of flower_0/view1.png"}
+    image = cv2.imread(str(collection / "flower_0" / "view1.png"))
+    cv2.imwrite(str(extra / "a.png"), cv2.flip(image, 1))
+    report = engine.add([extra / "a.png"], root=tmp_path / "extra")
+    assert report.added == ["flower_9/a.png"]
+    before = {r["path"]: r["id"] for r in engine.store.images()}
+    again = engine.index_folder(collection)
+    assert again.added == [] and len(again.unchanged) == 18
+    assert engine.query(extra / "a.png", k=1)[0].path == "flower_9/a.png"
+    # a changed file is re-indexed under a new id, the others keep theirs
+    changed = collection / "china_2" / "view2.png"
+    original = changed.read_bytes()
+    try:
+        cv2.imwrite(str(changed), cv2.GaussianBlur(cv2.imread(str(changed)), (3, 3), 0))
+        report = engine.index_folder(collection)
+        assert report.added == ["china_2/view2.png"]
+        after = {r["path"]: r["id"] for r in engine.store.images()}
+        assert after["china_2/view2.png"] != before["china_2/view2.png"]
+        assert {k: v for k, v in after.items() if k != "china_2/view2.png"} == {
+            k: v for k, v in before.items() if k != "china_2/view2.png"
+        }
+    finally:
+        changed.write_bytes(original)
+
+
+def test_remove_keeps_ids_and_idf(engine):
+    before = {r["path"]: r["id"] for r in engine.store.images()}
+    removed = engine.remove(["china_0/view0.png", "flower_1/view2.png"])
+    assert sorted(removed) == ["china_0/view0.png", "flower_1/view2.png"]
+    after = {r["path"]: r["id"] for r in engine.store.images()}
+    assert after == {k: v for k, v in before.items() if k not in removed}
+    index, idf = engine._encoded()
+    ids, counts = engine.store.word_matrix(40)
+    np.testing.assert_allclose(idf, inverse_document_frequency(counts))
+    assert len(index) == 16 and set(ids.tolist()) == set(after.values())
+    reopened = RetrievalEngine.open(engine.directory, extractor=engine.extractor)
+    hits = reopened.query(_any_image(engine), k=100)
+    assert {h.id for h in hits} == set(after.values())
+    with pytest.raises(RetrievalError, match="not in the index: nope.png"):
+        engine.remove(["nope.png"])
+
+
+def test_rebuild_vocabulary_needs_no_extraction(engine, collection):
+    class NoExtraction:
+        weights_sha256 = engine.extractor.weights_sha256
+
+        def extract(self, *args, **kwargs):
+            raise AssertionError("rebuild_vocabulary must not re-extract")
+
+    real = engine.extractor
+    old = np.load(engine.directory / "vocabulary.npy")
+    engine._extractor = NoExtraction()
+    engine.config = IndexConfig(vocab_size=40, sample=2000, seed=1)
+    engine.rebuild_vocabulary()
+    engine._extractor = real
+    assert not np.allclose(np.load(engine.directory / "vocabulary.npy"), old)
+    assert engine.query(collection / "china_1" / "view1.png", k=1)[0].path == "china_1/view1.png"
+
+
+def test_zero_keypoint_image_and_featureless_query(engine, tmp_path):
+    flat = tmp_path / "flat" / "blank"
+    flat.mkdir(parents=True)
+    cv2.imwrite(str(flat / "gray.png"), np.full((96, 128, 3), 128, np.uint8))
+    mask = np.zeros((96, 128), np.uint8)
+    cv2.imwrite(str(flat / "gray.mask.png"), mask)
+    report = engine.add([flat / "gray.png"], root=tmp_path / "flat")
+    assert report.added == ["blank/gray.png"]
+    row = engine.store.image(str((tmp_path / "flat").resolve()), "blank/gray.png")
+    assert row["n_keypoints"] == 0 and row["mask_path"] == "blank/gray.mask.png"
+    assert not np.frombuffer(row["words"], "<u4").any()
+    index, _ = engine._encoded()
+    vectors = np.stack([index.index.reconstruct(r["id"]) for r in engine.store.images()])
+    assert np.isfinite(vectors).all() and not index.index.reconstruct(row["id"]).any()
+    with pytest.raises(NoFeaturesError, match="gray.png: no DALF keypoints"):
+        engine.query(flat / "gray.png", mask=flat / "gray.mask.png")
+
+
+def test_unreadable_files_are_skipped_and_recorded(engine, tmp_path):
+    folder = tmp_path / "bad" / "x"
+    folder.mkdir(parents=True)
+    (folder / "broken.jpg").write_bytes(b"not a jpeg")
+    cv2.imwrite(str(folder / "tiny.png"), np.zeros((10, 10, 3), np.uint8))
+    report = engine.add(sorted(folder.iterdir()), root=tmp_path / "bad")
+    assert report.skipped["x/broken.jpg"] == "not a readable image"
+    assert "too small" in report.skipped["x/tiny.png"]
+    assert {r["path"] for r in engine.store.skipped()} == {"x/broken.jpg", "x/tiny.png"}
+
+
+def test_too_few_descriptors_for_the_vocabulary(extractor, collection, tmp_path):
+    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=5000, sample=5000), extractor)
+    with pytest.raises(VocabularyError, match="descriptors for a vocabulary of 5000 words"):
+        engine.add([collection / "china_0" / "view0.png"])
+    reopened = RetrievalEngine.open(tmp_path / "idx", extractor=extractor)
+    with pytest.raises(VocabularyError, match="no vocabulary yet"):
+        reopened.query(collection / "china_0" / "view0.png")
+
+
+def test_open_errors(built, extractor, tmp_path):
+    with pytest.raises(IndexNotFoundError, match="no index here"):
+        RetrievalEngine.open(tmp_path / "none")
+    copy = tmp_path / "idx"
+    shutil.copytree(built, copy)
+
+    class OtherModel:
+        weights_sha256 = "0" * 64
+
+    with pytest.raises(IncompatibleIndexError, match="built with model weights"):
+        RetrievalEngine.open(copy, extractor=OtherModel())
+    with pytest.raises(IncompatibleIndexError, match="vocab_size=40"):
+        RetrievalEngine.open_or_create(copy, extractor=extractor, vocab_size=300)
+    db = sqlite3.connect(copy / "index.sqlite")
+    db.execute("update index_info set value = '99' where key = 'format_version'")
+    db.commit()
+    db.close()
+    with pytest.raises(IncompatibleIndexError, match="index format 99"):
+        RetrievalEngine.open(copy)
+
+
+def _data_files(directory):
+    """Every file's bytes, except SQLite's WAL side files, which any WAL reader creates."""
+    return {
+        p.relative_to(directory): p.read_bytes()
+        for p in directory.rglob("*")
+        if p.is_file() and not p.name.endswith(("-shm", "-wal"))
+    }
+
+
+def test_query_never_writes(built, extractor, collection, tmp_path):
+    copy = tmp_path / "idx"
+    shutil.copytree(built, copy)
+    before = _data_files(copy)
+    engine = RetrievalEngine.open(copy, extractor=extractor)
+    engine.query(collection / "china_0" / "view1.png", k=5)
+    engine.close()
+    assert _data_files(copy) == before
+    with pytest.raises(RetrievalError, match="read-only"):
+        RetrievalEngine.open(copy, extractor=extractor).remove(["china_0/view0.png"])
+
+
+def test_bad_query_arguments(engine):
+    with pytest.raises(RetrievalError, match="k must be positive"):
+        engine.query(_any_image(engine), k=0)
+    with pytest.raises(RetrievalError, match="encoding"):
+        RetrievalEngine.create(engine.directory.parent / "x", IndexConfig(encoding="bm25"))
