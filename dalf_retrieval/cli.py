@@ -129,6 +129,8 @@ def index(
     """Index (or update the index of) every image under DB_DIR."""
     from dalf_retrieval.engine import RetrievalEngine
 
+    if not db_dir.is_dir():
+        raise DALFError(f"{db_dir}: not a directory")
     start = time.perf_counter()
     given = {"vocab_size": vocab_size, "sample": sample, "encoding": encoding}
     engine = RetrievalEngine.open_or_create(index_dir, **{k: v for k, v in given.items() if v is not None})
