@@ -28,7 +28,7 @@ from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError,
 from .features_store import FeatureStore
 from .scan import ImageEntry, entry_for, scan_images
 from .store import FORMAT_VERSION, Store, now
-from .vector_index import VectorIndex
+from .vector_index import SEARCH_KINDS, VectorIndex
 from .vocabulary import Quantiser, sample_evenly, train_vocabulary
 
 logger = logging.getLogger(__name__)
@@ -46,6 +46,7 @@ class IndexConfig:
     encoding: str = "tfidf"  # "paper" (L2-normalised counts) or "tfidf"
     top_k: int = 1024  # keypoints per image
     seed: int = 0  # K-Means and sampling seed
+    search: str = "auto"  # "exact", "hnsw" (approximate, fast) or "auto" (hnsw from 50,000 images)
 
 
 @dataclass
@@ -77,6 +78,8 @@ def validate(config: IndexConfig) -> None:
         raise RetrievalError(f"--vocab-size must be at least 2, got {config.vocab_size}")
     if config.sample < config.vocab_size:
         raise RetrievalError(f"--sample ({config.sample}) must be at least --vocab-size ({config.vocab_size})")
+    if config.search not in SEARCH_KINDS:
+        raise RetrievalError(f"unknown search {config.search!r}; choose one of {', '.join(SEARCH_KINDS)}")
     if config.top_k < 1:
         raise RetrievalError(f"top_k must be positive, got {config.top_k}")
 
@@ -321,8 +324,8 @@ class RetrievalEngine:
             path = self.directory / VECTORS_FILE
             if path.is_file() and info["vectors_generation"] == info["generation"]:
                 index = VectorIndex.load(path)
-            else:
-                index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf))
+            else:  # the file lags the database (an update is running or was killed)
+                index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf), "exact")
             self._vectors = (index, idf)
         return self._vectors
 
@@ -331,7 +334,7 @@ class RetrievalEngine:
         self._vectors = None
         ids, counts = self.store.word_matrix(self.config.vocab_size)
         idf = inverse_document_frequency(counts)
-        index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf))
+        index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf), self.config.search)
         index.save(self.directory / VECTORS_FILE)
         self.store.set_info(vectors_generation=self.store.info()["generation"])
         self._vectors = (index, idf)

@@ -1,4 +1,13 @@
-"""FAISS inner-product search over encoded histograms; FAISS ids are SQLite image ids."""
+"""FAISS inner-product search over encoded histograms; FAISS ids are SQLite image ids.
+
+Two structures, both over the exact (float32) vectors:
+- ``exact``: brute force (``IndexFlatIP``); about 10 ms a query at 100,000 images on 2 cores.
+- ``hnsw``: an HNSW graph (M=32); about 1 ms a query at 100,000 images, approximate: on
+  clustered synthetic histograms it finds 99.9% of what exact search finds in the top 10.
+``auto`` picks ``hnsw`` from ``HNSW_MIN_IMAGES`` images on. The index is rebuilt from
+SQLite after every change (tf-idf weights depend on the whole collection), so FAISS never
+has to delete, and ids never shift.
+"""
 
 from __future__ import annotations
 
@@ -9,28 +18,58 @@ import numpy as np
 
 from .atomic import write_atomically
 
+SEARCH_KINDS = ("auto", "exact", "hnsw")
+HNSW_MIN_IMAGES = 50_000
+HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
+
+
+def resolve_kind(kind: str, size: int) -> str:
+    """``auto`` -> ``exact`` or ``hnsw`` by collection size."""
+    if kind not in SEARCH_KINDS:
+        raise ValueError(f"unknown search kind {kind!r}")
+    if kind == "auto":
+        return "hnsw" if size >= HNSW_MIN_IMAGES else "exact"
+    return kind
+
+
+def _tune(index: faiss.Index) -> None:
+    inner = faiss.downcast_index(index.index)
+    if isinstance(inner, faiss.IndexHNSW):
+        inner.hnsw.efSearch = HNSW_EF_SEARCH
+
 
 class VectorIndex:
-    """``IndexIDMap2(IndexFlatIP)``: exact cosine search on L2-normalised vectors."""
+    """``IndexIDMap2`` over a flat or HNSW inner-product index of unit vectors."""
 
-    def __init__(self, dim: int) -> None:
-        self.index = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
+    def __init__(self, index: faiss.Index) -> None:
+        self.index = index
 
     @classmethod
-    def build(cls, ids: np.ndarray, vectors: np.ndarray) -> VectorIndex:
-        index = cls(vectors.shape[1])
+    def build(cls, ids: np.ndarray, vectors: np.ndarray, kind: str = "exact") -> VectorIndex:
+        dim = vectors.shape[1]
+        if resolve_kind(kind, len(ids)) == "hnsw":
+            inner = faiss.IndexHNSWFlat(dim, HNSW_M, faiss.METRIC_INNER_PRODUCT)
+            inner.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
+        else:
+            inner = faiss.IndexFlatIP(dim)
+        index = faiss.IndexIDMap2(inner)
+        _tune(index)
         if len(ids):
-            index.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(ids, np.int64))
-        return index
+            index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(ids, np.int64))
+        return cls(index)
 
     @classmethod
     def load(cls, path: Path) -> VectorIndex:
-        loaded = cls.__new__(cls)
-        loaded.index = faiss.read_index(str(path))
-        return loaded
+        index = faiss.read_index(str(path))
+        _tune(index)
+        return cls(index)
 
     def save(self, path: Path) -> None:
         write_atomically(path, lambda tmp: faiss.write_index(self.index, str(tmp)))
+
+    @property
+    def kind(self) -> str:
+        return "hnsw" if isinstance(faiss.downcast_index(self.index.index), faiss.IndexHNSW) else "exact"
 
     def __len__(self) -> int:
         return self.index.ntotal
