@@ -196,3 +196,19 @@ def remove(paths: list[str] = typer.Argument(..., help="Image files (or their in
 
     removed = RetrievalEngine.open(index_dir, read_only=False).remove(paths)
     typer.echo(f"{len(removed)} removed")
+
+
+@app.command("bench-retrieval")
+@cli_errors
+def bench_retrieval(
+    search_size: int = typer.Option(100_000, help="Synthetic histograms to search over."),
+    indexing: bool = typer.Option(True, help="Also time indexing and queries on generated 640x480 images."),
+) -> None:
+    """Time search alone (exact vs HNSW), indexing overhead, and query latency."""
+    from dalf_retrieval import bench
+
+    with console.status("timing search..."):
+        search = bench.bench_search(search_size)
+    with console.status("timing indexing and queries..."):
+        figures = bench.bench_indexing() if indexing else None
+    typer.echo(bench.format_report(search, figures))

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from collection import make_collection
+from dalf_retrieval.samples import make_sample_collection as make_collection
 from dalf_retrieval.engine import RetrievalEngine
 from dalf_retrieval.errors import VocabularyError
 

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from collection import make_collection
+from dalf_retrieval.samples import make_sample_collection as make_collection
 from dalf_retrieval.bovw import inverse_document_frequency
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import (

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from collection import make_collection
+from dalf_retrieval.samples import make_sample_collection as make_collection
 from dalf_retrieval.cli import app
 
 runner = CliRunner()
