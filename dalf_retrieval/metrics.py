@@ -1,0 +1,37 @@
+"""Retrieval metrics of the DALF paper (supplementary, section 1).
+
+Accuracy@K = (relevant images among the top K) / min(K, number of relevant images), averaged
+over queries; AUC = the mean of Accuracy@K over K = 1..K_max, in percent.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+K_MAX = 20
+
+
+def accuracy_at_k(hits: np.ndarray, relevant_counts: Sequence[int], k_max: int = K_MAX) -> np.ndarray:
+    """Mean Accuracy@K for K = 1..k_max, as fractions.
+
+    Args:
+        hits: Q x k_max bool, ``hits[q, r]`` = the result at rank r + 1 of query q is relevant
+            (pad with False where fewer results exist).
+        relevant_counts: number of relevant database images per query (each >= 1).
+    """
+    hits = np.asarray(hits, bool)[:, :k_max]
+    if hits.shape[1] < k_max:
+        hits = np.pad(hits, ((0, 0), (0, k_max - hits.shape[1])))
+    counts = np.asarray(relevant_counts, np.float64)
+    if (counts < 1).any():
+        raise ValueError("every query needs at least one relevant image")
+    found = np.cumsum(hits, axis=1)  # Q x K: relevant within the top K
+    ks = np.arange(1, k_max + 1)
+    return (found / np.minimum(ks[None, :], counts[:, None])).mean(axis=0)
+
+
+def auc(accuracies: np.ndarray) -> float:
+    """Normalised area under the Accuracy@K curve, in percent."""
+    return float(100.0 * np.mean(accuracies))
