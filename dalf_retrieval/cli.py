@@ -212,3 +212,138 @@ def bench_retrieval(
     with console.status("timing indexing and queries..."):
         figures = bench.bench_indexing() if indexing else None
     typer.echo(bench.format_report(search, figures))
+
+
+DEFAULT_REAL = Path("../shared/data/real")
+
+
+def _real_folder(real: Optional[Path], use_real: bool) -> Optional[Path]:
+    """The folder of real sequences: the option, else ../shared/data/real when present."""
+    if not use_real:
+        return None
+    if real is not None:
+        if not real.is_dir():
+            raise DALFError(f"{real}: not a directory")
+        return real
+    return DEFAULT_REAL if DEFAULT_REAL.is_dir() else None
+
+
+@app.command("make-dataset")
+@cli_errors
+def make_dataset(
+    out: Path = typer.Argument(..., help="Folder to write the dataset into."),
+    objects: int = typer.Option(40, help="Objects (folders with several views)."),
+    views: int = typer.Option(8, help="Views per object, from mild to strong deformation."),
+    distractors: int = typer.Option(20, help="Single-image distractor folders."),
+    seed: int = typer.Option(0, help="Random seed: the same seed gives the same dataset."),
+    width: int = typer.Option(400, help="Image width."),
+    height: int = typer.Option(300, help="Image height."),
+    real: Optional[Path] = typer.Option(None, help="Folder with deform_bag.mp4 / kanagawa_*.png (default: ../shared/data/real if present)."),
+    use_real: bool = typer.Option(True, "--real-objects/--no-real-objects", help="Add the real sequences as extra objects."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Write a deformable-object dataset rendered from bundled photographs."""
+    from dalf_retrieval.synth import DatasetSpec, make_dataset as generate
+
+    if out.exists() and any(out.iterdir()):
+        raise DALFError(f"{out}: exists and is not empty; choose a new folder")
+    spec = DatasetSpec(objects, views, distractors, (width, height), seed)
+    bar, update = _progress_bar("rendering", quiet)
+    with bar:
+        try:
+            counts = generate(out, spec, _real_folder(real, use_real), update)
+        except ValueError as err:
+            raise DALFError(str(err)) from None
+    typer.echo(
+        f"{counts['images']} images: {counts['objects']} objects ({counts['real_objects']} real), "
+        f"{counts['distractors']} distractors -> {out}"
+    )
+
+
+@app.command()
+@cli_errors
+def benchmark(
+    dataset: Path = typer.Argument(..., help="Dataset folder (one folder per object; see README)."),
+    methods: str = typer.Option("dalf,sift,orb", help="Comma-separated: dalf, sift, orb, akaze."),
+    out: Path = typer.Option(Path("benchmark_results"), help="Folder for results.json/.md and the plots."),
+    vocab_size: int = typer.Option(300, help="Visual words per method."),
+    sample: int = typer.Option(10_000, help="Descriptors sampled evenly over the database images."),
+    top_k: int = typer.Option(1024, "--top-k", help="Keypoints per image."),
+    seed: int = typer.Option(0, help="Sampling and K-Means seed."),
+    cache: bool = typer.Option(True, help="Reuse features extracted by an earlier run on the same files."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+) -> None:
+    """Accuracy@K and AUC of each method on DATASET, as in the DALF paper."""
+    from dalf_retrieval.benchmark import run_benchmark
+
+    names = [m.strip() for m in methods.split(",") if m.strip()]
+    start = time.perf_counter()
+    bars = []
+
+    def progress_for(name: str):
+        bar, update = _progress_bar(f"{name:<6}", quiet)
+        bar.start()
+        bars.append(bar)
+        return update
+
+    try:
+        results, paths = run_benchmark(dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for)
+    finally:
+        for bar in bars:
+            bar.stop()
+    typer.echo(paths["results.md"].read_text())
+    for r in results:
+        source = "cached features" if r.cached else "extracted now"
+        typer.echo(f"{r.name}: {r.seconds_per_image:.3f} s per image ({source})")
+    typer.echo(f"total {time.perf_counter() - start:.1f} s; pictures: {paths['accuracy_at_k.png']}, {paths['retrievals.png']}")
+
+
+@app.command()
+@cli_errors
+def demo(
+    folder: Path = typer.Option(Path("dalf_demo"), "--dir", help="Where the demo writes its dataset, index and results."),
+    objects: int = typer.Option(8, help="Objects in the demo dataset."),
+    views: int = typer.Option(4, help="Views per object."),
+    real: Optional[Path] = typer.Option(None, help="Folder with the real sequences (default: ../shared/data/real if present)."),
+) -> None:
+    """Make a small dataset, index it, run a few queries and the DALF vs SIFT benchmark."""
+    import shutil
+
+    from dalf_retrieval.benchmark import run_benchmark
+    from dalf_retrieval.dataset import load_dataset
+    from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+    from dalf_retrieval.synth import DatasetSpec, make_dataset as generate
+
+    start = time.perf_counter()
+    data, index_dir, results_dir = folder / "dataset", folder / "index", folder / "benchmark"
+    for old in (data, index_dir):
+        shutil.rmtree(old, ignore_errors=True)
+    typer.echo(f"1/4 rendering a dataset of {objects} deformable objects x {views} views -> {data}")
+    generate(data, DatasetSpec(objects, views, max(2, objects // 2), (320, 240), 0), _real_folder(real, True))
+    parsed = load_dataset(data)
+    typer.echo(f"2/4 indexing the {len(parsed.database)} database images (queries left out) -> {index_dir}")
+    engine = RetrievalEngine.create(index_dir, IndexConfig())
+    bar, update = _progress_bar("indexing", False)
+    with bar:
+        engine.add([parsed.entries[k].path for k in parsed.database], root=data, progress=update)
+    typer.echo("3/4 querying with views the index has never seen")
+    for query in parsed.queries[:3]:
+        hits = engine.query(parsed.entries[query].path, k=3, mask=parsed.entries[query].mask)
+        marks = ", ".join(f"{h.path} {'✓' if h.label == parsed.labels[query] else '✗'} ({h.score:.2f})" for h in hits)
+        typer.echo(f"    {query}: {marks}")
+    typer.echo("4/4 benchmark, DALF vs SIFT")
+    results, paths = run_benchmark(data, ["dalf", "sift"], results_dir, progress_for=lambda name: _start(_progress_bar(f"{name:<6}", False)))
+    typer.echo(paths["results.md"].read_text())
+    typer.echo(f"done in {time.perf_counter() - start:.0f} s. Pictures: {paths['accuracy_at_k.png']} and {paths['retrievals.png']}")
+
+
+def _start(bar_and_update):
+    bar, update = bar_and_update
+    bar.start()
+
+    def report(done: int, total: int, key: str) -> None:
+        update(done, total, key)
+        if done == total:
+            bar.stop()
+
+    return report

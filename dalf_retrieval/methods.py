@@ -12,7 +12,7 @@ from dalf_model import load_dalf
 
 from .errors import RetrievalError
 
-METHODS = ("dalf", "sift", "orb", "akaze")
+METHODS = ("dalf", "dalf-fast", "sift", "orb", "akaze")  # dalf-fast: the bfloat16 extractor
 
 
 class FeatureMethod(Protocol):
@@ -25,9 +25,8 @@ class FeatureMethod(Protocol):
 class DALFMethod:
     """DALF descriptors from ``dalf_model``."""
 
-    name = "dalf"
-
     def __init__(self, top_k: int = 1024, precision: str = "float32") -> None:
+        self.name = "dalf" if precision == "float32" else "dalf-fast"
         self.extractor = load_dalf(precision=precision)
         self.top_k = top_k
         self.config = f"k{top_k}-{precision}-{self.extractor.weights_sha256[:12]}"
@@ -73,7 +72,9 @@ class OpenCVMethod:
         return descriptors.astype(np.float32)
 
 
-def make_method(name: str, top_k: int = 1024, precision: str = "float32") -> FeatureMethod:
+def make_method(name: str, top_k: int = 1024) -> FeatureMethod:
     if name not in METHODS:
         raise RetrievalError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
-    return DALFMethod(top_k, precision) if name == "dalf" else OpenCVMethod(name, top_k)
+    if name.startswith("dalf"):
+        return DALFMethod(top_k, "bfloat16" if name == "dalf-fast" else "float32")
+    return OpenCVMethod(name, top_k)

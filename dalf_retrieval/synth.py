@@ -54,11 +54,10 @@ def read_packaged_photo(package: str, name: str) -> np.ndarray:
         from sklearn.datasets import load_sample_image
 
         return load_sample_image(name)
-    path = importlib.resources.files(package) / "data" / name
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FileNotFoundError(f"{package} does not ship {name}")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    from PIL import Image  # quiet about the ICC profiles of some of these files, unlike libpng
+
+    with Image.open(importlib.resources.files(package) / "data" / name) as image:
+        return np.asarray(image.convert("RGB"))
 
 
 def photo_tiles(photo: np.ndarray) -> list[np.ndarray]:

@@ -1,0 +1,94 @@
+"""A tiny end-to-end benchmark run, its outputs, its cache, and the CLI commands around it."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import pytest
+from typer.testing import CliRunner
+
+from dalf_retrieval.benchmark import run_benchmark
+from dalf_retrieval.cli import app
+from dalf_retrieval.errors import RetrievalError
+from dalf_retrieval.methods import OpenCVMethod, make_method
+from dalf_retrieval.synth import DatasetSpec, make_dataset
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    make_dataset(root, DatasetSpec(objects=3, views=3, distractors=1, size=(200, 150), seed=1))
+    return root
+
+
+def test_end_to_end(tiny_dataset, tmp_path, weights_path):
+    results, paths = run_benchmark(tiny_dataset, ["dalf", "sift", "orb"], tmp_path / "out", vocab_size=20, sample=1500)
+    data = json.loads(paths["results.json"].read_text())
+    assert data["dataset"]["objects"] == 3 and data["dataset"]["queries"] == 3 and data["dataset"]["database"] == 7
+    for method in ("dalf", "sift", "orb"):
+        entry = data["methods"][method]
+        assert entry["seconds_per_image"] > 0 and entry["features_from_cache"] is False
+        for encoding in ("paper", "tfidf"):
+            accuracies = entry[encoding]["accuracy_at_k"]
+            assert len(accuracies) == 20 and all(0 <= a <= 100 for a in accuracies)
+            assert entry[encoding]["auc"] == pytest.approx(sum(accuracies) / 20, abs=1e-3)
+    assert "| dalf | tfidf |" in paths["results.md"].read_text()
+    for picture in ("accuracy_at_k.png", "retrievals.png"):
+        assert cv2.imread(str(paths[picture])) is not None
+    again, _ = run_benchmark(tiny_dataset, ["dalf", "sift"], tmp_path / "out2", vocab_size=20, sample=1500)
+    assert all(r.cached for r in again)
+    assert again[0].encodings["tfidf"].auc == results[0].encodings["tfidf"].auc
+
+
+def test_methods_respect_masks_and_top_k(tiny_dataset):
+    from dalf_model.image_io import load_image, load_mask
+
+    path = next(tiny_dataset.rglob("view00.png"))
+    rgb = load_image(path)
+    mask = load_mask(path.with_name("view00.mask.png"), rgb.shape[:2])
+    for name in ("sift", "orb"):
+        method = make_method(name, top_k=50)
+        assert len(method.extract(rgb, mask)) <= 50
+        assert len(method.extract(rgb, mask * False)) == 0
+        assert method.extract(rgb, mask * False).shape[1] == method.dim
+
+
+def test_unknown_and_unavailable_methods():
+    with pytest.raises(RetrievalError, match="unknown method 'surf'"):
+        make_method("surf")
+    if not hasattr(cv2, "AKAZE_create"):
+        with pytest.raises(RetrievalError, match="opencv-contrib-python-headless"):
+            OpenCVMethod("akaze")
+
+
+def test_cli_benchmark_and_errors(tiny_dataset, tmp_path, weights_path):
+    result = runner.invoke(app, ["benchmark", str(tiny_dataset), "--methods", "sift", "--out", str(tmp_path / "o"),
+                                 "--vocab-size", "20", "--sample", "1000", "-q"])
+    assert result.exit_code == 0, result.output
+    assert "| sift | tfidf |" in result.stdout and "s per image" in result.stdout
+    bad = runner.invoke(app, ["benchmark", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")])
+    assert bad.exit_code == 1 and "not a directory" in bad.output and len(bad.output.strip().splitlines()) == 1
+    bad = runner.invoke(app, ["benchmark", str(tiny_dataset), "--methods", "surf"])
+    assert bad.exit_code == 1 and "unknown method 'surf'" in bad.output
+
+
+def test_cli_make_dataset(tmp_path):
+    result = runner.invoke(app, ["make-dataset", str(tmp_path / "d"), "--objects", "2", "--views", "2",
+                                 "--distractors", "1", "--width", "120", "--height", "90", "--no-real-objects", "-q"])
+    assert result.exit_code == 0, result.output
+    assert "5 images: 2 objects (0 real), 1 distractors" in result.stdout
+    again = runner.invoke(app, ["make-dataset", str(tmp_path / "d")])
+    assert again.exit_code == 1 and "not empty" in again.output
+
+
+@pytest.mark.slow
+def test_demo(tmp_path, weights_path):
+    result = runner.invoke(app, ["demo", "--dir", str(tmp_path / "demo"), "--objects", "3", "--views", "3"])
+    assert result.exit_code == 0, result.output
+    assert "| dalf | tfidf |" in result.stdout and "| sift | tfidf |" in result.stdout
+    for name in ("results.json", "accuracy_at_k.png", "retrievals.png"):
+        assert (tmp_path / "demo" / "benchmark" / name).is_file()
+    assert (tmp_path / "demo" / "index" / "index.sqlite").is_file()
