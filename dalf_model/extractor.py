@@ -58,6 +58,15 @@ def bfloat16_supported() -> bool:
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
+def resolve_precision(precision: str) -> str:
+    """"auto" -> "bfloat16" where the CPU has native kernels, else "float32"."""
+    if precision == "auto":
+        return "bfloat16" if bfloat16_supported() else "float32"
+    if precision not in PRECISIONS:
+        raise DALFError(f"unknown precision {precision!r}; choose auto or one of {', '.join(PRECISIONS)}")
+    return precision
+
+
 class DALFExtractor:
     """DALF keypoints and descriptors, inside an optional object mask.
 

@@ -187,5 +187,5 @@ def run_benchmark(
         progress = progress_for(method.name) if progress_for else None
         descriptors, per_image, cached = extract_all(dataset, method, features_cache_dir() if use_cache else None, progress)
         results.append(MethodResult(method.name, per_image, cached, evaluate(dataset, descriptors, vocab_size, sample, seed)))
-    settings = {"vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed, "k_max": K_MAX, "encoding_shown": "tfidf"}
+    settings = {"vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed, "k_max": K_MAX, "encoding_shown": "paper"}
     return results, write_outputs(Path(out), dataset, results, settings)

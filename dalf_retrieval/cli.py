@@ -121,8 +121,9 @@ def index(
     index_dir: Path = INDEX_DIR,
     vocab_size: Optional[int] = typer.Option(None, help="Visual words in the vocabulary (new index: 300)."),
     sample: Optional[int] = typer.Option(None, help="Descriptors sampled evenly over the images to train it (new index: 10000)."),
-    encoding: Optional[str] = typer.Option(None, help="Histogram encoding, tfidf or paper (new index: tfidf)."),
+    encoding: Optional[str] = typer.Option(None, help="Histogram encoding, paper or tfidf (new index: paper)."),
     search: Optional[str] = typer.Option(None, help="exact, hnsw (approximate, ~10x faster at 100k images) or auto (new index: auto)."),
+    precision: Optional[str] = typer.Option(None, help="DALF precision: float32 (exact), bfloat16 (fast) or auto (new index: auto = bfloat16 where the CPU has native kernels)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
@@ -133,7 +134,7 @@ def index(
     if not db_dir.is_dir():
         raise DALFError(f"{db_dir}: not a directory")
     start = time.perf_counter()
-    given = {"vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search}
+    given = {"vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search, "precision": precision}
     engine = RetrievalEngine.open_or_create(index_dir, **{k: v for k, v in given.items() if v is not None})
     bar, update = _progress_bar("indexing", quiet)
     with bar:

@@ -13,12 +13,13 @@ import hashlib
 import logging
 import os
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from dalf_model import DALFExtractor, ImageError, MaskError, load_dalf
+from dalf_model.extractor import resolve_precision
 from dalf_model.image_io import load_image
 
 from . import __version__
@@ -43,10 +44,11 @@ class IndexConfig:
 
     vocab_size: int = 300  # visual words
     sample: int = 10_000  # descriptors sampled evenly over the images to train them
-    encoding: str = "tfidf"  # "paper" (L2-normalised counts) or "tfidf"
+    encoding: str = "paper"  # "paper" (L2-normalised counts, measured best for DALF) or "tfidf"
     top_k: int = 1024  # keypoints per image
     seed: int = 0  # K-Means and sampling seed
     search: str = "auto"  # "exact", "hnsw" (approximate, fast) or "auto" (hnsw from 50,000 images)
+    precision: str = "auto"  # extractor: "float32" (exact), "bfloat16" (fast) or "auto" (fast where native)
 
 
 @dataclass
@@ -80,6 +82,7 @@ def validate(config: IndexConfig) -> None:
         raise RetrievalError(f"--sample ({config.sample}) must be at least --vocab-size ({config.vocab_size})")
     if config.search not in SEARCH_KINDS:
         raise RetrievalError(f"unknown search {config.search!r}; choose one of {', '.join(SEARCH_KINDS)}")
+    resolve_precision(config.precision)  # raises on an unknown name
     if config.top_k < 1:
         raise RetrievalError(f"top_k must be positive, got {config.top_k}")
 
@@ -114,7 +117,8 @@ class RetrievalEngine:
         validate(config)
         if (directory / DB_FILE).is_file():
             raise RetrievalError(f"{directory}: an index exists here already; open it instead")
-        extractor = extractor or load_dalf()
+        config = replace(config, precision=extractor.precision if extractor else resolve_precision(config.precision))
+        extractor = extractor or load_dalf(precision=config.precision)
         directory.mkdir(parents=True, exist_ok=True)
         store = Store(directory / DB_FILE)
         store.set_info(
@@ -122,7 +126,6 @@ class RetrievalEngine:
             package_version=__version__,
             created_at=now(),
             weights_sha256=extractor.weights_sha256,
-            precision=extractor.precision,
             generation=0,
             vectors_generation=-1,
             **asdict(config),
@@ -137,6 +140,8 @@ class RetrievalEngine:
         if not (directory / DB_FILE).is_file():
             return cls.create(directory, IndexConfig(**options), extractor)
         engine = cls.open(directory, extractor=extractor, read_only=False)
+        if "precision" in options:
+            options["precision"] = resolve_precision(str(options["precision"]))
         clashes = {k: v for k, v in options.items() if getattr(engine.config, k) != v}
         if clashes:
             stored = ", ".join(f"{k}={getattr(engine.config, k)}" for k in clashes)
@@ -169,7 +174,7 @@ class RetrievalEngine:
         """The DALF extractor, loaded on first use and checked against the index's model."""
         if self._extractor is None:
             info = self.store.info()
-            extractor = load_dalf(precision=info.get("precision", "float32"))
+            extractor = load_dalf(precision=self.config.precision)
             if extractor.weights_sha256 != info["weights_sha256"]:
                 raise IncompatibleIndexError(f"{self.directory}: built with other model weights ({info['weights_sha256'][:12]}...)")
             self._extractor = extractor

@@ -76,17 +76,26 @@ def texture_score(tile: np.ndarray) -> float:
 
 
 def object_textures(count: int, seed: int) -> list[tuple[str, np.ndarray]]:
-    """``count`` distinct textured tiles (name, RGB), drawn without replacement."""
-    tiles = [
-        (f"{Path(name).stem}_{i}", tile)
-        for package, name in OBJECT_PHOTOS
-        for i, tile in enumerate(photo_tiles(read_packaged_photo(package, name)))
-        if texture_score(tile) >= MIN_TEXTURE
-    ]
-    if count > len(tiles):
-        raise ValueError(f"at most {len(tiles)} distinct objects and distractors can be made, asked for {count}")
-    order = np.random.default_rng(seed).permutation(len(tiles))
-    return [tiles[i] for i in order[:count]]
+    """``count`` distinct textured tiles (name, RGB), spread over as many photos as possible.
+
+    Tiles of one photo share its texture statistics (16 star-field tiles of the Hubble deep
+    field look alike), so objects are dealt round-robin over the photos in a seeded order;
+    remaining tiles come after, for distractors.
+    """
+    rng = np.random.default_rng(seed)
+    per_photo = []
+    for package, name in OBJECT_PHOTOS:
+        tiles = [
+            (f"{Path(name).stem}_{i}", tile)
+            for i, tile in enumerate(photo_tiles(read_packaged_photo(package, name)))
+            if texture_score(tile) >= MIN_TEXTURE
+        ]
+        per_photo.append([tiles[i] for i in rng.permutation(len(tiles))])
+    per_photo = [per_photo[i] for i in rng.permutation(len(per_photo)) if per_photo[i]]
+    dealt = [tiles[r] for r in range(max(map(len, per_photo))) for tiles in per_photo if r < len(tiles)]
+    if count > len(dealt):
+        raise ValueError(f"at most {len(dealt)} distinct objects and distractors can be made, asked for {count}")
+    return dealt[:count]
 
 
 def tps_field(controls: np.ndarray, offsets: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import sqlite3
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -89,7 +90,8 @@ def test_sqlite_contents(engine, collection):
     assert first["sha256"] == hashlib.sha256((collection / first["path"]).read_bytes()).hexdigest()
     assert first["mask_path"] is None and first["indexed_at"]
     info = dict(db.execute("select key, value from index_info").fetchall())
-    assert info["vocab_size"] == "40" and info["encoding"] == "tfidf" and info["format_version"] == "1"
+    assert info["vocab_size"] == "40" and info["encoding"] == "paper" and info["format_version"] == "1"
+    assert info["precision"] == "float32"  # the fixture's exact extractor
     assert len(info["weights_sha256"]) == 64 and info["package_version"]
 
 
@@ -209,6 +211,10 @@ def test_open_errors(built, extractor, tmp_path):
         RetrievalEngine.open(copy, extractor=OtherModel())
     with pytest.raises(IncompatibleIndexError, match="vocab_size=40"):
         RetrievalEngine.open_or_create(copy, extractor=extractor, vocab_size=300)
+    with pytest.raises(IncompatibleIndexError, match="precision=float32"):
+        RetrievalEngine.open_or_create(copy, extractor=extractor, precision="bfloat16")
+    reopened = RetrievalEngine.open_or_create(copy, extractor=extractor, precision="float32")
+    assert reopened.config == replace(CONFIG, precision="float32")
     db = sqlite3.connect(copy / "index.sqlite")
     db.execute("update index_info set value = '99' where key = 'format_version'")
     db.commit()
