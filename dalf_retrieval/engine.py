@@ -27,7 +27,7 @@ from .atomic import write_atomically
 from .bovw import ENCODINGS, encode, inverse_document_frequency
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
-from .scan import ImageEntry, entry_for, scan_images
+from .scan import ImageEntry, entry_for, mask_for, scan_images
 from .store import FORMAT_VERSION, Store, now
 from .vector_index import SEARCH_KINDS, VectorIndex
 from .vocabulary import Quantiser, sample_evenly, train_vocabulary
@@ -354,12 +354,18 @@ class RetrievalEngine:
 
     # querying --------------------------------------------------------------------------------
     def query(self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None) -> list[Hit]:
-        """The ``k`` most similar indexed images (fewer if the index holds fewer)."""
+        """The ``k`` most similar indexed images (fewer if the index holds fewer).
+
+        Like indexing, a query file's ``<stem>.mask.png`` beside it is its mask unless
+        ``mask`` is given.
+        """
         if k <= 0:
             raise RetrievalError(f"k must be positive, got {k}")
         quantiser = self.quantiser
         if quantiser is None:
             raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")
+        if mask is None and isinstance(image, (str, os.PathLike)):
+            mask = mask_for(Path(image))
         features = self.extractor.extract(image, mask=mask, top_k=self.config.top_k)
         if len(features) == 0:
             name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""

@@ -81,7 +81,8 @@ def plot_retrievals(dataset, result, encoding: str, path: Path) -> None:
     header = np.full((28, rows[0].shape[1], 3), 255, np.uint8)
     cv2.putText(header, f"{result.name} ({encoding}): query | top results (green: same object, red: other)",
                 (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, BLACK, 1, cv2.LINE_AA)
-    grid = np.vstack([header, *rows])
+    spacer = np.full((6, rows[0].shape[1], 3), 255, np.uint8)
+    grid = np.vstack([header] + [part for row in rows for part in (row, spacer)])
 
     def write(tmp: Path) -> None:
         if not cv2.imwrite(str(tmp), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)):

@@ -178,6 +178,19 @@ def test_zero_keypoint_image_and_featureless_query(engine, tmp_path):
         engine.query(flat / "gray.png", mask=flat / "gray.mask.png")
 
 
+def test_query_uses_the_mask_beside_the_file(engine, collection, tmp_path):
+    """A query file's <stem>.mask.png applies as it does when indexing."""
+    image = cv2.imread(str(collection / "china_1" / "view1.png"))
+    cv2.imwrite(str(tmp_path / "q.png"), image)
+    full = engine.query(tmp_path / "q.png", k=1)[0]
+    mask = np.zeros(image.shape[:2], np.uint8)
+    mask[:40, :40] = 255  # a corner: few keypoints, a different histogram
+    cv2.imwrite(str(tmp_path / "q.mask.png"), mask)
+    beside = engine.query(tmp_path / "q.png", k=1)[0]
+    explicit = engine.query(tmp_path / "q.png", k=1, mask=mask)[0]
+    assert beside == explicit and beside.score < full.score
+
+
 def test_unreadable_files_are_skipped_and_recorded(engine, tmp_path):
     folder = tmp_path / "bad" / "x"
     folder.mkdir(parents=True)
