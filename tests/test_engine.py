@@ -48,6 +48,12 @@ def engine(built, extractor, tmp_path):
     return RetrievalEngine.open(directory, extractor=extractor, read_only=False)
 
 
+def test_public_names():
+    import dalf_retrieval
+
+    assert dalf_retrieval.RetrievalEngine is RetrievalEngine and dalf_retrieval.IndexConfig is IndexConfig
+
+
 def test_own_view_ranks_first(engine, collection):
     for path in sorted(collection.rglob("*.png")):
         hits = engine.query(path, k=3)
