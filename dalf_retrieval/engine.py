@@ -1,10 +1,11 @@
 """``RetrievalEngine``: build, update and query a DALF Bag-of-Visual-Words index.
 
 An index directory holds ``index.sqlite`` (metadata, histograms, description),
-``vocabulary.npy`` (words x 128 centroids), ``vectors.faiss`` (encoded histograms) and
-``features/`` (per-image keypoints and descriptors). SQLite is the source of truth: every
-image is committed on its own, so a crash loses at most the image in flight, and the FAISS
-file, which is derived data, is rebuilt whenever its generation lags the database's.
+``vocabulary-<hash>.npy`` (words x 128 centroids), ``vectors.faiss`` (encoded histograms),
+``features/`` (per-image keypoints and descriptors) and ``index.lock`` (held by the one
+process allowed to write). SQLite is the source of truth: every image is committed on its
+own, together with a bump of the index's generation, so a crash loses at most the image in
+flight; the FAISS file, derived data, is rebuilt whenever its generation lags.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from .vocabulary import Quantiser, sample_evenly, train_vocabulary
 
 logger = logging.getLogger(__name__)
 
-DB_FILE, VOCAB_FILE, VECTORS_FILE, FEATURES_DIR = "index.sqlite", "vocabulary.npy", "vectors.faiss", "features"
+DB_FILE, VECTORS_FILE, FEATURES_DIR, LOCK_FILE = "index.sqlite", "vectors.faiss", "features", "index.lock"
 Progress = Callable[[int, int, str], None]
 
 
@@ -72,6 +73,22 @@ class Hit:
     rank: int = 0
 
 
+def writer_lock(directory: Path):
+    """An exclusive lock on ``index.lock``: one writer per index; the OS frees it when the
+    process ends, however it ends. (No locking where fcntl does not exist.)"""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    handle = open(directory / LOCK_FILE, "a")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.close()
+        raise RetrievalError(f"{directory}: another process is writing to this index; wait for it to finish") from None
+    return handle
+
+
 def validate(config: IndexConfig) -> None:
     """Reject configurations that cannot work, with the option to change."""
     if config.encoding not in ENCODINGS:
@@ -106,6 +123,7 @@ class RetrievalEngine:
         self.read_only = read_only
         self._extractor = extractor
         self.features = FeatureStore(directory / FEATURES_DIR)
+        self._lock = None if read_only else writer_lock(directory)
         self._quantiser: Quantiser | None = None
         self._vectors: tuple[VectorIndex, np.ndarray] | None = None
 
@@ -145,6 +163,7 @@ class RetrievalEngine:
         clashes = {k: v for k, v in options.items() if getattr(engine.config, k) != v}
         if clashes:
             stored = ", ".join(f"{k}={getattr(engine.config, k)}" for k in clashes)
+            engine.close()
             raise IncompatibleIndexError(
                 f"{directory}: this index was built with {stored}; use a new --index-dir for other settings"
             )
@@ -183,8 +202,11 @@ class RetrievalEngine:
     # vocabulary --------------------------------------------------------------------------
     @property
     def quantiser(self) -> Quantiser | None:
-        if self._quantiser is None and (self.directory / VOCAB_FILE).is_file():
-            self._quantiser = Quantiser(np.load(self.directory / VOCAB_FILE))
+        """The vocabulary the stored histograms were made with (None before the first)."""
+        if self._quantiser is None:
+            name = self.store.info().get("vocabulary_file")
+            if name:
+                self._quantiser = Quantiser(np.load(self.directory / name))
         return self._quantiser
 
     def rebuild_vocabulary(self, progress: Progress | None = None) -> None:
@@ -194,15 +216,21 @@ class RetrievalEngine:
         descriptor_sets = [self.features.descriptors(r["sha256"]) for r in rows]
         samples = sample_evenly(descriptor_sets, self.config.sample, self.config.seed)
         centroids = train_vocabulary(samples, self.config.vocab_size, self.config.seed)
-        write_atomically(self.directory / VOCAB_FILE, lambda tmp: save_array(tmp, centroids))
-        self._quantiser = Quantiser(centroids)
+        # a new file per vocabulary; the database switches to it in the same transaction as
+        # the histograms, so a crash never pairs histograms with the wrong vocabulary
+        name = f"vocabulary-{hashlib.sha256(centroids.tobytes()).hexdigest()[:12]}.npy"
+        write_atomically(self.directory / name, lambda tmp: save_array(tmp, centroids))
+        quantiser = Quantiser(centroids)
         words = {}
         for done, (row, descriptors) in enumerate(zip(rows, descriptor_sets), 1):
-            words[row["id"]] = self._quantiser.counts(descriptors)
+            words[row["id"]] = quantiser.counts(descriptors)
             if progress:
                 progress(done, len(rows), row["path"])
-        self.store.set_words(words)
-        self._bump_generation()
+        previous = self.store.info().get("vocabulary_file")
+        self.store.set_words(words, vocabulary_file=name)
+        self._quantiser = quantiser
+        if previous and previous != name:
+            (self.directory / previous).unlink(missing_ok=True)
         self.save_vectors()
 
     # adding and removing ---------------------------------------------------------------
@@ -256,7 +284,6 @@ class RetrievalEngine:
         for r in rows:
             if self.store.image_with_sha(r["sha256"]) is None:
                 self.features.remove(r["sha256"])
-        self._bump_generation()
         self.save_vectors()
         return [r["path"] for r in rows]
 
@@ -277,7 +304,7 @@ class RetrievalEngine:
                 progress(done, len(entries), entry.key)
         if self.quantiser is None and self.store.images():
             self.rebuild_vocabulary()
-        elif report.added:
+        elif not self._vectors_current():  # new images, or an earlier run was cut short
             self.save_vectors()
         return report
 
@@ -316,7 +343,7 @@ class RetrievalEngine:
                 "words": None if quantiser is None else quantiser.counts(features.descriptors).astype("<u4").tobytes(),
             }
         )
-        self._bump_generation()
+        self._vectors = None
         return "added"
 
     # vectors -------------------------------------------------------------------------------
@@ -325,10 +352,8 @@ class RetrievalEngine:
         if self._vectors is None:
             ids, counts = self.store.word_matrix(self.config.vocab_size)
             idf = inverse_document_frequency(counts)
-            info = self.store.info()
-            path = self.directory / VECTORS_FILE
-            if path.is_file() and info["vectors_generation"] == info["generation"]:
-                index = VectorIndex.load(path)
+            if self._vectors_current():
+                index = VectorIndex.load(self.directory / VECTORS_FILE)
             else:  # the file lags the database (an update is running or was killed)
                 index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf), "exact")
             self._vectors = (index, idf)
@@ -337,16 +362,17 @@ class RetrievalEngine:
     def save_vectors(self) -> None:
         """Re-encode every histogram (idf changes with the collection) and write the FAISS file."""
         self._vectors = None
+        generation = self.store.generation()
         ids, counts = self.store.word_matrix(self.config.vocab_size)
         idf = inverse_document_frequency(counts)
         index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf), self.config.search)
         index.save(self.directory / VECTORS_FILE)
-        self.store.set_info(vectors_generation=self.store.info()["generation"])
+        self.store.set_info(vectors_generation=generation)
         self._vectors = (index, idf)
 
-    def _bump_generation(self) -> None:
-        self.store.set_info(generation=int(self.store.info()["generation"]) + 1)
-        self._vectors = None
+    def _vectors_current(self) -> bool:
+        info = self.store.info()
+        return (self.directory / VECTORS_FILE).is_file() and info["vectors_generation"] == info["generation"]
 
     def _writable(self) -> None:
         if self.read_only:
@@ -397,3 +423,6 @@ class RetrievalEngine:
 
     def close(self) -> None:
         self.store.close()
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None

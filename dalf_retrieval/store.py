@@ -68,7 +68,8 @@ class Store:
         return {row["key"]: row["value"] for row in self.db["index_info"].rows}
 
     def set_info(self, **values: object) -> None:
-        self.db["index_info"].upsert_all(({"key": k, "value": str(v)} for k, v in values.items()), pk="key")
+        with self.db.conn as conn:
+            self._upsert_info(conn, values)
 
     # images --------------------------------------------------------------------------
     def image(self, root: str, path: str) -> dict | None:
@@ -89,20 +90,42 @@ class Store:
         marks = ",".join("?" * len(ids))
         return {row["id"]: row for row in self.db["images"].rows_where(f"id in ({marks})", ids)}
 
+    # Every change to the images (and the vocabulary they are histogrammed with) commits in
+    # one transaction together with a bump of ``generation``, so derived files can tell
+    # whether they are current. Plain sqlite3 statements: sqlite-utils commits on its own.
     def add_image(self, row: dict) -> int:
-        with self.db.conn:
-            self.db["skipped"].delete_where("root = ? and path = ?", [row["root"], row["path"]])
-            return self.db["images"].insert(row).last_pk
+        columns = ", ".join(row)
+        with self.db.conn as conn:
+            conn.execute("delete from skipped where root = ? and path = ?", [row["root"], row["path"]])
+            cursor = conn.execute(f"insert into images ({columns}) values ({', '.join('?' * len(row))})", list(row.values()))
+            self._bump(conn)
+            return cursor.lastrowid
 
     def remove_images(self, ids: list[int]) -> None:
-        with self.db.conn:
-            for image_id in ids:
-                self.db["images"].delete(image_id)
+        with self.db.conn as conn:
+            conn.executemany("delete from images where id = ?", [(i,) for i in ids])
+            self._bump(conn)
 
-    def set_words(self, words: dict[int, np.ndarray]) -> None:
-        with self.db.conn:
-            for image_id, counts in words.items():
-                self.db["images"].update(image_id, {"words": encode_words(counts)})
+    def set_words(self, words: dict[int, np.ndarray], **info: object) -> None:
+        """Store new histograms and the ``index_info`` entries that go with them, atomically."""
+        with self.db.conn as conn:
+            conn.executemany("update images set words = ? where id = ?", [(encode_words(c), i) for i, c in words.items()])
+            self._upsert_info(conn, info)
+            self._bump(conn)
+
+    def generation(self) -> int:
+        return int(self.info()["generation"])
+
+    @staticmethod
+    def _upsert_info(conn: sqlite3.Connection, info: dict[str, object]) -> None:
+        conn.executemany(
+            "insert into index_info (key, value) values (?, ?) on conflict(key) do update set value = excluded.value",
+            [(k, str(v)) for k, v in info.items()],
+        )
+
+    @staticmethod
+    def _bump(conn: sqlite3.Connection) -> None:
+        conn.execute("update index_info set value = cast(value as integer) + 1 where key = 'generation'")
 
     def record_skip(self, root: str, path: str, reason: str) -> None:
         with self.db.conn:

@@ -45,7 +45,26 @@ def built(collection, extractor, tmp_path_factory):
 def engine(built, extractor, tmp_path):
     directory = tmp_path / "idx"
     shutil.copytree(built, directory)
-    return RetrievalEngine.open(directory, extractor=extractor, read_only=False)
+    engine = RetrievalEngine.open(directory, extractor=extractor, read_only=False)
+    yield engine
+    engine.close()
+
+
+def test_one_writer_at_a_time(engine, extractor):
+    with pytest.raises(RetrievalError, match="another process is writing"):
+        RetrievalEngine.open(engine.directory, extractor=extractor, read_only=False)
+    RetrievalEngine.open(engine.directory, extractor=extractor).close()  # readers are welcome
+    engine.close()
+    RetrievalEngine.open(engine.directory, extractor=extractor, read_only=False).close()
+
+
+def test_interrupted_write_of_vectors_is_repaired(engine, collection):
+    """Histograms committed but vectors.faiss not rewritten (killed in between): queries
+    still see every image, and the next indexing run rewrites the file."""
+    (engine.directory / "vectors.faiss").unlink()
+    assert len(engine.query(collection / "china_0" / "view1.png", k=100)) == 18
+    engine.index_folder(collection)
+    assert (engine.directory / "vectors.faiss").is_file() and engine._vectors_current()
 
 
 def test_public_names():
@@ -157,12 +176,15 @@ def test_rebuild_vocabulary_needs_no_extraction(engine, collection):
             raise AssertionError("rebuild_vocabulary must not re-extract")
 
     real = engine.extractor
-    old = np.load(engine.directory / "vocabulary.npy")
+    old_file = engine.store.info()["vocabulary_file"]
+    old = np.load(engine.directory / old_file)
     engine._extractor = NoExtraction()
-    engine.config = IndexConfig(vocab_size=40, sample=2000, seed=1)
+    engine.config = replace(engine.config, seed=1)
     engine.rebuild_vocabulary()
     engine._extractor = real
-    assert not np.allclose(np.load(engine.directory / "vocabulary.npy"), old)
+    new_file = engine.store.info()["vocabulary_file"]
+    assert new_file != old_file and not (engine.directory / old_file).exists()
+    assert not np.allclose(np.load(engine.directory / new_file), old)
     assert engine.query(collection / "china_1" / "view1.png", k=1)[0].path == "china_1/view1.png"
 
 
