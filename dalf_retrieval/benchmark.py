@@ -24,6 +24,7 @@ from dalf_model.weights import cache_dir
 from .atomic import write_atomically
 from .bovw import ENCODINGS, encode, inverse_document_frequency
 from .dataset import Dataset
+from .errors import RetrievalError
 from .methods import FeatureMethod
 from .metrics import K_MAX, accuracy_at_k, auc
 from .vocabulary import Quantiser, sample_evenly, train_vocabulary
@@ -113,6 +114,7 @@ def evaluate(
         order = np.argsort(-scores, axis=1, kind="stable")[:, :K_MAX]
         rankings = {q: [database[j] for j in row] for q, row in zip(dataset.queries, order)}
         hits = np.array([[dataset.labels[k] == dataset.labels[q] for k in rankings[q]] for q in dataset.queries])
+        hits[query_counts.sum(axis=1) == 0] = False  # no features: no ranking, not name order
         accuracies = accuracy_at_k(hits, relevant)
         results[encoding] = EncodingResult([round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings)
     return results
@@ -181,6 +183,8 @@ def run_benchmark(
     from .methods import make_method
 
     dataset = load_dataset(root)
+    if not method_names:
+        raise RetrievalError("no methods given")
     methods = [make_method(name, top_k) for name in method_names]  # fail early on a bad name
     results = []
     for method in methods:

@@ -90,6 +90,11 @@ def load_dataset(root: str | Path, check_masks: bool = True) -> Dataset:
                         f"{entry.mask}: mask is {mask_size[0]} x {mask_size[1]} but its image is "
                         f"{image_size[0]} x {image_size[1]}"
                     )
+    if not queries:
+        raise DatasetError(f"{listed}: lists no queries")
     query_set = set(queries)
+    for query in queries:
+        if all(k in query_set for k in by_object[labels[query]]):
+            raise DatasetError(f"{listed}: every view of {labels[query]!r} is a query; leave one in the database")
     database = [k for k in sorted(entries) if k not in query_set]
     return Dataset(root.resolve(), entries, queries, database, labels)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import sqlite3
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -73,6 +74,21 @@ class Hit:
     rank: int = 0
 
 
+def index_exists(directory: Path) -> bool:
+    """Whether ``directory`` holds a completely created index (its description written)."""
+    path = directory / DB_FILE
+    if not path.is_file():
+        return False
+    try:
+        connection = sqlite3.connect(path.absolute().as_uri() + "?mode=ro", uri=True)
+        try:
+            return connection.execute("select 1 from index_info where key = 'format_version'").fetchone() is not None
+        finally:
+            connection.close()
+    except sqlite3.Error:
+        return False
+
+
 def writer_lock(directory: Path):
     """An exclusive lock on ``index.lock``: one writer per index; the OS frees it when the
     process ends, however it ends. (No locking where fcntl does not exist.)"""
@@ -125,7 +141,7 @@ class RetrievalEngine:
         self.features = FeatureStore(directory / FEATURES_DIR)
         self._lock = None if read_only else writer_lock(directory)
         self._quantiser: Quantiser | None = None
-        self._vectors: tuple[VectorIndex, np.ndarray] | None = None
+        self._vectors: tuple[VectorIndex, np.ndarray, int] | None = None  # index, idf, generation
 
     # opening ---------------------------------------------------------------------------
     @classmethod
@@ -133,8 +149,10 @@ class RetrievalEngine:
         """Create a new, empty index in ``directory``."""
         directory = Path(directory)
         validate(config)
-        if (directory / DB_FILE).is_file():
+        if index_exists(directory):
             raise RetrievalError(f"{directory}: an index exists here already; open it instead")
+        for leftover in (DB_FILE, DB_FILE + "-wal", DB_FILE + "-shm"):  # a creation cut short
+            (directory / leftover).unlink(missing_ok=True)
         config = replace(config, precision=extractor.precision if extractor else resolve_precision(config.precision))
         extractor = extractor or load_dalf(precision=config.precision)
         directory.mkdir(parents=True, exist_ok=True)
@@ -155,7 +173,7 @@ class RetrievalEngine:
         """Open the index in ``directory`` for writing, or create it. ``options`` are
         ``IndexConfig`` fields; for an existing index they must agree with its own."""
         directory = Path(directory)
-        if not (directory / DB_FILE).is_file():
+        if not index_exists(directory):
             return cls.create(directory, IndexConfig(**options), extractor)
         engine = cls.open(directory, extractor=extractor, read_only=False)
         if "precision" in options:
@@ -173,7 +191,7 @@ class RetrievalEngine:
     def open(cls, directory: str | os.PathLike, extractor: DALFExtractor | None = None, read_only: bool = True) -> RetrievalEngine:
         """Open an existing index; ``read_only`` (the default) never writes to it."""
         directory = Path(directory)
-        if not (directory / DB_FILE).is_file():
+        if not index_exists(directory):
             raise IndexNotFoundError(f"{directory}: no index here; build one with 'dalf-retrieve index DB_DIR'")
         store = Store(directory / DB_FILE, read_only=read_only)
         info = store.info()
@@ -213,8 +231,10 @@ class RetrievalEngine:
         """Train the vocabulary from the stored features and re-histogram every image."""
         self._writable()
         rows = self.store.images()
-        descriptor_sets = [self.features.descriptors(r["sha256"]) for r in rows]
-        samples = sample_evenly(descriptor_sets, self.config.sample, self.config.seed)
+        # two streaming passes over the stored features: all of them may not fit in memory
+        stored = (self.features.descriptors(r["sha256"]) for r in rows)
+        with_keypoints = sum(1 for r in rows if r["n_keypoints"])
+        samples = sample_evenly(stored, self.config.sample, self.config.seed, non_empty=with_keypoints)
         centroids = train_vocabulary(samples, self.config.vocab_size, self.config.seed)
         # a new file per vocabulary; the database switches to it in the same transaction as
         # the histograms, so a crash never pairs histograms with the wrong vocabulary
@@ -222,8 +242,8 @@ class RetrievalEngine:
         write_atomically(self.directory / name, lambda tmp: save_array(tmp, centroids))
         quantiser = Quantiser(centroids)
         words = {}
-        for done, (row, descriptors) in enumerate(zip(rows, descriptor_sets), 1):
-            words[row["id"]] = quantiser.counts(descriptors)
+        for done, row in enumerate(rows, 1):
+            words[row["id"]] = quantiser.counts(self.features.descriptors(row["sha256"]))
             if progress:
                 progress(done, len(rows), row["path"])
         previous = self.store.info().get("vocabulary_file")
@@ -238,15 +258,15 @@ class RetrievalEngine:
         """Index image files (masks ``<stem>.mask.png`` beside them are used); unchanged
         files are skipped, changed ones re-indexed. Keys are relative to ``root`` (default:
         the common folder of the files)."""
-        files = [Path(p).resolve() for p in paths]
+        files = [Path(os.path.abspath(p)) for p in paths]
         if not files:
             return AddReport([], [], {}, [])
-        base = Path(root).resolve() if root is not None else Path(os.path.commonpath([f.parent for f in files]))
+        base = Path(os.path.abspath(root)) if root is not None else Path(os.path.commonpath([f.parent for f in files]))
         return self._add_entries([entry_for(f, base) for f in files], base, progress)
 
     def index_folder(self, folder: str | os.PathLike, prune: bool = True, progress: Progress | None = None) -> AddReport:
         """Index every image under ``folder``; with ``prune``, forget files that disappeared."""
-        root = Path(folder).resolve()
+        root = Path(os.path.abspath(folder))
         if not root.is_dir():
             raise RetrievalError(f"{folder}: not a directory")
         entries = scan_images(root)
@@ -254,7 +274,7 @@ class RetrievalEngine:
         if prune:
             present = {e.key for e in entries}
             gone = [r for r in self.store.images(str(root)) if r["path"] not in present]
-            removed = self._remove_rows(gone)
+            removed = self._remove_rows(gone, save=False)
         report = self._add_entries(entries, root, progress)
         report.removed = removed
         return report
@@ -277,14 +297,17 @@ class RetrievalEngine:
             raise RetrievalError(f"not in the index: {', '.join(missing)}")
         return self._remove_rows(list(chosen.values()))
 
-    def _remove_rows(self, rows: list[dict]) -> list[str]:
+    def _remove_rows(self, rows: list[dict], save: bool = True) -> list[str]:
+        """Forget rows (and features no other row shares); ``save`` rewrites the vectors."""
         if not rows:
             return []
         self.store.remove_images([r["id"] for r in rows])
         for r in rows:
             if self.store.image_with_sha(r["sha256"]) is None:
                 self.features.remove(r["sha256"])
-        self.save_vectors()
+        self._vectors = None
+        if save:
+            self.save_vectors()
         return [r["path"] for r in rows]
 
     def _add_entries(self, entries: list[ImageEntry], root: Path, progress: Progress | None) -> AddReport:
@@ -324,8 +347,8 @@ class RetrievalEngine:
             features = self.extractor.extract(load_image(entry.path), mask=entry.mask, top_k=self.config.top_k)
         except (ImageError, MaskError) as err:
             return str(err).removeprefix(f"{entry.path}: ")
-        if existing is not None:
-            self._remove_rows([existing])
+        if existing is not None:  # a changed file: its old row goes, vectors are saved at the end
+            self._remove_rows([existing], save=False)
         self.features.save(sha, features)
         height, width = features.image_size
         quantiser = self.quantiser
@@ -347,16 +370,24 @@ class RetrievalEngine:
         return "added"
 
     # vectors -------------------------------------------------------------------------------
-    def _encoded(self) -> tuple[VectorIndex, np.ndarray]:
+    def _refresh(self) -> None:
+        """Drop cached vectors and vocabulary when the index changed since they were read
+        (another process wrote to it while this one stayed open)."""
+        if self._vectors is not None and self._vectors[2] != self.store.generation():
+            self._vectors = None
+            self._quantiser = None
+
+    def _encoded(self) -> tuple[VectorIndex, np.ndarray, int]:
         """The FAISS index and the idf in force, from the file when it is current."""
         if self._vectors is None:
+            generation = self.store.generation()
             ids, counts = self.store.word_matrix(self.config.vocab_size)
             idf = inverse_document_frequency(counts)
             if self._vectors_current():
                 index = VectorIndex.load(self.directory / VECTORS_FILE)
             else:  # the file lags the database (an update is running or was killed)
                 index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf), "exact")
-            self._vectors = (index, idf)
+            self._vectors = (index, idf, generation)
         return self._vectors
 
     def save_vectors(self) -> None:
@@ -368,7 +399,7 @@ class RetrievalEngine:
         index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf), self.config.search)
         index.save(self.directory / VECTORS_FILE)
         self.store.set_info(vectors_generation=generation)
-        self._vectors = (index, idf)
+        self._vectors = (index, idf, generation)
 
     def _vectors_current(self) -> bool:
         info = self.store.info()
@@ -387,6 +418,7 @@ class RetrievalEngine:
         """
         if k <= 0:
             raise RetrievalError(f"k must be positive, got {k}")
+        self._refresh()
         quantiser = self.quantiser
         if quantiser is None:
             raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")
@@ -396,14 +428,12 @@ class RetrievalEngine:
         if len(features) == 0:
             name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
             raise NoFeaturesError(f"{name}no DALF keypoints found (inside the mask); cannot query")
-        index, idf = self._encoded()
+        index, idf, _ = self._encoded()
         vector = encode(quantiser.counts(features.descriptors)[None], self.config.encoding, idf)
         scores, ids = index.search(vector, k)
         rows = self.store.images_by_id([int(i) for i in ids])
-        return [
-            Hit(int(i), rows[int(i)]["path"], rows[int(i)]["label"], float(s), rank)
-            for rank, (i, s) in enumerate(zip(ids, scores), 1)
-        ]
+        found = [(rows[int(i)], float(s)) for i, s in zip(ids, scores) if int(i) in rows]  # removed meanwhile
+        return [Hit(row["id"], row["path"], row["label"], score, rank) for rank, (row, score) in enumerate(found, 1)]
 
     def summary(self) -> dict:
         """What is in the index, for ``dalf-retrieve info``."""

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
+
+from .errors import RetrievalError
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 MASK_SUFFIX = ".mask.png"
@@ -30,16 +33,20 @@ def mask_for(image: Path) -> Path | None:
 
 
 def entry_for(path: Path, root: Path) -> ImageEntry:
-    """The entry of one image file under ``root``."""
-    path, root = path.resolve(), root.resolve()
-    relative = path.relative_to(root)
+    """The entry of one image file under ``root`` (links are not followed: a linked file
+    is keyed by where the link is)."""
+    path, root = Path(os.path.abspath(path)), Path(os.path.abspath(root))
+    try:
+        relative = path.relative_to(root)
+    except ValueError:
+        raise RetrievalError(f"{path}: not inside {root}") from None
     label = relative.parent.as_posix()
     return ImageEntry(path, relative.as_posix(), "" if label == "." else label, mask_for(path))
 
 
 def scan_images(root: Path) -> list[ImageEntry]:
     """Every image under ``root`` (case-insensitive suffixes), masks excluded, sorted by key."""
-    root = root.resolve()
+    root = Path(os.path.abspath(root))
     files = (
         p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not is_mask(p)
     )

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import sqlite_utils
 
+from .errors import RetrievalError
+
 FORMAT_VERSION = 1
 
 
@@ -28,10 +30,14 @@ class Store:
 
     def __init__(self, path: Path, read_only: bool = False) -> None:
         self.path = path
-        if read_only:
-            connection = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-        else:
-            connection = sqlite3.connect(path)
+        try:
+            if read_only:
+                connection = sqlite3.connect(Path(path).absolute().as_uri() + "?mode=ro", uri=True)
+            else:
+                connection = sqlite3.connect(path)
+            connection.execute("select 1 from sqlite_master limit 1")
+        except sqlite3.Error as err:
+            raise RetrievalError(f"{path}: cannot open the index database ({err})") from None
         self.db = sqlite_utils.Database(connection)
         if not read_only:
             self.db.enable_wal()
@@ -84,11 +90,13 @@ class Store:
         where, args = ("root = ?", [root]) if root is not None else (None, [])
         return list(self.db["images"].rows_where(where, args, order_by="id"))
 
-    def images_by_id(self, ids: list[int]) -> dict[int, dict]:
-        if not ids:
-            return {}
-        marks = ",".join("?" * len(ids))
-        return {row["id"]: row for row in self.db["images"].rows_where(f"id in ({marks})", ids)}
+    def images_by_id(self, ids: list[int], chunk: int = 500) -> dict[int, dict]:
+        """Rows by id, in chunks that stay under SQLite's limit on bound variables."""
+        found: dict[int, dict] = {}
+        for start in range(0, len(ids), chunk):
+            part = ids[start : start + chunk]
+            found.update((r["id"], r) for r in self.db["images"].rows_where(f"id in ({','.join('?' * len(part))})", part))
+        return found
 
     # Every change to the images (and the vocabulary they are histogrammed with) commits in
     # one transaction together with a bump of ``generation``, so derived files can tell

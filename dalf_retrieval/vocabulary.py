@@ -7,7 +7,7 @@ k-means++ initialisation on 10,000 x 128 descriptors (0.1 s vs 1.1 s here), and 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterable
 
 import faiss
 import numpy as np
@@ -20,15 +20,23 @@ MIN_SAMPLES_PER_WORD = 5  # fewer descriptors per word than this gives a warning
 KMEANS_ITERATIONS = 25
 
 
-def sample_evenly(descriptor_sets: Sequence[np.ndarray], total: int, seed: int = 0) -> np.ndarray:
+def sample_evenly(
+    descriptor_sets: Iterable[np.ndarray], total: int, seed: int = 0, non_empty: int | None = None
+) -> np.ndarray:
     """About ``total`` descriptors, the same number from every image (fewer from images that
-    have fewer); images with no descriptors contribute nothing."""
-    non_empty = [d for d in descriptor_sets if len(d)]
-    if not non_empty:
+    have fewer); images with no descriptors contribute nothing.
+
+    ``descriptor_sets`` is read once, so it can be a generator that loads each image's
+    descriptors from disk; then pass ``non_empty``, the number of images that have some.
+    """
+    if non_empty is None:
+        descriptor_sets = list(descriptor_sets)
+        non_empty = sum(1 for d in descriptor_sets if len(d))
+    if non_empty == 0:
         return np.zeros((0, 128), np.float32)
     rng = np.random.default_rng(seed)
-    per_image = max(1, int(np.ceil(total / len(non_empty))))
-    picks = [d[rng.choice(len(d), min(per_image, len(d)), replace=False)] for d in non_empty]
+    per_image = max(1, int(np.ceil(total / non_empty)))
+    picks = [d[rng.choice(len(d), min(per_image, len(d)), replace=False)] for d in descriptor_sets if len(d)]
     return np.ascontiguousarray(np.concatenate(picks).astype(np.float32))
 
 

@@ -109,3 +109,12 @@ def test_real_sequences_are_added(tmp_path):
 def test_too_many_objects():
     with pytest.raises(ValueError, match="at most"):
         make_dataset(None, DatasetSpec(objects=500, views=2, distractors=0))
+
+
+@pytest.mark.parametrize("listing, message", [("# nothing\n", "lists no queries"), ("a/1.png\na/2.png\n", "every view of 'a'")])
+def test_queries_file_errors(tmp_path, listing, message):
+    for key in ["a/1.png", "a/2.png", "b/1.png", "b/2.png"]:
+        write(tmp_path / key)
+    (tmp_path / "queries.txt").write_text(listing)
+    with pytest.raises(DatasetError, match=message):
+        load_dataset(tmp_path)

@@ -157,7 +157,7 @@ def test_remove_keeps_ids_and_idf(engine):
     assert sorted(removed) == ["china_0/view0.png", "flower_1/view2.png"]
     after = {r["path"]: r["id"] for r in engine.store.images()}
     assert after == {k: v for k, v in before.items() if k not in removed}
-    index, idf = engine._encoded()
+    index, idf, _ = engine._encoded()
     ids, counts = engine.store.word_matrix(40)
     np.testing.assert_allclose(idf, inverse_document_frequency(counts))
     assert len(index) == 16 and set(ids.tolist()) == set(after.values())
@@ -199,7 +199,7 @@ def test_zero_keypoint_image_and_featureless_query(engine, tmp_path):
     row = engine.store.image(str((tmp_path / "flat").resolve()), "blank/gray.png")
     assert row["n_keypoints"] == 0 and row["mask_path"] == "blank/gray.mask.png"
     assert not np.frombuffer(row["words"], "<u4").any()
-    index, _ = engine._encoded()
+    index, _, _ = engine._encoded()
     vectors = np.stack([index.index.reconstruct(r["id"]) for r in engine.store.images()])
     assert np.isfinite(vectors).all() and not index.index.reconstruct(row["id"]).any()
     with pytest.raises(NoFeaturesError, match="gray.png: no DALF keypoints"):
@@ -290,3 +290,37 @@ def test_bad_query_arguments(engine):
         engine.query(_any_image(engine), k=0)
     with pytest.raises(RetrievalError, match="encoding"):
         RetrievalEngine.create(engine.directory.parent / "x", IndexConfig(encoding="bm25"))
+
+
+def test_links_and_files_outside_the_root(engine, collection, tmp_path):
+    linked = tmp_path / "linked" / "obj"
+    linked.mkdir(parents=True)
+    target = tmp_path / "elsewhere.png"
+    image = cv2.flip(cv2.imread(str(collection / "china_2" / "view0.png")), 0)
+    cv2.imwrite(str(target), image)
+    (linked / "view.png").symlink_to(target)
+    report = engine.index_folder(tmp_path / "linked")
+    assert report.added == ["obj/view.png"]  # keyed where the link is
+    with pytest.raises(RetrievalError, match="elsewhere.png: not inside"):
+        engine.add([target], root=tmp_path / "linked")
+
+
+def test_a_reader_sees_changes_made_by_a_writer(engine, extractor, collection):
+    reader = RetrievalEngine.open(engine.directory, extractor=extractor)
+    query = collection / "china_0" / "view1.png"
+    assert len(reader.query(query, k=100)) == 18
+    engine.remove(["china_0/view1.png"])
+    hits = reader.query(query, k=100)
+    assert len(hits) == 17 and "china_0/view1.png" not in [h.path for h in hits]
+    reader.close()
+
+
+def test_interrupted_creation_is_not_an_index(extractor, tmp_path):
+    from dalf_retrieval.store import Store
+
+    (tmp_path / "idx").mkdir()
+    Store(tmp_path / "idx" / "index.sqlite").close()  # tables made, the description never written
+    with pytest.raises(IndexNotFoundError):
+        RetrievalEngine.open(tmp_path / "idx")
+    RetrievalEngine.create(tmp_path / "idx", CONFIG, extractor).close()
+    RetrievalEngine.open(tmp_path / "idx", extractor=extractor).close()
