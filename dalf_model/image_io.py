@@ -84,6 +84,15 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
         raise MaskError(str(err)) from None
 
 
+def shrink_mask(mask: np.ndarray, margin: int) -> np.ndarray:
+    """The mask eroded by ``margin`` pixels, so that keypoints keep their patch off the
+    background (DALF's polar patch reaches 32 pixels out)."""
+    if margin <= 0:
+        return mask
+    kernel = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
+    return cv2.erode(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=1) > 0
+
+
 def load_mask(mask: str | os.PathLike | np.ndarray, image_shape: tuple[int, int]) -> np.ndarray:
     """A mask path or array -> H x W bool, checked against the image's (H, W)."""
     name = f"{mask}: " if isinstance(mask, (str, os.PathLike)) else ""

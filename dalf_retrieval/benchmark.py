@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dalf_model.image_io import load_image, load_mask
+from dalf_model.image_io import load_image, load_mask, shrink_mask
 from dalf_model.weights import cache_dir
 
 from .atomic import write_atomically
@@ -66,10 +66,16 @@ def features_cache_dir() -> Path:
 
 
 def extract_all(
-    dataset: Dataset, method: FeatureMethod, cache: Path | None, progress: Progress | None = None
+    dataset: Dataset,
+    method: FeatureMethod,
+    cache: Path | None,
+    progress: Progress | None = None,
+    mask_margin: int = 0,
 ) -> tuple[dict[str, np.ndarray], float, bool]:
-    """Descriptors of every image, seconds per image, and whether they came from the cache."""
-    cache_file = None if cache is None else cache / dataset_fingerprint(dataset) / f"{method.name}-{method.config}.npz"
+    """Descriptors of every image (inside its mask shrunk by ``mask_margin``), seconds per
+    image, and whether they came from the cache."""
+    name = f"{method.name}-{method.config}-m{mask_margin}.npz"
+    cache_file = None if cache is None else cache / dataset_fingerprint(dataset) / name
     keys = sorted(dataset.entries)
     if cache_file is not None and cache_file.is_file():
         with np.load(cache_file) as stored:
@@ -79,7 +85,7 @@ def extract_all(
     for done, key in enumerate(keys, 1):
         entry = dataset.entries[key]
         rgb = load_image(entry.path)
-        mask = None if entry.mask is None else load_mask(entry.mask, rgb.shape[:2])
+        mask = None if entry.mask is None else shrink_mask(load_mask(entry.mask, rgb.shape[:2]), mask_margin)
         start = time.perf_counter()
         descriptors[key] = method.extract(rgb, mask)
         seconds += time.perf_counter() - start
@@ -177,6 +183,7 @@ def run_benchmark(
     seed: int = 0,
     use_cache: bool = True,
     progress_for: Callable[[str], Progress | None] | None = None,
+    mask_margin: int = 0,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
     """Extract (or load cached) features per method, evaluate, write the outputs."""
     from .dataset import load_dataset
@@ -189,7 +196,11 @@ def run_benchmark(
     results = []
     for method in methods:
         progress = progress_for(method.name) if progress_for else None
-        descriptors, per_image, cached = extract_all(dataset, method, features_cache_dir() if use_cache else None, progress)
+        cache = features_cache_dir() if use_cache else None
+        descriptors, per_image, cached = extract_all(dataset, method, cache, progress, mask_margin)
         results.append(MethodResult(method.name, per_image, cached, evaluate(dataset, descriptors, vocab_size, sample, seed)))
-    settings = {"vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed, "k_max": K_MAX, "encoding_shown": "paper"}
+    settings = {
+        "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
+        "mask_margin": mask_margin, "k_max": K_MAX, "encoding_shown": "paper",
+    }
     return results, write_outputs(Path(out), dataset, results, settings)

@@ -124,6 +124,7 @@ def index(
     encoding: Optional[str] = typer.Option(None, help="Histogram encoding, paper or tfidf (new index: paper)."),
     search: Optional[str] = typer.Option(None, help="exact, hnsw (approximate, ~10x faster at 100k images) or auto (new index: auto)."),
     precision: Optional[str] = typer.Option(None, help="DALF precision: float32 (exact), bfloat16 (fast) or auto (new index: auto = bfloat16 where the CPU has native kernels)."),
+    mask_margin: Optional[int] = typer.Option(None, help="Keep keypoints this many pixels inside their mask (new index: 0)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
@@ -134,7 +135,8 @@ def index(
     if not db_dir.is_dir():
         raise DALFError(f"{db_dir}: not a directory")
     start = time.perf_counter()
-    given = {"vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search, "precision": precision}
+    given = {"vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
+             "precision": precision, "mask_margin": mask_margin}
     engine = RetrievalEngine.open_or_create(index_dir, **{k: v for k, v in given.items() if v is not None})
     bar, update = _progress_bar("indexing", quiet)
     with bar:
@@ -272,6 +274,7 @@ def benchmark(
     top_k: int = typer.Option(1024, "--top-k", help="Keypoints per image."),
     seed: int = typer.Option(0, help="Sampling and K-Means seed."),
     cache: bool = typer.Option(True, help="Reuse features extracted by an earlier run on the same files."),
+    mask_margin: int = typer.Option(0, help="Keep keypoints this many pixels inside the masks (0: the paper's protocol)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Accuracy@K and AUC of each method on DATASET, as in the DALF paper."""
@@ -288,7 +291,7 @@ def benchmark(
         return update
 
     try:
-        results, paths = run_benchmark(dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for)
+        results, paths = run_benchmark(dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin)
     finally:
         for bar in bars:
             bar.stop()

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dalf_model import DALFExtractor, ImageError, MaskError, load_dalf
+from dalf_model import DALFExtractor, Features, ImageError, MaskError, load_dalf
 from dalf_model.extractor import resolve_precision
-from dalf_model.image_io import load_image
+from dalf_model.image_io import load_image, load_mask, shrink_mask
 
 from . import __version__
 from .atomic import write_atomically
@@ -51,6 +51,7 @@ class IndexConfig:
     seed: int = 0  # K-Means and sampling seed
     search: str = "auto"  # "exact", "hnsw" (approximate, fast) or "auto" (hnsw from 50,000 images)
     precision: str = "auto"  # extractor: "float32" (exact), "bfloat16" (fast) or "auto" (fast where native)
+    mask_margin: int = 0  # keep keypoints this many pixels inside their mask (0: the paper's protocol)
 
 
 @dataclass
@@ -116,6 +117,8 @@ def validate(config: IndexConfig) -> None:
     if config.search not in SEARCH_KINDS:
         raise RetrievalError(f"unknown search {config.search!r}; choose one of {', '.join(SEARCH_KINDS)}")
     resolve_precision(config.precision)  # raises on an unknown name
+    if config.mask_margin < 0:
+        raise RetrievalError(f"--mask-margin must be >= 0, got {config.mask_margin}")
     if config.top_k < 1:
         raise RetrievalError(f"top_k must be positive, got {config.top_k}")
 
@@ -344,7 +347,7 @@ class RetrievalEngine:
         if twin is not None and (existing is None or twin["id"] != existing["id"]):
             return f"duplicate of {twin['path']}"
         try:
-            features = self.extractor.extract(load_image(entry.path), mask=entry.mask, top_k=self.config.top_k)
+            features = self._extract(load_image(entry.path), entry.mask)
         except (ImageError, MaskError) as err:
             return str(err).removeprefix(f"{entry.path}: ")
         if existing is not None:  # a changed file: its old row goes, vectors are saved at the end
@@ -368,6 +371,12 @@ class RetrievalEngine:
         )
         self._vectors = None
         return "added"
+
+    def _extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None) -> Features:
+        """DALF features inside the mask, shrunk by the index's ``mask_margin``."""
+        if mask is not None:
+            mask = shrink_mask(load_mask(mask, pixels.shape[:2]), self.config.mask_margin)
+        return self.extractor.extract(pixels, mask=mask, top_k=self.config.top_k)
 
     # vectors -------------------------------------------------------------------------------
     def _refresh(self) -> None:
@@ -424,7 +433,7 @@ class RetrievalEngine:
             raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")
         if mask is None and isinstance(image, (str, os.PathLike)):
             mask = mask_for(Path(image))
-        features = self.extractor.extract(image, mask=mask, top_k=self.config.top_k)
+        features = self._extract(load_image(image), mask)
         if len(features) == 0:
             name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
             raise NoFeaturesError(f"{name}no DALF keypoints found (inside the mask); cannot query")

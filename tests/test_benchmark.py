@@ -40,6 +40,9 @@ def test_end_to_end(tiny_dataset, tmp_path, weights_path):
         assert cv2.imread(str(paths[picture])) is not None
     again, _ = run_benchmark(tiny_dataset, ["dalf", "sift"], tmp_path / "out2", vocab_size=20, sample=1500)
     assert all(r.cached for r in again)
+    shrunk, paths = run_benchmark(tiny_dataset, ["sift"], tmp_path / "out3", vocab_size=20, sample=1500, mask_margin=8)
+    assert not shrunk[0].cached  # other masks, other features
+    assert json.loads(paths["results.json"].read_text())["settings"]["mask_margin"] == 8
     assert again[0].encodings["tfidf"].auc == results[0].encodings["tfidf"].auc
 
 

@@ -292,6 +292,26 @@ def test_bad_query_arguments(engine):
         RetrievalEngine.create(engine.directory.parent / "x", IndexConfig(encoding="bm25"))
 
 
+def test_mask_margin_keeps_keypoints_off_the_mask_border(extractor, collection, tmp_path):
+    folder = tmp_path / "masked" / "obj"
+    folder.mkdir(parents=True)
+    image = cv2.imread(str(collection / "china_0" / "view0.png"))
+    cv2.imwrite(str(folder / "a.png"), image)
+    mask = np.zeros(image.shape[:2], np.uint8)
+    mask[40:150, 60:200] = 255
+    cv2.imwrite(str(folder / "a.mask.png"), mask)
+    counts = {}
+    for margin in (0, 20):
+        engine = RetrievalEngine.create(tmp_path / f"idx{margin}", replace(CONFIG, vocab_size=5, sample=50, mask_margin=margin), extractor)
+        engine.index_folder(tmp_path / "masked")
+        counts[margin] = engine.store.images()[0]["n_keypoints"]
+        engine.close()
+    inner = np.zeros_like(mask)
+    inner[60:130, 80:180] = 255
+    expected = len(extractor.extract(image[:, :, ::-1], mask=inner))
+    assert counts[20] == expected < counts[0]
+
+
 def test_links_and_files_outside_the_root(engine, collection, tmp_path):
     linked = tmp_path / "linked" / "obj"
     linked.mkdir(parents=True)

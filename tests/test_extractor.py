@@ -151,3 +151,14 @@ def test_bad_configuration(extractor):
         DALFExtractor(extractor.network, precision="int4")
     with pytest.raises(DALFError, match="max_side"):
         DALFExtractor(extractor.network, max_side=8)
+
+
+def test_shrink_mask():
+    from dalf_model.image_io import shrink_mask
+
+    mask = np.ones((20, 20), bool)
+    mask[10, 10] = False  # one background pixel
+    shrunk = shrink_mask(mask, 2)
+    assert not shrunk[8:13, 8:13].any() and shrunk[7, 10] and shrunk[10, 13]
+    assert shrunk[0, 0] and shrunk[19, 19]  # the image border is not background
+    assert shrink_mask(mask, 0) is mask
