@@ -23,6 +23,7 @@ import numpy as np
 from dalf_model import DALFExtractor, Features, ImageError, MaskError, load_dalf
 from dalf_model.extractor import resolve_precision
 from dalf_model.image_io import load_image, load_mask, shrink_mask
+from dalf_model.weights import file_sha256
 
 from . import __version__
 from .atomic import write_atomically
@@ -30,7 +31,7 @@ from .bovw import ENCODINGS, encode, inverse_document_frequency
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
 from .scan import ImageEntry, entry_for, mask_for, scan_images
-from .store import FORMAT_VERSION, Store, now
+from .store import FORMAT_VERSION, Store, encode_words, now
 from .vector_index import SEARCH_KINDS, VectorIndex
 from .vocabulary import Quantiser, sample_evenly, train_vocabulary
 
@@ -128,10 +129,6 @@ def save_array(path: Path, array: np.ndarray) -> None:
         np.save(out, array)
 
 
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 class RetrievalEngine:
     """An index directory and the operations on it."""
 
@@ -202,23 +199,31 @@ class RetrievalEngine:
         if version != FORMAT_VERSION:
             raise IncompatibleIndexError(f"{directory}: index format {version}, this version reads format {FORMAT_VERSION}")
         config = IndexConfig(**{f.name: type(getattr(IndexConfig, f.name))(info[f.name]) for f in fields(IndexConfig)})
-        if extractor is not None and extractor.weights_sha256 != info["weights_sha256"]:
-            raise IncompatibleIndexError(
-                f"{directory}: built with model weights {info['weights_sha256'][:12]}..., "
-                f"not {str(extractor.weights_sha256)[:12]}...; rebuild the index or use those weights"
-            )
-        return cls(directory, store, config, extractor, read_only)
+        engine = cls(directory, store, config, None, read_only)
+        if extractor is not None:
+            try:
+                engine._use_extractor(extractor)
+            except IncompatibleIndexError:
+                engine.close()  # frees the writer lock
+                raise
+        return engine
 
     @property
     def extractor(self) -> DALFExtractor:
         """The DALF extractor, loaded on first use and checked against the index's model."""
         if self._extractor is None:
-            info = self.store.info()
-            extractor = load_dalf(precision=self.config.precision)
-            if extractor.weights_sha256 != info["weights_sha256"]:
-                raise IncompatibleIndexError(f"{self.directory}: built with other model weights ({info['weights_sha256'][:12]}...)")
-            self._extractor = extractor
+            self._use_extractor(load_dalf(precision=self.config.precision))
         return self._extractor
+
+    def _use_extractor(self, extractor: DALFExtractor) -> None:
+        """Adopt ``extractor`` if it has the weights the index was built with."""
+        built_with = self.store.info()["weights_sha256"]
+        if extractor.weights_sha256 != built_with:
+            raise IncompatibleIndexError(
+                f"{self.directory}: built with model weights {built_with[:12]}..., "
+                f"not {str(extractor.weights_sha256)[:12]}...; rebuild the index or use those weights"
+            )
+        self._extractor = extractor
 
     # vocabulary --------------------------------------------------------------------------
     @property
@@ -292,7 +297,8 @@ class RetrievalEngine:
             by_key.setdefault(r["path"], []).append(r)
         chosen, missing = {}, []
         for p in paths:
-            matches = [by_file[Path(p).resolve().as_posix()]] if Path(p).resolve().as_posix() in by_file else by_key.get(str(p), [])
+            absolute = Path(os.path.abspath(p)).as_posix()  # as keys are made: links not followed
+            matches = [by_file[absolute]] if absolute in by_file else by_key.get(str(p), [])
             if not matches:
                 missing.append(str(p))
             chosen.update((r["id"], r) for r in matches)
@@ -366,7 +372,7 @@ class RetrievalEngine:
                 "sha256": sha,
                 "mask_path": entry.mask.relative_to(root).as_posix() if entry.mask else None,
                 "indexed_at": now(),
-                "words": None if quantiser is None else quantiser.counts(features.descriptors).astype("<u4").tobytes(),
+                "words": None if quantiser is None else encode_words(quantiser.counts(features.descriptors)),
             }
         )
         self._vectors = None
@@ -389,9 +395,7 @@ class RetrievalEngine:
     def _encoded(self) -> tuple[VectorIndex, np.ndarray, int]:
         """The FAISS index and the idf in force, from the file when it is current."""
         if self._vectors is None:
-            generation = self.store.generation()
-            ids, counts = self.store.word_matrix(self.config.vocab_size)
-            idf = inverse_document_frequency(counts)
+            generation, ids, counts, idf = self._histograms()
             if self._vectors_current():
                 index = VectorIndex.load(self.directory / VECTORS_FILE)
             else:  # the file lags the database (an update is running or was killed)
@@ -399,12 +403,16 @@ class RetrievalEngine:
             self._vectors = (index, idf, generation)
         return self._vectors
 
+    def _histograms(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """(generation, ids, counts, idf) of every stored histogram."""
+        generation = self.store.generation()
+        ids, counts = self.store.word_matrix(self.config.vocab_size)
+        return generation, ids, counts, inverse_document_frequency(counts)
+
     def save_vectors(self) -> None:
         """Re-encode every histogram (idf changes with the collection) and write the FAISS file."""
         self._vectors = None
-        generation = self.store.generation()
-        ids, counts = self.store.word_matrix(self.config.vocab_size)
-        idf = inverse_document_frequency(counts)
+        generation, ids, counts, idf = self._histograms()
         index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf), self.config.search)
         index.save(self.directory / VECTORS_FILE)
         self.store.set_info(vectors_generation=generation)
