@@ -7,6 +7,28 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
+
+def save_npz(target: Path, **arrays: object) -> None:
+    """``np.savez`` of ``arrays`` to ``target``, atomically."""
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as out:
+            np.savez(out, **arrays)
+
+    write_atomically(target, write)
+
+
+def save_npy(target: Path, array: np.ndarray) -> None:
+    """``np.save`` of ``array`` to ``target``, atomically."""
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as out:
+            np.save(out, array)
+
+    write_atomically(target, write)
+
 
 def current_umask() -> int:
     mask = os.umask(0)

@@ -21,7 +21,7 @@ import numpy as np
 from dalf_model.image_io import load_image, load_mask, shrink_mask
 from dalf_model.weights import cache_dir
 
-from .atomic import write_atomically
+from .atomic import save_npz, write_atomically
 from .bovw import ENCODINGS, encode, inverse_document_frequency
 from .dataset import Dataset
 from .errors import RetrievalError
@@ -94,12 +94,7 @@ def extract_all(
     per_image = seconds / max(len(keys), 1)
     if cache_file is not None:
         arrays = {f"d{i}": descriptors[k] for i, k in enumerate(keys)}
-
-        def write(tmp: Path) -> None:
-            with open(tmp, "wb") as out:
-                np.savez(out, keys=np.array(keys), seconds_per_image=per_image, **arrays)
-
-        write_atomically(cache_file, write)
+        save_npz(cache_file, keys=np.array(keys), seconds_per_image=per_image, **arrays)
     return descriptors, per_image, False
 
 

@@ -26,7 +26,7 @@ from dalf_model.image_io import load_image, load_mask, shrink_mask
 from dalf_model.weights import file_sha256
 
 from . import __version__
-from .atomic import write_atomically
+from .atomic import save_npy
 from .bovw import ENCODINGS, encode, inverse_document_frequency
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
@@ -122,11 +122,6 @@ def validate(config: IndexConfig) -> None:
         raise RetrievalError(f"--mask-margin must be >= 0, got {config.mask_margin}")
     if config.top_k < 1:
         raise RetrievalError(f"top_k must be positive, got {config.top_k}")
-
-
-def save_array(path: Path, array: np.ndarray) -> None:
-    with open(path, "wb") as out:
-        np.save(out, array)
 
 
 class RetrievalEngine:
@@ -247,7 +242,7 @@ class RetrievalEngine:
         # a new file per vocabulary; the database switches to it in the same transaction as
         # the histograms, so a crash never pairs histograms with the wrong vocabulary
         name = f"vocabulary-{hashlib.sha256(centroids.tobytes()).hexdigest()[:12]}.npy"
-        write_atomically(self.directory / name, lambda tmp: save_array(tmp, centroids))
+        save_npy(self.directory / name, centroids)
         quantiser = Quantiser(centroids)
         words = {}
         for done, row in enumerate(rows, 1):

@@ -10,7 +10,7 @@ import numpy as np
 
 from dalf_model import Features
 
-from .atomic import write_atomically
+from .atomic import save_npz
 
 
 class FeatureStore:
@@ -21,11 +21,7 @@ class FeatureStore:
         return self.folder / sha256[:2] / f"{sha256}.npz"
 
     def save(self, sha256: str, features: Features) -> None:
-        def write(tmp: Path) -> None:
-            with open(tmp, "wb") as out:
-                np.savez(out, keypoints=features.keypoints, scores=features.scores, descriptors=features.descriptors)
-
-        write_atomically(self.path(sha256), write)
+        save_npz(self.path(sha256), keypoints=features.keypoints, scores=features.scores, descriptors=features.descriptors)
 
     def descriptors(self, sha256: str) -> np.ndarray:
         with np.load(self.path(sha256)) as stored:
