@@ -228,6 +228,7 @@ def load_dalf(
     path = resolve_weights(weights, sha256=sha256)
     network = DALF()
     load_state(network, path)
+    checksum = sha256 if sha256 is not None else file_sha256(path)  # resolve_weights verified it
     return DALFExtractor(
-        network, precision=precision, max_side=max_side, device=device, weights_sha256=file_sha256(path)
+        network, precision=precision, max_side=max_side, device=device, weights_sha256=checksum
     )

@@ -5,6 +5,7 @@ Library errors become one-line messages on stderr with exit code 1, never a trac
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
@@ -109,6 +110,24 @@ def _progress_bar(description: str, quiet: bool):
         bar.update(task, completed=done, total=total, rate=f"{rate:.2f} img/s")
 
     return bar, update
+
+
+@contextlib.contextmanager
+def _method_bars(quiet: bool):
+    """Yields ``progress_for(method)``: a new progress bar per method, all stopped on exit."""
+    bars = []
+
+    def progress_for(name: str):
+        bar, update = _progress_bar(f"{name:<6}", quiet)
+        bar.start()
+        bars.append(bar)
+        return update
+
+    try:
+        yield progress_for
+    finally:
+        for bar in bars:
+            bar.stop()
 
 
 INDEX_DIR = typer.Option(Path("index_data"), "--index-dir", help="Index directory.")
@@ -282,19 +301,8 @@ def benchmark(
 
     names = [m.strip() for m in methods.split(",") if m.strip()]
     start = time.perf_counter()
-    bars = []
-
-    def progress_for(name: str):
-        bar, update = _progress_bar(f"{name:<6}", quiet)
-        bar.start()
-        bars.append(bar)
-        return update
-
-    try:
+    with _method_bars(quiet) as progress_for:
         results, paths = run_benchmark(dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin)
-    finally:
-        for bar in bars:
-            bar.stop()
     typer.echo(paths["results.md"].read_text())
     for r in results:
         source = "cached features" if r.cached else "extracted now"
@@ -336,18 +344,8 @@ def demo(
         marks = ", ".join(f"{h.path} {'✓' if h.label == parsed.labels[query] else '✗'} ({h.score:.2f})" for h in hits)
         typer.echo(f"    {query}: {marks}")
     typer.echo("4/4 benchmark, DALF vs SIFT")
-    results, paths = run_benchmark(data, ["dalf", "sift"], results_dir, progress_for=lambda name: _start(_progress_bar(f"{name:<6}", False)))
+    with _method_bars(quiet=False) as progress_for:
+        results, paths = run_benchmark(data, ["dalf", "sift"], results_dir, progress_for=progress_for)
     typer.echo(paths["results.md"].read_text())
     typer.echo(f"done in {time.perf_counter() - start:.0f} s. Pictures: {paths['accuracy_at_k.png']} and {paths['retrievals.png']}")
 
-
-def _start(bar_and_update):
-    bar, update = bar_and_update
-    bar.start()
-
-    def report(done: int, total: int, key: str) -> None:
-        update(done, total, key)
-        if done == total:
-            bar.stop()
-
-    return report

@@ -3,7 +3,6 @@ answers queries, and resumes; queries run while another process indexes."""
 
 from __future__ import annotations
 
-import os
 import shutil
 import signal
 import sqlite3
