@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import torch
 
-from .extractor import PATCH_BATCH, load_dalf
+from .extractor import load_dalf
 from .image_io import to_gray_tensor
 from .network import detect
 
@@ -62,16 +62,16 @@ def time_precision(
 ) -> StageTimes:
     """Median per-image seconds of the whole extraction and of its two halves."""
     extractor = load_dalf(weights, precision=precision)
-    dense_net, sparse_net = extractor.backbone_network, extractor.descriptor_network
+    network = extractor.inference_network
     totals, backbones, describes, counts = [], [], [], []
     for image in images:
         extractor.extract(image, top_k=top_k)  # warm-up: oneDNN picks its kernels
         totals.append(_median_seconds(lambda: extractor.extract(image, top_k=top_k), repeats))
         gray = to_gray_tensor(image)
-        backbones.append(_median_seconds(lambda: dense_net.dense(gray), repeats))
-        dense = dense_net.dense(gray)
+        backbones.append(_median_seconds(lambda: network.dense(gray), repeats))
+        dense = network.dense(gray)
         keypoints, _ = detect(dense.heatmap[0, 0], top_k, extractor.threshold)
-        describes.append(_median_seconds(lambda: sparse_net.describe(gray, dense, keypoints, PATCH_BATCH), repeats))
+        describes.append(_median_seconds(lambda: network.describe(gray, dense, keypoints, extractor.patch_batch), repeats))
         counts.append(len(keypoints))
     return StageTimes(
         precision,

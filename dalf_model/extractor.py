@@ -72,18 +72,19 @@ class DALFExtractor:
 
     Args:
         network: a ``DALF`` with weights loaded.
-        precision: "float32" reproduces the reference exactly; "bfloat16" is the fast mode
-            (BatchNorm folded everywhere, bfloat16 polar HardNet), close but not identical.
+        precision: "float32" matches the reference up to float32 rounding (as close as the
+            reference is to itself on another CPU); "bfloat16" also runs the polar HardNet
+            in bfloat16: the same keypoints, descriptors close but not equal.
         max_side: downscale images whose longer side exceeds this before extraction;
             keypoints are still reported in original-image pixels. None keeps full size.
         threshold: minimum heat-map logit of a keypoint.
         device: torch device to run on.
         weights_sha256: the checkpoint's checksum, recorded by indexes built with it.
+        patch_batch: polar patches per HardNet call.
 
     Attributes:
         network: the network as loaded (BatchNorm unfolded, float32).
-        backbone_network: the copy that computes heat map and dense features.
-        descriptor_network: the copy that computes descriptors (BatchNorm folded).
+        inference_network: the copy ``extract`` runs (BatchNorm folded, channels-last).
     """
 
     def __init__(
@@ -95,6 +96,7 @@ class DALFExtractor:
         threshold: float = DETECTION_THRESHOLD,
         device: str | torch.device = "cpu",
         weights_sha256: str | None = None,
+        patch_batch: int = PATCH_BATCH,
     ) -> None:
         if precision not in PRECISIONS:
             raise DALFError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
@@ -106,20 +108,18 @@ class DALFExtractor:
         self.threshold = threshold
         self.weights_sha256 = weights_sha256
         self.network = network.eval().to(self.device)
-        folded = fold_batchnorm(self.network)
+        self.patch_batch = patch_batch
+        self.inference_network = fold_batchnorm(self.network)
+        # Channels-last backbone: oneDNN's fastest float32 layout on every x86 ISA measured.
+        # Folding and the layout move the heat map by float rounding only, as another CPU or
+        # thread count does; bfloat16 stays out of the backbone, where it would shift logits
+        # by several units and change which keypoints are detected.
+        self.inference_network.net.to(memory_format=torch.channels_last)
+        self.inference_network.tps_net.fcn.to(memory_format=torch.channels_last)
         if precision == "bfloat16":
             if self.device.type == "cpu" and not bfloat16_supported():
                 logger.warning("this CPU has no native bfloat16 kernels; the fast mode may be slow")
-            # bfloat16 only where it cannot move keypoints: upstream of the heat map it shifts
-            # logits by several units and changes which keypoints are detected.
-            folded.net.to(memory_format=torch.channels_last)
-            folded.hardnet.to(dtype=torch.bfloat16, memory_format=torch.channels_last)
-            self.backbone_network = folded
-        else:
-            # The heat map comes from the unfolded backbone so keypoints match the reference
-            # bit for bit; folding elsewhere only moves descriptors by float rounding.
-            self.backbone_network = self.network
-        self.descriptor_network = folded
+            self.inference_network.hardnet.to(dtype=torch.bfloat16, memory_format=torch.channels_last)
 
     @torch.inference_mode()
     def extract(
@@ -145,12 +145,12 @@ class DALFExtractor:
         keep = None if mask is None else load_mask(mask, size)
         gray, keep, scale = self._fit(gray, keep)
         gray = gray.to(self.device)
-        dense = self.backbone_network.dense(gray)
+        dense = self.inference_network.dense(gray)
         keep_tensor = None if keep is None else torch.from_numpy(keep).to(self.device)
         keypoints, scores = detect(dense.heatmap[0, 0], top_k, self.threshold, keep_tensor)
         if len(keypoints) == 0:
             return Features.empty(size)
-        sparse = self.descriptor_network.describe(gray, dense, keypoints, patch_batch=PATCH_BATCH)
+        sparse = self.inference_network.describe(gray, dense, keypoints, patch_batch=self.patch_batch)
         xy = keypoints.cpu().numpy()
         if scale is not None:
             xy = (xy + 0.5) * scale - 0.5

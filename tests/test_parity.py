@@ -1,14 +1,18 @@
-"""The extractor against the reference implementation's stored outputs."""
+"""The extractor against the reference implementation's stored outputs, with the
+tolerances of ``parity_checks`` that hold on any CPU, thread count and kernel ISA."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
+import parity_checks as checks
 from conftest import REFERENCE_DIR, require
+from dalf_model import DALF, DALFExtractor, warper
 from dalf_model.image_io import to_gray_tensor
-from dalf_model.network import detect
+from dalf_model.weights import load_state
 
 REFERENCES = ["astronaut_301x419", "bag_frame100", "kanagawa_1", "kanagawa_2"]
 
@@ -18,41 +22,110 @@ def reference(request):
     return dict(np.load(require(REFERENCE_DIR / f"{request.param}.npz")))
 
 
-def test_keypoints_scores_descriptors_match(extractor, reference):
-    features = extractor.extract(reference["image"], top_k=int(reference["top_k"]))
-    np.testing.assert_array_equal(features.keypoints, reference["xy"].astype(np.float32))
-    np.testing.assert_allclose(features.scores, reference["score"], rtol=1e-3)
-    cosine = (features.descriptors * reference["desc"]).sum(axis=1)
-    assert cosine.min() > 0.9999
-
-
 @torch.inference_mode()
+def test_heatmap_matches(extractor, reference):
+    heatmap = extractor.inference_network.dense(to_gray_tensor(reference["image"])).heatmap[0, 0].numpy()
+    checks.check_heatmap(heatmap, reference)
+
+
+def test_keypoints_scores_descriptors_match(extractor, reference):
+    checks.check_extraction(extractor, reference)
+
+
 def test_polar_patches_and_descriptor_halves_match(extractor, reference):
-    network = extractor.network
-    gray = to_gray_tensor(reference["image"])
-    dense = network.dense(gray)
-    np.testing.assert_allclose(dense.heatmap[0, 0].numpy(), reference["heatmap"], rtol=1e-3, atol=1e-3)
-    keypoints, _ = detect(dense.heatmap[0, 0], int(reference["top_k"]), float(reference["threshold"]))
-    sparse = network.describe(gray, dense, keypoints)
-    np.testing.assert_allclose(sparse.patches[:16].numpy(), reference["patches_first16"], atol=1e-3)
-    np.testing.assert_allclose(sparse.invariant.numpy(), reference["desc_invariant_raw"], atol=1e-3, rtol=1e-3)
-    np.testing.assert_allclose(sparse.distinct.numpy(), reference["desc_distinct_raw"], atol=1e-3, rtol=1e-3)
+    checks.check_described_at_reference_keypoints(extractor, reference)
 
 
 def test_fast_mode_stays_close(fast_extractor, reference):
-    """bfloat16 mode: >= 95% of the reference keypoints, descriptors at cosine > 0.995.
+    """bfloat16 HardNet: the same keypoints as float32 (the backbone is float32 in both
+    modes), descriptors at cosine > 0.995."""
+    checks.check_extraction(fast_extractor, reference, min_cos=0.995)
+    checks.check_described_at_reference_keypoints(fast_extractor, reference, min_cos=0.995, part_tol=0.1)
 
-    Keypoints whose reference score is shared exactly with another keypoint (flat, blank
-    background next to the image border) are excluded: which of an exact tie survives the
-    top-k cut is decided by float rounding, not by the image.
-    """
-    features = fast_extractor.extract(reference["image"], top_k=int(reference["top_k"]))
-    found = {tuple(p): i for i, p in enumerate(features.keypoints.astype(int))}
-    values, counts = np.unique(reference["score"], return_counts=True)
-    tied = np.isin(reference["score"], values[counts > 1])
-    matched = [(found[tuple(p)], j) for j, p in enumerate(reference["xy"]) if tuple(p) in found]
-    ours, theirs = np.array(matched).T
-    recall = np.isin(np.arange(len(reference["xy"])), theirs)[~tied].mean()
-    assert recall >= 0.95
-    cosine = (features.descriptors[ours] * reference["desc"][theirs]).sum(axis=1)
-    assert cosine.min() > 0.995
+
+# --- A broken network must fail the checks above --------------------------------------
+
+BROKEN_REFERENCE = "astronaut_301x419"
+
+
+@pytest.fixture(scope="module")
+def broken_reference():
+    return dict(np.load(require(REFERENCE_DIR / f"{BROKEN_REFERENCE}.npz")))
+
+
+def loaded_network(weights_path) -> DALF:
+    network = DALF()
+    load_state(network, weights_path)
+    return network.eval()
+
+
+def perturb_weights(module: torch.nn.Module, relative: float) -> None:
+    torch.manual_seed(0)
+    module.weight.data *= 1 + relative * torch.randn_like(module.weight)
+
+
+def break_decoder_weights(network: DALF) -> None:
+    perturb_weights(network.net.decoder.convs[1].conv[3], 1e-3)
+
+
+def break_hardnet_weights(network: DALF) -> None:
+    perturb_weights(network.hardnet.features[6], 1e-2)
+
+
+def break_batchnorm_eps(network: DALF) -> None:
+    network.net.encoder.blocks[0].convs[1].eps = 1e-3
+
+
+def break_circular_padding(network: DALF) -> None:
+    network.hardnet.features[1] = torch.nn.ZeroPad2d((0, 0, 1, 1))
+
+
+def break_heatmap_padding(network: DALF) -> None:
+    network.net.decoder.conv_heatmap[0].padding_mode = "replicate"
+
+
+@pytest.mark.parametrize(
+    "breakage",
+    [break_decoder_weights, break_hardnet_weights, break_batchnorm_eps, break_circular_padding, break_heatmap_padding],
+)
+def test_broken_network_fails(weights_path, broken_reference, breakage):
+    network = loaded_network(weights_path)
+    breakage(network)
+    with pytest.raises(AssertionError):
+        checks.check_all(DALFExtractor(network), broken_reference)
+
+
+RIGHT_POLAR_OFFSETS = warper.polar_offsets
+
+
+def polar_offsets_rotated_one_step(width, height, dtype=torch.float32):
+    return torch.roll(RIGHT_POLAR_OFFSETS(width, height, dtype), 1, dims=0)
+
+
+def polar_offsets_normalised_by_size_minus_one(width, height, dtype=torch.float32):
+    return RIGHT_POLAR_OFFSETS(width - 1, height - 1, dtype)
+
+
+@pytest.mark.parametrize("wrong_grid", [polar_offsets_rotated_one_step, polar_offsets_normalised_by_size_minus_one])
+def test_wrong_polar_grid_fails(weights_path, broken_reference, wrong_grid, monkeypatch):
+    monkeypatch.setattr(warper, "polar_offsets", wrong_grid)
+    with pytest.raises(AssertionError):
+        checks.check_all(DALFExtractor(loaded_network(weights_path)), broken_reference)
+
+
+@pytest.mark.parametrize("window, threshold", [(5, 25.0), (3, 20.0)], ids=["5x5-suppression", "low-threshold"])
+def test_wrong_detection_fails(broken_reference, window, threshold):
+    """The keypoint check on its own, fed the reference heat map through a wrong detector."""
+    heatmap = torch.from_numpy(broken_reference["heatmap"])
+    peaks = F.max_pool2d(heatmap[None, None], window, stride=1, padding=window // 2)[0, 0]
+    ys, xs = torch.nonzero((heatmap == peaks) & (heatmap > threshold), as_tuple=True)
+    order = torch.argsort(heatmap[ys, xs], descending=True)[: int(broken_reference["top_k"])]
+    keypoints = torch.stack([xs[order], ys[order]], dim=1).float().numpy()
+    with pytest.raises(AssertionError):
+        checks.check_keypoints(keypoints, heatmap[ys[order], xs[order]].numpy(), broken_reference)
+
+
+def test_reference_detection_passes(broken_reference):
+    """The same keypoint check accepts the reference's own keypoints (it is not vacuous)."""
+    xy = broken_reference["xy"].astype(np.float32)
+    checks.check_keypoints(xy, broken_reference["score"], broken_reference)
