@@ -21,13 +21,13 @@ from .errors import DALFError, ImageError
 from .image_io import MIN_SIDE, ImageSource, load_image, load_mask, to_gray_tensor
 from .inference import fold_batchnorm
 from .network import DALF, DETECTION_THRESHOLD, detect
+from .tuning import bfloat16_supported, machine_tuning
 from .warper import MAX_RADIUS
 from .weights import WEIGHTS_SHA256, file_sha256, load_state, resolve_weights
 
 logger = logging.getLogger(__name__)
 
 PRECISIONS = ("float32", "bfloat16")
-PATCH_BATCH = 64  # polar patches per HardNet call; small chunks stay in cache
 MaskSource = ImageSource
 
 
@@ -53,15 +53,11 @@ class Features:
         )
 
 
-def bfloat16_supported() -> bool:
-    """Whether this CPU runs oneDNN bfloat16 kernels (AVX-512 BF16 or AMX)."""
-    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
-
-
 def resolve_precision(precision: str) -> str:
-    """"auto" -> "bfloat16" where the CPU has native kernels, else "float32"."""
+    """"auto" -> bfloat16 where it measured faster than float32 on this CPU (``tuning``),
+    else float32; an explicit precision is checked and returned."""
     if precision == "auto":
-        return "bfloat16" if bfloat16_supported() else "float32"
+        return machine_tuning().fastest_precision()
     if precision not in PRECISIONS:
         raise DALFError(f"unknown precision {precision!r}; choose auto or one of {', '.join(PRECISIONS)}")
     return precision
@@ -80,7 +76,8 @@ class DALFExtractor:
         threshold: minimum heat-map logit of a keypoint.
         device: torch device to run on.
         weights_sha256: the checkpoint's checksum, recorded by indexes built with it.
-        patch_batch: polar patches per HardNet call.
+        patch_batch: polar patches per HardNet call; None: what measured fastest on this
+            CPU (``tuning.machine_tuning``), as is the HardNet's memory layout.
 
     Attributes:
         network: the network as loaded (BatchNorm unfolded, float32).
@@ -96,7 +93,7 @@ class DALFExtractor:
         threshold: float = DETECTION_THRESHOLD,
         device: str | torch.device = "cpu",
         weights_sha256: str | None = None,
-        patch_batch: int = PATCH_BATCH,
+        patch_batch: int | None = None,
     ) -> None:
         if precision not in PRECISIONS:
             raise DALFError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
@@ -108,7 +105,8 @@ class DALFExtractor:
         self.threshold = threshold
         self.weights_sha256 = weights_sha256
         self.network = network.eval().to(self.device)
-        self.patch_batch = patch_batch
+        plan = machine_tuning().plan(precision) if self.device.type == "cpu" else None  # tuned on CPUs
+        self.patch_batch = patch_batch or (plan.patch_batch if plan else None)
         self.inference_network = fold_batchnorm(self.network)
         # Channels-last backbone: oneDNN's fastest float32 layout on every x86 ISA measured.
         # Folding and the layout move the heat map by float rounding only, as another CPU or
@@ -116,10 +114,12 @@ class DALFExtractor:
         # by several units and change which keypoints are detected.
         self.inference_network.net.to(memory_format=torch.channels_last)
         self.inference_network.tps_net.fcn.to(memory_format=torch.channels_last)
-        if precision == "bfloat16":
-            if self.device.type == "cpu" and not bfloat16_supported():
-                logger.warning("this CPU has no native bfloat16 kernels; the fast mode may be slow")
-            self.inference_network.hardnet.to(dtype=torch.bfloat16, memory_format=torch.channels_last)
+        if precision == "bfloat16" and self.device.type == "cpu" and not bfloat16_supported():
+            logger.warning("this CPU has no native bfloat16 kernels; the fast mode may be slow")
+        self.inference_network.hardnet.to(
+            dtype=torch.bfloat16 if precision == "bfloat16" else torch.float32,
+            memory_format=torch.channels_last if plan and plan.channels_last else torch.contiguous_format,
+        )
 
     @torch.inference_mode()
     def extract(

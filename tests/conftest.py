@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +25,26 @@ def require(path: Path) -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def tuning_file(tmp_path_factory) -> Path:
+    """This machine's HardNet tuning, measured once per test session in a private cache."""
+    from dalf_model import tuning
+
+    cache = tmp_path_factory.mktemp("tuning")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("DALF_CACHE_DIR", str(cache))
+        tuning.machine_tuning()
+    (path,) = cache.glob("tuning-*.json")
+    return path
+
+
 @pytest.fixture(autouse=True)
-def private_cache(tmp_path_factory, monkeypatch):
-    """Never touch the user's real cache directory."""
-    monkeypatch.setenv("DALF_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+def private_cache(tmp_path_factory, monkeypatch, tuning_file):
+    """Never touch the user's real cache directory; each starts with the session's tuning
+    so that subprocesses need not measure it again."""
+    cache = tmp_path_factory.mktemp("cache")
+    shutil.copy(tuning_file, cache / tuning_file.name)
+    monkeypatch.setenv("DALF_CACHE_DIR", str(cache))
 
 
 @pytest.fixture(scope="session")

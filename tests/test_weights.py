@@ -81,12 +81,17 @@ def test_cache_is_used(weights_path, no_env):
     assert resolve_weights(allow_download=False) == cached
 
 
+def downloaded_files() -> list[str]:
+    """What the cache holds besides the CPU tuning file the test fixtures put there."""
+    return sorted(p.name for p in cache_dir().glob("*") if not p.name.startswith("tuning-"))
+
+
 def test_download_is_verified_then_cached(weights_path, serve, no_env):
     root, url = serve
     (root / "w.pth").write_bytes(weights_path.read_bytes())
     path = resolve_weights(url=url("w.pth"))
     assert path == cache_dir() / WEIGHTS_FILENAME and file_sha256(path) == WEIGHTS_SHA256
-    assert [p.name for p in cache_dir().iterdir()] == [WEIGHTS_FILENAME]
+    assert downloaded_files() == [WEIGHTS_FILENAME]
 
 
 def test_bad_download_is_refused_and_not_kept(fake_weights, serve, no_env):
@@ -94,7 +99,7 @@ def test_bad_download_is_refused_and_not_kept(fake_weights, serve, no_env):
     (root / "w.pth").write_bytes(fake_weights.read_bytes())
     with pytest.raises(WeightsError, match="downloaded file refused"):
         resolve_weights(url=url("w.pth"))
-    assert not cache_dir().exists() or not any(cache_dir().iterdir())
+    assert downloaded_files() == []
 
 
 def test_offline_error_says_where_to_put_the_file(no_env):
