@@ -24,6 +24,7 @@ import torch
 ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "avx_vnni", "avx512_vnni", "amx_bf16", "amx_tile")
 CAP_VARIABLES = ("ONEDNN_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY")
 CPUINFO = Path("/proc/cpuinfo")
+CPU_TOPOLOGY = Path("/sys/devices/system/cpu")
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,7 @@ class CPUInfo:
     model: str
     flags: tuple[str, ...]  # those of ``ISA_FLAGS`` the CPU reports
     logical_cores: int
+    physical_cores: int  # fewer than logical_cores where SMT siblings share execution units
     torch_threads: int
     aten_capability: str  # ATen's vectorised kernels: DEFAULT, AVX2, AVX512
     caps: tuple[tuple[str, str], ...]  # the capping environment variables that are set
@@ -43,14 +45,14 @@ class CPUInfo:
         flags = " ".join(flag.upper() for flag in self.flags) or "none known"
         caps = ", ".join(f"{name}={value}" for name, value in self.caps)
         return (
-            f"CPU: {self.model}, {self.logical_cores} logical cores; ISA: {flags}\n"
+            f"CPU: {self.model}, {self.logical_cores} logical cores on {self.physical_cores} physical; ISA: {flags}\n"
             f"torch {self.torch_version}, {self.torch_threads} threads; ATen kernels: {self.aten_capability}; "
             f"oneDNN: {onednn_isa()}" + (f"; capped by {caps}" if caps else "")
         )
 
     def fingerprint(self) -> str:
         """A short key that changes whenever a tuning result may no longer hold."""
-        fields = (self.model, self.flags, self.logical_cores, self.torch_threads, self.aten_capability, self.caps, self.torch_version)
+        fields = (self.model, self.flags, self.logical_cores, self.physical_cores, self.torch_threads, self.aten_capability, self.caps, self.torch_version)
         return hashlib.sha256(repr(fields).encode()).hexdigest()[:16]
 
 
@@ -65,6 +67,17 @@ def _cpuinfo_fields() -> dict[str, str]:
         key, _, value = line.partition(":")
         fields[key.strip()] = value.strip()
     return fields
+
+
+def _physical_cores(logical: int) -> int:
+    """Distinct (package, core) pairs in the Linux CPU topology; ``logical`` where unknown."""
+    cores = set()
+    for topology in CPU_TOPOLOGY.glob("cpu[0-9]*/topology"):
+        try:
+            cores.add(((topology / "physical_package_id").read_text(), (topology / "core_id").read_text()))
+        except OSError:
+            continue
+    return len(cores) or logical
 
 
 @functools.cache
@@ -100,10 +113,12 @@ def onednn_isa() -> str:
 def _static_info() -> CPUInfo:
     fields = _cpuinfo_fields()
     reported = set(fields.get("flags", "").split())
+    logical = os.cpu_count() or 1
     return CPUInfo(
         model=fields.get("model name") or platform.processor() or platform.machine(),
         flags=tuple(flag for flag in ISA_FLAGS if flag in reported),
-        logical_cores=os.cpu_count() or 1,
+        logical_cores=logical,
+        physical_cores=_physical_cores(logical),
         torch_threads=torch.get_num_threads(),
         aten_capability=torch.backends.cpu.get_cpu_capability(),
         caps=tuple((name, os.environ[name]) for name in CAP_VARIABLES if name in os.environ),

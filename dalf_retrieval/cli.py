@@ -18,6 +18,7 @@ import typer
 from rich.console import Console
 
 from dalf_model import DALFError, load_dalf
+from dalf_model.bench import MODES
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-object retrieval with DALF features.")
 console = Console(stderr=True)
@@ -83,14 +84,26 @@ def bench_extract(
     repeats: int = typer.Option(5, help="Timed runs per image (the median is reported)."),
     top_k: int = typer.Option(1024, "--top-k", "-k", help="Keypoints per image."),
     threads: Optional[int] = typer.Option(None, help="Torch threads (default: all cores)."),
+    modes: str = typer.Option(",".join(MODES), help="Comma-separated: literal (the unoptimised baseline), float32, bfloat16."),
+    profile: bool = typer.Option(False, help="Also print a per-stage profile (time, GFLOP, GFLOP/s) of each precision."),
     weights: Optional[Path] = typer.Option(None, help="DALF checkpoint (default: $DALF_WEIGHTS, cache, download)."),
 ) -> None:
-    """Time extraction in exact (float32) and fast (bfloat16) mode on bundled photographs."""
+    """Time extraction in each mode on bundled photographs, on this CPU (described first)."""
     from dalf_model import bench
 
+    chosen = tuple(mode.strip() for mode in modes.split(",") if mode.strip())
+    unknown = [mode for mode in chosen if mode not in MODES]
+    if unknown or not chosen:
+        raise DALFError(f"unknown mode {', '.join(unknown) or '(none given)'}; choose from {', '.join(MODES)}")
     with console.status("timing DALF extraction..."):
-        results = bench.run(width=width, height=height, repeats=repeats, top_k=top_k, threads=threads, weights=weights)
+        results = bench.run(chosen, width=width, height=height, repeats=repeats, top_k=top_k, threads=threads, weights=weights)
     typer.echo(bench.format_report(results, width, height))
+    if profile:
+        image = bench.sample_images(width, height)[0]
+        for precision in (mode for mode in chosen if mode != "literal"):
+            with console.status(f"profiling {precision}..."):
+                stages = bench.profile_stages(load_dalf(weights, precision=precision), image, repeats, top_k)
+            typer.echo("\n" + bench.format_profile(stages, precision))
 
 
 def _progress_bar(description: str, quiet: bool):

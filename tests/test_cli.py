@@ -50,3 +50,24 @@ def test_extract_wrong_mask_size(weights_path, photo_file, tmp_path):
     cv2.imwrite(str(tmp_path / "m.png"), np.zeros((10, 10), np.uint8))
     result = runner.invoke(app, ["extract", str(photo_file), "--mask", str(tmp_path / "m.png")])
     assert result.exit_code == 1 and "m.png: mask is 10 x 10 pixels" in result.output
+
+
+def test_bench_extract_reports_machine_modes_and_profile(weights_path):
+    result = runner.invoke(
+        app, ["bench-extract", "--width", "96", "--height", "64", "--repeats", "1", "--modes", "literal,float32", "--profile"]
+    )
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("CPU: ") and "ISA:" in lines[0]
+    assert "ATen kernels:" in lines[1] and "oneDNN:" in lines[1] and "threads" in lines[1]
+    assert "auto precision here:" in lines[2]
+    rows = {line.split()[0]: line.split() for line in lines[4:6]}
+    assert set(rows) == {"literal", "float32"} and rows["literal"][-1] == "1.00x"
+    assert "per-stage profile, float32" in result.stdout and "polar HardNet" in result.stdout
+    total = next(line for line in lines if line.startswith("total"))
+    assert float(total.split()[3]) > 0  # GFLOP counted
+
+
+def test_bench_extract_unknown_mode_is_one_line_error():
+    result = runner.invoke(app, ["bench-extract", "--modes", "float32,int4"])
+    assert result.exit_code == 1 and "unknown mode int4" in result.output

@@ -7,6 +7,7 @@ import torch
 from dalf_model import DALF
 from dalf_model.inference import fold_batchnorm
 from dalf_model.network import detect
+from dalf_model.literal import literal_patches
 from dalf_model.warper import conditioned_grid, polar_offsets, tps_kernel_matrix
 
 
@@ -84,3 +85,16 @@ def test_detect_nms_threshold_and_mask():
     mask[7, 7] = False
     assert detect(heatmap, 10, 25.0, mask)[0].tolist() == [[3.0, 2.0]]
     assert detect(heatmap, 1, 25.0)[0].tolist() == [[7.0, 7.0]]
+
+
+@torch.inference_mode()
+def test_constant_tps_kernel_equals_the_per_keypoint_formula():
+    """The warper's shortcut (one kernel matrix for all keypoints) against the TPS evaluated
+    per keypoint from its own grid and control points, with random deformations."""
+    torch.manual_seed(0)
+    network = DALF()
+    gray = torch.rand(1, 1, 75, 99)
+    keypoints = torch.tensor([[0.0, 0.0], [98.0, 74.0], [50.0, 30.0], [7.0, 60.0]])
+    theta = 0.2 * torch.randn(4, 66, 2)
+    fast = network.tps_net.sample_patches(gray, keypoints, theta)
+    torch.testing.assert_close(fast, literal_patches(gray, keypoints, theta), atol=2e-4, rtol=1e-3)

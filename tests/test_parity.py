@@ -12,6 +12,7 @@ import parity_checks as checks
 from conftest import REFERENCE_DIR, require
 from dalf_model import DALF, DALFExtractor, warper
 from dalf_model.image_io import to_gray_tensor
+from dalf_model.literal import literal_extract
 from dalf_model.weights import load_state
 
 REFERENCES = ["astronaut_301x419", "bag_frame100", "kanagawa_1", "kanagawa_2"]
@@ -129,3 +130,12 @@ def test_reference_detection_passes(broken_reference):
     """The same keypoint check accepts the reference's own keypoints (it is not vacuous)."""
     xy = broken_reference["xy"].astype(np.float32)
     checks.check_keypoints(xy, broken_reference["score"], broken_reference)
+
+
+def test_literal_specification_matches_reference(extractor, broken_reference):
+    """The slow, literal path (bench-extract's baseline) computes the same network."""
+    keypoints, descriptors = literal_extract(extractor.network, to_gray_tensor(broken_reference["image"]))
+    scores = broken_reference["heatmap"][keypoints[:, 1].long(), keypoints[:, 0].long()]
+    checks.check_keypoints(keypoints.numpy(), scores, broken_reference)
+    ours, refs = checks.shared_rows(keypoints.numpy(), broken_reference)
+    assert checks.min_cosine(descriptors.numpy()[ours], broken_reference["desc"][refs]) > checks.DESCRIPTOR_MIN_COSINE
