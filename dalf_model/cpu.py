@@ -52,7 +52,10 @@ class CPUInfo:
 
     def fingerprint(self) -> str:
         """A short key that changes whenever a tuning result may no longer hold."""
-        fields = (self.model, self.flags, self.logical_cores, self.physical_cores, self.torch_threads, self.aten_capability, self.caps, self.torch_version)
+        fields = (
+            self.model, self.flags, self.logical_cores, self.physical_cores,
+            self.torch_threads, self.aten_capability, self.caps, self.torch_version,
+        )
         return hashlib.sha256(repr(fields).encode()).hexdigest()[:16]
 
 
@@ -91,7 +94,10 @@ def onednn_isa() -> str:
         return "not available"
     libc = ctypes.CDLL(None)
     with tempfile.TemporaryFile() as capture:
-        saved = os.dup(1)
+        try:
+            saved = os.dup(1)
+        except OSError:  # no standard output to borrow
+            return "unknown"
         libc.fflush(None)
         os.dup2(capture.fileno(), 1)
         try:
