@@ -16,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dalf_model import load_dalf
+from dalf_model.image_io import load_image
 
 from .bovw import encode, inverse_document_frequency
 from .engine import IndexConfig, RetrievalEngine
+from .methods import DALFMethod, FeatureMethod
 from .samples import make_sample_collection
 from .vector_index import VectorIndex
 
@@ -65,12 +66,14 @@ def bench_search(images: int = 100_000, words: int = 300, queries: int = 200, vi
     return results
 
 
-class TimedExtractor:
-    """Wraps an extractor and adds up the seconds spent inside ``extract``."""
+class TimedMethod:
+    """Wraps a feature method and adds up the seconds spent inside ``extract``."""
 
-    def __init__(self, extractor) -> None:
-        self.inner, self.seconds = extractor, 0.0
-        self.weights_sha256, self.precision = extractor.weights_sha256, extractor.precision
+    def __init__(self, method: FeatureMethod) -> None:
+        self.inner, self.seconds = method, 0.0
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
 
     def extract(self, *args, **kwargs):
         start = time.perf_counter()
@@ -83,7 +86,7 @@ class TimedExtractor:
 @dataclass(frozen=True)
 class IndexingFigures:
     images: int
-    extraction_seconds: float  # time inside extractor.extract during the indexing run
+    extraction_seconds: float  # time inside the method's extract during the indexing run
     indexing_seconds: float  # index_folder end to end, model already loaded
     overhead: float  # (indexing - extraction) / extraction: decoding, hashing, K-Means, writes
     warm_query_ms: float  # RetrievalEngine.query, model loaded
@@ -92,16 +95,16 @@ class IndexingFigures:
 
 def bench_indexing(objects_per_photo: int = 4, views: int = 4, size: tuple[int, int] = (640, 480), repeats: int = 5) -> IndexingFigures:
     """Index a generated collection and compare with extraction alone."""
-    extractor = TimedExtractor(load_dalf())
+    method = TimedMethod(DALFMethod())
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "db"
         paths = make_sample_collection(root, objects_per_photo, views, size)
-        extractor.inner.extract(paths[0])  # warm-up: oneDNN picks its kernels
+        method.inner.extract(load_image(paths[0]), None)  # warm-up: oneDNN picks its kernels
         start = time.perf_counter()
-        engine = RetrievalEngine.create(Path(tmp) / "idx", IndexConfig(), extractor)
+        engine = RetrievalEngine.create(Path(tmp) / "idx", IndexConfig(), method)
         engine.index_folder(root)
         indexing = time.perf_counter() - start
-        extraction = extractor.seconds
+        extraction = method.seconds
         query = paths[1]
         engine.query(query)
         warm = []

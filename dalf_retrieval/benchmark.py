@@ -87,7 +87,7 @@ def extract_all(
         rgb = load_image(entry.path)
         mask = None if entry.mask is None else shrink_mask(load_mask(entry.mask, rgb.shape[:2]), mask_margin)
         start = time.perf_counter()
-        descriptors[key] = method.extract(rgb, mask)
+        descriptors[key] = method.extract(rgb, mask).descriptors
         seconds += time.perf_counter() - start
         if progress:
             progress(done, len(keys), key)

@@ -151,11 +151,12 @@ INDEX_DIR = typer.Option(Path("index_data"), "--index-dir", help="Index director
 def index(
     db_dir: Path = typer.Argument(..., help="Folder of images to index (recursively)."),
     index_dir: Path = INDEX_DIR,
+    method: Optional[str] = typer.Option(None, help="Local features: dalf, sift, orb or akaze (new index: dalf)."),
     vocab_size: Optional[int] = typer.Option(None, help="Visual words in the vocabulary (new index: 300)."),
     sample: Optional[int] = typer.Option(None, help="Descriptors sampled evenly over the images to train it (new index: 10000)."),
     encoding: Optional[str] = typer.Option(None, help="Histogram encoding, paper or tfidf (new index: paper)."),
     search: Optional[str] = typer.Option(None, help="exact, hnsw (approximate, ~10x faster at 100k images) or auto (new index: auto)."),
-    precision: Optional[str] = typer.Option(None, help="DALF precision: float32 (exact), bfloat16 (fast) or auto (new index: auto = bfloat16 where the CPU has native kernels)."),
+    precision: Optional[str] = typer.Option(None, help="DALF precision: float32, bfloat16 (fast) or auto (new index: auto = whichever measured faster on this CPU)."),
     mask_margin: Optional[int] = typer.Option(None, help="Keep keypoints this many pixels inside their mask (new index: 0)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
@@ -167,7 +168,7 @@ def index(
     if not db_dir.is_dir():
         raise DALFError(f"{db_dir}: not a directory")
     start = time.perf_counter()
-    given = {"vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
+    given = {"method": method, "vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
              "precision": precision, "mask_margin": mask_margin}
     engine = RetrievalEngine.open_or_create(index_dir, **{k: v for k, v in given.items() if v is not None})
     bar, update = _progress_bar("indexing", quiet)

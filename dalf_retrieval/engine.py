@@ -1,7 +1,8 @@
-"""``RetrievalEngine``: build, update and query a DALF Bag-of-Visual-Words index.
+"""``RetrievalEngine``: build, update and query a Bag-of-Visual-Words index of local
+features (DALF by default, or any method of ``methods``).
 
 An index directory holds ``index.sqlite`` (metadata, histograms, description),
-``vocabulary-<hash>.npy`` (words x 128 centroids), ``vectors.faiss`` (encoded histograms),
+``vocabulary-<hash>.npy`` (words x descriptor-size centroids), ``vectors.faiss`` (encoded histograms),
 ``features/`` (per-image keypoints and descriptors) and ``index.lock`` (held by the one
 process allowed to write). SQLite is the source of truth: every image is committed on its
 own, together with a bump of the index's generation, so a crash loses at most the image in
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dalf_model import DALFExtractor, Features, ImageError, MaskError, load_dalf
+from dalf_model import DALFExtractor, Features, ImageError, MaskError
 from dalf_model.extractor import resolve_precision
 from dalf_model.image_io import load_image, load_mask, shrink_mask
 from dalf_model.weights import file_sha256
@@ -30,6 +31,7 @@ from .atomic import save_npy
 from .bovw import ENCODINGS, encode, inverse_document_frequency
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
+from .methods import ENGINE_METHODS, DALFMethod, FeatureMethod, make_method
 from .scan import ImageEntry, entry_for, mask_for, scan_images
 from .store import FORMAT_VERSION, Store, encode_words, now
 from .vector_index import SEARCH_KINDS, VectorIndex
@@ -39,19 +41,21 @@ logger = logging.getLogger(__name__)
 
 DB_FILE, VECTORS_FILE, FEATURES_DIR, LOCK_FILE = "index.sqlite", "vectors.faiss", "features", "index.lock"
 Progress = Callable[[int, int, str], None]
+MethodSource = FeatureMethod | DALFExtractor | None
 
 
 @dataclass(frozen=True)
 class IndexConfig:
     """How an index is built; stored in ``index_info`` and checked when it is opened."""
 
+    method: str = "dalf"  # feature method: "dalf", "sift", "orb" or "akaze" (see ``methods``)
     vocab_size: int = 300  # visual words
     sample: int = 10_000  # descriptors sampled evenly over the images to train them
     encoding: str = "paper"  # "paper" (L2-normalised counts, measured best for DALF) or "tfidf"
     top_k: int = 1024  # keypoints per image
     seed: int = 0  # K-Means and sampling seed
     search: str = "auto"  # "exact", "hnsw" (approximate, fast) or "auto" (hnsw from 50,000 images)
-    precision: str = "auto"  # extractor: "float32" (exact), "bfloat16" (fast) or "auto" (fast where native)
+    precision: str = "auto"  # DALF: "float32", "bfloat16" (fast) or "auto" (whichever measured faster)
     mask_margin: int = 0  # keep keypoints this many pixels inside their mask (0: the paper's protocol)
 
 
@@ -109,6 +113,8 @@ def writer_lock(directory: Path):
 
 def validate(config: IndexConfig) -> None:
     """Reject configurations that cannot work, with the option to change."""
+    if config.method not in ENGINE_METHODS:
+        raise RetrievalError(f"unknown method {config.method!r}; choose one of {', '.join(ENGINE_METHODS)}")
     if config.encoding not in ENCODINGS:
         raise RetrievalError(f"unknown encoding {config.encoding!r}; choose one of {', '.join(ENCODINGS)}")
     if config.vocab_size < 2:
@@ -124,15 +130,24 @@ def validate(config: IndexConfig) -> None:
         raise RetrievalError(f"top_k must be positive, got {config.top_k}")
 
 
+def as_method(method: FeatureMethod | DALFExtractor, config: IndexConfig) -> FeatureMethod:
+    """A feature method for ``config`` (a DALF extractor is wrapped as its DALF method)."""
+    if isinstance(method, DALFExtractor):
+        method = DALFMethod(method, top_k=config.top_k)
+    if method.top_k != config.top_k:
+        raise RetrievalError(f"the {method.name} method keeps {method.top_k} keypoints, the index {config.top_k}")
+    return method
+
+
 class RetrievalEngine:
     """An index directory and the operations on it."""
 
-    def __init__(self, directory: Path, store: Store, config: IndexConfig, extractor: DALFExtractor | None, read_only: bool):
+    def __init__(self, directory: Path, store: Store, config: IndexConfig, read_only: bool):
         self.directory = directory
         self.store = store
         self.config = config
         self.read_only = read_only
-        self._extractor = extractor
+        self._method: FeatureMethod | None = None
         self.features = FeatureStore(directory / FEATURES_DIR)
         self._lock = None if read_only else writer_lock(directory)
         self._quantiser: Quantiser | None = None
@@ -140,38 +155,45 @@ class RetrievalEngine:
 
     # opening ---------------------------------------------------------------------------
     @classmethod
-    def create(cls, directory: str | os.PathLike, config: IndexConfig = IndexConfig(), extractor: DALFExtractor | None = None) -> RetrievalEngine:
-        """Create a new, empty index in ``directory``."""
+    def create(cls, directory: str | os.PathLike, config: IndexConfig = IndexConfig(), feature_method: MethodSource = None) -> RetrievalEngine:
+        """Create a new, empty index in ``directory``; ``feature_method`` (a loaded feature
+        method or DALF extractor) saves loading the one ``config`` names."""
         directory = Path(directory)
         validate(config)
         if index_exists(directory):
             raise RetrievalError(f"{directory}: an index exists here already; open it instead")
         for leftover in (DB_FILE, DB_FILE + "-wal", DB_FILE + "-shm"):  # a creation cut short
             (directory / leftover).unlink(missing_ok=True)
-        config = replace(config, precision=extractor.precision if extractor else resolve_precision(config.precision))
-        extractor = extractor or load_dalf(precision=config.precision)
+        if feature_method is None:
+            precision = resolve_precision(config.precision) if config.method == "dalf" else "float32"
+            feature_method = make_method(config.method, config.top_k, precision)
+        method = as_method(feature_method, config)
+        config = replace(config, precision=method.precision)
         directory.mkdir(parents=True, exist_ok=True)
         store = Store(directory / DB_FILE)
         store.set_info(
             format_version=FORMAT_VERSION,
             package_version=__version__,
             created_at=now(),
-            weights_sha256=extractor.weights_sha256,
+            method_identity=method.identity,
+            **({"weights_sha256": method.identity} if config.method == "dalf" else {}),
             generation=0,
             vectors_generation=-1,
             **asdict(config),
         )
-        return cls(directory, store, config, extractor, read_only=False)
+        engine = cls(directory, store, config, read_only=False)
+        engine._method = method
+        return engine
 
     @classmethod
-    def open_or_create(cls, directory: str | os.PathLike, extractor: DALFExtractor | None = None, **options: object) -> RetrievalEngine:
+    def open_or_create(cls, directory: str | os.PathLike, feature_method: MethodSource = None, **options: object) -> RetrievalEngine:
         """Open the index in ``directory`` for writing, or create it. ``options`` are
         ``IndexConfig`` fields; for an existing index they must agree with its own."""
         directory = Path(directory)
         if not index_exists(directory):
-            return cls.create(directory, IndexConfig(**options), extractor)
-        engine = cls.open(directory, extractor=extractor, read_only=False)
-        if "precision" in options:
+            return cls.create(directory, IndexConfig(**options), feature_method)
+        engine = cls.open(directory, feature_method, read_only=False)
+        if "precision" in options and engine.config.method == "dalf":
             options["precision"] = resolve_precision(str(options["precision"]))
         clashes = {k: v for k, v in options.items() if getattr(engine.config, k) != v}
         if clashes:
@@ -183,8 +205,9 @@ class RetrievalEngine:
         return engine
 
     @classmethod
-    def open(cls, directory: str | os.PathLike, extractor: DALFExtractor | None = None, read_only: bool = True) -> RetrievalEngine:
-        """Open an existing index; ``read_only`` (the default) never writes to it."""
+    def open(cls, directory: str | os.PathLike, feature_method: MethodSource = None, read_only: bool = True) -> RetrievalEngine:
+        """Open an existing index; ``read_only`` (the default) never writes to it. A given
+        ``feature_method`` must be the one the index was built with."""
         directory = Path(directory)
         if not index_exists(directory):
             raise IndexNotFoundError(f"{directory}: no index here; build one with 'dalf-retrieve index DB_DIR'")
@@ -193,32 +216,42 @@ class RetrievalEngine:
         version = int(info.get("format_version", -1))
         if version != FORMAT_VERSION:
             raise IncompatibleIndexError(f"{directory}: index format {version}, this version reads format {FORMAT_VERSION}")
-        config = IndexConfig(**{f.name: type(getattr(IndexConfig, f.name))(info[f.name]) for f in fields(IndexConfig)})
-        engine = cls(directory, store, config, None, read_only)
-        if extractor is not None:
+        defaults = IndexConfig()  # settings an older index did not record (method: it was DALF)
+        config = IndexConfig(**{
+            f.name: type(getattr(defaults, f.name))(info.get(f.name, getattr(defaults, f.name))) for f in fields(IndexConfig)
+        })
+        engine = cls(directory, store, config, read_only)
+        if feature_method is not None:
             try:
-                engine._use_extractor(extractor)
-            except IncompatibleIndexError:
+                engine._use_method(as_method(feature_method, config))
+            except (IncompatibleIndexError, RetrievalError):
                 engine.close()  # frees the writer lock
                 raise
         return engine
 
     @property
-    def extractor(self) -> DALFExtractor:
-        """The DALF extractor, loaded on first use and checked against the index's model."""
-        if self._extractor is None:
-            self._use_extractor(load_dalf(precision=self.config.precision))
-        return self._extractor
+    def method(self) -> FeatureMethod:
+        """The feature method, loaded on first use and checked against the index's."""
+        if self._method is None:
+            self._use_method(make_method(self.config.method, self.config.top_k, self.config.precision))
+        return self._method
 
-    def _use_extractor(self, extractor: DALFExtractor) -> None:
-        """Adopt ``extractor`` if it has the weights the index was built with."""
-        built_with = self.store.info()["weights_sha256"]
-        if extractor.weights_sha256 != built_with:
+    def _use_method(self, method: FeatureMethod) -> None:
+        """Adopt ``method`` if it is the one the index was built with, with the same model."""
+        if method.engine_name != self.config.method:
             raise IncompatibleIndexError(
-                f"{self.directory}: built with model weights {built_with[:12]}..., "
-                f"not {str(extractor.weights_sha256)[:12]}...; rebuild the index or use those weights"
+                f"{self.directory}: built with {self.config.method} features, not {method.engine_name}; "
+                f"query it with {self.config.method} or build another index"
             )
-        self._extractor = extractor
+        info = self.store.info()
+        built_with = str(info.get("method_identity") or info["weights_sha256"])
+        if method.identity != built_with:
+            what = "model weights" if self.config.method == "dalf" else f"{self.config.method} from"
+            raise IncompatibleIndexError(
+                f"{self.directory}: built with {what} {built_with[:12]}..., not {method.identity[:12]}...; "
+                "rebuild the index or use those"
+            )
+        self._method = method
 
     # vocabulary --------------------------------------------------------------------------
     @property
@@ -374,10 +407,10 @@ class RetrievalEngine:
         return "added"
 
     def _extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None) -> Features:
-        """DALF features inside the mask, shrunk by the index's ``mask_margin``."""
+        """The index's features inside the mask, shrunk by the index's ``mask_margin``."""
         if mask is not None:
             mask = shrink_mask(load_mask(mask, pixels.shape[:2]), self.config.mask_margin)
-        return self.extractor.extract(pixels, mask=mask, top_k=self.config.top_k)
+        return self.method.extract(pixels, mask)
 
     # vectors -------------------------------------------------------------------------------
     def _refresh(self) -> None:
@@ -439,7 +472,7 @@ class RetrievalEngine:
         features = self._extract(load_image(image), mask)
         if len(features) == 0:
             name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
-            raise NoFeaturesError(f"{name}no DALF keypoints found (inside the mask); cannot query")
+            raise NoFeaturesError(f"{name}no {self.config.method.upper()} keypoints found (inside the mask); cannot query")
         index, idf, _ = self._encoded()
         vector = encode(quantiser.counts(features.descriptors)[None], self.config.encoding, idf)
         scores, ids = index.search(vector, k)

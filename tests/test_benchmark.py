@@ -10,18 +10,8 @@ from typer.testing import CliRunner
 
 from dalf_retrieval.benchmark import run_benchmark
 from dalf_retrieval.cli import app
-from dalf_retrieval.errors import RetrievalError
-from dalf_retrieval.methods import OpenCVMethod, make_method
-from dalf_retrieval.synth import DatasetSpec, make_dataset
 
 runner = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny")
-    make_dataset(root, DatasetSpec(objects=3, views=3, distractors=1, size=(200, 150), seed=1))
-    return root
 
 
 def test_end_to_end(tiny_dataset, tmp_path, weights_path):
@@ -44,27 +34,6 @@ def test_end_to_end(tiny_dataset, tmp_path, weights_path):
     assert not shrunk[0].cached  # other masks, other features
     assert json.loads(paths["results.json"].read_text())["settings"]["mask_margin"] == 8
     assert again[0].encodings["tfidf"].auc == results[0].encodings["tfidf"].auc
-
-
-def test_methods_respect_masks_and_top_k(tiny_dataset):
-    from dalf_model.image_io import load_image, load_mask
-
-    path = next(tiny_dataset.rglob("view00.png"))
-    rgb = load_image(path)
-    mask = load_mask(path.with_name("view00.mask.png"), rgb.shape[:2])
-    for name in ("sift", "orb"):
-        method = make_method(name, top_k=50)
-        assert len(method.extract(rgb, mask)) <= 50
-        assert len(method.extract(rgb, mask * False)) == 0
-        assert method.extract(rgb, mask * False).shape[1] == method.dim
-
-
-def test_unknown_and_unavailable_methods():
-    with pytest.raises(RetrievalError, match="unknown method 'surf'"):
-        make_method("surf")
-    if not hasattr(cv2, "AKAZE_create"):
-        with pytest.raises(RetrievalError, match="opencv-contrib-python-headless"):
-            OpenCVMethod("akaze")
 
 
 def test_cli_benchmark_and_errors(tiny_dataset, tmp_path, weights_path):

@@ -71,7 +71,7 @@ def test_kill_during_update_then_query_and_resume(extractor, tmp_path):
 
     def query_meanwhile():
         if not answers or time.monotonic() - answers[-1][0] > 1.0:
-            engine = RetrievalEngine.open(index_dir, extractor=extractor)
+            engine = RetrievalEngine.open(index_dir, feature_method=extractor)
             answers.append((time.monotonic(), engine.query(query, k=3)[0].path))
             engine.close()
 
@@ -79,7 +79,7 @@ def test_kill_during_update_then_query_and_resume(extractor, tmp_path):
     assert code == -signal.SIGKILL
     assert answers and all(path == "china_0/view1.png" for _, path in answers)
 
-    engine = RetrievalEngine.open(index_dir, extractor=extractor)
+    engine = RetrievalEngine.open(index_dir, feature_method=extractor)
     present = len(engine.store.images())
     assert 9 <= present < 18
     hits = engine.query(query, k=50)
@@ -89,7 +89,7 @@ def test_kill_during_update_then_query_and_resume(extractor, tmp_path):
     resumed = subprocess.run(index_command(db, index_dir), capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
     assert f"{18 - present} indexed, {present} unchanged" in resumed.stdout
-    engine = RetrievalEngine.open(index_dir, extractor=extractor)
+    engine = RetrievalEngine.open(index_dir, feature_method=extractor)
     assert len(engine.query(query, k=50)) == 18
 
 
@@ -98,13 +98,13 @@ def test_ctrl_c_during_first_build_then_resume(extractor, tmp_path):
     make_collection(db)
     code = run_until(db, index_dir, 3, signal.SIGINT)
     assert code == 130
-    engine = RetrievalEngine.open(index_dir, extractor=extractor)
+    engine = RetrievalEngine.open(index_dir, feature_method=extractor)
     assert 3 <= len(engine.store.images()) < 18
     with pytest.raises(VocabularyError, match="no vocabulary yet"):
         engine.query(db / "china_0" / "view0.png")
     engine.close()
     resumed = subprocess.run(index_command(db, index_dir), capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
-    engine = RetrievalEngine.open(index_dir, extractor=extractor)
+    engine = RetrievalEngine.open(index_dir, feature_method=extractor)
     assert engine.query(db / "china_0" / "view0.png", k=1)[0].path == "china_0/view0.png"
     assert not [p for p in index_dir.rglob("*.tmp*")]

@@ -45,17 +45,17 @@ def built(collection, extractor, tmp_path_factory):
 def engine(built, extractor, tmp_path):
     directory = tmp_path / "idx"
     shutil.copytree(built, directory)
-    engine = RetrievalEngine.open(directory, extractor=extractor, read_only=False)
+    engine = RetrievalEngine.open(directory, feature_method=extractor, read_only=False)
     yield engine
     engine.close()
 
 
 def test_one_writer_at_a_time(engine, extractor):
     with pytest.raises(RetrievalError, match="another process is writing"):
-        RetrievalEngine.open(engine.directory, extractor=extractor, read_only=False)
-    RetrievalEngine.open(engine.directory, extractor=extractor).close()  # readers are welcome
+        RetrievalEngine.open(engine.directory, feature_method=extractor, read_only=False)
+    RetrievalEngine.open(engine.directory, feature_method=extractor).close()  # readers are welcome
     engine.close()
-    RetrievalEngine.open(engine.directory, extractor=extractor, read_only=False).close()
+    RetrievalEngine.open(engine.directory, feature_method=extractor, read_only=False).close()
 
 
 def test_interrupted_write_of_vectors_is_repaired(engine, collection):
@@ -161,7 +161,7 @@ def test_remove_keeps_ids_and_idf(engine):
     ids, counts = engine.store.word_matrix(40)
     np.testing.assert_allclose(idf, inverse_document_frequency(counts))
     assert len(index) == 16 and set(ids.tolist()) == set(after.values())
-    reopened = RetrievalEngine.open(engine.directory, extractor=engine.extractor)
+    reopened = RetrievalEngine.open(engine.directory, feature_method=engine.method)
     hits = reopened.query(_any_image(engine), k=100)
     assert {h.id for h in hits} == set(after.values())
     with pytest.raises(RetrievalError, match="not in the index: nope.png"):
@@ -170,18 +170,16 @@ def test_remove_keeps_ids_and_idf(engine):
 
 def test_rebuild_vocabulary_needs_no_extraction(engine, collection):
     class NoExtraction:
-        weights_sha256 = engine.extractor.weights_sha256
-
         def extract(self, *args, **kwargs):
             raise AssertionError("rebuild_vocabulary must not re-extract")
 
-    real = engine.extractor
+    real = engine.method
     old_file = engine.store.info()["vocabulary_file"]
     old = np.load(engine.directory / old_file)
-    engine._extractor = NoExtraction()
+    engine._method = NoExtraction()
     engine.config = replace(engine.config, seed=1)
     engine.rebuild_vocabulary()
-    engine._extractor = real
+    engine._method = real
     new_file = engine.store.info()["vocabulary_file"]
     assert new_file != old_file and not (engine.directory / old_file).exists()
     assert not np.allclose(np.load(engine.directory / new_file), old)
@@ -234,7 +232,7 @@ def test_too_few_descriptors_for_the_vocabulary(extractor, collection, tmp_path)
     engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=5000, sample=5000), extractor)
     with pytest.raises(VocabularyError, match="descriptors for a vocabulary of 5000 words"):
         engine.add([collection / "china_0" / "view0.png"])
-    reopened = RetrievalEngine.open(tmp_path / "idx", extractor=extractor)
+    reopened = RetrievalEngine.open(tmp_path / "idx", feature_method=extractor)
     with pytest.raises(VocabularyError, match="no vocabulary yet"):
         reopened.query(collection / "china_0" / "view0.png")
 
@@ -246,15 +244,16 @@ def test_open_errors(built, extractor, tmp_path):
     shutil.copytree(built, copy)
 
     class OtherModel:
-        weights_sha256 = "0" * 64
+        name = engine_name = "dalf"
+        identity, top_k = "0" * 64, CONFIG.top_k
 
     with pytest.raises(IncompatibleIndexError, match="built with model weights"):
-        RetrievalEngine.open(copy, extractor=OtherModel())
+        RetrievalEngine.open(copy, feature_method=OtherModel())
     with pytest.raises(IncompatibleIndexError, match="vocab_size=40"):
-        RetrievalEngine.open_or_create(copy, extractor=extractor, vocab_size=300)
+        RetrievalEngine.open_or_create(copy, feature_method=extractor, vocab_size=300)
     with pytest.raises(IncompatibleIndexError, match="precision=float32"):
-        RetrievalEngine.open_or_create(copy, extractor=extractor, precision="bfloat16")
-    reopened = RetrievalEngine.open_or_create(copy, extractor=extractor, precision="float32")
+        RetrievalEngine.open_or_create(copy, feature_method=extractor, precision="bfloat16")
+    reopened = RetrievalEngine.open_or_create(copy, feature_method=extractor, precision="float32")
     assert reopened.config == replace(CONFIG, precision="float32")
     db = sqlite3.connect(copy / "index.sqlite")
     db.execute("update index_info set value = '99' where key = 'format_version'")
@@ -277,12 +276,12 @@ def test_query_never_writes(built, extractor, collection, tmp_path):
     copy = tmp_path / "idx"
     shutil.copytree(built, copy)
     before = _data_files(copy)
-    engine = RetrievalEngine.open(copy, extractor=extractor)
+    engine = RetrievalEngine.open(copy, feature_method=extractor)
     engine.query(collection / "china_0" / "view1.png", k=5)
     engine.close()
     assert _data_files(copy) == before
     with pytest.raises(RetrievalError, match="read-only"):
-        RetrievalEngine.open(copy, extractor=extractor).remove(["china_0/view0.png"])
+        RetrievalEngine.open(copy, feature_method=extractor).remove(["china_0/view0.png"])
 
 
 def test_bad_query_arguments(engine):
@@ -326,7 +325,7 @@ def test_links_and_files_outside_the_root(engine, collection, tmp_path):
 
 
 def test_a_reader_sees_changes_made_by_a_writer(engine, extractor, collection):
-    reader = RetrievalEngine.open(engine.directory, extractor=extractor)
+    reader = RetrievalEngine.open(engine.directory, feature_method=extractor)
     query = collection / "china_0" / "view1.png"
     assert len(reader.query(query, k=100)) == 18
     engine.remove(["china_0/view1.png"])
@@ -343,4 +342,39 @@ def test_interrupted_creation_is_not_an_index(extractor, tmp_path):
     with pytest.raises(IndexNotFoundError):
         RetrievalEngine.open(tmp_path / "idx")
     RetrievalEngine.create(tmp_path / "idx", CONFIG, extractor).close()
-    RetrievalEngine.open(tmp_path / "idx", extractor=extractor).close()
+    RetrievalEngine.open(tmp_path / "idx", feature_method=extractor).close()
+
+
+@pytest.mark.parametrize("name", ["sift", "orb"])
+def test_other_methods_index_and_query(name, collection, tmp_path):
+    engine = RetrievalEngine.create(tmp_path / "idx", replace(CONFIG, method=name))
+    engine.index_folder(collection)
+    assert engine.summary()["method"] == name and engine.summary()["precision"] == "float32"
+    hits = engine.query(collection / "china_1" / "view1.png", k=3)
+    assert hits[0].path == "china_1/view1.png"
+    engine.close()
+    reopened = RetrievalEngine.open(tmp_path / "idx")
+    assert reopened.method.engine_name == name and reopened.query(collection / "china_1" / "view1.png", k=1)[0].path == "china_1/view1.png"
+
+
+def test_an_index_refuses_another_method(built, tmp_path):
+    from dalf_retrieval.methods import make_method
+
+    copy = tmp_path / "idx"
+    shutil.copytree(built, copy)
+    with pytest.raises(IncompatibleIndexError, match="built with dalf features, not sift"):
+        RetrievalEngine.open(copy, feature_method=make_method("sift", top_k=CONFIG.top_k))
+    with pytest.raises(IncompatibleIndexError, match="method=dalf"):
+        RetrievalEngine.open_or_create(copy, method="sift")
+
+
+def test_an_index_from_before_methods_opens_as_dalf(built, extractor, collection, tmp_path):
+    copy = tmp_path / "idx"
+    shutil.copytree(built, copy)
+    db = sqlite3.connect(copy / "index.sqlite")
+    db.execute("delete from index_info where key in ('method', 'method_identity')")
+    db.commit()
+    db.close()
+    engine = RetrievalEngine.open(copy, feature_method=extractor)
+    assert engine.config.method == "dalf"
+    assert engine.query(collection / "china_1" / "view1.png", k=1)[0].path == "china_1/view1.png"

@@ -108,3 +108,18 @@ def test_exif_orientation_is_applied(weights_path, tmp_path, photo):
     cv2.imwrite(str(tmp_path / "q.png"), cv2.cvtColor(upright, cv2.COLOR_RGB2BGR))
     hits = json.loads(runner.invoke(app, ["query", str(tmp_path / "q.png"), "--json", "--index-dir", str(index_dir)]).stdout)
     assert hits[0]["path"] == "obj/rotated.jpg"
+
+
+def test_index_and_query_with_another_method(indexed, tmp_path):
+    db, _ = indexed
+    index_dir = tmp_path / "orb_index"
+    result = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--method", "orb", "--vocab-size", "30", "--sample", "1500", "-q"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(runner.invoke(app, ["info", "--json", "--index-dir", str(index_dir)]).stdout)
+    assert summary["method"] == "orb" and summary["method_identity"].startswith("opencv") and "weights_sha256" not in summary
+    hits = json.loads(runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--json", "-k", "1", "--index-dir", str(index_dir)]).stdout)
+    assert hits[0]["path"] == "flower_1/view0.png"
+    again = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--method", "sift", "-q"])
+    assert again.exit_code == 1 and "built with method=orb" in again.output
+    bad = runner.invoke(app, ["index", str(db), "--index-dir", str(tmp_path / "x"), "--method", "surf", "-q"])
+    assert bad.exit_code == 1 and "unknown method 'surf'" in bad.output

@@ -1,0 +1,33 @@
+"""Local feature methods behind one interface, used by the engine and the benchmark alike:
+``extract(rgb, mask) -> Features`` (keypoints, scores, descriptors, image size), at most
+``top_k`` by score, inside the mask.
+
+- ``dalf``: DALF (``dalf_model``), in the precision the index records; ``dalf-fast`` is the
+  benchmark's name for DALF in bfloat16;
+- ``sift``, ``orb``, ``akaze`` (where the installed OpenCV has it): OpenCV's detectors;
+  ORB's and AKAZE's binary descriptors become 0/1 float vectors so K-Means applies to them.
+"""
+
+from __future__ import annotations
+
+from ..errors import RetrievalError
+from .base import FeatureMethod
+from .dalf import DALFMethod
+from .opencv import OPENCV_METHODS, OpenCVMethod
+
+ENGINE_METHODS = ("dalf", *OPENCV_METHODS)  # what an index can be built with
+METHODS = ("dalf", "dalf-fast", *OPENCV_METHODS)  # what the benchmark compares
+
+
+def make_method(name: str, top_k: int = 1024, precision: str = "float32") -> FeatureMethod:
+    """The method called ``name``; ``precision`` applies to DALF (``dalf-fast`` is bfloat16)."""
+    if name not in METHODS:
+        raise RetrievalError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
+    if name == "dalf-fast":
+        return DALFMethod(top_k=top_k, precision="bfloat16")
+    if name == "dalf":
+        return DALFMethod(top_k=top_k, precision=precision)
+    return OpenCVMethod(name, top_k)
+
+
+__all__ = ["ENGINE_METHODS", "METHODS", "DALFMethod", "FeatureMethod", "OpenCVMethod", "make_method"]

@@ -1,0 +1,29 @@
+"""DALF features from ``dalf_model``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dalf_model import DALFExtractor, Features, load_dalf
+from dalf_model.descriptor import DESCRIPTOR_DIM
+
+
+class DALFMethod:
+    """DALF keypoints and descriptors; pass ``extractor`` to reuse a loaded one."""
+
+    engine_name = "dalf"
+    descriptor_dim = DESCRIPTOR_DIM
+
+    def __init__(self, extractor: DALFExtractor | None = None, top_k: int = 1024, precision: str = "float32") -> None:
+        self.extractor = extractor or load_dalf(precision=precision)
+        self.precision = self.extractor.precision
+        self.name = "dalf" if self.precision == "float32" else "dalf-fast"
+        self.top_k = top_k
+        self.identity = str(self.extractor.weights_sha256)
+
+    @property
+    def config(self) -> str:
+        return f"k{self.top_k}-{self.precision}-{self.identity[:12]}"
+
+    def extract(self, image: np.ndarray, mask: np.ndarray | None) -> Features:
+        return self.extractor.extract(image, mask=mask, top_k=self.top_k)
