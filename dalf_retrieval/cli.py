@@ -241,7 +241,7 @@ def bench_retrieval(
     indexing: bool = typer.Option(True, help="Also time indexing and queries on generated 640x480 images."),
 ) -> None:
     """Time search alone (exact vs HNSW), indexing overhead, and query latency."""
-    from dalf_retrieval import bench
+    from dalf_retrieval.benchmark import speed as bench
 
     with console.status("timing search..."):
         search = bench.bench_search(search_size)
@@ -279,7 +279,7 @@ def make_dataset(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Write a deformable-object dataset rendered from bundled photographs."""
-    from dalf_retrieval.synth import DatasetSpec, make_dataset as generate
+    from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset as generate
 
     if out.exists() and any(out.iterdir()):
         raise DALFError(f"{out}: exists and is not empty; choose a new folder")
@@ -336,9 +336,9 @@ def demo(
     import shutil
 
     from dalf_retrieval.benchmark import run_benchmark
-    from dalf_retrieval.dataset import load_dataset
+    from dalf_retrieval.benchmark.dataset import load_dataset
     from dalf_retrieval.engine import IndexConfig, RetrievalEngine
-    from dalf_retrieval.synth import DatasetSpec, make_dataset as generate
+    from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset as generate
 
     start = time.perf_counter()
     data, index_dir, results_dir = folder / "dataset", folder / "index", folder / "benchmark"

@@ -77,7 +77,7 @@ def photo() -> np.ndarray:
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
     """A generated 3-object deformable dataset (3 views each, 1 distractor), 200 x 150."""
-    from dalf_retrieval.synth import DatasetSpec, make_dataset
+    from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset
 
     root = tmp_path_factory.mktemp("tiny")
     make_dataset(root, DatasetSpec(objects=3, views=3, distractors=1, size=(200, 150), seed=1))

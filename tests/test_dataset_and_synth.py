@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from conftest import SHARED
-from dalf_retrieval.dataset import DatasetError, load_dataset
-from dalf_retrieval.synth import DatasetSpec, make_dataset, render_view
+from dalf_retrieval.benchmark.dataset import DatasetError, load_dataset
+from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset, render_view
 
 
 def write(path, shape=(60, 80)):

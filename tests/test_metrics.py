@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dalf_retrieval.metrics import accuracy_at_k, auc
+from dalf_retrieval.benchmark.metrics import accuracy_at_k, auc
 
 
 def test_hand_computed_with_the_min_cap():

@@ -1,7 +1,7 @@
 """Retrieval benchmarks: search alone over synthetic histograms, indexing overhead over
 extraction, and query latency (warm through the API, cold through the CLI).
 
-Run as ``dalf-retrieve bench-retrieval`` or ``python -m dalf_retrieval.bench``.
+Run as ``dalf-retrieve bench-retrieval`` or ``python -m dalf_retrieval.benchmark.speed``.
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ import numpy as np
 
 from dalf_model.image_io import load_image
 
-from .bovw import encode, inverse_document_frequency
-from .engine import IndexConfig, RetrievalEngine
-from .methods import DALFMethod, FeatureMethod
-from .samples import make_sample_collection
-from .vector_index import VectorIndex
+from ..bovw import encode, inverse_document_frequency
+from ..engine import IndexConfig, RetrievalEngine
+from ..methods import DALFMethod, FeatureMethod
+from ..samples import make_sample_collection
+from ..vector_index import VectorIndex
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ import numpy as np
 
 from dalf_model.image_io import load_image
 
-from .atomic import write_atomically
+from ..atomic import write_atomically
 from .metrics import K_MAX
 
 GREEN, RED, BLACK = (40, 170, 60), (210, 40, 40), (0, 0, 0)

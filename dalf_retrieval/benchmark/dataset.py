@@ -9,8 +9,8 @@ from pathlib import Path
 
 from PIL import Image
 
-from .errors import RetrievalError
-from .scan import ImageEntry, scan_images
+from ..errors import RetrievalError
+from ..scan import ImageEntry, scan_images
 
 QUERIES_FILE = "queries.txt"
 EXIF_ORIENTATION, TRANSPOSING_ORIENTATIONS = 0x0112, {5, 6, 7, 8}

@@ -21,13 +21,13 @@ import numpy as np
 from dalf_model.image_io import load_image, load_mask, shrink_mask
 from dalf_model.weights import cache_dir
 
-from .atomic import save_npz, write_atomically
-from .bovw import ENCODINGS, encode, inverse_document_frequency
+from ..atomic import save_npz, write_atomically
+from ..bovw import ENCODINGS, encode, inverse_document_frequency
 from .dataset import Dataset
-from .errors import RetrievalError
-from .methods import FeatureMethod
+from ..errors import RetrievalError
+from ..methods import FeatureMethod
 from .metrics import K_MAX, accuracy_at_k, auc
-from .vocabulary import Quantiser, sample_evenly, train_vocabulary
+from ..vocabulary import Quantiser, sample_evenly, train_vocabulary
 
 logger = logging.getLogger(__name__)
 Progress = Callable[[int, int, str], None]
@@ -182,7 +182,7 @@ def run_benchmark(
 ) -> tuple[list[MethodResult], dict[str, Path]]:
     """Extract (or load cached) features per method, evaluate, write the outputs."""
     from .dataset import load_dataset
-    from .methods import make_method
+    from ..methods import make_method
 
     dataset = load_dataset(root)
     if not method_names:
