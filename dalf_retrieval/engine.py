@@ -347,11 +347,24 @@ class RetrievalEngine:
             self.save_vectors()
         return [r["path"] for r in rows]
 
-    def _add_entries(self, entries: list[ImageEntry], root: Path, progress: Progress | None) -> AddReport:
+    def add_features(
+        self, entries: list[ImageEntry], features: dict[str, Features], root: str | os.PathLike, progress: Progress | None = None
+    ) -> AddReport:
+        """Index images whose features were extracted already, with this index's method and
+        settings (``features`` by entry key); the benchmark builds its indexes this way from
+        its cached features. Everything else is as ``add``."""
+        missing = [e.key for e in entries if e.key not in features]
+        if missing:
+            raise RetrievalError(f"no features given for {', '.join(missing[:3])}")
+        return self._add_entries(entries, Path(os.path.abspath(root)), progress, features)
+
+    def _add_entries(
+        self, entries: list[ImageEntry], root: Path, progress: Progress | None, given: dict[str, Features] | None = None
+    ) -> AddReport:
         self._writable()
         report = AddReport([], [], {}, [])
         for done, entry in enumerate(entries, 1):
-            outcome = self._add_one(entry, str(root))
+            outcome = self._add_one(entry, str(root), None if given is None else given[entry.key])
             if outcome == "added":
                 report.added.append(entry.key)
             elif outcome == "unchanged":
@@ -368,8 +381,9 @@ class RetrievalEngine:
             self.save_vectors()
         return report
 
-    def _add_one(self, entry: ImageEntry, root: str) -> str:
-        """Index one file; returns "added", "unchanged" or the reason it was skipped."""
+    def _add_one(self, entry: ImageEntry, root: str, features: Features | None = None) -> str:
+        """Index one file (extracting its features unless given); returns "added",
+        "unchanged" or the reason it was skipped."""
         try:
             sha = file_sha256(entry.path)
         except OSError as err:
@@ -381,7 +395,8 @@ class RetrievalEngine:
         if twin is not None and (existing is None or twin["id"] != existing["id"]):
             return f"duplicate of {twin['path']}"
         try:
-            features = self._extract(load_image(entry.path), entry.mask)
+            if features is None:
+                features = self._extract(load_image(entry.path), entry.mask)
         except (ImageError, MaskError) as err:
             return str(err).removeprefix(f"{entry.path}: ")
         if existing is not None:  # a changed file: its old row goes, vectors are saved at the end
@@ -461,24 +476,33 @@ class RetrievalEngine:
         Like indexing, a query file's ``<stem>.mask.png`` beside it is its mask unless
         ``mask`` is given.
         """
-        if k <= 0:
-            raise RetrievalError(f"k must be positive, got {k}")
-        self._refresh()
-        quantiser = self.quantiser
-        if quantiser is None:
-            raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")
+        self._ready_to_query(k)
         if mask is None and isinstance(image, (str, os.PathLike)):
             mask = mask_for(Path(image))
         features = self._extract(load_image(image), mask)
+        name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
+        return self.query_features(features, k, name)
+
+    def query_features(self, features: Features, k: int = 20, name: str = "") -> list[Hit]:
+        """The query path after extraction: ``query`` ends here, and the benchmark queries
+        its cached features through it. ``name`` prefixes the no-features error."""
+        self._ready_to_query(k)
         if len(features) == 0:
-            name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
             raise NoFeaturesError(f"{name}no {self.config.method.upper()} keypoints found (inside the mask); cannot query")
         index, idf, _ = self._encoded()
-        vector = encode(quantiser.counts(features.descriptors)[None], self.config.encoding, idf)
+        vector = encode(self.quantiser.counts(features.descriptors)[None], self.config.encoding, idf)
         scores, ids = index.search(vector, k)
         rows = self.store.images_by_id([int(i) for i in ids])
         found = [(rows[int(i)], float(s)) for i, s in zip(ids, scores) if int(i) in rows]  # removed meanwhile
         return [Hit(row["id"], row["path"], row["label"], score, rank) for rank, (row, score) in enumerate(found, 1)]
+
+    def _ready_to_query(self, k: int) -> None:
+        """Fail before any work when a query cannot be answered; pick up other writers' changes."""
+        if k <= 0:
+            raise RetrievalError(f"k must be positive, got {k}")
+        self._refresh()
+        if self.quantiser is None:
+            raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")
 
     def summary(self) -> dict:
         """What is in the index, for ``dalf-retrieve info``."""

@@ -378,3 +378,23 @@ def test_an_index_from_before_methods_opens_as_dalf(built, extractor, collection
     engine = RetrievalEngine.open(copy, feature_method=extractor)
     assert engine.config.method == "dalf"
     assert engine.query(collection / "china_1" / "view1.png", k=1)[0].path == "china_1/view1.png"
+
+
+def test_precomputed_features_give_the_same_index(built, extractor, collection, tmp_path):
+    """add_features / query_features (the benchmark's way in) against index_folder / query."""
+    from dalf_model.image_io import load_image
+    from dalf_retrieval.scan import scan_images
+
+    reference = RetrievalEngine.open(built, feature_method=extractor)
+    engine = RetrievalEngine.create(tmp_path / "idx", CONFIG, extractor)
+    entries = scan_images(collection)
+    features = {e.key: engine._extract(load_image(e.path), e.mask) for e in entries}
+    with pytest.raises(RetrievalError, match="no features given for"):
+        engine.add_features(entries, {}, collection)
+    report = engine.add_features(entries, features, collection)
+    assert len(report.added) == len(entries) == reference.summary()["images"]
+    query = entries[3]
+    expected = [(h.path, round(h.score, 5)) for h in reference.query(query.path, k=5)]
+    assert [(h.path, round(h.score, 5)) for h in engine.query_features(features[query.key], k=5)] == expected
+    with pytest.raises(NoFeaturesError, match="q.png: no DALF keypoints"):
+        engine.query_features(features[query.key].empty(features[query.key].image_size), k=5, name="q.png: ")

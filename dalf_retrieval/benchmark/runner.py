@@ -1,9 +1,11 @@
 """The retrieval benchmark of the DALF paper, for several feature methods side by side.
 
-Queries are left out of the database; every method gets the same images and masks, its
-own vocabulary (K-Means over descriptors sampled evenly from the database images), BoVW
-histograms in both encodings, and cosine nearest neighbours. Extracted features are cached
-per dataset and method, so reruns with other vocabulary settings skip extraction.
+Queries are left out of the database; every method gets the same images and masks. The
+benchmark is a client of the engine: per method and encoding it builds a real engine index of
+the database images (the engine trains the vocabulary, encodes, stores and searches) and
+queries it through the engine's query path, so its figures are those of the code users run.
+Extracted features are cached per dataset and method, so reruns with other vocabulary
+settings skip extraction.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,16 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
+from dalf_model import Features
 from dalf_model.image_io import load_image, load_mask, shrink_mask
 from dalf_model.weights import cache_dir
 
 from ..atomic import save_npz, write_atomically
-from ..bovw import ENCODINGS, encode, inverse_document_frequency
-from .dataset import Dataset
-from ..errors import RetrievalError
+from ..bovw import ENCODINGS
+from ..engine import IndexConfig, RetrievalEngine
+from ..errors import NoFeaturesError, RetrievalError
 from ..methods import FeatureMethod
+from .dataset import Dataset
 from .metrics import K_MAX, accuracy_at_k, auc
-from ..vocabulary import Quantiser, sample_evenly, train_vocabulary
 
 logger = logging.getLogger(__name__)
 Progress = Callable[[int, int, str], None]
@@ -71,54 +75,58 @@ def extract_all(
     cache: Path | None,
     progress: Progress | None = None,
     mask_margin: int = 0,
-) -> tuple[dict[str, np.ndarray], float, bool]:
-    """Descriptors of every image (inside its mask shrunk by ``mask_margin``), seconds per
+) -> tuple[dict[str, Features], float, bool]:
+    """Features of every image (inside its mask shrunk by ``mask_margin``), seconds per
     image, and whether they came from the cache."""
-    name = f"{method.name}-{method.config}-m{mask_margin}.npz"
+    name = f"{method.name}-{method.config}-m{mask_margin}-features.npz"
     cache_file = None if cache is None else cache / dataset_fingerprint(dataset) / name
     keys = sorted(dataset.entries)
     if cache_file is not None and cache_file.is_file():
         with np.load(cache_file) as stored:
             if list(stored["keys"]) == keys:
-                return {k: stored[f"d{i}"] for i, k in enumerate(keys)}, float(stored["seconds_per_image"]), True
-    descriptors, seconds = {}, 0.0
+                features = {
+                    k: Features(stored[f"k{i}"], stored[f"s{i}"], stored[f"d{i}"], tuple(int(v) for v in stored["sizes"][i]))
+                    for i, k in enumerate(keys)
+                }
+                return features, float(stored["seconds_per_image"]), True
+    features, seconds = {}, 0.0
     for done, key in enumerate(keys, 1):
         entry = dataset.entries[key]
         rgb = load_image(entry.path)
         mask = None if entry.mask is None else shrink_mask(load_mask(entry.mask, rgb.shape[:2]), mask_margin)
         start = time.perf_counter()
-        descriptors[key] = method.extract(rgb, mask).descriptors
+        features[key] = method.extract(rgb, mask)
         seconds += time.perf_counter() - start
         if progress:
             progress(done, len(keys), key)
     per_image = seconds / max(len(keys), 1)
     if cache_file is not None:
-        arrays = {f"d{i}": descriptors[k] for i, k in enumerate(keys)}
-        save_npz(cache_file, keys=np.array(keys), seconds_per_image=per_image, **arrays)
-    return descriptors, per_image, False
+        arrays = {}
+        for i, k in enumerate(keys):
+            arrays.update({f"k{i}": features[k].keypoints, f"s{i}": features[k].scores, f"d{i}": features[k].descriptors})
+        sizes = np.array([features[k].image_size for k in keys], np.int64).reshape(-1, 2)
+        save_npz(cache_file, keys=np.array(keys), seconds_per_image=per_image, sizes=sizes, **arrays)
+    return features, per_image, False
 
 
-def evaluate(
-    dataset: Dataset, descriptors: dict[str, np.ndarray], vocab_size: int, sample: int, seed: int
-) -> dict[str, EncodingResult]:
-    """Vocabulary from the database images, then Accuracy@K for every encoding."""
-    database = dataset.database
-    samples = sample_evenly([descriptors[k] for k in database], sample, seed)
-    quantiser = Quantiser(train_vocabulary(samples, vocab_size, seed))
-    db_counts = np.stack([quantiser.counts(descriptors[k]) for k in database])
-    query_counts = np.stack([quantiser.counts(descriptors[q]) for q in dataset.queries])
-    idf = inverse_document_frequency(db_counts)
-    relevant = [len(dataset.relevant(q)) for q in dataset.queries]
-    results = {}
-    for encoding in ENCODINGS:
-        scores = encode(query_counts, encoding, idf) @ encode(db_counts, encoding, idf).T
-        order = np.argsort(-scores, axis=1, kind="stable")[:, :K_MAX]
-        rankings = {q: [database[j] for j in row] for q, row in zip(dataset.queries, order)}
-        hits = np.array([[dataset.labels[k] == dataset.labels[q] for k in rankings[q]] for q in dataset.queries])
-        hits[query_counts.sum(axis=1) == 0] = False  # no features: no ranking, not name order
-        accuracies = accuracy_at_k(hits, relevant)
-        results[encoding] = EncodingResult([round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings)
-    return results
+def evaluate(dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig) -> EncodingResult:
+    """Index the database images' features in a real engine index built with ``config``,
+    query it with every query's features through the engine's query path, and score it."""
+    with tempfile.TemporaryDirectory(prefix="dalf-benchmark-") as workdir:
+        engine = RetrievalEngine.create(Path(workdir) / "index", config, method)
+        try:
+            engine.add_features([dataset.entries[k] for k in dataset.database], features, dataset.root)
+            rankings = {}
+            for query in dataset.queries:
+                try:
+                    rankings[query] = [hit.path for hit in engine.query_features(features[query], K_MAX)]
+                except NoFeaturesError:
+                    rankings[query] = []  # no features: no ranking
+        finally:
+            engine.close()
+    hits = [[dataset.labels[k] == dataset.labels[q] for k in rankings[q]] + [False] * (K_MAX - len(rankings[q])) for q in dataset.queries]
+    accuracies = accuracy_at_k(np.array(hits, bool).reshape(len(hits), K_MAX), [len(dataset.relevant(q)) for q in dataset.queries])
+    return EncodingResult([round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings)
 
 
 def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) -> dict:
@@ -192,8 +200,15 @@ def run_benchmark(
     for method in methods:
         progress = progress_for(method.name) if progress_for else None
         cache = features_cache_dir() if use_cache else None
-        descriptors, per_image, cached = extract_all(dataset, method, cache, progress, mask_margin)
-        results.append(MethodResult(method.name, per_image, cached, evaluate(dataset, descriptors, vocab_size, sample, seed)))
+        features, per_image, cached = extract_all(dataset, method, cache, progress, mask_margin)
+        encodings = {}
+        for encoding in ENCODINGS:
+            config = IndexConfig(
+                method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
+                encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin,
+            )
+            encodings[encoding] = evaluate(dataset, method, features, config)
+        results.append(MethodResult(method.name, per_image, cached, encodings))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
         "mask_margin": mask_margin, "k_max": K_MAX, "encoding_shown": "paper",
