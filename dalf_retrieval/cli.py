@@ -19,6 +19,7 @@ from rich.console import Console
 
 from dalf_model import DALFError, load_dalf
 from dalf_model.bench import MODES
+from dalf_retrieval.rerank import DEFAULT_SHORTLIST
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-object retrieval with DALF features.")
 console = Console(stderr=True)
@@ -192,6 +193,7 @@ def query(
     k: int = typer.Option(20, "-k", help="How many results."),
     mask: Optional[Path] = typer.Option(None, help="Object mask of the query image."),
     index_dir: Path = INDEX_DIR,
+    rerank: int = typer.Option(DEFAULT_SHORTLIST, help="Re-score this many first-stage candidates by verified local matches (0: the paper's plain BoVW ranking)."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """The K indexed images most similar to IMAGE."""
@@ -199,15 +201,21 @@ def query(
 
     if k <= 0:
         raise DALFError(f"-k must be positive, got {k}")
+    if rerank < 0:
+        raise DALFError(f"--rerank must be >= 0, got {rerank}")
     if not image.is_file():
         raise DALFError(f"{image}: no such file")
     engine = RetrievalEngine.open(index_dir)
-    hits = engine.query(image, k=k, mask=mask)
+    hits = engine.query(image, k=k, mask=mask, rerank=rerank)
     if as_json:
-        typer.echo(json.dumps([{"rank": h.rank, "id": h.id, "score": round(h.score, 6), "path": h.path, "label": h.label} for h in hits]))
+        typer.echo(json.dumps([
+            {"rank": h.rank, "id": h.id, "score": round(h.score, 6), "verified": h.verified, "path": h.path, "label": h.label}
+            for h in hits
+        ]))
         return
     for h in hits:
-        typer.echo(f"{h.rank:>3}  {h.score:.4f}  {h.path}  [{h.label}]")
+        verified = "" if h.verified is None else f"  {h.verified:>4} matches"
+        typer.echo(f"{h.rank:>3}  {h.score:>9.4f}{verified}  {h.path}  [{h.label}]")
 
 
 @app.command()
@@ -308,15 +316,23 @@ def benchmark(
     seed: int = typer.Option(0, help="Sampling and K-Means seed."),
     cache: bool = typer.Option(True, help="Reuse features extracted by an earlier run on the same files."),
     mask_margin: int = typer.Option(0, help="Keep keypoints this many pixels inside the masks (0: the paper's protocol)."),
+    rerank: int = typer.Option(DEFAULT_SHORTLIST, help="Re-score this many first-stage candidates per query, as 'query' does."),
+    protocol: str = typer.Option("engine", help="engine (the engine's query path with its defaults) or paper (300 words, 10,000 samples, no re-ranking)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
-    """Accuracy@K and AUC of each method on DATASET, as in the DALF paper."""
+    """Accuracy@K and AUC of each method on DATASET, through the engine's query path."""
     from dalf_retrieval.benchmark import run_benchmark
 
+    if protocol not in ("engine", "paper"):
+        raise DALFError(f"unknown protocol {protocol!r}; choose engine or paper")
+    if protocol == "paper":
+        vocab_size, sample, rerank = 300, 10_000, 0
     names = [m.strip() for m in methods.split(",") if m.strip()]
     start = time.perf_counter()
     with _method_bars(quiet) as progress_for:
-        results, paths = run_benchmark(dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin)
+        results, paths = run_benchmark(
+            dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin, rerank
+        )
     typer.echo(paths["results.md"].read_text())
     for r in results:
         source = "cached features" if r.cached else "extracted now"

@@ -31,6 +31,8 @@ from .atomic import save_npy
 from .bovw import ENCODINGS, encode, inverse_document_frequency
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
+from .rerank import DEFAULT_SHORTLIST
+from .rerank import rerank as shortlist_rerank
 from .methods import ENGINE_METHODS, DALFMethod, FeatureMethod, make_method
 from .scan import ImageEntry, entry_for, mask_for, scan_images
 from .store import FORMAT_VERSION, Store, encode_words, now
@@ -76,8 +78,9 @@ class Hit:
     id: int
     path: str
     label: str
-    score: float
+    score: float  # first-stage cosine; when re-ranked, plus the verified matches
     rank: int = 0
+    verified: int | None = None  # verified local matches with the query (None: not re-ranked)
 
 
 def index_exists(directory: Path) -> bool:
@@ -470,31 +473,50 @@ class RetrievalEngine:
             raise RetrievalError(f"{self.directory}: opened read-only")
 
     # querying --------------------------------------------------------------------------------
-    def query(self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None) -> list[Hit]:
+    def query(
+        self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None,
+        rerank: int = DEFAULT_SHORTLIST,
+    ) -> list[Hit]:
         """The ``k`` most similar indexed images (fewer if the index holds fewer).
 
         Like indexing, a query file's ``<stem>.mask.png`` beside it is its mask unless
-        ``mask`` is given.
+        ``mask`` is given. The first ``rerank`` candidates are re-scored by verified local
+        matches (``query_features``).
         """
         self._ready_to_query(k)
         if mask is None and isinstance(image, (str, os.PathLike)):
             mask = mask_for(Path(image))
         features = self._extract(load_image(image), mask)
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
-        return self.query_features(features, k, name)
+        return self.query_features(features, k, name, rerank)
 
-    def query_features(self, features: Features, k: int = 20, name: str = "") -> list[Hit]:
+    def query_features(self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST) -> list[Hit]:
         """The query path after extraction: ``query`` ends here, and the benchmark queries
-        its cached features through it. ``name`` prefixes the no-features error."""
+        its cached features through it. The first ``rerank`` candidates of the first stage
+        are re-scored by verified local matches (0: the first stage alone). ``name``
+        prefixes the no-features error."""
         self._ready_to_query(k)
+        if rerank < 0:
+            raise RetrievalError(f"rerank must be >= 0, got {rerank}")
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.config.method.upper()} keypoints found (inside the mask); cannot query")
         index, idf, _ = self._encoded()
         vector = encode(self.quantiser.counts(features.descriptors)[None], self.config.encoding, idf)
-        scores, ids = index.search(vector, k)
+        scores, ids = index.search(vector, max(k, rerank))
         rows = self.store.images_by_id([int(i) for i in ids])
-        found = [(rows[int(i)], float(s)) for i, s in zip(ids, scores) if int(i) in rows]  # removed meanwhile
-        return [Hit(row["id"], row["path"], row["label"], score, rank) for rank, (row, score) in enumerate(found, 1)]
+        found = [(int(i), float(s)) for i, s in zip(ids, scores) if int(i) in rows]  # removed meanwhile
+        verified: dict[int, int] = {}
+        if rerank:
+            def load(image_id: int) -> Features:
+                return self.features.load(rows[image_id]["sha256"], (rows[image_id]["height"], rows[image_id]["width"]))
+
+            head = shortlist_rerank(features, found[:rerank], load)
+            verified = {image_id: count for image_id, _, count in head}
+            found = [(image_id, score) for image_id, score, _ in head] + found[rerank:]
+        return [
+            Hit(i, rows[i]["path"], rows[i]["label"], score, rank, verified.get(i))
+            for rank, (i, score) in enumerate(found[:k], 1)
+        ]
 
     def _ready_to_query(self, k: int) -> None:
         """Fail before any work when a query cannot be answered; pick up other writers' changes."""

@@ -23,6 +23,11 @@ class FeatureStore:
     def save(self, sha256: str, features: Features) -> None:
         save_npz(self.path(sha256), keypoints=features.keypoints, scores=features.scores, descriptors=features.descriptors)
 
+    def load(self, sha256: str, image_size: tuple[int, int]) -> Features:
+        """The stored features of an image whose pixels were ``image_size`` (height, width)."""
+        with np.load(self.path(sha256)) as stored:
+            return Features(stored["keypoints"], stored["scores"], stored["descriptors"], image_size)
+
     def descriptors(self, sha256: str) -> np.ndarray:
         with np.load(self.path(sha256)) as stored:
             return stored["descriptors"]

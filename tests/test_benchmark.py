@@ -64,3 +64,17 @@ def test_demo(tmp_path, weights_path):
     for name in ("results.json", "accuracy_at_k.png", "retrievals.png"):
         assert (tmp_path / "demo" / "benchmark" / name).is_file()
     assert (tmp_path / "demo" / "index" / "index.sqlite").is_file()
+
+
+def test_protocols_paper_and_engine(tiny_dataset, tmp_path, weights_path):
+    result = runner.invoke(app, ["benchmark", str(tiny_dataset), "--methods", "sift", "--vocab-size", "20",
+                                 "--sample", "1500", "--out", str(tmp_path / "engine"), "-q"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "engine" / "results.json").read_text())["settings"]["rerank"] == 100
+    paper = runner.invoke(app, ["benchmark", str(tiny_dataset), "--methods", "sift", "--protocol", "paper",
+                                "--vocab-size", "20", "--out", str(tmp_path / "paper"), "-q"])
+    assert paper.exit_code == 1 and "vocabulary of 300 words" in paper.output  # the paper's 300 words, always
+    _, paths = run_benchmark(tiny_dataset, ["sift"], tmp_path / "plain", vocab_size=20, sample=1500, rerank=0)
+    assert json.loads(paths["results.json"].read_text())["settings"]["rerank"] == 0
+    bad = runner.invoke(app, ["benchmark", str(tiny_dataset), "--protocol", "cvpr"])
+    assert bad.exit_code == 1 and "unknown protocol 'cvpr'" in bad.output

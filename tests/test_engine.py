@@ -75,10 +75,13 @@ def test_public_names():
 
 def test_own_view_ranks_first(engine, collection):
     for path in sorted(collection.rglob("*.png")):
+        plain = engine.query(path, k=3, rerank=0)
+        assert plain[0].path == path.relative_to(collection).as_posix() and plain[0].verified is None
+        assert plain[0].score == pytest.approx(1.0, abs=1e-5)
         hits = engine.query(path, k=3)
-        assert hits[0].path == path.relative_to(collection).as_posix()
-        assert hits[0].score == pytest.approx(1.0, abs=1e-5)
-        assert [h.rank for h in hits] == [1, 2, 3]
+        assert hits[0].path == plain[0].path and [h.rank for h in hits] == [1, 2, 3]
+        assert hits[0].verified > hits[1].verified >= 0
+        assert hits[0].score == pytest.approx(hits[0].verified + 1.0, abs=1e-5)
 
 
 def test_other_views_of_the_object_rank_high(engine, collection):

@@ -32,11 +32,15 @@ def test_query_text_and_json(indexed):
     result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "-k", "20", "--index-dir", str(index_dir)])
     assert result.exit_code == 0, result.output
     lines = result.stdout.strip().splitlines()
-    assert len(lines) == 8 and lines[0].split() == ["1", "1.0000", "flower_1/view0.png", "[flower_1]"]
+    rank, score, verified, word, path, label = lines[0].split()
+    assert len(lines) == 8 and (rank, word, path, label) == ("1", "matches", "flower_1/view0.png", "[flower_1]")
+    assert float(score) == pytest.approx(int(verified) + 1.0, abs=1e-4)
+    plain = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--rerank", "0", "--index-dir", str(index_dir)])
+    assert plain.stdout.splitlines()[0].split() == ["1", "1.0000", "flower_1/view0.png", "[flower_1]"]
     result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "-k", "2", "--json", "--index-dir", str(index_dir)])
     hits = json.loads(result.stdout)
-    assert [h["rank"] for h in hits] == [1, 2]
-    assert set(hits[0]) == {"rank", "id", "score", "path", "label"}
+    assert [h["rank"] for h in hits] == [1, 2] and hits[0]["verified"] > hits[1]["verified"]
+    assert set(hits[0]) == {"rank", "id", "score", "verified", "path", "label"}
     assert hits[0]["path"] == "flower_1/view0.png" and hits[0]["label"] == "flower_1"
 
 

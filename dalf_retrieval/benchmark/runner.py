@@ -30,6 +30,7 @@ from ..bovw import ENCODINGS
 from ..engine import IndexConfig, RetrievalEngine
 from ..errors import NoFeaturesError, RetrievalError
 from ..methods import FeatureMethod
+from ..rerank import DEFAULT_SHORTLIST
 from .dataset import Dataset
 from .metrics import K_MAX, accuracy_at_k, auc
 
@@ -109,9 +110,12 @@ def extract_all(
     return features, per_image, False
 
 
-def evaluate(dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig) -> EncodingResult:
+def evaluate(
+    dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig, rerank: int = DEFAULT_SHORTLIST
+) -> EncodingResult:
     """Index the database images' features in a real engine index built with ``config``,
-    query it with every query's features through the engine's query path, and score it."""
+    query it with every query's features through the engine's query path (re-ranking the
+    first ``rerank`` candidates, as ``query`` does by default), and score it."""
     with tempfile.TemporaryDirectory(prefix="dalf-benchmark-") as workdir:
         engine = RetrievalEngine.create(Path(workdir) / "index", config, method)
         try:
@@ -119,7 +123,7 @@ def evaluate(dataset: Dataset, method: FeatureMethod, features: dict[str, Featur
             rankings = {}
             for query in dataset.queries:
                 try:
-                    rankings[query] = [hit.path for hit in engine.query_features(features[query], K_MAX)]
+                    rankings[query] = [hit.path for hit in engine.query_features(features[query], K_MAX, rerank=rerank)]
                 except NoFeaturesError:
                     rankings[query] = []  # no features: no ranking
         finally:
@@ -187,8 +191,10 @@ def run_benchmark(
     use_cache: bool = True,
     progress_for: Callable[[str], Progress | None] | None = None,
     mask_margin: int = 0,
+    rerank: int = DEFAULT_SHORTLIST,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
-    """Extract (or load cached) features per method, evaluate, write the outputs."""
+    """Extract (or load cached) features per method, evaluate, write the outputs.
+    ``rerank=0`` with 300 words and 10,000 samples is the DALF paper's protocol."""
     from .dataset import load_dataset
     from ..methods import make_method
 
@@ -207,10 +213,10 @@ def run_benchmark(
                 method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
                 encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin,
             )
-            encodings[encoding] = evaluate(dataset, method, features, config)
+            encodings[encoding] = evaluate(dataset, method, features, config, rerank)
         results.append(MethodResult(method.name, per_image, cached, encodings))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
-        "mask_margin": mask_margin, "k_max": K_MAX, "encoding_shown": "paper",
+        "mask_margin": mask_margin, "rerank": rerank, "k_max": K_MAX, "encoding_shown": "paper",
     }
     return results, write_outputs(Path(out), dataset, results, settings)

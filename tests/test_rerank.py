@@ -1,0 +1,79 @@
+"""Re-ranking: matching, the deformation-tolerant verifier, and the engine's use of them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dalf_model import Features
+from dalf_model.image_io import load_image, load_mask
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.rerank import verified_matches
+from dalf_retrieval.rerank.matching import mutual_matches
+from dalf_retrieval.rerank.verify import consistent_matches
+from dalf_retrieval.scan import scan_images
+
+
+def test_mutual_matches_need_mutuality_and_the_ratio():
+    a = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 5.0]], np.float32)
+    b = np.array([[0.1, 0.0], [1.0, 0.1], [0.105, 0.0]], np.float32)
+    pairs = mutual_matches(a, b, ratio=0.9)
+    assert pairs.tolist() == [[1, 1]]  # 0 <-> 0 is mutual but fails the ratio (b0 and b2 both close)
+    assert mutual_matches(a, b, ratio=1.0).tolist() == [[0, 0], [1, 1]]
+    assert mutual_matches(a[:1], b).shape == (0, 2)
+
+
+def test_verifier_keeps_a_bent_grid_and_rejects_scrambled_matches():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0, 300, (200, 2)).astype(np.float32)
+    x, y = points.T
+    bent = np.stack([x + 25 * np.sin(y / 40), y + 15 * np.cos(x / 50)], axis=1)  # a smooth fold
+    assert consistent_matches(points, bent).mean() > 0.95
+    scrambled = bent[rng.permutation(len(bent))]
+    assert consistent_matches(points, scrambled).mean() < 0.05
+    assert not consistent_matches(points[:5], bent[:5]).any()  # too few to judge
+
+
+@pytest.fixture(scope="module")
+def views(tiny_dataset, extractor):
+    """DALF features of every view of the tiny dataset, inside its mask."""
+    features = {}
+    for entry in scan_images(tiny_dataset):
+        image = load_image(entry.path)
+        mask = None if entry.mask is None else load_mask(entry.mask, image.shape[:2])
+        features[entry.key] = extractor.extract(image, mask=mask)
+    return features
+
+
+def test_verifier_accepts_a_deformed_pair_and_rejects_unrelated_images(views):
+    objects = sorted({key.split("/")[0] for key in views if key.endswith("/view01.png")})
+    first, other = objects[0], objects[1]
+    same = len(verified_matches(views[f"{first}/view00.png"], views[f"{first}/view01.png"]))
+    unrelated = len(verified_matches(views[f"{first}/view00.png"], views[f"{other}/view00.png"]))
+    assert same >= 20 and unrelated <= same / 5
+
+
+def decoy_query(true_view: Features, decoys: list[Features], seed: int = 0) -> Features:
+    """The true view's features plus every decoy's descriptors at scrambled positions: the
+    BoVW histogram then looks like the decoys, but their matches are not consistent."""
+    rng = np.random.default_rng(seed)
+    height, width = true_view.image_size
+    keypoints = [true_view.keypoints] + [rng.uniform(0, [width, height], (len(d), 2)).astype(np.float32) for d in decoys]
+    descriptors = [true_view.descriptors] + [d.descriptors for d in decoys]
+    scores = np.zeros(sum(len(k) for k in keypoints), np.float32)
+    return Features(np.concatenate(keypoints), scores, np.concatenate(descriptors), true_view.image_size)
+
+
+def test_reranking_lifts_a_true_match_the_shortlist_ranked_low(views, extractor, tiny_dataset, tmp_path):
+    entries = scan_images(tiny_dataset)
+    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=20, sample=1500), extractor)
+    database = [e for e in entries if not e.key.endswith("view00.png")]
+    engine.add_features(database, views, tiny_dataset)
+    target = sorted(e.key for e in database if "/view" in e.key)[0]
+    label = target.split("/")[0]
+    decoys = [views[e.key] for e in database if e.label != label]
+    query = decoy_query(views[f"{label}/view00.png"], decoys)
+    plain = [h.path for h in engine.query_features(query, k=len(database), rerank=0)]
+    reranked = engine.query_features(query, k=len(database))
+    assert plain.index(target) >= 2, "the construction should hide the true view from the first stage"
+    assert reranked[0].label == label and reranked[0].verified > max(h.verified for h in reranked[1:])
