@@ -318,6 +318,7 @@ def benchmark(
     mask_margin: int = typer.Option(0, help="Keep keypoints this many pixels inside the masks (0: the paper's protocol)."),
     rerank: int = typer.Option(DEFAULT_SHORTLIST, help="Re-score this many first-stage candidates per query, as 'query' does."),
     protocol: str = typer.Option("engine", help="engine (the engine's query path with its defaults) or paper (300 words, 10,000 samples, no re-ranking)."),
+    query_masks: str = typer.Option("use", help="use: queries inside their masks; none: whole query photos against the masked database."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Accuracy@K and AUC of each method on DATASET, through the engine's query path."""
@@ -327,11 +328,14 @@ def benchmark(
         raise DALFError(f"unknown protocol {protocol!r}; choose engine or paper")
     if protocol == "paper":
         vocab_size, sample, rerank = 300, 10_000, 0
+    if query_masks not in ("use", "none"):
+        raise DALFError(f"unknown --query-masks {query_masks!r}; choose use or none")
     names = [m.strip() for m in methods.split(",") if m.strip()]
     start = time.perf_counter()
     with _method_bars(quiet) as progress_for:
         results, paths = run_benchmark(
-            dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin, rerank
+            dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin, rerank,
+            query_masks == "use",
         )
     typer.echo(paths["results.md"].read_text())
     for r in results:

@@ -78,3 +78,23 @@ def test_protocols_paper_and_engine(tiny_dataset, tmp_path, weights_path):
     assert json.loads(paths["results.json"].read_text())["settings"]["rerank"] == 0
     bad = runner.invoke(app, ["benchmark", str(tiny_dataset), "--protocol", "cvpr"])
     assert bad.exit_code == 1 and "unknown protocol 'cvpr'" in bad.output
+
+
+def test_unmasked_queries_against_the_masked_database(tiny_dataset, tmp_path, weights_path):
+    from dalf_retrieval.benchmark.dataset import load_dataset
+    from dalf_retrieval.benchmark.runner import extract_all
+    from dalf_retrieval.methods import make_method
+
+    dataset = load_dataset(tiny_dataset)
+    method = make_method("sift")
+    masked, _, _ = extract_all(dataset, method, tmp_path / "cache")
+    whole, _, cached = extract_all(dataset, method, tmp_path / "cache", keys=dataset.queries, use_masks=False)
+    assert set(whole) == set(dataset.queries) and not cached
+    assert all(len(whole[q]) > len(masked[q]) for q in dataset.queries)  # the background adds features
+    assert extract_all(dataset, method, tmp_path / "cache", keys=dataset.queries, use_masks=False)[2]  # cached apart
+    result = runner.invoke(app, ["benchmark", str(tiny_dataset), "--methods", "sift", "--query-masks", "none",
+                                 "--vocab-size", "20", "--sample", "1500", "--out", str(tmp_path / "o"), "-q"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "o" / "results.json").read_text())["settings"]["query_masks"] == "none"
+    bad = runner.invoke(app, ["benchmark", str(tiny_dataset), "--query-masks", "maybe"])
+    assert bad.exit_code == 1 and "unknown --query-masks 'maybe'" in bad.output

@@ -76,12 +76,16 @@ def extract_all(
     cache: Path | None,
     progress: Progress | None = None,
     mask_margin: int = 0,
+    keys: list[str] | None = None,
+    use_masks: bool = True,
 ) -> tuple[dict[str, Features], float, bool]:
-    """Features of every image (inside its mask shrunk by ``mask_margin``), seconds per
-    image, and whether they came from the cache."""
-    name = f"{method.name}-{method.config}-m{mask_margin}-features.npz"
+    """Features of the images ``keys`` (default: all), inside their masks shrunk by
+    ``mask_margin`` unless ``use_masks`` is off, seconds per image, and whether they came
+    from the cache."""
+    masks = f"m{mask_margin}" if use_masks else "unmasked"
+    name = f"{method.name}-{method.config}-{masks}-features.npz"
     cache_file = None if cache is None else cache / dataset_fingerprint(dataset) / name
-    keys = sorted(dataset.entries)
+    keys = sorted(dataset.entries) if keys is None else sorted(keys)
     if cache_file is not None and cache_file.is_file():
         with np.load(cache_file) as stored:
             if list(stored["keys"]) == keys:
@@ -94,7 +98,7 @@ def extract_all(
     for done, key in enumerate(keys, 1):
         entry = dataset.entries[key]
         rgb = load_image(entry.path)
-        mask = None if entry.mask is None else shrink_mask(load_mask(entry.mask, rgb.shape[:2]), mask_margin)
+        mask = None if entry.mask is None or not use_masks else shrink_mask(load_mask(entry.mask, rgb.shape[:2]), mask_margin)
         start = time.perf_counter()
         features[key] = method.extract(rgb, mask)
         seconds += time.perf_counter() - start
@@ -192,9 +196,12 @@ def run_benchmark(
     progress_for: Callable[[str], Progress | None] | None = None,
     mask_margin: int = 0,
     rerank: int = DEFAULT_SHORTLIST,
+    query_masks: bool = True,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
     """Extract (or load cached) features per method, evaluate, write the outputs.
-    ``rerank=0`` with 300 words and 10,000 samples is the DALF paper's protocol."""
+    ``rerank=0`` with 300 words and 10,000 samples is the DALF paper's protocol. Without
+    ``query_masks`` the queries are whole photos, as users take them, against the masked
+    database."""
     from .dataset import load_dataset
     from ..methods import make_method
 
@@ -207,6 +214,9 @@ def run_benchmark(
         progress = progress_for(method.name) if progress_for else None
         cache = features_cache_dir() if use_cache else None
         features, per_image, cached = extract_all(dataset, method, cache, progress, mask_margin)
+        if not query_masks:
+            unmasked, _, _ = extract_all(dataset, method, cache, progress, keys=dataset.queries, use_masks=False)
+            features = {**features, **unmasked}
         encodings = {}
         for encoding in ENCODINGS:
             config = IndexConfig(
@@ -217,6 +227,7 @@ def run_benchmark(
         results.append(MethodResult(method.name, per_image, cached, encodings))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
-        "mask_margin": mask_margin, "rerank": rerank, "k_max": K_MAX, "encoding_shown": "paper",
+        "mask_margin": mask_margin, "rerank": rerank, "query_masks": "use" if query_masks else "none",
+        "k_max": K_MAX, "encoding_shown": "paper",
     }
     return results, write_outputs(Path(out), dataset, results, settings)
