@@ -220,6 +220,38 @@ def query(
 
 @app.command()
 @cli_errors
+def match(
+    image_a: Path = typer.Argument(..., help="First image."),
+    image_b: Path = typer.Argument(..., help="Second image."),
+    out: Optional[Path] = typer.Option(None, help="Write the two images side by side with the verified matches (PNG)."),
+    method: str = typer.Option("dalf", help="Local features: dalf, sift, orb or akaze."),
+    mask_a: Optional[Path] = typer.Option(None, help="Mask of the first image (default: <stem>.mask.png beside it)."),
+    mask_b: Optional[Path] = typer.Option(None, help="Mask of the second image (default: <stem>.mask.png beside it)."),
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+) -> None:
+    """The verified correspondences between two images, as re-ranking counts them."""
+    from dalf_retrieval.methods import ENGINE_METHODS, make_method
+    from dalf_retrieval.rerank.draw import draw_matches
+    from dalf_retrieval.rerank.pair import match_pair
+
+    if method not in ENGINE_METHODS:
+        raise DALFError(f"unknown method {method!r}; choose one of {', '.join(ENGINE_METHODS)}")
+    result = match_pair(make_method(method), image_a, image_b, mask_a, mask_b)
+    if out is not None:
+        draw_matches(result.image_a, result.image_b, *result.points, out)
+    summary = {"a": str(image_a), "b": str(image_b), "keypoints_a": len(result.features_a),
+               "keypoints_b": len(result.features_b), "verified": len(result.pairs)}
+    if out is not None:
+        summary["out"] = str(out)
+    if as_json:
+        typer.echo(json.dumps(summary))
+    else:
+        typer.echo(f"{len(result.pairs)} verified matches ({len(result.features_a)} and {len(result.features_b)} keypoints)"
+                   + (f" -> {out}" if out else ""))
+
+
+@app.command()
+@cli_errors
 def info(index_dir: Path = INDEX_DIR, as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
     """What is in an index: images, labels, vocabulary, encoding, sizes."""
     from dalf_retrieval.engine import RetrievalEngine

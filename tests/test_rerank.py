@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -77,3 +79,22 @@ def test_reranking_lifts_a_true_match_the_shortlist_ranked_low(views, extractor,
     reranked = engine.query_features(query, k=len(database))
     assert plain.index(target) >= 2, "the construction should hide the true view from the first stage"
     assert reranked[0].label == label and reranked[0].verified > max(h.verified for h in reranked[1:])
+
+
+def test_match_command_writes_a_picture(tiny_dataset, tmp_path, weights_path):
+    import cv2
+    from typer.testing import CliRunner
+
+    from dalf_retrieval.cli import app
+
+    runner = CliRunner()
+    first = sorted(tiny_dataset.glob("*/view01.png"))[0]
+    out = tmp_path / "m" / "matches.png"
+    result = runner.invoke(app, ["match", str(first.with_name("view00.png")), str(first), "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["verified"] > 0 and summary["out"] == str(out)
+    picture = cv2.imread(str(out))
+    assert picture is not None and picture.shape[1] == 2 * 200
+    missing = runner.invoke(app, ["match", str(tmp_path / "nope.png"), str(first)])
+    assert missing.exit_code == 1 and "nope.png" in missing.output and "Traceback" not in missing.output
