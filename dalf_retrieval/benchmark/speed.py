@@ -21,6 +21,7 @@ from dalf_model.image_io import load_image
 from ..bovw import encode, inverse_document_frequency
 from ..engine import IndexConfig, RetrievalEngine
 from ..methods import DALFMethod, FeatureMethod
+from ..rerank import DEFAULT_SHORTLIST
 from ..samples import make_sample_collection
 from ..vector_index import VectorIndex
 
@@ -89,7 +90,8 @@ class IndexingFigures:
     extraction_seconds: float  # time inside the method's extract during the indexing run
     indexing_seconds: float  # index_folder end to end, model already loaded
     overhead: float  # (indexing - extraction) / extraction: decoding, hashing, K-Means, writes
-    warm_query_ms: float  # RetrievalEngine.query, model loaded
+    warm_query_ms: float  # RetrievalEngine.query (re-ranking, the default), model loaded
+    plain_query_ms: float  # the same with rerank=0 (the first stage alone)
     cli_query_seconds: float  # 'dalf-retrieve query' as a new process, model load included
 
 
@@ -107,11 +109,12 @@ def bench_indexing(objects_per_photo: int = 4, views: int = 4, size: tuple[int, 
         extraction = method.seconds
         query = paths[1]
         engine.query(query)
-        warm = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            engine.query(query, k=20)
-            warm.append(time.perf_counter() - start)
+        warm, plain = [], []
+        for _ in range(repeats):  # interleaved, so both modes see the same machine
+            for rerank, times in ((DEFAULT_SHORTLIST, warm), (0, plain)):
+                start = time.perf_counter()
+                engine.query(query, k=20, rerank=rerank)
+                times.append(time.perf_counter() - start)
         engine.close()
         command = [sys.executable, "-m", "dalf_retrieval", "query", str(query), "--index-dir", str(Path(tmp) / "idx")]
         cold = []
@@ -121,7 +124,7 @@ def bench_indexing(objects_per_photo: int = 4, views: int = 4, size: tuple[int, 
             cold.append(time.perf_counter() - start)
     return IndexingFigures(
         len(paths), extraction, indexing, (indexing - extraction) / extraction,
-        1000 * statistics.median(warm), statistics.median(cold),
+        1000 * statistics.median(warm), 1000 * statistics.median(plain), statistics.median(cold),
     )
 
 
@@ -139,7 +142,9 @@ def format_report(search: list[SearchFigures], indexing: IndexingFigures | None)
             f"indexing {i.images} images of 640x480 (vocabulary, histograms, writes included)",
             f"inside extraction {i.extraction_seconds:.1f} s, index end to end {i.indexing_seconds:.1f} s, "
             f"overhead {i.overhead:.1%} (decoding, hashing, K-Means, histograms, writes)",
-            f"query: warm API {i.warm_query_ms:.0f} ms (median), CLI end to end {i.cli_query_seconds:.2f} s (model load included)",
+            f"query: warm API {i.warm_query_ms:.0f} ms (median, re-ranking {min(DEFAULT_SHORTLIST, i.images)} candidates) vs "
+            f"{i.plain_query_ms:.0f} ms without ({i.warm_query_ms / i.plain_query_ms:.2f}x, extraction included), "
+            f"CLI end to end {i.cli_query_seconds:.2f} s (model load included)",
         ]
     return "\n".join(lines)
 

@@ -5,26 +5,26 @@ matches near a correct match in one image are, for the most part, also near it i
 other. A match is kept when at least ``min_shared`` of its ``neighbours`` nearest matches in
 the query are also among its ``neighbours`` nearest in the candidate. Wrong matches scatter
 at random and rarely share neighbours (though with few matches, say under 30, random
-positions share 2 of 8 by chance often enough to pass). Cost: two M x M distance matrices
-for M matches.
+positions share 2 of 8 by chance often enough to pass). Cost: two 2-D k-NN searches of M
+points for M matches.
 """
 
 from __future__ import annotations
 
+import faiss
 import numpy as np
 
 NEIGHBOURS = 8
 MIN_SHARED = 2
 
 
-def _nearest_sets(points: np.ndarray, k: int) -> np.ndarray:
-    """M x M bool: [i, j] = j is among the k nearest other points of i."""
-    d = ((points[:, None, :] - points[None, :, :]) ** 2).sum(-1)
-    np.fill_diagonal(d, np.inf)
-    nearest = np.argpartition(d, k - 1, axis=1)[:, :k]
-    sets = np.zeros(d.shape, bool)
-    np.put_along_axis(sets, nearest, True, axis=1)
-    return sets
+def _nearest(points: np.ndarray, k: int) -> np.ndarray:
+    """M x k indices of each point's k nearest other points (FAISS exact k-NN in 2-D)."""
+    points = np.ascontiguousarray(points, np.float32)
+    _, ids = faiss.knn(points, points, k + 1)
+    mine = ids == np.arange(len(points))[:, None]  # drop the point itself (or a twin in its place)
+    keep = np.where(mine.any(1, keepdims=True), ~mine, np.arange(k + 1)[None, :] < k)
+    return ids[keep].reshape(len(points), k)
 
 
 def consistent_matches(
@@ -34,6 +34,6 @@ def consistent_matches(
     m = len(query_xy)
     if m <= neighbours:
         return np.zeros(m, bool)
-    shared = (_nearest_sets(np.asarray(query_xy, np.float32), neighbours)
-              & _nearest_sets(np.asarray(candidate_xy, np.float32), neighbours)).sum(1)
+    in_query, in_candidate = _nearest(query_xy, neighbours), _nearest(candidate_xy, neighbours)
+    shared = (in_query[:, :, None] == in_candidate[:, None, :]).any(-1).sum(1)
     return shared >= min_shared
