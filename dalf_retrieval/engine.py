@@ -483,7 +483,7 @@ class RetrievalEngine:
         ``mask`` is given. The first ``rerank`` candidates are re-scored by verified local
         matches (``query_features``).
         """
-        self._ready_to_query(k)
+        self._ready_to_query(k, rerank)
         if mask is None and isinstance(image, (str, os.PathLike)):
             mask = mask_for(Path(image))
         features = self._extract(load_image(image), mask)
@@ -495,9 +495,7 @@ class RetrievalEngine:
         its cached features through it. The first ``rerank`` candidates of the first stage
         are re-scored by verified local matches (0: the first stage alone). ``name``
         prefixes the no-features error."""
-        self._ready_to_query(k)
-        if rerank < 0:
-            raise RetrievalError(f"rerank must be >= 0, got {rerank}")
+        self._ready_to_query(k, rerank)
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.config.method.upper()} keypoints found (inside the mask); cannot query")
         index, idf, _ = self._encoded()
@@ -508,7 +506,11 @@ class RetrievalEngine:
         verified: dict[int, int] = {}
         if rerank:
             def load(image_id: int) -> Features:
-                return self.features.load(rows[image_id]["sha256"], (rows[image_id]["height"], rows[image_id]["width"]))
+                size = (rows[image_id]["height"], rows[image_id]["width"])
+                try:
+                    return self.features.load(rows[image_id]["sha256"], size)
+                except OSError:  # removed by a writer since the search: nothing to verify
+                    return Features.empty(size)
 
             head = shortlist_rerank(features, found[:rerank], load)
             verified = {image_id: count for image_id, _, count in head}
@@ -518,10 +520,12 @@ class RetrievalEngine:
             for rank, (i, score) in enumerate(found[:k], 1)
         ]
 
-    def _ready_to_query(self, k: int) -> None:
+    def _ready_to_query(self, k: int, rerank: int) -> None:
         """Fail before any work when a query cannot be answered; pick up other writers' changes."""
         if k <= 0:
             raise RetrievalError(f"k must be positive, got {k}")
+        if rerank < 0:
+            raise RetrievalError(f"rerank must be >= 0, got {rerank}")
         self._refresh()
         if self.quantiser is None:
             raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")

@@ -10,6 +10,7 @@ import pytest
 from dalf_model import Features
 from dalf_model.image_io import load_image, load_mask
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.errors import RetrievalError
 from dalf_retrieval.rerank import verified_matches
 from dalf_retrieval.rerank.matching import mutual_matches
 from dalf_retrieval.rerank.verify import consistent_matches
@@ -98,3 +99,17 @@ def test_match_command_writes_a_picture(tiny_dataset, tmp_path, weights_path):
     assert picture is not None and picture.shape[1] == 2 * 200
     missing = runner.invoke(app, ["match", str(tmp_path / "nope.png"), str(first)])
     assert missing.exit_code == 1 and "nope.png" in missing.output and "Traceback" not in missing.output
+
+
+def test_rerank_argument_and_a_vanished_candidate(views, extractor, tiny_dataset, tmp_path):
+    entries = scan_images(tiny_dataset)
+    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=20, sample=1500), extractor)
+    engine.add_features(entries, views, tiny_dataset)
+    query = views[entries[1].key]
+    with pytest.raises(RetrievalError, match="rerank must be >= 0"):
+        engine.query(entries[1].path, rerank=-1)
+    for row in engine.store.images():  # a writer removed the files after the search
+        if row["path"] != entries[1].key:
+            engine.features.remove(row["sha256"])
+    hits = engine.query_features(query, k=3)
+    assert hits[0].path == entries[1].key and all(h.verified == 0 for h in hits[1:])
