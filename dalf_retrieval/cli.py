@@ -194,6 +194,7 @@ def query(
     mask: Optional[Path] = typer.Option(None, help="Object mask of the query image."),
     index_dir: Path = INDEX_DIR,
     rerank: int = typer.Option(DEFAULT_SHORTLIST, help="Re-score this many first-stage candidates by verified local matches (0: the paper's plain BoVW ranking)."),
+    explain: Optional[Path] = typer.Option(None, help="Write a picture of the verified matches with each hit into this folder."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """The K indexed images most similar to IMAGE."""
@@ -207,6 +208,11 @@ def query(
         raise DALFError(f"{image}: no such file")
     engine = RetrievalEngine.open(index_dir)
     hits = engine.query(image, k=k, mask=mask, rerank=rerank)
+    if explain is not None:
+        from dalf_retrieval.rerank.pair import explain_hits
+
+        written = explain_hits(engine, image, mask, hits, explain)
+        console.print(f"{len(written)} match pictures -> {explain}", highlight=False)
     if as_json:
         typer.echo(json.dumps([
             {"rank": h.rank, "id": h.id, "score": round(h.score, 6), "verified": h.verified, "path": h.path, "label": h.label}

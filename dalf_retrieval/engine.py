@@ -484,11 +484,25 @@ class RetrievalEngine:
         matches (``query_features``).
         """
         self._ready_to_query(k, rerank)
-        if mask is None and isinstance(image, (str, os.PathLike)):
-            mask = mask_for(Path(image))
-        features = self._extract(load_image(image), mask)
+        features = self.query_image_features(image, mask)
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
         return self.query_features(features, k, name, rerank)
+
+    def query_image_features(
+        self, image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None = None
+    ) -> Features:
+        """The features ``query`` extracts from a query image (the mask beside a query file
+        unless ``mask`` is given)."""
+        if mask is None and isinstance(image, (str, os.PathLike)):
+            mask = mask_for(Path(image))
+        return self._extract(load_image(image), mask)
+
+    def stored(self, image_id: int) -> tuple[Path, Features]:
+        """An indexed image's file and the features stored for it."""
+        row = self.store.images_by_id([image_id]).get(image_id)
+        if row is None:
+            raise RetrievalError(f"{self.directory}: no image with id {image_id}")
+        return Path(row["root"], row["path"]), self.features.load(row["sha256"], (row["height"], row["width"]))
 
     def query_features(self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST) -> list[Hit]:
         """The query path after extraction: ``query`` ends here, and the benchmark queries

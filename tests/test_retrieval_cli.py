@@ -127,3 +127,13 @@ def test_index_and_query_with_another_method(indexed, tmp_path):
     assert again.exit_code == 1 and "built with method=orb" in again.output
     bad = runner.invoke(app, ["index", str(db), "--index-dir", str(tmp_path / "x"), "--method", "surf", "-q"])
     assert bad.exit_code == 1 and "unknown method 'surf'" in bad.output
+
+
+def test_query_explain_writes_match_pictures(indexed, tmp_path):
+    db, index_dir = indexed
+    out = tmp_path / "why"
+    result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "-k", "3", "--explain", str(out), "--index-dir", str(index_dir)])
+    assert result.exit_code == 0, result.output
+    pictures = sorted(p.name for p in out.glob("*.png"))
+    assert pictures == ["01_flower_1_view0.png", "02_flower_1_view1.png", pictures[2]] and len(pictures) == 3
+    assert cv2.imread(str(out / pictures[0])) is not None

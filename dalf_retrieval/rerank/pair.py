@@ -11,6 +11,7 @@ import numpy as np
 from dalf_model import Features
 from dalf_model.image_io import load_image, load_mask
 
+from ..engine import Hit, RetrievalEngine
 from ..methods import FeatureMethod
 from ..scan import mask_for
 from . import verified_matches
@@ -47,3 +48,21 @@ def match_pair(
     image_a, features_a = _features(method, Path(a), mask_a)
     image_b, features_b = _features(method, Path(b), mask_b)
     return PairMatch(image_a, image_b, features_a, features_b, verified_matches(features_a, features_b))
+
+
+def explain_hits(engine: RetrievalEngine, image: str | os.PathLike, mask: str | os.PathLike | None,
+                 hits: list[Hit], folder: str | os.PathLike) -> list[Path]:
+    """For each hit, ``<rank>_<name>.png`` in ``folder``: the query beside the hit with the
+    correspondences re-ranking verified between them. Returns the files written."""
+    from .draw import draw_matches
+
+    query = engine.query_image_features(image, mask)
+    query_pixels = load_image(image)
+    written = []
+    for hit in hits:
+        path, stored = engine.stored(hit.id)
+        pairs = verified_matches(query, stored)
+        target = Path(folder) / f"{hit.rank:02d}_{Path(hit.path).with_suffix('').as_posix().replace('/', '_')}.png"
+        draw_matches(query_pixels, load_image(path), query.keypoints[pairs[:, 0]], stored.keypoints[pairs[:, 1]], target)
+        written.append(target)
+    return written
