@@ -31,3 +31,16 @@ def test_short_rankings_are_padded_and_bad_counts_refused():
     np.testing.assert_allclose(accuracy_at_k([[True]], [3], k_max=4), [1.0, 0.5, 1 / 3, 1 / 3])
     with pytest.raises(ValueError):
         accuracy_at_k([[True]], [0], k_max=2)
+
+
+def test_mean_average_precision():
+    from dalf_retrieval.benchmark.metrics import mean_average_precision
+
+    perfect = np.array([[True, True, False, False]])
+    assert mean_average_precision(perfect, [2], k_max=4) == pytest.approx(100.0)
+    late = np.array([[False, True, False, True]])  # precisions 1/2 and 2/4 at the hits
+    assert mean_average_precision(late, [2], k_max=4) == pytest.approx(50.0)
+    missing = np.array([[True, False, False, False]])  # one of three relevant found
+    assert mean_average_precision(missing, [3], k_max=4) == pytest.approx(100.0 / 3)
+    with pytest.raises(ValueError):
+        mean_average_precision(perfect, [0], k_max=4)

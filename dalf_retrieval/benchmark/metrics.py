@@ -35,3 +35,17 @@ def accuracy_at_k(hits: np.ndarray, relevant_counts: Sequence[int], k_max: int =
 def auc(accuracies: np.ndarray) -> float:
     """Normalised area under the Accuracy@K curve, in percent."""
     return float(100.0 * np.mean(accuracies))
+
+
+def mean_average_precision(hits: np.ndarray, relevant_counts: Sequence[int], k_max: int = K_MAX) -> float:
+    """mAP@k_max in percent: per query, the precision at each rank holding a relevant image,
+    summed over the top k_max and divided by min(k_max, number of relevant images)."""
+    hits = np.asarray(hits, bool)[:, :k_max]
+    if hits.shape[1] < k_max:
+        hits = np.pad(hits, ((0, 0), (0, k_max - hits.shape[1])))
+    counts = np.asarray(relevant_counts, np.float64)
+    if (counts < 1).any():
+        raise ValueError("every query needs at least one relevant image")
+    precision = np.cumsum(hits, axis=1) / np.arange(1, k_max + 1)[None, :]
+    average = (precision * hits).sum(axis=1) / np.minimum(counts, k_max)
+    return float(100.0 * average.mean())

@@ -16,7 +16,7 @@ import logging
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +32,7 @@ from ..errors import NoFeaturesError, RetrievalError
 from ..methods import FeatureMethod
 from ..rerank import DEFAULT_SHORTLIST
 from .dataset import Dataset
-from .metrics import K_MAX, accuracy_at_k, auc
+from .metrics import K_MAX, accuracy_at_k, auc, mean_average_precision
 
 logger = logging.getLogger(__name__)
 Progress = Callable[[int, int, str], None]
@@ -44,6 +44,8 @@ class EncodingResult:
     accuracy_at_k: list[float]  # percent, K = 1..K_MAX
     auc: float  # percent
     rankings: dict[str, list[str]]  # query -> top K_MAX database keys
+    map_at_k: float = 0.0  # mAP@K_MAX, percent
+    query_ms: list[float] = field(default_factory=list)  # engine time per query (after extraction)
 
 
 @dataclass
@@ -124,17 +126,31 @@ def evaluate(
         engine = RetrievalEngine.create(Path(workdir) / "index", config, method)
         try:
             engine.add_features([dataset.entries[k] for k in dataset.database], features, dataset.root)
-            rankings = {}
+            rankings, query_ms = {}, []
             for query in dataset.queries:
+                start = time.perf_counter()
                 try:
                     rankings[query] = [hit.path for hit in engine.query_features(features[query], K_MAX, rerank=rerank)]
                 except NoFeaturesError:
                     rankings[query] = []  # no features: no ranking
+                query_ms.append(1000 * (time.perf_counter() - start))
         finally:
             engine.close()
     hits = [[dataset.labels[k] == dataset.labels[q] for k in rankings[q]] + [False] * (K_MAX - len(rankings[q])) for q in dataset.queries]
-    accuracies = accuracy_at_k(np.array(hits, bool).reshape(len(hits), K_MAX), [len(dataset.relevant(q)) for q in dataset.queries])
-    return EncodingResult([round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings)
+    hits = np.array(hits, bool).reshape(len(hits), K_MAX)
+    relevant = [len(dataset.relevant(q)) for q in dataset.queries]
+    accuracies = accuracy_at_k(hits, relevant)
+    return EncodingResult(
+        [round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings,
+        round(mean_average_precision(hits, relevant), 4), query_ms,
+    )
+
+
+def latency(result: MethodResult, encoding: EncodingResult) -> dict[str, float]:
+    """Warm query latency in ms, extraction included: the method's mean extraction time per
+    image plus the engine's time for each query (first stage, re-ranking), median and p95."""
+    per_query = np.asarray(encoding.query_ms or [0.0]) + 1000 * result.seconds_per_image
+    return {"median": round(float(np.median(per_query)), 2), "p95": round(float(np.percentile(per_query, 95)), 2)}
 
 
 def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) -> dict:
@@ -143,7 +159,8 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
         "settings": settings,
         "methods": {
             r.name: {
-                **{e: {"auc": v.auc, "accuracy_at_k": v.accuracy_at_k} for e, v in r.encodings.items()},
+                **{e: {"auc": v.auc, "map": v.map_at_k, "accuracy_at_k": v.accuracy_at_k,
+                       "query_ms": latency(r, v)} for e, v in r.encodings.items()},
                 "seconds_per_image": round(r.seconds_per_image, 4),
                 "features_from_cache": r.cached,
             }
@@ -158,13 +175,18 @@ def results_markdown(dataset: Dataset, results: list[MethodResult]) -> str:
         f"Dataset `{dataset.root.name}`: {counts['objects']} objects, {counts['distractors']} distractors, "
         f"{counts['queries']} queries, {counts['database']} database images.",
         "",
-        "| method | encoding | " + " | ".join(f"Acc@{k}" for k in REPORTED_K) + " | AUC | s / image |",
-        "|---|---|" + "---:|" * (len(REPORTED_K) + 2),
+        "| method | encoding | " + " | ".join(f"Acc@{k}" for k in REPORTED_K)
+        + " | AUC | mAP@20 | query ms (median / p95) | s / image |",
+        "|---|---|" + "---:|" * (len(REPORTED_K) + 4),
     ]
     for r in results:
         for encoding, v in r.encodings.items():
             accs = " | ".join(f"{v.accuracy_at_k[k - 1]:.2f}" for k in REPORTED_K)
-            lines.append(f"| {r.name} | {encoding} | {accs} | **{v.auc:.2f}** | {r.seconds_per_image:.3f} |")
+            ms = latency(r, v)
+            lines.append(
+                f"| {r.name} | {encoding} | {accs} | **{v.auc:.2f}** | {v.map_at_k:.2f} | "
+                f"{ms['median']:.0f} / {ms['p95']:.0f} | {r.seconds_per_image:.3f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
