@@ -44,11 +44,11 @@ class Features:
         return len(self.keypoints)
 
     @classmethod
-    def empty(cls, image_size: tuple[int, int]) -> Features:
+    def empty(cls, image_size: tuple[int, int], descriptor_dim: int = DESCRIPTOR_DIM) -> Features:
         return cls(
             np.zeros((0, 2), np.float32),
             np.zeros(0, np.float32),
-            np.zeros((0, DESCRIPTOR_DIM), np.float32),
+            np.zeros((0, descriptor_dim), np.float32),
             image_size,
         )
 

@@ -230,18 +230,16 @@ def match(
     image_a: Path = typer.Argument(..., help="First image."),
     image_b: Path = typer.Argument(..., help="Second image."),
     out: Optional[Path] = typer.Option(None, help="Write the two images side by side with the verified matches (PNG)."),
-    method: str = typer.Option("dalf", help="Local features: dalf, sift, orb or akaze."),
+    method: str = typer.Option("dalf", help="Local features: dalf, dalf-fast, sift, orb or akaze."),
     mask_a: Optional[Path] = typer.Option(None, help="Mask of the first image (default: <stem>.mask.png beside it)."),
     mask_b: Optional[Path] = typer.Option(None, help="Mask of the second image (default: <stem>.mask.png beside it)."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """The verified correspondences between two images, as re-ranking counts them."""
-    from dalf_retrieval.methods import ENGINE_METHODS, make_method
+    from dalf_retrieval.methods import make_method
     from dalf_retrieval.rerank.draw import draw_matches
     from dalf_retrieval.rerank.pair import match_pair
 
-    if method not in ENGINE_METHODS:
-        raise DALFError(f"unknown method {method!r}; choose one of {', '.join(ENGINE_METHODS)}")
     result = match_pair(make_method(method), image_a, image_b, mask_a, mask_b)
     if out is not None:
         draw_matches(result.image_a, result.image_b, *result.points, out)

@@ -227,7 +227,7 @@ class RetrievalEngine:
         if feature_method is not None:
             try:
                 engine._use_method(as_method(feature_method, config))
-            except (IncompatibleIndexError, RetrievalError):
+            except RetrievalError:  # another method or model, or another top_k
                 engine.close()  # frees the writer lock
                 raise
         return engine
@@ -486,7 +486,7 @@ class RetrievalEngine:
         self._ready_to_query(k, rerank)
         features = self.query_image_features(image, mask)
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
-        return self.query_features(features, k, name, rerank)
+        return self._search(features, k, name, rerank)
 
     def query_image_features(
         self, image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None = None
@@ -502,7 +502,10 @@ class RetrievalEngine:
         row = self.store.images_by_id([image_id]).get(image_id)
         if row is None:
             raise RetrievalError(f"{self.directory}: no image with id {image_id}")
-        return Path(row["root"], row["path"]), self.features.load(row["sha256"], (row["height"], row["width"]))
+        return Path(row["root"], row["path"]), self._stored_features(row)
+
+    def _stored_features(self, row: dict) -> Features:
+        return self.features.load(row["sha256"], (row["height"], row["width"]))
 
     def query_features(self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST) -> list[Hit]:
         """The query path after extraction: ``query`` ends here, and the benchmark queries
@@ -510,6 +513,10 @@ class RetrievalEngine:
         are re-scored by verified local matches (0: the first stage alone). ``name``
         prefixes the no-features error."""
         self._ready_to_query(k, rerank)
+        return self._search(features, k, name, rerank)
+
+    def _search(self, features: Features, k: int, name: str, rerank: int) -> list[Hit]:
+        """First stage, then re-ranking; the caller has checked ``_ready_to_query``."""
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.config.method.upper()} keypoints found (inside the mask); cannot query")
         index, idf, _ = self._encoded()
@@ -520,11 +527,10 @@ class RetrievalEngine:
         verified: dict[int, int] = {}
         if rerank:
             def load(image_id: int) -> Features:
-                size = (rows[image_id]["height"], rows[image_id]["width"])
                 try:
-                    return self.features.load(rows[image_id]["sha256"], size)
+                    return self._stored_features(rows[image_id])
                 except OSError:  # removed by a writer since the search: nothing to verify
-                    return Features.empty(size)
+                    return Features.empty((rows[image_id]["height"], rows[image_id]["width"]))
 
             head = shortlist_rerank(features, found[:rerank], load)
             verified = {image_id: count for image_id, _, count in head}

@@ -49,7 +49,7 @@ class OpenCVMethod:
         mask_u8 = None if mask is None else mask.astype(np.uint8) * 255
         keypoints, descriptors = self.detector.detectAndCompute(gray, mask_u8)
         if descriptors is None or not keypoints:
-            return Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, self.descriptor_dim), np.float32), size)
+            return Features.empty(size, self.descriptor_dim)
         responses = np.array([k.response for k in keypoints], np.float32)
         order = np.argsort(-responses, kind="stable")[: self.top_k]
         descriptors = descriptors[order]
