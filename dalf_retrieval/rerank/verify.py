@@ -2,11 +2,12 @@
 
 A folded bag or crumpled sheet has no homography, but bending keeps neighbourhoods: the
 matches near a correct match in one image are, for the most part, also near it in the
-other. A match is kept when at least ``min_shared`` of its ``neighbours`` nearest matches in
-the query are also among its ``neighbours`` nearest in the candidate. Wrong matches scatter
-at random and rarely share neighbours (though with few matches, say under 30, random
-positions share 2 of 8 by chance often enough to pass). Cost: two 2-D k-NN searches of M
-points for M matches.
+other. A match is kept when its ``neighbours`` nearest matches in the query and its
+``neighbours`` nearest in the candidate share at least ``min_shared`` more than chance
+would give. Of M matches at random positions, two sets of k share k^2 / (M - 1) on average:
+with 25 matches, 2.7 of 8, so a fixed threshold of 2 passes unrelated images, whose 20-odd
+chance matches then outscore weak true ones (an unmasked query's background matches such
+noise in every candidate). Cost: two 2-D k-NN searches of M points for M matches.
 """
 
 from __future__ import annotations
@@ -30,10 +31,12 @@ def _nearest(points: np.ndarray, k: int) -> np.ndarray:
 def consistent_matches(
     query_xy: np.ndarray, candidate_xy: np.ndarray, neighbours: int = NEIGHBOURS, min_shared: int = MIN_SHARED
 ) -> np.ndarray:
-    """Bool mask over matches (query_xy[i] <-> candidate_xy[i]) whose neighbourhoods agree."""
+    """Bool mask over matches (query_xy[i] <-> candidate_xy[i]) whose neighbourhoods agree
+    beyond chance."""
     m = len(query_xy)
     if m <= neighbours:
         return np.zeros(m, bool)
     in_query, in_candidate = _nearest(query_xy, neighbours), _nearest(candidate_xy, neighbours)
     shared = (in_query[:, :, None] == in_candidate[:, None, :]).any(-1).sum(1)
-    return shared >= min_shared
+    by_chance = neighbours * neighbours / (m - 1)
+    return shared >= min_shared + by_chance
