@@ -2,7 +2,9 @@
 
 Tables:
 - ``images``: one row per indexed image; ``id`` is the FAISS id. ``words`` holds the
-  visual-word histogram (uint32 little-endian, one per word) or NULL until a vocabulary exists.
+  visual-word histogram, sparse (``SPARSE_MAGIC``, then the uint32 little-endian ids of the
+  words that occur and their uint32 counts), or NULL until a vocabulary exists. Format 1
+  stored every word's count (dense); such rows still read.
 - ``skipped``: files that were not indexed and why (unreadable, duplicate, ...).
 - ``index_info``: key/value description of the index (format, vocabulary, encoding, model).
 """
@@ -18,7 +20,9 @@ import sqlite_utils
 
 from .errors import RetrievalError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: sparse histograms; format 1 indexes read, and are upgraded on the first write
+READABLE_FORMATS = (1, 2)
+SPARSE_MAGIC = b"\x00SPW"  # as a dense format-1 blob, word 0's count would be 1.5e9: never confused
 
 
 def now() -> str:
@@ -146,7 +150,7 @@ class Store:
         """(ids, counts) of every image with a histogram, ordered by id."""
         rows = self.db.execute("select id, words from images where words is not null order by id").fetchall()
         ids = np.array([r[0] for r in rows], np.int64)
-        counts = np.stack([decode_words(r[1]) for r in rows]) if rows else np.zeros((0, size), np.uint32)
+        counts = np.stack([decode_words(r[1], size) for r in rows]) if rows else np.zeros((0, size), np.uint32)
         return ids, counts
 
     def close(self) -> None:
@@ -154,8 +158,16 @@ class Store:
 
 
 def encode_words(counts: np.ndarray) -> bytes:
-    return np.asarray(counts, "<u4").tobytes()
+    """A histogram as its sparse blob: an image uses a few hundred of thousands of words."""
+    words = np.flatnonzero(counts)
+    return SPARSE_MAGIC + words.astype("<u4").tobytes() + np.asarray(counts)[words].astype("<u4").tobytes()
 
 
-def decode_words(blob: bytes) -> np.ndarray:
-    return np.frombuffer(blob, "<u4").astype(np.uint32)
+def decode_words(blob: bytes, size: int) -> np.ndarray:
+    """The dense (size,) uint32 histogram of a sparse or format-1 blob."""
+    if not blob.startswith(SPARSE_MAGIC):
+        return np.frombuffer(blob, "<u4").astype(np.uint32)
+    pairs = np.frombuffer(blob[len(SPARSE_MAGIC):], "<u4").reshape(2, -1)
+    counts = np.zeros(size, np.uint32)
+    counts[pairs[0]] = pairs[1]
+    return counts
