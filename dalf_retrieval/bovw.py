@@ -1,7 +1,10 @@
 """Bag-of-Visual-Words encodings of word histograms.
 
 - ``paper``: raw counts, L2-normalised (the DALF paper's retrieval application);
-- ``tfidf``: counts weighted by ``idf = log((1 + N) / (1 + df))``, L2-normalised.
+- ``tfidf``: counts weighted by ``idf = log((1 + N) / (1 + df))``, L2-normalised;
+- ``sqrt-tfidf``: square roots of the counts weighted by idf, L2-normalised. The power law
+  damps bursts (a repeated texture firing one word many times), so one pattern cannot
+  outvote the rest of the image; measured best with a large vocabulary (README).
 A zero histogram stays a zero vector (never NaN).
 """
 
@@ -9,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-ENCODINGS = ("paper", "tfidf")
+ENCODINGS = ("paper", "tfidf", "sqrt-tfidf")
 
 
 def inverse_document_frequency(counts: np.ndarray) -> np.ndarray:
@@ -29,6 +32,8 @@ def encode(counts: np.ndarray, encoding: str, idf: np.ndarray | None = None) -> 
     if encoding not in ENCODINGS:
         raise ValueError(f"unknown encoding {encoding!r}")
     vectors = np.atleast_2d(counts).astype(np.float32)
-    if encoding == "tfidf":
+    if encoding == "sqrt-tfidf":
+        vectors = np.sqrt(vectors)
+    if encoding in ("tfidf", "sqrt-tfidf"):
         vectors = vectors * idf
     return np.ascontiguousarray(l2_normalise(vectors))

@@ -153,9 +153,9 @@ def index(
     db_dir: Path = typer.Argument(..., help="Folder of images to index (recursively)."),
     index_dir: Path = INDEX_DIR,
     method: Optional[str] = typer.Option(None, help="Local features: dalf, sift, orb or akaze (new index: dalf)."),
-    vocab_size: Optional[int] = typer.Option(None, help="Visual words in the vocabulary (new index: 300)."),
-    sample: Optional[int] = typer.Option(None, help="Descriptors sampled evenly over the images to train it (new index: 10000)."),
-    encoding: Optional[str] = typer.Option(None, help="Histogram encoding, paper or tfidf (new index: paper)."),
+    vocab_size: Optional[int] = typer.Option(None, help="Visual words in the vocabulary (new index: 2000, fewer while the collection is small)."),
+    sample: Optional[int] = typer.Option(None, help="Descriptors sampled evenly over the images to train it (new index: 100000)."),
+    encoding: Optional[str] = typer.Option(None, help="Histogram encoding: sqrt-tfidf, tfidf or paper (new index: sqrt-tfidf)."),
     search: Optional[str] = typer.Option(None, help="exact, hnsw (approximate, ~10x faster at 100k images) or auto (new index: auto)."),
     precision: Optional[str] = typer.Option(None, help="DALF precision: float32, bfloat16 (fast) or auto (new index: auto = whichever measured faster on this CPU)."),
     mask_margin: Optional[int] = typer.Option(None, help="Keep keypoints this many pixels inside their mask (new index: 0)."),
@@ -346,8 +346,8 @@ def benchmark(
     dataset: Path = typer.Argument(..., help="Dataset folder (one folder per object; see README)."),
     methods: str = typer.Option("dalf,sift,orb", help="Comma-separated: dalf, sift, orb, akaze."),
     out: Path = typer.Option(Path("benchmark_results"), help="Folder for results.json/.md and the plots."),
-    vocab_size: int = typer.Option(300, help="Visual words per method."),
-    sample: int = typer.Option(10_000, help="Descriptors sampled evenly over the database images."),
+    vocab_size: Optional[int] = typer.Option(None, help="Visual words per method (default: the engine's, 2000; paper protocol: 300)."),
+    sample: Optional[int] = typer.Option(None, help="Descriptors sampled evenly over the database images (default: the engine's, 100000; paper protocol: 10000)."),
     top_k: int = typer.Option(1024, "--top-k", help="Keypoints per image."),
     seed: int = typer.Option(0, help="Sampling and K-Means seed."),
     cache: bool = typer.Option(True, help="Reuse features extracted by an earlier run on the same files."),
@@ -358,12 +358,12 @@ def benchmark(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Accuracy@K and AUC of each method on DATASET, through the engine's query path."""
-    from dalf_retrieval.benchmark import run_benchmark
+    from dalf_retrieval.benchmark import PAPER_SAMPLE, PAPER_VOCABULARY, run_benchmark
 
     if protocol not in ("engine", "paper"):
         raise DALFError(f"unknown protocol {protocol!r}; choose engine or paper")
     if protocol == "paper":
-        vocab_size, sample, rerank = 300, 10_000, 0
+        vocab_size, sample, rerank = PAPER_VOCABULARY, PAPER_SAMPLE, 0
     if query_masks not in ("use", "none"):
         raise DALFError(f"unknown --query-masks {query_masks!r}; choose use or none")
     names = [m.strip() for m in methods.split(",") if m.strip()]
@@ -391,7 +391,7 @@ def demo(
     """Make a small dataset, index it, run a few queries and the DALF vs SIFT benchmark."""
     import shutil
 
-    from dalf_retrieval.benchmark import run_benchmark
+    from dalf_retrieval.benchmark import PAPER_SAMPLE, PAPER_VOCABULARY, run_benchmark
     from dalf_retrieval.benchmark.dataset import load_dataset
     from dalf_retrieval.engine import IndexConfig, RetrievalEngine
     from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset as generate

@@ -35,9 +35,9 @@ from .rerank import DEFAULT_SHORTLIST
 from .rerank import rerank as shortlist_rerank
 from .methods import ENGINE_METHODS, DALFMethod, FeatureMethod, make_method
 from .scan import ImageEntry, entry_for, mask_for, scan_images
-from .store import FORMAT_VERSION, Store, encode_words, now
+from .store import FORMAT_VERSION, READABLE_FORMATS, Store, encode_words, now
 from .vector_index import SEARCH_KINDS, VectorIndex
-from .vocabulary import Quantiser, sample_evenly, train_vocabulary
+from .vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH, Quantiser, sample_evenly, train_vocabulary
 
 logger = logging.getLogger(__name__)
 
@@ -51,9 +51,9 @@ class IndexConfig:
     """How an index is built; stored in ``index_info`` and checked when it is opened."""
 
     method: str = "dalf"  # feature method: "dalf", "sift", "orb" or "akaze" (see ``methods``)
-    vocab_size: int = 300  # visual words
-    sample: int = 10_000  # descriptors sampled evenly over the images to train them
-    encoding: str = "paper"  # "paper" (L2-normalised counts, measured best for DALF) or "tfidf"
+    vocab_size: int = 2000  # visual words (fewer while the collection is small; see vocabulary_size)
+    sample: int = 100_000  # descriptors sampled evenly over the images to train them
+    encoding: str = "sqrt-tfidf"  # "sqrt-tfidf" (measured best with 2000 words), "tfidf" or "paper"
     top_k: int = 1024  # keypoints per image
     seed: int = 0  # K-Means and sampling seed
     search: str = "auto"  # "exact", "hnsw" (approximate, fast) or "auto" (hnsw from 50,000 images)
@@ -121,9 +121,12 @@ def validate(config: IndexConfig) -> None:
     if config.encoding not in ENCODINGS:
         raise RetrievalError(f"unknown encoding {config.encoding!r}; choose one of {', '.join(ENCODINGS)}")
     if config.vocab_size < 2:
-        raise RetrievalError(f"--vocab-size must be at least 2, got {config.vocab_size}")
-    if config.sample < config.vocab_size:
-        raise RetrievalError(f"--sample ({config.sample}) must be at least --vocab-size ({config.vocab_size})")
+        raise RetrievalError(f"the vocabulary needs at least 2 words, got vocab_size={config.vocab_size}")
+    if config.sample < SAMPLES_PER_WORD * config.vocab_size:
+        raise RetrievalError(
+            f"{config.vocab_size} words need at least {SAMPLES_PER_WORD * config.vocab_size} sampled descriptors"
+            f" ({SAMPLES_PER_WORD} per word), got sample={config.sample}"
+        )
     if config.search not in SEARCH_KINDS:
         raise RetrievalError(f"unknown search {config.search!r}; choose one of {', '.join(SEARCH_KINDS)}")
     resolve_precision(config.precision)  # raises on an unknown name
@@ -217,13 +220,18 @@ class RetrievalEngine:
         store = Store(directory / DB_FILE, read_only=read_only)
         info = store.info()
         version = int(info.get("format_version", -1))
-        if version != FORMAT_VERSION:
-            raise IncompatibleIndexError(f"{directory}: index format {version}, this version reads format {FORMAT_VERSION}")
+        if version not in READABLE_FORMATS:
+            store.close()
+            raise IncompatibleIndexError(
+                f"{directory}: index format {version}, this version reads formats {', '.join(map(str, READABLE_FORMATS))}"
+            )
         defaults = IndexConfig()  # settings an older index did not record (method: it was DALF)
         config = IndexConfig(**{
             f.name: type(getattr(defaults, f.name))(info.get(f.name, getattr(defaults, f.name))) for f in fields(IndexConfig)
         })
         engine = cls(directory, store, config, read_only)
+        if not read_only and version < FORMAT_VERSION:  # older rows still read; new ones are written in this format
+            store.set_info(format_version=FORMAT_VERSION)
         if feature_method is not None:
             try:
                 engine._use_method(as_method(feature_method, config))
@@ -266,6 +274,24 @@ class RetrievalEngine:
                 self._quantiser = Quantiser(np.load(self.directory / name))
         return self._quantiser
 
+    def vocabulary_size(self, rows: list[dict] | None = None) -> int:
+        """Words the stored features support: ``vocab_size``, but no more than one word per
+        ``SAMPLES_PER_WORD`` descriptors available for training (at least 2), so a small
+        collection gets a small vocabulary that grows with it."""
+        rows = self.store.images() if rows is None else rows
+        available = min(self.config.sample, sum(r["n_keypoints"] for r in rows))
+        return min(self.config.vocab_size, max(2, available // SAMPLES_PER_WORD))
+
+    def _vocabulary_outgrown(self) -> bool:
+        """No vocabulary yet, or the collection now supports one ``VOCABULARY_GROWTH`` times
+        larger or of the full ``vocab_size``."""
+        if not self.store.images():
+            return False
+        if self.quantiser is None:
+            return True
+        supported, size = self.vocabulary_size(), self.quantiser.size
+        return supported > size and (supported >= VOCABULARY_GROWTH * size or supported == self.config.vocab_size)
+
     def rebuild_vocabulary(self, progress: Progress | None = None) -> None:
         """Train the vocabulary from the stored features and re-histogram every image."""
         self._writable()
@@ -274,7 +300,7 @@ class RetrievalEngine:
         stored = (self.features.descriptors(r["sha256"]) for r in rows)
         with_keypoints = sum(1 for r in rows if r["n_keypoints"])
         samples = sample_evenly(stored, self.config.sample, self.config.seed, non_empty=with_keypoints)
-        centroids = train_vocabulary(samples, self.config.vocab_size, self.config.seed)
+        centroids = train_vocabulary(samples, self.vocabulary_size(rows), self.config.seed)
         # a new file per vocabulary; the database switches to it in the same transaction as
         # the histograms, so a crash never pairs histograms with the wrong vocabulary
         name = f"vocabulary-{hashlib.sha256(centroids.tobytes()).hexdigest()[:12]}.npy"
@@ -378,7 +404,7 @@ class RetrievalEngine:
                 logger.warning("%s: skipped: %s", entry.path, outcome)
             if progress:
                 progress(done, len(entries), entry.key)
-        if self.quantiser is None and self.store.images():
+        if self._vocabulary_outgrown():
             self.rebuild_vocabulary()
         elif not self._vectors_current():  # new images, or an earlier run was cut short
             self.save_vectors()
@@ -404,7 +430,7 @@ class RetrievalEngine:
             return str(err).removeprefix(f"{entry.path}: ")
         if existing is not None:  # a changed file: its old row goes, vectors are saved at the end
             self._remove_rows([existing], save=False)
-        self.features.save(sha, features)
+        features = self.features.save(sha, features)
         height, width = features.image_size
         quantiser = self.quantiser
         self.store.add_image(
@@ -452,7 +478,7 @@ class RetrievalEngine:
     def _histograms(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
         """(generation, ids, counts, idf) of every stored histogram."""
         generation = self.store.generation()
-        ids, counts = self.store.word_matrix(self.config.vocab_size)
+        ids, counts = self.store.word_matrix(self.quantiser.size)
         return generation, ids, counts, inverse_document_frequency(counts)
 
     def save_vectors(self) -> None:

@@ -17,6 +17,12 @@ from .errors import VocabularyError
 logger = logging.getLogger(__name__)
 
 MIN_SAMPLES_PER_WORD = 5  # fewer descriptors per word than this gives a warning
+# An index's vocabulary grows with its collection: at most one word per SAMPLES_PER_WORD
+# descriptors available for training, retrained (from the stored features, no extraction)
+# each time the collection supports one VOCABULARY_GROWTH times larger, and once more when
+# it supports the full size: a few retrains over a collection's life, O(images) work in all.
+SAMPLES_PER_WORD = 10
+VOCABULARY_GROWTH = 2
 KMEANS_ITERATIONS = 25
 
 

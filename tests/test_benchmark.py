@@ -21,7 +21,7 @@ def test_end_to_end(tiny_dataset, tmp_path, weights_path):
     for method in ("dalf", "sift", "orb"):
         entry = data["methods"][method]
         assert entry["seconds_per_image"] > 0 and entry["features_from_cache"] is False
-        for encoding in ("paper", "tfidf"):
+        for encoding in ("paper", "tfidf", "sqrt-tfidf"):
             accuracies = entry[encoding]["accuracy_at_k"]
             assert len(accuracies) == 20 and all(0 <= a <= 100 for a in accuracies)
             assert entry[encoding]["auc"] == pytest.approx(sum(accuracies) / 20, abs=1e-3)
@@ -30,7 +30,7 @@ def test_end_to_end(tiny_dataset, tmp_path, weights_path):
         assert cv2.imread(str(paths[picture])) is not None
     again, _ = run_benchmark(tiny_dataset, ["dalf", "sift"], tmp_path / "out2", vocab_size=20, sample=1500)
     assert all(r.cached for r in again)
-    shrunk, paths = run_benchmark(tiny_dataset, ["sift"], tmp_path / "out3", vocab_size=20, sample=1500, mask_margin=8)
+    shrunk, paths = run_benchmark(tiny_dataset, ["sift"], tmp_path / "out3", vocab_size=10, sample=1500, mask_margin=8)
     assert not shrunk[0].cached  # other masks, other features
     assert json.loads(paths["results.json"].read_text())["settings"]["mask_margin"] == 8
     assert again[0].encodings["tfidf"].auc == results[0].encodings["tfidf"].auc

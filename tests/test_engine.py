@@ -13,6 +13,8 @@ import pytest
 from dalf_retrieval.samples import make_sample_collection as make_collection
 from dalf_retrieval.bovw import inverse_document_frequency
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.store import decode_words, encode_words
+from dalf_retrieval.vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH
 from dalf_retrieval.errors import (
     IncompatibleIndexError,
     IndexNotFoundError,
@@ -77,11 +79,11 @@ def test_own_view_ranks_first(engine, collection):
     for path in sorted(collection.rglob("*.png")):
         plain = engine.query(path, k=3, rerank=0)
         assert plain[0].path == path.relative_to(collection).as_posix() and plain[0].verified is None
-        assert plain[0].score == pytest.approx(1.0, abs=1e-5)
+        assert plain[0].score == pytest.approx(1.0, abs=1e-3)  # stored descriptors are float16: a few change word
         hits = engine.query(path, k=3)
         assert hits[0].path == plain[0].path and [h.rank for h in hits] == [1, 2, 3]
         assert hits[0].verified > hits[1].verified >= 0
-        assert hits[0].score == pytest.approx(hits[0].verified + 1.0, abs=1e-5)
+        assert hits[0].score == pytest.approx(hits[0].verified + 1.0, abs=1e-3)
 
 
 def test_other_views_of_the_object_rank_high(engine, collection):
@@ -118,7 +120,7 @@ def test_sqlite_contents(engine, collection):
     assert first["sha256"] == hashlib.sha256((collection / first["path"]).read_bytes()).hexdigest()
     assert first["mask_path"] is None and first["indexed_at"]
     info = dict(db.execute("select key, value from index_info").fetchall())
-    assert info["vocab_size"] == "40" and info["encoding"] == "paper" and info["format_version"] == "1"
+    assert info["vocab_size"] == "40" and info["encoding"] == "sqrt-tfidf" and info["format_version"] == "2"
     assert info["precision"] == "float32"  # the fixture's exact extractor
     assert len(info["weights_sha256"]) == 64 and info["package_version"]
 
@@ -199,7 +201,7 @@ def test_zero_keypoint_image_and_featureless_query(engine, tmp_path):
     assert report.added == ["blank/gray.png"]
     row = engine.store.image(str((tmp_path / "flat").resolve()), "blank/gray.png")
     assert row["n_keypoints"] == 0 and row["mask_path"] == "blank/gray.mask.png"
-    assert not np.frombuffer(row["words"], "<u4").any()
+    assert not decode_words(row["words"], engine.quantiser.size).any()
     index, _, _ = engine._encoded()
     vectors = np.stack([index.index.reconstruct(r["id"]) for r in engine.store.images()])
     assert np.isfinite(vectors).all() and not index.index.reconstruct(row["id"]).any()
@@ -231,13 +233,64 @@ def test_unreadable_files_are_skipped_and_recorded(engine, tmp_path):
     assert {r["path"] for r in engine.store.skipped()} == {"x/broken.jpg", "x/tiny.png"}
 
 
-def test_too_few_descriptors_for_the_vocabulary(extractor, collection, tmp_path):
-    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=5000, sample=5000), extractor)
-    with pytest.raises(VocabularyError, match="descriptors for a vocabulary of 5000 words"):
-        engine.add([collection / "china_0" / "view0.png"])
-    reopened = RetrievalEngine.open(tmp_path / "idx", feature_method=extractor)
+def test_vocabulary_grows_with_the_collection(extractor, collection, tmp_path):
+    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=300, sample=3000), extractor)
     with pytest.raises(VocabularyError, match="no vocabulary yet"):
-        reopened.query(collection / "china_0" / "view0.png")
+        engine.query(collection / "china_0" / "view0.png")
+    engine.add([collection / "china_0" / "view0.png"], root=collection)
+    first = engine.quantiser.size
+    assert first == engine.vocabulary_size() == engine.store.images()[0]["n_keypoints"] // SAMPLES_PER_WORD
+    for path in sorted(collection.rglob("view*.png"))[1:]:
+        before = engine.quantiser.size
+        engine.add([path], root=collection)
+        supported = engine.vocabulary_size()  # retrained once twice as large or full: O(log) retrains
+        grown = supported >= VOCABULARY_GROWTH * before or supported == 300
+        assert engine.quantiser.size == (supported if grown else before)
+    assert engine.quantiser.size == 300  # the collection supports the full size
+    assert engine.query(collection / "china_0" / "view0.png", k=1)[0].path == "china_0/view0.png"
+
+
+def test_validation_names_the_setting(tmp_path):
+    with pytest.raises(RetrievalError, match="need at least 50000 sampled descriptors .* got sample=5000"):
+        RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=5000, sample=5000))
+
+
+def test_sparse_histograms_and_format_1_rows():
+    counts = np.zeros(2000, np.uint32)
+    counts[[3, 77, 1999]] = [5, 1, 2]
+    blob = encode_words(counts)
+    assert len(blob) == 4 + 3 * 8 and np.array_equal(decode_words(blob, 2000), counts)
+    assert np.array_equal(decode_words(counts.astype("<u4").tobytes(), 2000), counts)  # format 1: dense
+    assert not decode_words(encode_words(np.zeros(10, np.uint32)), 10).any()
+
+
+def test_format_1_index_reads_and_is_upgraded_on_write(engine, extractor, collection):
+    query = collection / "flower_0" / "view1.png"
+    expected = [(h.path, h.verified) for h in engine.query(query, k=5)]
+    rows, size, directory = engine.store.images(), engine.quantiser.size, engine.directory
+    for row in rows:  # format 1 stored float32 descriptors
+        path = engine.features.path(row["sha256"])
+        with np.load(path) as stored:
+            arrays = {name: stored[name] for name in stored.files}
+        assert arrays["descriptors"].dtype == np.float16
+        np.savez(path, **{**arrays, "descriptors": arrays["descriptors"].astype(np.float32)})
+    engine.close()
+    db = sqlite3.connect(directory / "index.sqlite")
+    dense = [(decode_words(w, size).astype("<u4").tobytes(), i) for i, w in db.execute("select id, words from images")]
+    db.executemany("update images set words = ? where id = ?", dense)  # format 1 stored dense histograms
+    db.execute("update index_info set value = '1' where key = 'format_version'")
+    db.commit()
+    db.close()
+    reader = RetrievalEngine.open(directory, feature_method=extractor)
+    assert [(h.path, h.verified) for h in reader.query(query, k=5)] == expected
+    assert reader.features.descriptors(rows[0]["sha256"]).dtype == np.float32
+    reader.close()
+    writer = RetrievalEngine.open(directory, feature_method=extractor, read_only=False)
+    assert writer.store.info()["format_version"] == "2"
+    writer.remove([collection / "flower_0" / "view0.png"])
+    remaining = [h.path for h in writer.query(query, k=4)]
+    assert "flower_0/view0.png" not in remaining and remaining[0] == "flower_0/view1.png"
+    writer.close()
 
 
 def test_open_errors(built, extractor, tmp_path):

@@ -49,7 +49,7 @@ def test_info(indexed):
     result = runner.invoke(app, ["info", "--json", "--index-dir", str(index_dir)])
     summary = json.loads(result.stdout)
     assert summary["images"] == 8 and summary["labels"] == 4 and summary["vocabulary"] == 30
-    assert summary["encoding"] == "paper" and summary["disk_bytes"] > 0
+    assert summary["encoding"] == "sqrt-tfidf" and summary["disk_bytes"] > 0
     from dalf_model.extractor import resolve_precision
 
     assert summary["precision"] == resolve_precision("auto")  # resolved when the index is created

@@ -27,7 +27,7 @@ def plot_accuracy_curves(results, path: Path) -> None:
     ks = np.arange(1, K_MAX + 1)
     for i, result in enumerate(results):
         colour = f"C{i}"
-        for encoding, style in (("paper", "-"), ("tfidf", "--")):
+        for encoding, style in (("paper", "-"), ("tfidf", "--"), ("sqrt-tfidf", ":")):
             if encoding in result.encodings:
                 r = result.encodings[encoding]
                 ax.plot(ks, r.accuracy_at_k, style, color=colour, marker="o" if style == "-" else None,

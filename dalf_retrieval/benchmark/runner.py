@@ -28,6 +28,7 @@ from dalf_model.weights import cache_dir
 from ..atomic import save_npz, write_atomically
 from ..bovw import ENCODINGS
 from ..engine import IndexConfig, RetrievalEngine
+from ..vocabulary import SAMPLES_PER_WORD
 from ..errors import NoFeaturesError, RetrievalError
 from ..methods import FeatureMethod
 from ..rerank import DEFAULT_SHORTLIST
@@ -46,6 +47,7 @@ class EncodingResult:
     rankings: dict[str, list[str]]  # query -> top K_MAX database keys
     map_at_k: float = 0.0  # mAP@K_MAX, percent
     query_ms: list[float] = field(default_factory=list)  # engine time per query (after extraction)
+    vocabulary: int = 0  # visual words the engine trained
 
 
 @dataclass
@@ -54,6 +56,9 @@ class MethodResult:
     seconds_per_image: float
     cached: bool
     encodings: dict[str, EncodingResult]
+
+
+PAPER_VOCABULARY, PAPER_SAMPLE = 300, 10_000  # the DALF paper's retrieval protocol
 
 
 def dataset_fingerprint(dataset: Dataset) -> str:
@@ -117,15 +122,25 @@ def extract_all(
 
 
 def evaluate(
-    dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig, rerank: int = DEFAULT_SHORTLIST
+    dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig,
+    rerank: int = DEFAULT_SHORTLIST, exact_vocabulary: bool = False,
 ) -> EncodingResult:
     """Index the database images' features in a real engine index built with ``config``,
     query it with every query's features through the engine's query path (re-ranking the
-    first ``rerank`` candidates, as ``query`` does by default), and score it."""
+    first ``rerank`` candidates, as ``query`` does by default), and score it. With
+    ``exact_vocabulary`` a database too small for ``config.vocab_size`` words is an error;
+    otherwise the vocabulary is as large as the engine makes it for this database."""
     with tempfile.TemporaryDirectory(prefix="dalf-benchmark-") as workdir:
         engine = RetrievalEngine.create(Path(workdir) / "index", config, method)
         try:
             engine.add_features([dataset.entries[k] for k in dataset.database], features, dataset.root)
+            words = engine.quantiser.size if engine.quantiser else 0
+            if exact_vocabulary and words != config.vocab_size:  # the engine sizes it by the descriptors it has
+                available = sum(len(features[k]) for k in dataset.database)
+                raise RetrievalError(
+                    f"{dataset.root}: too few descriptors for a vocabulary of {config.vocab_size} words"
+                    f" ({SAMPLES_PER_WORD} per word; the database images have {available})"
+                )
             rankings, query_ms = {}, []
             for query in dataset.queries:
                 start = time.perf_counter()
@@ -142,7 +157,7 @@ def evaluate(
     accuracies = accuracy_at_k(hits, relevant)
     return EncodingResult(
         [round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings,
-        round(mean_average_precision(hits, relevant), 4), query_ms,
+        round(mean_average_precision(hits, relevant), 4), query_ms, words,
     )
 
 
@@ -160,7 +175,7 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
         "methods": {
             r.name: {
                 **{e: {"auc": v.auc, "map": v.map_at_k, "accuracy_at_k": v.accuracy_at_k,
-                       "query_ms": latency(r, v)} for e, v in r.encodings.items()},
+                       "query_ms": latency(r, v), "vocabulary": v.vocabulary} for e, v in r.encodings.items()},
                 "seconds_per_image": round(r.seconds_per_image, 4),
                 "features_from_cache": r.cached,
             }
@@ -169,22 +184,24 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
     }
 
 
-def results_markdown(dataset: Dataset, results: list[MethodResult]) -> str:
+def results_markdown(dataset: Dataset, results: list[MethodResult], settings: dict) -> str:
     counts = dataset.counts()
+    shortlist = f"re-ranking a shortlist of {settings['rerank']}" if settings["rerank"] else "no re-ranking"
     lines = [
         f"Dataset `{dataset.root.name}`: {counts['objects']} objects, {counts['distractors']} distractors, "
-        f"{counts['queries']} queries, {counts['database']} database images.",
+        f"{counts['queries']} queries ({settings['query_masks']} masks), {counts['database']} database images; "
+        f"{shortlist}.",
         "",
-        "| method | encoding | " + " | ".join(f"Acc@{k}" for k in REPORTED_K)
+        "| method | encoding | words | " + " | ".join(f"Acc@{k}" for k in REPORTED_K)
         + " | AUC | mAP@20 | query ms (median / p95) | s / image |",
-        "|---|---|" + "---:|" * (len(REPORTED_K) + 4),
+        "|---|---|---:|" + "---:|" * (len(REPORTED_K) + 4),
     ]
     for r in results:
         for encoding, v in r.encodings.items():
             accs = " | ".join(f"{v.accuracy_at_k[k - 1]:.2f}" for k in REPORTED_K)
             ms = latency(r, v)
             lines.append(
-                f"| {r.name} | {encoding} | {accs} | **{v.auc:.2f}** | {v.map_at_k:.2f} | "
+                f"| {r.name} | {encoding} | {v.vocabulary} | {accs} | **{v.auc:.2f}** | {v.map_at_k:.2f} | "
                 f"{ms['median']:.0f} / {ms['p95']:.0f} | {r.seconds_per_image:.3f} |"
             )
     return "\n".join(lines) + "\n"
@@ -198,7 +215,7 @@ def write_outputs(out: Path, dataset: Dataset, results: list[MethodResult], sett
     paths = {name: out / name for name in ("results.json", "results.md", "accuracy_at_k.png", "retrievals.png")}
     payload = json.dumps(results_json(dataset, results, settings), indent=2)
     write_atomically(paths["results.json"], lambda tmp: tmp.write_text(payload))
-    table = results_markdown(dataset, results)
+    table = results_markdown(dataset, results, settings)
     write_atomically(paths["results.md"], lambda tmp: tmp.write_text(table))
     plot_accuracy_curves(results, paths["accuracy_at_k.png"])
     shown = next((r for r in results if r.name == "dalf"), results[0])
@@ -210,8 +227,8 @@ def run_benchmark(
     root: str | Path,
     method_names: list[str],
     out: str | Path,
-    vocab_size: int = 300,
-    sample: int = 10_000,
+    vocab_size: int | None = None,
+    sample: int | None = None,
     top_k: int = 1024,
     seed: int = 0,
     use_cache: bool = True,
@@ -221,13 +238,18 @@ def run_benchmark(
     query_masks: bool = True,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
     """Extract (or load cached) features per method, evaluate, write the outputs.
-    ``rerank=0`` with 300 words and 10,000 samples is the DALF paper's protocol. Without
+    ``vocab_size`` and ``sample`` default to the engine's; ``rerank=0`` with
+    ``PAPER_VOCABULARY`` words and ``PAPER_SAMPLE`` samples (the ``paper`` encoding's row) is
+    the DALF paper's protocol. Without
     ``query_masks`` the queries are whole photos, as users take them, against the masked
     database."""
     from .dataset import load_dataset
     from ..methods import make_method
 
     dataset = load_dataset(root)
+    exact_vocabulary = vocab_size is not None
+    vocab_size = IndexConfig.vocab_size if vocab_size is None else vocab_size
+    sample = IndexConfig.sample if sample is None else sample
     if not method_names:
         raise RetrievalError("no methods given")
     methods = [make_method(name, top_k) for name in method_names]  # fail early on a bad name
@@ -245,11 +267,11 @@ def run_benchmark(
                 method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
                 encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin,
             )
-            encodings[encoding] = evaluate(dataset, method, features, config, rerank)
+            encodings[encoding] = evaluate(dataset, method, features, config, rerank, exact_vocabulary)
         results.append(MethodResult(method.name, per_image, cached, encodings))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
         "mask_margin": mask_margin, "rerank": rerank, "query_masks": "use" if query_masks else "none",
-        "k_max": K_MAX, "encoding_shown": "paper",
+        "k_max": K_MAX, "encoding_shown": IndexConfig.encoding,
     }
     return results, write_outputs(Path(out), dataset, results, settings)
