@@ -194,6 +194,7 @@ def query(
     mask: Optional[Path] = typer.Option(None, help="Object mask of the query image."),
     index_dir: Path = INDEX_DIR,
     rerank: int = typer.Option(DEFAULT_SHORTLIST, help="Re-score this many first-stage candidates by verified local matches (0: the paper's plain BoVW ranking)."),
+    expand: bool = typer.Option(False, "--expand", help="Query expansion from verified results: a second search with the best verified hits added to the query (slower, finds more views)."),
     explain: Optional[Path] = typer.Option(None, help="Write a picture of the verified matches with each hit into this folder."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
@@ -204,10 +205,12 @@ def query(
         raise DALFError(f"-k must be positive, got {k}")
     if rerank < 0:
         raise DALFError(f"--rerank must be >= 0, got {rerank}")
+    if expand and rerank == 0:
+        raise DALFError("--expand needs re-ranking; drop --rerank 0")
     if not image.is_file():
         raise DALFError(f"{image}: no such file")
     engine = RetrievalEngine.open(index_dir)
-    hits = engine.query(image, k=k, mask=mask, rerank=rerank)
+    hits = engine.query(image, k=k, mask=mask, rerank=rerank, expand=expand)
     if explain is not None:
         from dalf_retrieval.rerank.pair import explain_hits
 
@@ -355,6 +358,7 @@ def benchmark(
     rerank: int = typer.Option(DEFAULT_SHORTLIST, help="Re-score this many first-stage candidates per query, as 'query' does."),
     protocol: str = typer.Option("engine", help="engine (the engine's query path with its defaults) or paper (300 words, 10,000 samples, no re-ranking)."),
     query_masks: str = typer.Option("use", help="use: queries inside their masks; none: whole query photos against the masked database."),
+    expand: bool = typer.Option(False, "--expand", help="Query with expansion from verified results, as 'query --expand' does."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Accuracy@K and AUC of each method on DATASET, through the engine's query path."""
@@ -364,6 +368,8 @@ def benchmark(
         raise DALFError(f"unknown protocol {protocol!r}; choose engine or paper")
     if protocol == "paper":
         vocab_size, sample, rerank = PAPER_VOCABULARY, PAPER_SAMPLE, 0
+        if expand:
+            raise DALFError("--expand needs re-ranking, which the paper's protocol does not have")
     if query_masks not in ("use", "none"):
         raise DALFError(f"unknown --query-masks {query_masks!r}; choose use or none")
     names = [m.strip() for m in methods.split(",") if m.strip()]
@@ -371,7 +377,7 @@ def benchmark(
     with _method_bars(quiet) as progress_for:
         results, paths = run_benchmark(
             dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin, rerank,
-            query_masks == "use",
+            query_masks == "use", expand,
         )
     typer.echo(paths["results.md"].read_text())
     for r in results:

@@ -32,6 +32,7 @@ from .bovw import ENCODINGS, encode, inverse_document_frequency
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
 from .rerank import DEFAULT_SHORTLIST
+from .rerank import expansion
 from .rerank import rerank as shortlist_rerank
 from .methods import ENGINE_METHODS, DALFMethod, FeatureMethod, make_method
 from .scan import ImageEntry, entry_for, mask_for, scan_images
@@ -501,18 +502,19 @@ class RetrievalEngine:
     # querying --------------------------------------------------------------------------------
     def query(
         self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None,
-        rerank: int = DEFAULT_SHORTLIST,
+        rerank: int = DEFAULT_SHORTLIST, expand: bool = False,
     ) -> list[Hit]:
         """The ``k`` most similar indexed images (fewer if the index holds fewer).
 
         Like indexing, a query file's ``<stem>.mask.png`` beside it is its mask unless
         ``mask`` is given. The first ``rerank`` candidates are re-scored by verified local
-        matches (``query_features``).
+        matches, and with ``expand`` the query is expanded by its verified results
+        (``query_features``).
         """
-        self._ready_to_query(k, rerank)
+        self._ready_to_query(k, rerank, expand)
         features = self.query_image_features(image, mask)
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
-        return self._search(features, k, name, rerank)
+        return self._search(features, k, name, rerank, expand)
 
     def query_image_features(
         self, image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None = None
@@ -533,16 +535,19 @@ class RetrievalEngine:
     def _stored_features(self, row: dict) -> Features:
         return self.features.load(row["sha256"], (row["height"], row["width"]))
 
-    def query_features(self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST) -> list[Hit]:
+    def query_features(
+        self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST, expand: bool = False
+    ) -> list[Hit]:
         """The query path after extraction: ``query`` ends here, and the benchmark queries
         its cached features through it. The first ``rerank`` candidates of the first stage
-        are re-scored by verified local matches (0: the first stage alone). ``name``
+        are re-scored by verified local matches (0: the first stage alone); ``expand``
+        adds query expansion from verified results (``rerank.expansion``). ``name``
         prefixes the no-features error."""
-        self._ready_to_query(k, rerank)
-        return self._search(features, k, name, rerank)
+        self._ready_to_query(k, rerank, expand)
+        return self._search(features, k, name, rerank, expand)
 
-    def _search(self, features: Features, k: int, name: str, rerank: int) -> list[Hit]:
-        """First stage, then re-ranking; the caller has checked ``_ready_to_query``."""
+    def _search(self, features: Features, k: int, name: str, rerank: int, expand: bool = False) -> list[Hit]:
+        """First stage, then re-ranking (and expansion); the caller has checked ``_ready_to_query``."""
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.config.method.upper()} keypoints found (inside the mask); cannot query")
         index, idf, _ = self._encoded()
@@ -560,18 +565,30 @@ class RetrievalEngine:
 
             head = shortlist_rerank(features, found[:rerank], load)
             verified = {image_id: count for image_id, _, count in head}
-            found = [(image_id, score) for image_id, score, _ in head] + found[rerank:]
+            anchors = expansion.trusted(head) if expand else []
+            if anchors:
+                expanded = expansion.expanded_vector(vector, index.vectors(anchors))
+                shortlisted = [image_id for image_id, _, _ in head]
+                more_scores, more_ids = index.search(expanded, rerank + len(shortlisted))
+                new = [(int(i), float(s)) for i, s in zip(more_ids, more_scores) if int(i) not in verified][:rerank]
+                rows.update(self.store.images_by_id([i for i, _ in new if i not in rows]))
+                candidates = dict(zip(shortlisted, (float(s) for s in index.vectors(shortlisted) @ expanded[0])))
+                candidates.update((i, s) for i, s in new if i in rows)  # up to rerank new candidates
+                head = expansion.rescore(features, list(candidates.items()), verified, anchors[0], load)
+            found = [(image_id, score) for image_id, score, _ in head] + [f for f in found[rerank:] if f[0] not in verified]
         return [
             Hit(i, rows[i]["path"], rows[i]["label"], score, rank, verified.get(i))
             for rank, (i, score) in enumerate(found[:k], 1)
         ]
 
-    def _ready_to_query(self, k: int, rerank: int) -> None:
+    def _ready_to_query(self, k: int, rerank: int, expand: bool = False) -> None:
         """Fail before any work when a query cannot be answered; pick up other writers' changes."""
         if k <= 0:
             raise RetrievalError(f"k must be positive, got {k}")
         if rerank < 0:
             raise RetrievalError(f"rerank must be >= 0, got {rerank}")
+        if expand and rerank == 0:
+            raise RetrievalError("query expansion uses verified results: it needs re-ranking (rerank > 0)")
         self._refresh()
         if self.quantiser is None:
             raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")

@@ -82,3 +82,9 @@ class VectorIndex:
         scores, ids = self.index.search(np.ascontiguousarray(vector.reshape(1, -1), np.float32), k)
         keep = ids[0] >= 0
         return scores[0][keep], ids[0][keep]
+
+    def vectors(self, ids: list[int]) -> np.ndarray:
+        """The stored vectors of ``ids`` (len(ids) x dim), as searched."""
+        if not ids:
+            return np.zeros((0, self.index.d), np.float32)
+        return np.stack([self.index.reconstruct(int(i)) for i in ids])

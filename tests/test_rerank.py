@@ -12,6 +12,7 @@ from dalf_model.image_io import load_image, load_mask
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import RetrievalError
 from dalf_retrieval.rerank import verified_matches
+from dalf_retrieval.rerank.expansion import MIN_VERIFIED, expanded_vector, trusted
 from dalf_retrieval.rerank.matching import mutual_matches
 from dalf_retrieval.rerank.verify import consistent_matches
 from dalf_retrieval.scan import scan_images
@@ -113,3 +114,35 @@ def test_rerank_argument_and_a_vanished_candidate(views, extractor, tiny_dataset
             engine.features.remove(row["sha256"])
     hits = engine.query_features(query, k=3)
     assert hits[0].path == entries[1].key and all(h.verified == 0 for h in hits[1:])
+
+
+def test_expansion_trusts_only_verified_results():
+    ranked = [(1, 30.5, 30), (2, 10.2, 10), (3, 25.1, MIN_VERIFIED), (4, 90.0, 90)]
+    assert trusted(ranked) == [1, 3]  # the first EXPANSION_IMAGES, verified enough
+    vector = np.array([[1.0, 0.0, 0.0]], np.float32)
+    grown = expanded_vector(vector, np.array([[0.0, 1.0, 0.0]], np.float32))
+    assert np.allclose(grown, [[2 ** -0.5, 2 ** -0.5, 0.0]])
+
+
+def test_query_expansion_in_the_engine(views, extractor, tiny_dataset, tmp_path):
+    entries = scan_images(tiny_dataset)
+    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=20, sample=1500), extractor)
+    database = [e for e in entries if not e.key.endswith("view00.png")]
+    engine.add_features(database, views, tiny_dataset)
+    label = sorted(e.label for e in database)[0]
+    query = views[f"{label}/view00.png"]
+    plain = engine.query_features(query, k=len(database), rerank=1)
+    assert sum(h.verified is not None for h in plain) == 1
+    expanded = engine.query_features(query, k=len(database), rerank=1, expand=True)
+    assert expanded[0].label == label and expanded[0].verified >= MIN_VERIFIED
+    assert sum(h.verified is not None for h in expanded) > 1  # the expanded search's shortlist was verified too
+    assert sorted(h.path for h in expanded) == sorted(h.path for h in plain)  # nothing lost, nothing twice
+    rng = np.random.default_rng(1)
+    noise = rng.normal(size=(300, 128)).astype(np.float32)
+    unrelated = Features(rng.uniform(0, 200, (300, 2)).astype(np.float32), np.zeros(300, np.float32),
+                         noise / np.linalg.norm(noise, axis=1, keepdims=True), (150, 200))
+    unexpanded = engine.query_features(unrelated, k=5, rerank=5)
+    assert max(h.verified for h in unexpanded) < MIN_VERIFIED  # nothing to trust: no expansion
+    assert engine.query_features(unrelated, k=5, rerank=5, expand=True) == unexpanded
+    with pytest.raises(RetrievalError, match="needs re-ranking"):
+        engine.query_features(query, rerank=0, expand=True)

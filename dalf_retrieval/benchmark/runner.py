@@ -123,7 +123,7 @@ def extract_all(
 
 def evaluate(
     dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig,
-    rerank: int = DEFAULT_SHORTLIST, exact_vocabulary: bool = False,
+    rerank: int = DEFAULT_SHORTLIST, exact_vocabulary: bool = False, expand: bool = False,
 ) -> EncodingResult:
     """Index the database images' features in a real engine index built with ``config``,
     query it with every query's features through the engine's query path (re-ranking the
@@ -145,7 +145,7 @@ def evaluate(
             for query in dataset.queries:
                 start = time.perf_counter()
                 try:
-                    rankings[query] = [hit.path for hit in engine.query_features(features[query], K_MAX, rerank=rerank)]
+                    rankings[query] = [hit.path for hit in engine.query_features(features[query], K_MAX, rerank=rerank, expand=expand)]
                 except NoFeaturesError:
                     rankings[query] = []  # no features: no ranking
                 query_ms.append(1000 * (time.perf_counter() - start))
@@ -187,6 +187,8 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
 def results_markdown(dataset: Dataset, results: list[MethodResult], settings: dict) -> str:
     counts = dataset.counts()
     shortlist = f"re-ranking a shortlist of {settings['rerank']}" if settings["rerank"] else "no re-ranking"
+    if settings.get("expand"):
+        shortlist += ", query expansion from verified results"
     lines = [
         f"Dataset `{dataset.root.name}`: {counts['objects']} objects, {counts['distractors']} distractors, "
         f"{counts['queries']} queries ({settings['query_masks']} masks), {counts['database']} database images; "
@@ -236,13 +238,14 @@ def run_benchmark(
     mask_margin: int = 0,
     rerank: int = DEFAULT_SHORTLIST,
     query_masks: bool = True,
+    expand: bool = False,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
     """Extract (or load cached) features per method, evaluate, write the outputs.
     ``vocab_size`` and ``sample`` default to the engine's; ``rerank=0`` with
     ``PAPER_VOCABULARY`` words and ``PAPER_SAMPLE`` samples (the ``paper`` encoding's row) is
     the DALF paper's protocol. Without
     ``query_masks`` the queries are whole photos, as users take them, against the masked
-    database."""
+    database. ``expand`` queries with expansion from verified results."""
     from .dataset import load_dataset
     from ..methods import make_method
 
@@ -267,11 +270,11 @@ def run_benchmark(
                 method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
                 encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin,
             )
-            encodings[encoding] = evaluate(dataset, method, features, config, rerank, exact_vocabulary)
+            encodings[encoding] = evaluate(dataset, method, features, config, rerank, exact_vocabulary, expand)
         results.append(MethodResult(method.name, per_image, cached, encodings))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
-        "mask_margin": mask_margin, "rerank": rerank, "query_masks": "use" if query_masks else "none",
+        "mask_margin": mask_margin, "rerank": rerank, "expand": expand, "query_masks": "use" if query_masks else "none",
         "k_max": K_MAX, "encoding_shown": IndexConfig.encoding,
     }
     return results, write_outputs(Path(out), dataset, results, settings)
