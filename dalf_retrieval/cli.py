@@ -285,16 +285,26 @@ def remove(paths: list[str] = typer.Argument(..., help="Image files (or their in
 @cli_errors
 def bench_retrieval(
     search_size: int = typer.Option(100_000, help="Synthetic histograms to search over."),
+    search_words: int = typer.Option(2000, help="Visual words of the synthetic histograms (the engine's default: 2000; the paper's: 300)."),
     indexing: bool = typer.Option(True, help="Also time indexing and queries on generated 640x480 images."),
+    rerank_images: int = typer.Option(10_000, help="Images in the index the re-ranked vs plain query is timed on (0: skip)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
-    """Time search alone (exact vs HNSW), indexing overhead, and query latency."""
+    """Time search alone (exact vs HNSW), indexing overhead, and query latency with and without re-ranking."""
     from dalf_retrieval.benchmark import speed as bench
 
+    if rerank_images < 0:
+        raise DALFError(f"--rerank-images must be >= 0, got {rerank_images}")
     with console.status("timing search..."):
-        search = bench.bench_search(search_size)
+        search = bench.bench_search(search_size, search_words)
     with console.status("timing indexing and queries..."):
         figures = bench.bench_indexing() if indexing else None
-    typer.echo(bench.format_report(search, figures))
+    scale = None
+    if rerank_images:
+        bar, update = _progress_bar(f"index of {rerank_images}", quiet)
+        with bar:
+            scale = bench.bench_rerank_at_scale(rerank_images, progress=update)
+    typer.echo(bench.format_report(search, figures, scale))
 
 
 DEFAULT_REAL = Path("../shared/data/real")

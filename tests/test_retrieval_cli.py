@@ -42,6 +42,10 @@ def test_query_text_and_json(indexed):
     assert [h["rank"] for h in hits] == [1, 2] and hits[0]["verified"] > hits[1]["verified"]
     assert set(hits[0]) == {"rank", "id", "score", "verified", "path", "label"}
     assert hits[0]["path"] == "flower_1/view0.png" and hits[0]["label"] == "flower_1"
+    expanded = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--expand", "--json", "--index-dir", str(index_dir)])
+    assert expanded.exit_code == 0, expanded.output
+    hits = json.loads(expanded.stdout)
+    assert hits[0]["path"] == "flower_1/view0.png" and len(hits) == 8 and all(h["verified"] is not None for h in hits)
 
 
 def test_info(indexed):
@@ -66,6 +70,7 @@ def test_info(indexed):
         (["index", "{tmp}/nothing", "--index-dir", "{tmp}/new"], "nothing: not a directory"),
         (["index", "{db}", "--index-dir", "{index}", "--vocab-size", "12"], "built with vocab_size=30"),
         (["remove", "nope.png", "--index-dir", "{index}"], "not in the index: nope.png"),
+        (["query", "{db}/flower_1/view0.png", "--expand", "--rerank", "0", "--index-dir", "{index}"], "--expand needs re-ranking"),
     ],
 )
 def test_errors_are_one_line(indexed, tmp_path, args, message):

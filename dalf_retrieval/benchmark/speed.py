@@ -11,11 +11,14 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from dalf_model import Features
 from dalf_model.image_io import load_image
 
 from ..bovw import encode, inverse_document_frequency
@@ -23,6 +26,7 @@ from ..engine import IndexConfig, RetrievalEngine
 from ..methods import DALFMethod, FeatureMethod
 from ..rerank import DEFAULT_SHORTLIST
 from ..samples import make_sample_collection
+from ..scan import entry_for
 from ..vector_index import VectorIndex
 
 
@@ -30,6 +34,7 @@ from ..vector_index import VectorIndex
 class SearchFigures:
     kind: str
     images: int
+    words: int
     build_seconds: float
     median_ms: float
     views_found: float  # share of an object's other views found in the top 10
@@ -44,10 +49,11 @@ def synthetic_histograms(objects: int, views: int, words: int, keypoints: int, s
     return np.stack([rng.multinomial(keypoints, p) for p in mixture]).astype(np.uint32)
 
 
-def bench_search(images: int = 100_000, words: int = 300, queries: int = 200, views: int = 5) -> list[SearchFigures]:
-    """Median single-query search time, exact and HNSW, over ``images`` tf-idf vectors."""
+def bench_search(images: int = 100_000, words: int = IndexConfig.vocab_size, queries: int = 200, views: int = 5) -> list[SearchFigures]:
+    """Median single-query search time, exact and HNSW, over ``images`` vectors encoded as
+    the engine encodes (``IndexConfig.encoding``)."""
     counts = synthetic_histograms(images // views, views, words, 800)
-    vectors = encode(counts, "tfidf", inverse_document_frequency(counts))
+    vectors = encode(counts, IndexConfig.encoding, inverse_document_frequency(counts))
     ids = np.arange(len(vectors), dtype=np.int64)
     picks = np.random.default_rng(1).choice(len(vectors), queries, replace=False)
     results = []
@@ -63,7 +69,7 @@ def bench_search(images: int = 100_000, words: int = 300, queries: int = 200, vi
             first = q // views * views
             others = [j for j in range(first, first + views) if j != q]
             found.append(np.isin(others, top).mean())
-        results.append(SearchFigures(kind, len(vectors), build, 1000 * statistics.median(times), float(np.mean(found))))
+        results.append(SearchFigures(kind, len(vectors), words, build, 1000 * statistics.median(times), float(np.mean(found))))
     return results
 
 
@@ -128,8 +134,88 @@ def bench_indexing(objects_per_photo: int = 4, views: int = 4, size: tuple[int, 
     )
 
 
-def format_report(search: list[SearchFigures], indexing: IndexingFigures | None) -> str:
-    lines = ["search alone (synthetic tf-idf histograms, 300 words, one query at a time)"]
+@dataclass(frozen=True)
+class RerankScaleFigures:
+    images: int
+    keypoints: float  # mean stored keypoints per image
+    build_seconds: float  # add_features in batches (vocabulary, vectors included), features given
+    plain_ms: list[float]  # warm query, first stage alone, extraction included
+    reranked_ms: list[float]  # the same query re-ranking DEFAULT_SHORTLIST candidates
+    plain_found: int  # of the query's SCALE_VIEWS views, how many the plain top SCALE_VIEWS holds
+    reranked_found: int  # the same, re-ranked
+
+
+SCALE_BATCH = 1000  # images added per add_features call by bench_rerank_at_scale
+SCALE_VIEWS = 8  # images per synthetic object
+
+
+def jittered(features: Features, rng: np.random.Generator) -> Features:
+    """Another view's worth of features near ``features``: descriptors moved by noise
+    (and re-normalised), keypoints by about a pixel."""
+    descriptors = features.descriptors + rng.normal(0, 0.02, features.descriptors.shape).astype(np.float32)
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    keypoints = features.keypoints + rng.normal(0, 1.0, features.keypoints.shape).astype(np.float32)
+    return Features(keypoints, features.scores, descriptors, features.image_size)
+
+
+def disguised(features: Features, rng: np.random.Generator) -> Features:
+    """A different object with the same statistics: descriptors under a random rotation of
+    descriptor space, keypoints dealt to other descriptors."""
+    rotation, _ = np.linalg.qr(rng.normal(size=(features.descriptors.shape[1],) * 2))
+    descriptors = (features.descriptors @ rotation.astype(np.float32)).astype(np.float32)
+    keypoints = features.keypoints[rng.permutation(len(features))]
+    return Features(keypoints, features.scores, descriptors, features.image_size)
+
+
+def bench_rerank_at_scale(images: int = 10_000, repeats: int = 7, progress: Callable[[int, int, str], None] | None = None) -> RerankScaleFigures:
+    """A warm query with and without re-ranking over an index of ``images`` images, built
+    by the engine from the DALF features of 16 generated 640x480 views: objects of
+    ``SCALE_VIEWS`` jittered copies each, the first one per real view, the rest disguised
+    (``disguised``) so that a query's shortlist holds its own views and unrelated ones, as
+    in a real collection. Each synthetic image gets a small file (the engine hashes files)."""
+    method = DALFMethod()
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        views = make_sample_collection(Path(tmp) / "views", 4, 4, (640, 480))
+        real = [method.extract(load_image(path), None) for path in views]
+        root = Path(tmp) / "db"
+        engine = RetrievalEngine.create(Path(tmp) / "idx", IndexConfig(search="exact"), method)
+        build, base = 0.0, real[0]
+        for first in range(0, images, SCALE_BATCH):  # in batches: 10,000 images' features are 4 GB
+            entries, given = [], {}
+            for i in range(first, min(first + SCALE_BATCH, images)):
+                obj = i // SCALE_VIEWS
+                if i % SCALE_VIEWS == 0:
+                    base = real[obj] if obj < len(real) else disguised(real[obj % len(real)], rng)
+                folder = root / f"object_{obj:05d}"
+                folder.mkdir(parents=True, exist_ok=True)
+                path = folder / f"view_{i % SCALE_VIEWS}.png"
+                cv2.imwrite(str(path), np.frombuffer(i.to_bytes(4, "little"), np.uint8).reshape(1, 4))
+                entry = entry_for(path, root)
+                entries.append(entry)
+                given[entry.key] = jittered(base, rng)
+            start = time.perf_counter()
+            engine.add_features(entries, given, root)
+            build += time.perf_counter() - start
+            if progress:
+                progress(first + len(entries), images, entries[-1].key)
+        query = views[1]
+        engine.query(query)  # warm: vectors loaded, kernels chosen
+        plain, reranked, found = [], [], {}
+        for _ in range(repeats):  # interleaved, so both see the same machine
+            for rerank, times in ((0, plain), (DEFAULT_SHORTLIST, reranked)):
+                start = time.perf_counter()
+                hits = engine.query(query, k=SCALE_VIEWS, rerank=rerank)
+                times.append(1000 * (time.perf_counter() - start))
+                found[rerank > 0] = sum(hit.label == "object_00001" for hit in hits)  # views[1]'s object
+        engine.close()
+    keypoints = float(np.mean([len(f) for f in real]))
+    return RerankScaleFigures(images, keypoints, build, plain, reranked, found[False], found[True])
+
+
+def format_report(search: list[SearchFigures], indexing: IndexingFigures | None, scale: RerankScaleFigures | None = None) -> str:
+    words = f"{search[0].words} words, " if search else ""
+    lines = [f"search alone (synthetic {IndexConfig.encoding} histograms, {words}one query at a time)"]
     lines.append(f"{'kind':<6} {'images':>8} {'build s':>8} {'median ms':>10} {'views found':>12}")
     for s in search:
         lines.append(f"{s.kind:<6} {s.images:>8} {s.build_seconds:>8.1f} {s.median_ms:>10.3f} {s.views_found:>11.1%}")
@@ -145,6 +231,17 @@ def format_report(search: list[SearchFigures], indexing: IndexingFigures | None)
             f"query: warm API {i.warm_query_ms:.0f} ms (median, re-ranking {min(DEFAULT_SHORTLIST, i.images)} candidates) vs "
             f"{i.plain_query_ms:.0f} ms without ({i.warm_query_ms / i.plain_query_ms:.2f}x, extraction included), "
             f"CLI end to end {i.cli_query_seconds:.2f} s (model load included)",
+        ]
+    if scale is not None:
+        plain, reranked = statistics.median(scale.plain_ms), statistics.median(scale.reranked_ms)
+        lines += [
+            "",
+            f"re-ranking at scale: {scale.images} images ({scale.keypoints:.0f} keypoints each; objects of {SCALE_VIEWS} "
+            f"jittered copies of 640x480 views' features), index built in {scale.build_seconds:.0f} s",
+            f"warm query, extraction included: plain {plain:.0f} ms (p95 {np.percentile(scale.plain_ms, 95):.0f}), "
+            f"re-ranking {DEFAULT_SHORTLIST} candidates {reranked:.0f} ms (p95 {np.percentile(scale.reranked_ms, 95):.0f}): "
+            f"{reranked / plain:.2f}x; the query's {SCALE_VIEWS} views in its top {SCALE_VIEWS}: "
+            f"{scale.plain_found} plain, {scale.reranked_found} re-ranked",
         ]
     return "\n".join(lines)
 
