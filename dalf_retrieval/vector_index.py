@@ -1,10 +1,13 @@
 """FAISS inner-product search over encoded histograms; FAISS ids are SQLite image ids.
 
 Two structures, both over the exact (float32) vectors:
-- ``exact``: brute force (``IndexFlatIP``); about 10 ms a query at 100,000 images on 2 cores.
-- ``hnsw``: an HNSW graph (M=32); about 1 ms a query at 100,000 images, approximate: on
-  clustered synthetic histograms it finds 99.9% of what exact search finds in the top 10.
-``auto`` picks ``hnsw`` from ``HNSW_MIN_IMAGES`` images on. The index is rebuilt from
+- ``exact``: brute force (``IndexFlatIP``); memory-bound, about 130 ms a query at 100,000
+  images of 2,000 words on 2 cores (8.5 ms at 300 words).
+- ``hnsw``: an HNSW graph (M=32); a few ms a query, approximate. With 2,000 words it needs
+  efSearch 512 to find 98% of what exact search finds (128 found 61-81%), and its build takes
+  minutes at 100,000 images, after every change.
+``auto`` picks ``hnsw`` from ``HNSW_MIN_IMAGES`` images on: below that, exact search costs
+less than extracting the query's features. The index is rebuilt from
 SQLite after every change (tf-idf weights depend on the whole collection), so FAISS never
 has to delete, and ids never shift.
 """
@@ -19,8 +22,8 @@ import numpy as np
 from .atomic import write_atomically
 
 SEARCH_KINDS = ("auto", "exact", "hnsw")
-HNSW_MIN_IMAGES = 50_000
-HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
+HNSW_MIN_IMAGES = 200_000
+HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 512
 
 
 def resolve_kind(kind: str, size: int) -> str:
