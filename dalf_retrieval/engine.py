@@ -29,7 +29,7 @@ from dalf_model.weights import file_sha256
 from . import __version__
 from .atomic import save_npy
 from .bovw import ENCODINGS, encode, inverse_document_frequency
-from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
+from .errors import DamagedIndexError, IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
 from .rerank import DEFAULT_SHORTLIST
 from .rerank import expansion
@@ -43,6 +43,7 @@ from .vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH, Quantiser, sample_e
 logger = logging.getLogger(__name__)
 
 DB_FILE, VECTORS_FILE, FEATURES_DIR, LOCK_FILE = "index.sqlite", "vectors.faiss", "features", "index.lock"
+CREATING_FILE = "index.creating"  # present from before the database exists until its description is written
 Progress = Callable[[int, int, str], None]
 MethodSource = FeatureMethod | DALFExtractor | None
 
@@ -57,7 +58,7 @@ class IndexConfig:
     encoding: str = "sqrt-tfidf"  # "sqrt-tfidf" (measured best with 2000 words), "tfidf" or "paper"
     top_k: int = 1024  # keypoints per image
     seed: int = 0  # K-Means and sampling seed
-    search: str = "auto"  # "exact", "hnsw" (approximate, fast) or "auto" (hnsw from 50,000 images)
+    search: str = "auto"  # "exact", "hnsw" (approximate, fast) or "auto" (hnsw from 200,000 images)
     precision: str = "auto"  # DALF: "float32", "bfloat16" (fast) or "auto" (whichever measured faster)
     mask_margin: int = 0  # keep keypoints this many pixels inside their mask (0: the paper's protocol)
 
@@ -84,19 +85,42 @@ class Hit:
     verified: int | None = None  # verified local matches with the query (None: not re-ranked)
 
 
-def index_exists(directory: Path) -> bool:
-    """Whether ``directory`` holds a completely created index (its description written)."""
+def index_state(directory: Path) -> str:
+    """What ``directory`` holds: "absent" (no database), "creating" (a creation was cut
+    short: the marker written before anything else is still there), "ready" (a completely
+    created index), or else why its database is no usable index."""
+    if directory.exists() and not directory.is_dir():
+        return "not a directory"
+    if (directory / CREATING_FILE).exists():
+        return "creating"
     path = directory / DB_FILE
-    if not path.is_file():
-        return False
+    if not path.exists():
+        return "absent"
     try:
         connection = sqlite3.connect(path.absolute().as_uri() + "?mode=ro", uri=True)
         try:
-            return connection.execute("select 1 from index_info where key = 'format_version'").fetchone() is not None
+            ours = connection.execute("select 1 from sqlite_master where type = 'table' and name = 'index_info'").fetchone()
+            found = ours and connection.execute("select 1 from index_info where key = 'format_version'").fetchone()
         finally:
             connection.close()
-    except sqlite3.Error:
-        return False
+    except sqlite3.Error as err:
+        return f"{DB_FILE} is damaged or not an SQLite database ({err})"
+    return "ready" if found else f"{DB_FILE} is not a dalf-retrieval index (no format_version recorded)"
+
+
+def index_exists(directory: Path) -> bool:
+    """Whether ``directory`` holds a completely created index."""
+    return index_state(directory) == "ready"
+
+
+def _refuse_unusable(directory: Path, state: str) -> None:
+    """Raise for a state that is neither absent, nor cut short, nor ready."""
+    if state == "not a directory":
+        raise RetrievalError(f"{directory}: not a directory")
+    if state not in ("absent", "creating", "ready"):
+        raise DamagedIndexError(
+            f"{directory}: {state}; it was left untouched: move it away, or use another index directory"
+        )
 
 
 def writer_lock(directory: Path):
@@ -106,7 +130,10 @@ def writer_lock(directory: Path):
         import fcntl
     except ImportError:
         return None
-    handle = open(directory / LOCK_FILE, "a")
+    try:
+        handle = open(directory / LOCK_FILE, "a")
+    except OSError as err:
+        raise RetrievalError(f"{directory}: cannot write to this index ({err.strerror}): it is read-only") from None
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
@@ -149,14 +176,14 @@ def as_method(method: FeatureMethod | DALFExtractor, config: IndexConfig) -> Fea
 class RetrievalEngine:
     """An index directory and the operations on it."""
 
-    def __init__(self, directory: Path, store: Store, config: IndexConfig, read_only: bool):
+    def __init__(self, directory: Path, store: Store, config: IndexConfig, read_only: bool, lock=None):
         self.directory = directory
         self.store = store
         self.config = config
         self.read_only = read_only
         self._method: FeatureMethod | None = None
         self.features = FeatureStore(directory / FEATURES_DIR)
-        self._lock = None if read_only else writer_lock(directory)
+        self._lock = lock if read_only or lock is not None else writer_lock(directory)
         self._quantiser: Quantiser | None = None
         self._vectors: tuple[VectorIndex, np.ndarray, int] | None = None  # index, idf, generation
 
@@ -167,28 +194,44 @@ class RetrievalEngine:
         method or DALF extractor) saves loading the one ``config`` names."""
         directory = Path(directory)
         validate(config)
-        if index_exists(directory):
-            raise RetrievalError(f"{directory}: an index exists here already; open it instead")
-        for leftover in (DB_FILE, DB_FILE + "-wal", DB_FILE + "-shm"):  # a creation cut short
-            (directory / leftover).unlink(missing_ok=True)
+        _refuse_unusable(directory, index_state(directory))
         if feature_method is None:
             precision = resolve_precision(config.precision) if config.method == "dalf" else "float32"
             feature_method = make_method(config.method, config.top_k, precision)
         method = as_method(feature_method, config)
         config = replace(config, precision=method.precision)
-        directory.mkdir(parents=True, exist_ok=True)
-        store = Store(directory / DB_FILE)
-        store.set_info(
-            format_version=FORMAT_VERSION,
-            package_version=__version__,
-            created_at=now(),
-            method_identity=method.identity,
-            **({"weights_sha256": method.identity} if config.method == "dalf" else {}),
-            generation=0,
-            vectors_generation=-1,
-            **asdict(config),
-        )
-        engine = cls(directory, store, config, read_only=False)
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise RetrievalError(f"{directory}: cannot create the index directory ({err.strerror})") from None
+        lock, store = writer_lock(directory), None  # the lock before anything is created or removed
+        try:
+            state = index_state(directory)  # again: another process may have created it meanwhile
+            if state == "ready":
+                raise RetrievalError(f"{directory}: an index exists here already; open it instead")
+            _refuse_unusable(directory, state)
+            (directory / CREATING_FILE).touch()
+            for leftover in (DB_FILE, DB_FILE + "-wal", DB_FILE + "-shm"):  # of a creation cut short
+                (directory / leftover).unlink(missing_ok=True)
+            store = Store(directory / DB_FILE)
+            store.set_info(
+                format_version=FORMAT_VERSION,
+                package_version=__version__,
+                created_at=now(),
+                method_identity=method.identity,
+                **({"weights_sha256": method.identity} if config.method == "dalf" else {}),
+                generation=0,
+                vectors_generation=-1,
+                **asdict(config),
+            )
+            (directory / CREATING_FILE).unlink()
+        except BaseException:
+            if store is not None:
+                store.close()
+            if lock is not None:
+                lock.close()
+            raise
+        engine = cls(directory, store, config, read_only=False, lock=lock)
         engine._method = method
         return engine
 
@@ -216,8 +259,12 @@ class RetrievalEngine:
         """Open an existing index; ``read_only`` (the default) never writes to it. A given
         ``feature_method`` must be the one the index was built with."""
         directory = Path(directory)
-        if not index_exists(directory):
+        state = index_state(directory)
+        if state == "absent":
             raise IndexNotFoundError(f"{directory}: no index here; build one with 'dalf-retrieve index DB_DIR'")
+        if state == "creating":
+            raise IndexNotFoundError(f"{directory}: the index's creation was cut short; run 'dalf-retrieve index DB_DIR' to create it")
+        _refuse_unusable(directory, state)
         store = Store(directory / DB_FILE, read_only=read_only)
         info = store.info()
         version = int(info.get("format_version", -1))
@@ -567,19 +614,29 @@ class RetrievalEngine:
             verified = {image_id: count for image_id, _, count in head}
             anchors = expansion.trusted(head) if expand else []
             if anchors:
-                expanded = expansion.expanded_vector(vector, index.vectors(anchors))
-                shortlisted = [image_id for image_id, _, _ in head]
-                more_scores, more_ids = index.search(expanded, rerank + len(shortlisted))
-                new = [(int(i), float(s)) for i, s in zip(more_ids, more_scores) if int(i) not in verified][:rerank]
-                rows.update(self.store.images_by_id([i for i, _ in new if i not in rows]))
-                candidates = dict(zip(shortlisted, (float(s) for s in index.vectors(shortlisted) @ expanded[0])))
-                candidates.update((i, s) for i, s in new if i in rows)  # up to rerank new candidates
-                head = expansion.rescore(features, list(candidates.items()), verified, anchors[0], load)
+                head = self._expanded(features, vector, anchors, head, verified, rows, rerank, load)
             found = [(image_id, score) for image_id, score, _ in head] + [f for f in found[rerank:] if f[0] not in verified]
         return [
             Hit(i, rows[i]["path"], rows[i]["label"], score, rank, verified.get(i))
             for rank, (i, score) in enumerate(found[:k], 1)
         ]
+
+    def _expanded(
+        self, features: Features, vector: np.ndarray, anchors: list[int], head: list[tuple[int, float, int]],
+        verified: dict[int, int], rows: dict[int, dict], rerank: int, load: Callable[[int], Features],
+    ) -> list[tuple[int, float, int]]:
+        """Query expansion (``rerank.expansion``): search again with the trusted ``anchors``
+        added to the query ``vector``, shortlist up to ``rerank`` new candidates, and re-score
+        them with the first shortlist ``head``. ``verified`` and ``rows`` gain the new ones."""
+        index, _, _ = self._encoded()
+        expanded = expansion.expanded_vector(vector, index.vectors(anchors))
+        shortlisted = [image_id for image_id, _, _ in head]
+        scores, ids = index.search(expanded, rerank + len(shortlisted))
+        new = [(int(i), float(s)) for i, s in zip(ids, scores) if int(i) not in verified][:rerank]
+        rows.update(self.store.images_by_id([i for i, _ in new if i not in rows]))
+        candidates = dict(zip(shortlisted, (float(s) for s in index.vectors(shortlisted) @ expanded[0])))
+        candidates.update((i, s) for i, s in new if i in rows)  # removed meanwhile: left out
+        return expansion.rescore(features, list(candidates.items()), verified, anchors[0], load)
 
     def _ready_to_query(self, k: int, rerank: int, expand: bool = False) -> None:
         """Fail before any work when a query cannot be answered; pick up other writers' changes."""

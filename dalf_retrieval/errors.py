@@ -21,3 +21,7 @@ class NoFeaturesError(RetrievalError):
 
 class VocabularyError(RetrievalError):
     """The vocabulary cannot be trained or is missing."""
+
+
+class DamagedIndexError(RetrievalError):
+    """The directory holds a database that is not a readable index; it is never replaced."""

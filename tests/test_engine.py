@@ -12,10 +12,11 @@ import pytest
 
 from dalf_retrieval.samples import make_sample_collection as make_collection
 from dalf_retrieval.bovw import inverse_document_frequency
-from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.engine import CREATING_FILE, IndexConfig, RetrievalEngine
 from dalf_retrieval.store import decode_words, encode_words
 from dalf_retrieval.vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH
 from dalf_retrieval.errors import (
+    DamagedIndexError,
     IncompatibleIndexError,
     IndexNotFoundError,
     NoFeaturesError,
@@ -395,7 +396,10 @@ def test_interrupted_creation_is_not_an_index(extractor, tmp_path):
 
     (tmp_path / "idx").mkdir()
     Store(tmp_path / "idx" / "index.sqlite").close()  # tables made, the description never written
-    with pytest.raises(IndexNotFoundError):
+    with pytest.raises(DamagedIndexError, match="not a dalf-retrieval index"):  # no marker: not ours to remove
+        RetrievalEngine.open(tmp_path / "idx")
+    (tmp_path / "idx" / CREATING_FILE).touch()  # as create leaves it when cut short
+    with pytest.raises(IndexNotFoundError, match="cut short"):
         RetrievalEngine.open(tmp_path / "idx")
     RetrievalEngine.create(tmp_path / "idx", CONFIG, extractor).close()
     RetrievalEngine.open(tmp_path / "idx", feature_method=extractor).close()

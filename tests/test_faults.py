@@ -1,0 +1,111 @@
+"""Faults that must never lose an index: a damaged or foreign database, an index directory
+that is a file, a creation cut short, two first builds at once."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import pytest
+from typer.testing import CliRunner
+
+from dalf_retrieval.cli import app
+from dalf_retrieval.engine import CREATING_FILE, IndexConfig, RetrievalEngine, index_state, writer_lock
+from dalf_retrieval.errors import DamagedIndexError, IndexNotFoundError, RetrievalError
+from dalf_retrieval.samples import make_sample_collection
+
+runner = CliRunner()
+CONFIG = IndexConfig(method="sift", vocab_size=10, sample=1000)
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory):
+    root = tmp_path_factory.mktemp("db")
+    make_sample_collection(root, objects_per_photo=2, views=2)
+    return root
+
+
+@pytest.fixture
+def built(collection, tmp_path):
+    directory = tmp_path / "idx"
+    engine = RetrievalEngine.create(directory, CONFIG)
+    engine.index_folder(collection)
+    engine.close()
+    return directory
+
+
+def snapshot(directory):
+    return {p.relative_to(directory): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def cli(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    assert "Traceback" not in result.output
+    return result
+
+
+def test_a_damaged_database_is_refused_and_left_untouched(built, collection):
+    with open(built / "index.sqlite", "r+b") as db:
+        db.write(b"\0" * 16)  # the SQLite header
+    before = snapshot(built)
+    assert index_state(built).startswith("index.sqlite is damaged")
+    with pytest.raises(DamagedIndexError, match="damaged or not an SQLite database.*left untouched"):
+        RetrievalEngine.open(built)
+    with pytest.raises(DamagedIndexError):
+        RetrievalEngine.open_or_create(built, method="sift", vocab_size=10, sample=1000)
+    for command in (["index", collection, "--index-dir", built, "--method", "sift", "-q"],
+                    ["query", collection / "flower_0" / "view0.png", "--index-dir", built],
+                    ["info", "--index-dir", built]):
+        result = cli(*command)
+        assert result.exit_code == 1 and "left untouched" in result.output
+        assert len(result.output.strip().splitlines()) == 1
+    assert snapshot(built) == before  # nothing deleted, nothing rewritten
+
+
+def test_a_foreign_database_is_not_replaced(tmp_path, collection):
+    directory = tmp_path / "idx"
+    directory.mkdir()
+    other = sqlite3.connect(directory / "index.sqlite")
+    other.execute("create table notes (text)")
+    other.execute("insert into notes values ('mine')")
+    other.commit()
+    other.close()
+    result = cli("index", collection, "--index-dir", directory, "--method", "sift", "-q")
+    assert result.exit_code == 1 and "not a dalf-retrieval index" in result.output
+    assert sqlite3.connect(directory / "index.sqlite").execute("select text from notes").fetchall() == [("mine",)]
+
+
+def test_an_index_directory_that_is_a_file(tmp_path, collection):
+    path = tmp_path / "file"
+    path.write_text("not a folder")
+    for command in (["index", collection, "--index-dir", path, "-q"], ["query", collection / "flower_0" / "view0.png", "--index-dir", path]):
+        result = cli(*command)
+        assert result.exit_code == 1 and f"{path}: not a directory" in result.output
+    assert path.read_text() == "not a folder"
+
+
+def test_a_creation_cut_short_is_detected_and_redone(tmp_path, collection):
+    directory = tmp_path / "idx"
+    directory.mkdir()
+    (directory / CREATING_FILE).touch()
+    sqlite3.connect(directory / "index.sqlite").execute("create table images (id)").connection.close()
+    with pytest.raises(IndexNotFoundError, match="creation was cut short"):
+        RetrievalEngine.open(directory)
+    engine = RetrievalEngine.open_or_create(directory, method="sift", vocab_size=10, sample=1000)
+    assert not (directory / CREATING_FILE).exists() and index_state(directory) == "ready"
+    engine.index_folder(collection)
+    assert len(engine.store.images()) == 8
+    engine.close()
+
+
+def test_the_writer_lock_comes_before_any_file(tmp_path):
+    directory = tmp_path / "idx"
+    directory.mkdir()
+    held = writer_lock(directory)  # another first build holds the index
+    try:
+        with pytest.raises(RetrievalError, match="another process is writing"):
+            RetrievalEngine.create(directory, CONFIG)
+        assert not (directory / "index.sqlite").exists() and not (directory / CREATING_FILE).exists()
+    finally:
+        held.close()
+    RetrievalEngine.create(directory, CONFIG).close()
+    assert index_state(directory) == "ready"
