@@ -15,11 +15,13 @@ from typing import Union
 import cv2
 import numpy as np
 import torch
+from PIL import Image
 
 from .errors import ImageError, MaskError
 
 ImageSource = Union[str, os.PathLike, np.ndarray]
 MIN_SIDE = 32  # the 1/8 feature map must keep a few cells after the warper's unpadded conv
+MAX_PIXELS = 100_000_000  # larger files are refused before decoding (a 100 MP RGB image is 300 MB)
 
 
 def _decode(path: Path, flags: int) -> np.ndarray:
@@ -33,8 +35,24 @@ def _decode(path: Path, flags: int) -> np.ndarray:
     return decoded
 
 
+def check_pixel_count(path: Path) -> None:
+    """Refuse, from the file's header and before decoding it, an image of more than
+    ``MAX_PIXELS`` (a decompression bomb, or a photo that would take gigabytes). Files
+    Pillow cannot read are left to the decoder to judge."""
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+    except Image.DecompressionBombError:
+        width = height = MAX_PIXELS  # Pillow's own limit is higher than ours
+    except (OSError, ValueError, SyntaxError):
+        return
+    if width * height > MAX_PIXELS:
+        raise ImageError(f"{path}: {width} x {height} pixels is more than the {MAX_PIXELS:,} decoded at most")
+
+
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Decode an image file to H x W x 3 RGB (uint8, or uint16 for 16-bit files)."""
+    check_pixel_count(Path(path))
     bgr = _decode(Path(path), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 

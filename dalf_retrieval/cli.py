@@ -19,6 +19,7 @@ from rich.console import Console
 
 from dalf_model import DALFError, load_dalf
 from dalf_model.bench import MODES
+from dalf_retrieval.methods.bounded import DEFAULT_MAX_SIDE
 from dalf_retrieval.rerank import DEFAULT_SHORTLIST
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-object retrieval with DALF features.")
@@ -159,6 +160,7 @@ def index(
     search: Optional[str] = typer.Option(None, help="exact, hnsw (approximate, ~10x faster at 100k images) or auto (new index: auto)."),
     precision: Optional[str] = typer.Option(None, help="DALF precision: float32, bfloat16 (fast) or auto (new index: auto = whichever measured faster on this CPU)."),
     mask_margin: Optional[int] = typer.Option(None, help="Keep keypoints this many pixels inside their mask (new index: 0)."),
+    max_side: Optional[int] = typer.Option(None, help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
@@ -170,7 +172,7 @@ def index(
         raise DALFError(f"{db_dir}: not a directory")
     start = time.perf_counter()
     given = {"method": method, "vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
-             "precision": precision, "mask_margin": mask_margin}
+             "precision": precision, "mask_margin": mask_margin, "max_side": max_side}
     engine = RetrievalEngine.open_or_create(index_dir, **{k: v for k, v in given.items() if v is not None})
     bar, update = _progress_bar("indexing", quiet)
     with bar:
@@ -365,6 +367,7 @@ def benchmark(
     seed: int = typer.Option(0, help="Sampling and K-Means seed."),
     cache: bool = typer.Option(True, help="Reuse features extracted by an earlier run on the same files."),
     mask_margin: int = typer.Option(0, help="Keep keypoints this many pixels inside the masks (0: the paper's protocol)."),
+    max_side: int = typer.Option(DEFAULT_MAX_SIDE, help="Extract from images downscaled to this longer side, as indexes do (0: full size)."),
     rerank: int = typer.Option(DEFAULT_SHORTLIST, help="Re-score this many first-stage candidates per query, as 'query' does."),
     protocol: str = typer.Option("engine", help="engine (the engine's query path with its defaults) or paper (300 words, 10,000 samples, no re-ranking)."),
     query_masks: str = typer.Option("use", help="use: queries inside their masks; none: whole query photos against the masked database."),
@@ -387,7 +390,7 @@ def benchmark(
     with _method_bars(quiet) as progress_for:
         results, paths = run_benchmark(
             dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin, rerank,
-            query_masks == "use", expand,
+            query_masks == "use", expand, max_side,
         )
     typer.echo(paths["results.md"].read_text())
     for r in results:

@@ -19,11 +19,12 @@ from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from dalf_model import DALFExtractor, Features, ImageError, MaskError
 from dalf_model.extractor import resolve_precision
-from dalf_model.image_io import load_image, load_mask, shrink_mask
+from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
 from . import __version__
@@ -34,7 +35,7 @@ from .features_store import FeatureStore
 from .rerank import DEFAULT_SHORTLIST
 from .rerank import expansion
 from .rerank import rerank as shortlist_rerank
-from .methods import ENGINE_METHODS, DALFMethod, FeatureMethod, make_method
+from .methods import DEFAULT_MAX_SIDE, ENGINE_METHODS, DALFMethod, FeatureMethod, bounded_features, make_method
 from .scan import ImageEntry, entry_for, mask_for, scan_images
 from .store import FORMAT_VERSION, READABLE_FORMATS, Store, encode_words, now
 from .vector_index import SEARCH_KINDS, VectorIndex
@@ -61,6 +62,7 @@ class IndexConfig:
     search: str = "auto"  # "exact", "hnsw" (approximate, fast) or "auto" (hnsw from 200,000 images)
     precision: str = "auto"  # DALF: "float32", "bfloat16" (fast) or "auto" (whichever measured faster)
     mask_margin: int = 0  # keep keypoints this many pixels inside their mask (0: the paper's protocol)
+    max_side: int = DEFAULT_MAX_SIDE  # extract from images downscaled to this longer side (0: full size)
 
 
 @dataclass
@@ -155,6 +157,8 @@ def validate(config: IndexConfig) -> None:
             f"{config.vocab_size} words need at least {SAMPLES_PER_WORD * config.vocab_size} sampled descriptors"
             f" ({SAMPLES_PER_WORD} per word), got sample={config.sample}"
         )
+    if config.max_side and config.max_side < 64:
+        raise RetrievalError(f"max_side must be 0 (no limit) or at least 64 pixels, got {config.max_side}")
     if config.search not in SEARCH_KINDS:
         raise RetrievalError(f"unknown search {config.search!r}; choose one of {', '.join(SEARCH_KINDS)}")
     resolve_precision(config.precision)  # raises on an unknown name
@@ -273,7 +277,8 @@ class RetrievalEngine:
             raise IncompatibleIndexError(
                 f"{directory}: index format {version}, this version reads formats {', '.join(map(str, READABLE_FORMATS))}"
             )
-        defaults = IndexConfig()  # settings an older index did not record (method: it was DALF)
+        # settings an older index did not record: it was DALF, at full size
+        defaults = replace(IndexConfig(), max_side=0)
         config = IndexConfig(**{
             f.name: type(getattr(defaults, f.name))(info.get(f.name, getattr(defaults, f.name))) for f in fields(IndexConfig)
         })
@@ -476,6 +481,9 @@ class RetrievalEngine:
                 features = self._extract(load_image(entry.path), entry.mask)
         except (ImageError, MaskError) as err:
             return str(err).removeprefix(f"{entry.path}: ")
+        except (MemoryError, RuntimeError, cv2.error) as err:  # out of memory, a torch or OpenCV failure
+            detail = str(err).strip().splitlines()[0] if str(err).strip() else "no details"
+            return f"extraction failed ({type(err).__name__}: {detail[:200]})"
         if existing is not None:  # a changed file: its old row goes, vectors are saved at the end
             self._remove_rows([existing], save=False)
         features = self.features.save(sha, features)
@@ -499,10 +507,8 @@ class RetrievalEngine:
         return "added"
 
     def _extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None) -> Features:
-        """The index's features inside the mask, shrunk by the index's ``mask_margin``."""
-        if mask is not None:
-            mask = shrink_mask(load_mask(mask, pixels.shape[:2]), self.config.mask_margin)
-        return self.method.extract(pixels, mask)
+        """The index's features: inside the mask shrunk by ``mask_margin``, at most ``max_side``."""
+        return bounded_features(self.method, pixels, mask, self.config.mask_margin, self.config.max_side)
 
     # vectors -------------------------------------------------------------------------------
     def _refresh(self) -> None:

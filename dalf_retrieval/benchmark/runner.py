@@ -22,16 +22,16 @@ from pathlib import Path
 import numpy as np
 
 from dalf_model import Features
-from dalf_model.image_io import load_image, load_mask, shrink_mask
+from dalf_model.image_io import load_image
 from dalf_model.weights import cache_dir
 
 from ..atomic import save_npz, write_atomically
 from ..bovw import ENCODINGS
 from ..engine import IndexConfig, RetrievalEngine
-from ..vocabulary import SAMPLES_PER_WORD
 from ..errors import NoFeaturesError, RetrievalError
-from ..methods import FeatureMethod
+from ..methods import DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
 from ..rerank import DEFAULT_SHORTLIST
+from ..vocabulary import SAMPLES_PER_WORD
 from .dataset import Dataset
 from .metrics import K_MAX, accuracy_at_k, auc, mean_average_precision
 
@@ -85,12 +85,14 @@ def extract_all(
     mask_margin: int = 0,
     keys: list[str] | None = None,
     use_masks: bool = True,
+    max_side: int = DEFAULT_MAX_SIDE,
 ) -> tuple[dict[str, Features], float, bool]:
-    """Features of the images ``keys`` (default: all), inside their masks shrunk by
-    ``mask_margin`` unless ``use_masks`` is off, seconds per image, and whether they came
+    """Features of the images ``keys`` (default: all) as an index keeps them
+    (``bounded_features``): inside their masks shrunk by ``mask_margin`` unless
+    ``use_masks`` is off, at most ``max_side``; seconds per image, and whether they came
     from the cache."""
     masks = f"m{mask_margin}" if use_masks else "unmasked"
-    name = f"{method.name}-{method.config}-{masks}-features.npz"
+    name = f"{method.name}-{method.config}-{masks}-s{max_side}-features.npz"
     cache_file = None if cache is None else cache / dataset_fingerprint(dataset) / name
     keys = sorted(dataset.entries) if keys is None else sorted(keys)
     if cache_file is not None and cache_file.is_file():
@@ -105,9 +107,8 @@ def extract_all(
     for done, key in enumerate(keys, 1):
         entry = dataset.entries[key]
         rgb = load_image(entry.path)
-        mask = None if entry.mask is None or not use_masks else shrink_mask(load_mask(entry.mask, rgb.shape[:2]), mask_margin)
         start = time.perf_counter()
-        features[key] = method.extract(rgb, mask)
+        features[key] = bounded_features(method, rgb, entry.mask if use_masks else None, mask_margin, max_side)
         seconds += time.perf_counter() - start
         if progress:
             progress(done, len(keys), key)
@@ -239,6 +240,7 @@ def run_benchmark(
     rerank: int = DEFAULT_SHORTLIST,
     query_masks: bool = True,
     expand: bool = False,
+    max_side: int = DEFAULT_MAX_SIDE,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
     """Extract (or load cached) features per method, evaluate, write the outputs.
     ``vocab_size`` and ``sample`` default to the engine's; ``rerank=0`` with
@@ -260,21 +262,21 @@ def run_benchmark(
     for method in methods:
         progress = progress_for(method.name) if progress_for else None
         cache = features_cache_dir() if use_cache else None
-        features, per_image, cached = extract_all(dataset, method, cache, progress, mask_margin)
+        features, per_image, cached = extract_all(dataset, method, cache, progress, mask_margin, max_side=max_side)
         if not query_masks:
-            unmasked, _, _ = extract_all(dataset, method, cache, progress, keys=dataset.queries, use_masks=False)
+            unmasked, _, _ = extract_all(dataset, method, cache, progress, keys=dataset.queries, use_masks=False, max_side=max_side)
             features = {**features, **unmasked}
         encodings = {}
         for encoding in ENCODINGS:
             config = IndexConfig(
                 method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
-                encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin,
+                encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin, max_side=max_side,
             )
             encodings[encoding] = evaluate(dataset, method, features, config, rerank, exact_vocabulary, expand)
         results.append(MethodResult(method.name, per_image, cached, encodings))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
-        "mask_margin": mask_margin, "rerank": rerank, "expand": expand, "query_masks": "use" if query_masks else "none",
+        "mask_margin": mask_margin, "max_side": max_side, "rerank": rerank, "expand": expand, "query_masks": "use" if query_masks else "none",
         "k_max": K_MAX, "encoding_shown": IndexConfig.encoding,
     }
     return results, write_outputs(Path(out), dataset, results, settings)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from ..errors import RetrievalError
 from .base import FeatureMethod
+from .bounded import DEFAULT_MAX_SIDE, bounded_features
 from .dalf import DALFMethod
 from .opencv import OPENCV_METHODS, OpenCVMethod
 
@@ -30,4 +31,7 @@ def make_method(name: str, top_k: int = 1024, precision: str = "float32") -> Fea
     return OpenCVMethod(name, top_k)
 
 
-__all__ = ["ENGINE_METHODS", "METHODS", "DALFMethod", "FeatureMethod", "OpenCVMethod", "make_method"]
+__all__ = [
+    "DEFAULT_MAX_SIDE", "ENGINE_METHODS", "METHODS", "DALFMethod", "FeatureMethod", "OpenCVMethod",
+    "bounded_features", "make_method",
+]

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from dalf_model import Features
-from dalf_model.image_io import load_image, load_mask
+from dalf_model.image_io import load_image
 
 from ..engine import Hit, RetrievalEngine
-from ..methods import FeatureMethod
+from ..methods import FeatureMethod, bounded_features
 from ..scan import mask_for
 from . import verified_matches
 
@@ -36,7 +36,7 @@ class PairMatch:
 def _features(method: FeatureMethod, path: Path, mask: str | os.PathLike | None) -> tuple[np.ndarray, Features]:
     image = load_image(path)
     mask = mask if mask is not None else mask_for(path)
-    return image, method.extract(image, None if mask is None else load_mask(mask, image.shape[:2]))
+    return image, bounded_features(method, image, mask)
 
 
 def match_pair(

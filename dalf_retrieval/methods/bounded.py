@@ -1,0 +1,47 @@
+"""The features an index keeps for an image, with the work per image bounded.
+
+Every method sees the image downscaled so that its longer side is at most ``max_side``
+(0: no limit), and the mask shrunk by ``mask_margin``; keypoints come back in the original
+image's pixels and ``image_size`` is the original's. A 8000 x 6000 photo then costs what a
+1600 x 1200 one does instead of gigabytes. The engine (indexing and queries) and the
+benchmark both extract through here, so they see the same features.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+
+from dalf_model import Features
+from dalf_model.image_io import load_mask, shrink_mask
+
+from .base import FeatureMethod
+
+DEFAULT_MAX_SIDE = 1600  # pixels; DALF takes about 2 s and under 1 GB at 1600 x 1200
+
+
+def bounded_features(
+    method: FeatureMethod,
+    pixels: np.ndarray,
+    mask: str | os.PathLike | np.ndarray | None = None,
+    mask_margin: int = 0,
+    max_side: int = DEFAULT_MAX_SIDE,
+) -> Features:
+    """``method``'s features of ``pixels`` inside ``mask`` (a path or array, non-zero =
+    object) shrunk by ``mask_margin``, extracted at most ``max_side`` pixels on a side."""
+    height, width = pixels.shape[:2]
+    keep = None if mask is None else shrink_mask(load_mask(mask, (height, width)), mask_margin)
+    longer = max(height, width)
+    if not max_side or longer <= max_side:
+        return method.extract(pixels, keep)
+    factor = longer / max_side
+    size = (max(1, round(width / factor)), max(1, round(height / factor)))
+    small = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
+    if keep is not None:
+        keep = cv2.resize(keep.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    features = method.extract(small, keep)
+    scale = np.array([width / size[0], height / size[1]], np.float32)
+    keypoints = ((features.keypoints + 0.5) * scale - 0.5).astype(np.float32)
+    return Features(keypoints, features.scores, features.descriptors, (height, width))
