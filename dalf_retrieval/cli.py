@@ -9,10 +9,13 @@ import contextlib
 import functools
 import json
 import logging
+import os
 import time
+import traceback
 from pathlib import Path
 from typing import Optional
 
+import click
 import numpy as np
 import typer
 from rich.console import Console
@@ -26,8 +29,27 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-o
 console = Console(stderr=True)
 
 
+VERBOSE = {"on": False}  # set by --verbose, read when an unexpected error is reported
+
+
+def _log_traceback(err: BaseException) -> Path | None:
+    """Write the traceback of ``err`` to a new file in the cache's logs folder; its path, or
+    None when even that cannot be written."""
+    from dalf_model.weights import cache_dir
+
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+    path = cache_dir() / "logs" / f"error-{stamp}-{os.getpid()}.log"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(traceback.format_exception(type(err), err, err.__traceback__)))
+    except OSError:
+        return None
+    return path
+
+
 def cli_errors(command):
-    """Turn library exceptions into a one-line error and exit code 1."""
+    """Turn library exceptions into a one-line error and exit code 1; anything unexpected
+    into one line saying where its traceback was written (printed too with --verbose)."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
@@ -39,12 +61,24 @@ def cli_errors(command):
         except KeyboardInterrupt:
             console.print("[yellow]interrupted[/yellow]")
             raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort, click.ClickException):
+            raise
+        except Exception as err:  # a bug or an unforeseen fault: never a bare traceback
+            logged = _log_traceback(err)
+            if VERBOSE["on"]:
+                traceback.print_exception(type(err), err, err.__traceback__)
+            where = f"traceback in {logged}" if logged else "the traceback could not be written"
+            summary = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            console.print(f"[red]error:[/red] unexpected {type(err).__name__}: {summary} ({where}; --verbose prints it)",
+                          highlight=False, soft_wrap=True)
+            raise typer.Exit(1) from None
 
     return wrapper
 
 
 @app.callback()
-def main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log what the library does.")) -> None:
+def main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log what the library does, and print the traceback of an unexpected error.")) -> None:
+    VERBOSE["on"] = verbose
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
 

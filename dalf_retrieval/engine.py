@@ -11,6 +11,7 @@ flight; the FAISS file, derived data, is rebuilt whenever its generation lags.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import os
@@ -37,7 +38,7 @@ from .rerank import expansion
 from .rerank import rerank as shortlist_rerank
 from .methods import DEFAULT_MAX_SIDE, ENGINE_METHODS, DALFMethod, FeatureMethod, bounded_features, make_method
 from .scan import ImageEntry, entry_for, mask_for, scan_images
-from .store import FORMAT_VERSION, READABLE_FORMATS, Store, encode_words, now
+from .store import FORMAT_VERSION, READABLE_FORMATS, Store, connect_read_only, encode_words, now
 from .vector_index import SEARCH_KINDS, VectorIndex
 from .vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH, Quantiser, sample_evenly, train_vocabulary
 
@@ -99,7 +100,7 @@ def index_state(directory: Path) -> str:
     if not path.exists():
         return "absent"
     try:
-        connection = sqlite3.connect(path.absolute().as_uri() + "?mode=ro", uri=True)
+        connection = connect_read_only(path)
         try:
             ours = connection.execute("select 1 from sqlite_master where type = 'table' and name = 'index_info'").fetchone()
             found = ours and connection.execute("select 1 from index_info where key = 'format_version'").fetchone()
@@ -135,7 +136,8 @@ def writer_lock(directory: Path):
     try:
         handle = open(directory / LOCK_FILE, "a")
     except OSError as err:
-        raise RetrievalError(f"{directory}: cannot write to this index ({err.strerror}): it is read-only") from None
+        reason = "it is read-only" if err.errno in (errno.EROFS, errno.EACCES, errno.EPERM) else err.strerror
+        raise RetrievalError(f"{directory}: cannot write to this index: {reason}") from None
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
@@ -199,11 +201,6 @@ class RetrievalEngine:
         directory = Path(directory)
         validate(config)
         _refuse_unusable(directory, index_state(directory))
-        if feature_method is None:
-            precision = resolve_precision(config.precision) if config.method == "dalf" else "float32"
-            feature_method = make_method(config.method, config.top_k, precision)
-        method = as_method(feature_method, config)
-        config = replace(config, precision=method.precision)
         try:
             directory.mkdir(parents=True, exist_ok=True)
         except OSError as err:
@@ -214,6 +211,11 @@ class RetrievalEngine:
             if state == "ready":
                 raise RetrievalError(f"{directory}: an index exists here already; open it instead")
             _refuse_unusable(directory, state)
+            if feature_method is None:
+                precision = resolve_precision(config.precision) if config.method == "dalf" else "float32"
+                feature_method = make_method(config.method, config.top_k, precision)
+            method = as_method(feature_method, config)
+            config = replace(config, precision=method.precision)
             (directory / CREATING_FILE).touch()
             for leftover in (DB_FILE, DB_FILE + "-wal", DB_FILE + "-shm"):  # of a creation cut short
                 (directory / leftover).unlink(missing_ok=True)
@@ -269,20 +271,27 @@ class RetrievalEngine:
         if state == "creating":
             raise IndexNotFoundError(f"{directory}: the index's creation was cut short; run 'dalf-retrieve index DB_DIR' to create it")
         _refuse_unusable(directory, state)
-        store = Store(directory / DB_FILE, read_only=read_only)
-        info = store.info()
-        version = int(info.get("format_version", -1))
-        if version not in READABLE_FORMATS:
-            store.close()
-            raise IncompatibleIndexError(
-                f"{directory}: index format {version}, this version reads formats {', '.join(map(str, READABLE_FORMATS))}"
-            )
+        lock, store = None if read_only else writer_lock(directory), None  # a writer's first check: may it write?
+        try:
+            store = Store(directory / DB_FILE, read_only=read_only)
+            info = store.info()
+            version = int(info.get("format_version", -1))
+            if version not in READABLE_FORMATS:
+                raise IncompatibleIndexError(
+                    f"{directory}: index format {version}, this version reads formats {', '.join(map(str, READABLE_FORMATS))}"
+                )
+        except BaseException:
+            if store is not None:
+                store.close()
+            if lock is not None:
+                lock.close()
+            raise
         # settings an older index did not record: it was DALF, at full size
         defaults = replace(IndexConfig(), max_side=0)
         config = IndexConfig(**{
             f.name: type(getattr(defaults, f.name))(info.get(f.name, getattr(defaults, f.name))) for f in fields(IndexConfig)
         })
-        engine = cls(directory, store, config, read_only)
+        engine = cls(directory, store, config, read_only, lock=lock)
         if not read_only and version < FORMAT_VERSION:  # older rows still read; new ones are written in this format
             store.set_info(format_version=FORMAT_VERSION)
         if feature_method is not None:

@@ -11,6 +11,7 @@ Tables:
 
 from __future__ import annotations
 
+import os
 import sqlite3
 from datetime import datetime, timezone
 from pathlib import Path
@@ -25,6 +26,22 @@ READABLE_FORMATS = (1, 2)
 SPARSE_MAGIC = b"\x00SPW"  # as a dense format-1 blob, word 0's count would be 1.5e9: never confused
 
 
+def connect_read_only(path: Path) -> sqlite3.Connection:
+    """A read-only connection to the database at ``path``. On read-only storage SQLite cannot
+    create the WAL's shared-memory file (``-shm``) beside it; there the file is opened as
+    immutable instead, which is safe because nothing can change it on such a medium."""
+    uri = Path(path).absolute().as_uri()
+    connection = sqlite3.connect(uri + "?mode=ro", uri=True)
+    try:
+        connection.execute("select 1 from sqlite_master limit 1")
+        return connection
+    except sqlite3.OperationalError:
+        connection.close()
+        if os.access(Path(path).parent, os.W_OK):
+            raise
+    return sqlite3.connect(uri + "?immutable=1", uri=True)
+
+
 def now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
@@ -36,7 +53,7 @@ class Store:
         self.path = path
         try:
             if read_only:
-                connection = sqlite3.connect(Path(path).absolute().as_uri() + "?mode=ro", uri=True)
+                connection = connect_read_only(path)
             else:
                 connection = sqlite3.connect(path)
             connection.execute("select 1 from sqlite_master limit 1")

@@ -1,9 +1,11 @@
 """Faults that must never lose an index: a damaged or foreign database, an index directory
-that is a file, a creation cut short, two first builds at once."""
+that is a file, a creation cut short, two first builds at once, read-only storage."""
 
 from __future__ import annotations
 
+import shutil
 import sqlite3
+import subprocess
 
 import pytest
 from typer.testing import CliRunner
@@ -109,3 +111,59 @@ def test_the_writer_lock_comes_before_any_file(tmp_path):
         held.close()
     RetrievalEngine.create(directory, CONFIG).close()
     assert index_state(directory) == "ready"
+
+
+@pytest.fixture
+def read_only_storage(tmp_path):
+    """A tmpfs to fill and then remount read-only, as an index on a DVD or a read-only share."""
+    point = tmp_path / "media"
+    point.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=32m", "tmpfs", str(point)], capture_output=True).returncode:
+        pytest.skip("read-only storage needs permission to mount a tmpfs (root, privileged)")
+    yield point
+    subprocess.run(["umount", "-l", str(point)], capture_output=True)
+
+
+@pytest.mark.parametrize("with_wal", [False, True])
+def test_a_read_only_index_answers_queries_and_refuses_writes(built, collection, read_only_storage, with_wal):
+    media = read_only_storage / "idx"
+    if with_wal:  # copied while a writer had uncheckpointed changes: -wal and -shm travel along
+        writer = sqlite3.connect(built / "index.sqlite")
+        writer.execute("pragma wal_autocheckpoint = 0")
+        writer.execute("insert or replace into index_info (key, value) values ('note', 'copied live')")
+        writer.commit()
+        shutil.copytree(built, media)
+        writer.close()
+        assert (media / "index.sqlite-wal").exists()
+    else:
+        shutil.copytree(built, media)
+    subprocess.run(["mount", "-o", "remount,ro", str(read_only_storage)], check=True)
+    engine = RetrievalEngine.open(media)
+    assert engine.query(collection / "flower_0" / "view0.png", k=1)[0].path == "flower_0/view0.png"
+    assert engine.summary()["images"] == 8
+    engine.close()
+    with pytest.raises(RetrievalError, match="cannot write to this index: it is read-only"):
+        RetrievalEngine.open(media, read_only=False)
+    assert cli("info", "--index-dir", media).exit_code == 0
+    result = cli("index", collection, "--index-dir", media, "-q")
+    assert result.exit_code == 1 and "read-only" in result.output
+
+
+def test_an_unexpected_error_is_one_line_with_its_traceback_logged(monkeypatch, tmp_path, built):
+    from dalf_model.weights import ENV_CACHE_DIR
+
+    monkeypatch.setenv(ENV_CACHE_DIR, str(tmp_path / "cache"))
+
+    def broken(*args, **kwargs):
+        raise ValueError("boom\nsecond line")
+
+    monkeypatch.setattr(RetrievalEngine, "summary", broken)
+    result = cli("info", "--index-dir", built)
+    assert result.exit_code == 1 and "unexpected ValueError: boom (traceback in" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    logs = list((tmp_path / "cache" / "logs").glob("error-*.log"))
+    assert len(logs) == 1 and "Traceback" in logs[0].read_text() and "boom" in logs[0].read_text()
+    verbose = runner.invoke(app, ["--verbose", "info", "--index-dir", str(built)])
+    assert verbose.exit_code == 1 and "Traceback" in verbose.output and "second line" in verbose.output
+    usage = runner.invoke(app, ["query"])  # a missing argument is a usage error
+    assert usage.exit_code == 2
