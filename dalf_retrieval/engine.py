@@ -146,6 +146,14 @@ def writer_lock(directory: Path):
     return handle
 
 
+def _release(store: Store | None, lock) -> None:
+    """Close what an opening or creation that failed had taken."""
+    if store is not None:
+        store.close()
+    if lock is not None:
+        lock.close()
+
+
 def validate(config: IndexConfig) -> None:
     """Reject configurations that cannot work, with the option to change."""
     if config.method not in ENGINE_METHODS:
@@ -232,10 +240,7 @@ class RetrievalEngine:
             )
             (directory / CREATING_FILE).unlink()
         except BaseException:
-            if store is not None:
-                store.close()
-            if lock is not None:
-                lock.close()
+            _release(store, lock)
             raise
         engine = cls(directory, store, config, read_only=False, lock=lock)
         engine._method = method
@@ -281,10 +286,7 @@ class RetrievalEngine:
                     f"{directory}: index format {version}, this version reads formats {', '.join(map(str, READABLE_FORMATS))}"
                 )
         except BaseException:
-            if store is not None:
-                store.close()
-            if lock is not None:
-                lock.close()
+            _release(store, lock)
             raise
         # settings an older index did not record: it was DALF, at full size
         defaults = replace(IndexConfig(), max_side=0)
