@@ -391,6 +391,35 @@ def make_dataset(
 
 @app.command()
 @cli_errors
+def check(
+    index_dir: Path = INDEX_DIR,
+    repair: bool = typer.Option(False, "--repair", help="Rebuild what is derived (features of unchanged files, vocabulary, histograms, vectors) and delete orphan files; a row whose file is gone is removed and named."),
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+) -> None:
+    """Verify an index: database integrity, stored features, vocabulary, histograms, vectors, orphan files."""
+    from dalf_retrieval.check import check_index
+    from dalf_retrieval.engine import RetrievalEngine
+
+    engine = RetrievalEngine.open(index_dir, read_only=not repair)
+    try:
+        findings = check_index(engine, repair=repair)
+        after = check_index(engine) if repair else findings
+    finally:
+        engine.close()
+    if as_json:
+        typer.echo(json.dumps([{"check": f.check, "ok": f.ok, "detail": f.detail, "repaired": f.repaired} for f in findings]))
+    else:
+        for f in findings:
+            status = "ok" if f.ok else ("repaired" if f.repaired else "PROBLEM")
+            typer.echo(f"{f.check:<11} {status:<9} {f.detail}")
+            for action in f.repaired:
+                typer.echo(f"{'':<21} {action}")
+    if not all(f.ok for f in after):
+        raise typer.Exit(1)
+
+
+@app.command()
+@cli_errors
 def benchmark(
     dataset: Path = typer.Argument(..., help="Dataset folder (one folder per object; see README)."),
     methods: str = typer.Option("dalf,sift,orb", help="Comma-separated: dalf, sift, orb, akaze."),

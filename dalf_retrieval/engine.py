@@ -335,7 +335,14 @@ class RetrievalEngine:
         if self._quantiser is None:
             name = self.store.info().get("vocabulary_file")
             if name:
-                self._quantiser = Quantiser(np.load(self.directory / name))
+                try:
+                    centroids = np.load(self.directory / name)
+                except (OSError, ValueError) as err:
+                    problem = "is missing" if isinstance(err, FileNotFoundError) else f"is unreadable ({type(err).__name__})"
+                    raise VocabularyError(
+                        f"{self.directory}: the vocabulary file {name} {problem}; 'dalf-retrieve check --repair' retrains it"
+                    ) from None
+                self._quantiser = Quantiser(centroids)
         return self._quantiser
 
     def vocabulary_size(self, rows: list[dict] | None = None) -> int:

@@ -1,0 +1,191 @@
+"""``dalf-retrieve check``: verify an index, and with ``repair`` rebuild what is derived.
+
+One finding per check: the database's integrity (SQLite's own check), every row's stored
+features (present, readable, as many as recorded), the vocabulary (present, readable, of
+the descriptors' size), the histograms (one per row once a vocabulary exists), the vectors
+file (current, one vector per histogram) and orphans (feature files no row uses, old
+vocabularies, temporary files of writes cut short).
+
+Repair rebuilds derived data only: histograms and vectors from the stored features, the
+vocabulary from them when it is lost, and deletes orphans. A row whose features are lost is
+re-extracted from its file when the file is unchanged (same sha256); otherwise the row is
+removed, and the finding names it. SQLite damage is reported, never "repaired".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dalf_model.image_io import load_image
+from dalf_model.weights import file_sha256
+
+from .engine import VECTORS_FILE, RetrievalEngine
+from .store import decode_words
+from .vector_index import VectorIndex
+
+SHOWN = 3  # names quoted per finding
+
+
+@dataclass
+class Finding:
+    check: str
+    ok: bool
+    detail: str
+    repaired: list[str] = field(default_factory=list)  # what repair did, one line per action
+
+
+def _names(items: list[str]) -> str:
+    more = f" and {len(items) - SHOWN} more" if len(items) > SHOWN else ""
+    return ", ".join(items[:SHOWN]) + more
+
+
+def _broken_features(engine: RetrievalEngine, rows: list[dict]) -> dict[int, str]:
+    """Row id -> what is wrong with its stored features."""
+    broken = {}
+    for row in rows:
+        try:
+            features = engine.features.load(row["sha256"], (row["height"], row["width"]))
+        except FileNotFoundError:
+            broken[row["id"]] = "missing"
+        except (OSError, ValueError, KeyError) as err:
+            broken[row["id"]] = f"unreadable ({type(err).__name__})"
+        else:
+            if len(features) != row["n_keypoints"] or len(features.descriptors) != len(features):
+                broken[row["id"]] = f"{len(features)} keypoints stored, {row['n_keypoints']} recorded"
+    return broken
+
+
+def _vocabulary_problem(engine: RetrievalEngine, rows: list[dict]) -> str | None:
+    """What is wrong with the recorded vocabulary file, or None."""
+    name = engine.store.info().get("vocabulary_file")
+    if not name:
+        return "none trained yet" if rows else None
+    path = engine.directory / name
+    try:
+        centroids = np.load(path)
+    except FileNotFoundError:
+        return f"{name} is missing"
+    except (OSError, ValueError) as err:
+        return f"{name} is unreadable ({type(err).__name__})"
+    if centroids.ndim != 2 or len(centroids) < 2:
+        return f"{name} has shape {centroids.shape}"
+    for row in rows:  # the first row with keypoints tells the descriptors' size
+        if row["n_keypoints"]:
+            try:
+                size = engine.features.descriptors(row["sha256"]).shape[1]
+            except (OSError, ValueError, KeyError):
+                continue
+            if size != centroids.shape[1]:
+                return f"{name} has {centroids.shape[1]}-d words, the features are {size}-d"
+            break
+    return None
+
+
+def _bad_histograms(engine: RetrievalEngine, rows: list[dict], words: int) -> list[dict]:
+    """Rows without a histogram, or with one that does not fit the vocabulary."""
+    raw = dict(engine.store.db.execute("select id, words from images").fetchall())
+    bad = []
+    for row in rows:
+        blob = raw.get(row["id"])
+        try:
+            if blob is None or len(decode_words(blob, words)) != words:
+                bad.append(row)
+        except (ValueError, IndexError):
+            bad.append(row)
+    return bad
+
+
+def _orphans(engine: RetrievalEngine, rows: list[dict]) -> list[Path]:
+    used = {engine.features.path(r["sha256"]) for r in rows}
+    current = engine.store.info().get("vocabulary_file")
+    found = [p for p in engine.features.folder.rglob("*") if p.is_file() and p not in used]
+    found += [p for p in engine.directory.glob("vocabulary-*.npy") if p.name != current]
+    found += [p for p in engine.directory.glob(".*.tmp*") if p.is_file()]
+    return sorted(found)
+
+
+def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
+    """The findings, in the order of the module docstring; with ``repair`` (``engine`` open
+    for writing) each also says what was rebuilt."""
+    findings = []
+    integrity = [r[0] for r in engine.store.db.execute("pragma integrity_check").fetchall()]
+    findings.append(Finding("database", integrity == ["ok"], "; ".join(integrity[:SHOWN])))
+    if integrity != ["ok"]:
+        return findings  # nothing else can be trusted; SQLite damage is not ours to rewrite
+    rows = engine.store.images()
+
+    broken = _broken_features(engine, rows)
+    finding = Finding("features", not broken, f"{len(rows)} images, all readable" if not broken else
+                      f"{len(broken)} of {len(rows)} images: " + _names([f"{r['path']} ({broken[r['id']]})" for r in rows if r["id"] in broken]))
+    if repair and broken:
+        lost = []
+        for row in [r for r in rows if r["id"] in broken]:
+            path = Path(row["root"], row["path"])
+            try:
+                unchanged = file_sha256(path) == row["sha256"]
+            except OSError:
+                unchanged = False
+            if unchanged:
+                mask = Path(row["root"], row["mask_path"]) if row["mask_path"] else None
+                engine.features.save(row["sha256"], engine._extract(load_image(path), mask))
+                finding.repaired.append(f"re-extracted {row['path']}")
+            else:
+                lost.append(row)
+        for name in engine._remove_rows(lost, save=False):
+            finding.repaired.append(f"removed {name}: its features were lost and its file is gone or changed")
+        rows = engine.store.images()
+    findings.append(finding)
+
+    problem = _vocabulary_problem(engine, rows)
+    finding = Finding("vocabulary", problem is None, problem or (f"{engine.quantiser.size} words" if engine.quantiser else "none (no images)"))
+    if repair and problem and rows:
+        engine._quantiser = None
+        engine.rebuild_vocabulary()
+        finding.repaired.append(f"retrained from the stored features: {engine.quantiser.size} words")
+    findings.append(finding)
+
+    quantiser = engine.quantiser if _vocabulary_problem(engine, rows) is None else None
+    bad = _bad_histograms(engine, rows, quantiser.size) if quantiser else []
+    finding = Finding("histograms", not bad, f"{len(rows) - len(bad)} of {len(rows)} current" if quantiser else "no vocabulary")
+    if repair and bad:
+        engine.store.set_words({r["id"]: quantiser.counts(engine.features.descriptors(r["sha256"])) for r in bad})
+        finding.repaired.append(f"recomputed {len(bad)} from the stored features")
+    findings.append(finding)
+
+    vectors = _vectors_problem(engine)
+    finding = Finding("vectors", vectors is None, vectors or f"{VECTORS_FILE} current")
+    derived_changed = any(f.repaired for f in findings)
+    if repair and (vectors or derived_changed) and quantiser is not None:
+        engine.save_vectors()
+        finding.repaired.append(f"rewrote {VECTORS_FILE}")
+    findings.append(finding)
+
+    orphans = _orphans(engine, engine.store.images())
+    finding = Finding("orphans", not orphans, "none" if not orphans else
+                      f"{len(orphans)} files: " + _names([p.relative_to(engine.directory).as_posix() for p in orphans]))
+    if repair and orphans:
+        for path in orphans:
+            path.unlink(missing_ok=True)
+        finding.repaired.append(f"deleted {len(orphans)} files")
+    findings.append(finding)
+    return findings
+
+
+def _vectors_problem(engine: RetrievalEngine) -> str | None:
+    path = engine.directory / VECTORS_FILE
+    with_words = engine.store.db.execute("select count(*) from images where words is not null").fetchone()[0]
+    if not path.is_file():
+        return f"{VECTORS_FILE} is missing" if with_words else None
+    if not engine._vectors_current():
+        return f"{VECTORS_FILE} lags the database (an update was cut short)"
+    try:
+        stored = len(VectorIndex.load(path))
+    except RuntimeError as err:  # FAISS reports an unreadable file so
+        return f"{VECTORS_FILE} is unreadable ({str(err).splitlines()[0][:80]})"
+    return None if stored == with_words else f"{VECTORS_FILE} holds {stored} vectors for {with_words} histograms"
+
+
+__all__ = ["Finding", "check_index"]

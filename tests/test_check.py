@@ -1,0 +1,100 @@
+"""dalf-retrieve check [--repair]: every kind of damage is found, and repair rebuilds what is derived."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+
+import cv2
+import pytest
+from typer.testing import CliRunner
+
+from dalf_retrieval.check import check_index
+from dalf_retrieval.cli import app
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.samples import make_sample_collection
+
+runner = CliRunner()
+
+
+@pytest.fixture
+def built(tmp_path):
+    root = tmp_path / "db"
+    make_sample_collection(root, objects_per_photo=2, views=2)
+    directory = tmp_path / "idx"
+    engine = RetrievalEngine.create(directory, IndexConfig(method="sift", vocab_size=10, sample=1000))
+    engine.index_folder(root)
+    engine.close()
+    return root, directory
+
+
+def status(directory, *extra):
+    result = runner.invoke(app, ["check", "--index-dir", str(directory), "--json", *extra])
+    assert "Traceback" not in result.output
+    return result.exit_code, {f["check"]: f for f in json.loads(result.stdout)}
+
+
+def test_a_healthy_index_passes(built):
+    _, directory = built
+    code, findings = status(directory)
+    assert code == 0 and all(f["ok"] for f in findings.values())
+    assert list(findings) == ["database", "features", "vocabulary", "histograms", "vectors", "orphans"]
+    text = runner.invoke(app, ["check", "--index-dir", str(directory)])
+    assert text.exit_code == 0 and text.stdout.splitlines()[0].split()[:2] == ["database", "ok"]
+
+
+def test_damage_is_found_and_repaired(built):
+    root, directory = built
+    engine = RetrievalEngine.open(directory)
+    rows = {r["path"]: r for r in engine.store.images()}
+    engine.close()
+    features = directory / "features"
+    lost, garbled, changed = rows["flower_0/view0.png"], rows["flower_0/view1.png"], rows["china_0/view0.png"]
+    (features / lost["sha256"][:2] / f"{lost['sha256']}.npz").unlink()
+    (features / garbled["sha256"][:2] / f"{garbled['sha256']}.npz").write_bytes(b"not an npz")
+    (features / changed["sha256"][:2] / f"{changed['sha256']}.npz").unlink()
+    image = cv2.imread(str(root / "china_0" / "view0.png"))
+    cv2.imwrite(str(root / "china_0" / "view0.png"), cv2.flip(image, 0))  # its file changed since
+    (directory / "vectors.faiss").unlink()
+    (features / "zz").mkdir()
+    (features / "zz" / "orphan.npz").write_bytes(b"x")
+    db = sqlite3.connect(directory / "index.sqlite")
+    db.execute("update images set words = null where path = 'china_1/view1.png'")
+    db.commit()
+    db.close()
+
+    code, findings = status(directory)
+    assert code == 1 and findings["database"]["ok"]
+    assert not findings["features"]["ok"] and "3 of 8 images" in findings["features"]["detail"]
+    assert "missing" in findings["features"]["detail"] and "unreadable" in findings["features"]["detail"]
+    assert not findings["histograms"]["ok"] and "7 of 8 current" in findings["histograms"]["detail"]
+    assert not findings["vectors"]["ok"] and "missing" in findings["vectors"]["detail"]
+    assert not findings["orphans"]["ok"] and "features/zz/orphan.npz" in findings["orphans"]["detail"]
+
+    code, findings = status(directory, "--repair")
+    assert code == 0
+    actions = findings["features"]["repaired"]
+    assert "re-extracted flower_0/view0.png" in actions and "re-extracted flower_0/view1.png" in actions
+    assert any(a.startswith("removed china_0/view0.png: its features were lost") for a in actions)
+    assert findings["histograms"]["repaired"] and findings["vectors"]["repaired"] and findings["orphans"]["repaired"]
+    code, findings = status(directory)
+    assert code == 0 and all(f["ok"] for f in findings.values())
+    engine = RetrievalEngine.open(directory)
+    assert len(engine.store.images()) == 7
+    assert engine.query(root / "flower_0" / "view0.png", k=1)[0].path == "flower_0/view0.png"
+    engine.close()
+
+
+def test_a_vocabulary_deleted_behind_the_index_is_retrained(built):
+    root, directory = built
+    for vocabulary in directory.glob("vocabulary-*.npy"):
+        vocabulary.unlink()
+    code, findings = status(directory)
+    assert code == 1 and "is missing" in findings["vocabulary"]["detail"]
+    query = runner.invoke(app, ["query", str(root / "flower_0" / "view0.png"), "--index-dir", str(directory)])
+    assert query.exit_code == 1 and "is missing; 'dalf-retrieve check --repair' retrains it" in query.output
+    code, findings = status(directory, "--repair")
+    assert code == 0 and findings["vocabulary"]["repaired"][0].startswith("retrained from the stored features")
+    engine = RetrievalEngine.open(directory)
+    assert all(f.ok for f in check_index(engine))
+    engine.close()
