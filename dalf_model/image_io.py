@@ -9,6 +9,7 @@ channels in [0, 1].
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import Union
 
@@ -40,10 +41,12 @@ def check_pixel_count(path: Path) -> None:
     ``MAX_PIXELS`` (a decompression bomb, or a photo that would take gigabytes). Files
     Pillow cannot read are left to the decoder to judge."""
     try:
-        with Image.open(path) as image:
-            width, height = image.size
-    except Image.DecompressionBombError:
-        width = height = MAX_PIXELS  # Pillow's own limit is higher than ours
+        with warnings.catch_warnings():  # Pillow warns from 89 MP on; our own limit decides
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as image:
+                width, height = image.size
+    except Image.DecompressionBombError:  # Pillow's own limit, above ours
+        raise ImageError(f"{path}: more than the {MAX_PIXELS:,} pixels decoded at most (a decompression bomb?)") from None
     except (OSError, ValueError, SyntaxError):
         return
     if width * height > MAX_PIXELS:
