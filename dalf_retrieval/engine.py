@@ -146,6 +146,13 @@ def writer_lock(directory: Path):
     return handle
 
 
+def _disk_full(err: BaseException) -> bool:
+    """Whether a write failed for want of space (the OS's error, or SQLite's)."""
+    if isinstance(err, sqlite3.OperationalError):
+        return "full" in str(err)
+    return isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
 def _release(store: Store | None, lock) -> None:
     """Close what an opening or creation that failed had taken."""
     if store is not None:
@@ -463,22 +470,30 @@ class RetrievalEngine:
     ) -> AddReport:
         self._writable()
         report = AddReport([], [], {}, [])
-        for done, entry in enumerate(entries, 1):
-            outcome = self._add_one(entry, str(root), None if given is None else given[entry.key])
-            if outcome == "added":
-                report.added.append(entry.key)
-            elif outcome == "unchanged":
-                report.unchanged.append(entry.key)
-            else:
-                report.skipped[entry.key] = outcome
-                self.store.record_skip(str(root), entry.key, outcome)
-                logger.warning("%s: skipped: %s", entry.path, outcome)
-            if progress:
-                progress(done, len(entries), entry.key)
-        if self._vocabulary_outgrown():
-            self.rebuild_vocabulary()
-        elif not self._vectors_current():  # new images, or an earlier run was cut short
-            self.save_vectors()
+        try:
+            for done, entry in enumerate(entries, 1):
+                outcome = self._add_one(entry, str(root), None if given is None else given[entry.key])
+                if outcome == "added":
+                    report.added.append(entry.key)
+                elif outcome == "unchanged":
+                    report.unchanged.append(entry.key)
+                else:
+                    report.skipped[entry.key] = outcome
+                    self.store.record_skip(str(root), entry.key, outcome)
+                    logger.warning("%s: skipped: %s", entry.path, outcome)
+                if progress:
+                    progress(done, len(entries), entry.key)
+            if self._vocabulary_outgrown():
+                self.rebuild_vocabulary()
+            elif not self._vectors_current():  # new images, or an earlier run was cut short
+                self.save_vectors()
+        except (OSError, sqlite3.OperationalError) as err:
+            if not _disk_full(err):
+                raise
+            raise RetrievalError(
+                f"{self.directory}: the disk is full; the {len(report.added)} images indexed before are kept, "
+                "and the next run goes on from there once there is room"
+            ) from None
         return report
 
     def _add_one(self, entry: ImageEntry, root: str, features: Features | None = None) -> str:

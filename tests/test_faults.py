@@ -3,6 +3,7 @@ that is a file, a creation cut short, two first builds at once, read-only storag
 
 from __future__ import annotations
 
+import errno
 import shutil
 import sqlite3
 import subprocess
@@ -167,3 +168,46 @@ def test_an_unexpected_error_is_one_line_with_its_traceback_logged(monkeypatch, 
     assert verbose.exit_code == 1 and "Traceback" in verbose.output and "second line" in verbose.output
     usage = runner.invoke(app, ["query"])  # a missing argument is a usage error
     assert usage.exit_code == 2
+
+
+def test_a_full_disk_mid_update_keeps_what_was_committed(built, collection, tmp_path, monkeypatch):
+    from dalf_retrieval.features_store import FeatureStore
+
+    more = tmp_path / "more"
+    make_sample_collection(more, objects_per_photo=3, views=2, size=(320, 240))  # other pixels: no duplicates
+    save, calls = FeatureStore.save, {"n": 0}
+
+    def fills_up(self, sha256, features):
+        calls["n"] += 1
+        if calls["n"] >= 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return save(self, sha256, features)
+
+    engine = RetrievalEngine.open(built, read_only=False)
+    before = len(engine.store.images())
+    monkeypatch.setattr(FeatureStore, "save", fills_up)
+    with pytest.raises(RetrievalError, match="the disk is full; the 2 images indexed before are kept"):
+        engine.index_folder(more, prune=False)
+    engine.close()
+    monkeypatch.setattr(FeatureStore, "save", save)
+    reader = RetrievalEngine.open(built)
+    assert len(reader.store.images()) == before + 2
+    assert reader.query(collection / "flower_0" / "view0.png", k=1)[0].path == "flower_0/view0.png"
+    reader.close()
+    assert not list(built.rglob(".*.tmp*"))  # no half-written file left behind
+    writer = RetrievalEngine.open(built, read_only=False)
+    writer.index_folder(more, prune=False)  # room again: it goes on
+    rows = [(r["root"], r["path"]) for r in writer.store.images()]
+    assert len(rows) == len(set(rows)) == before + 12  # every new image once
+    writer.close()
+
+
+def test_a_full_tmpfs_gives_one_line(collection, read_only_storage):
+    directory = read_only_storage / "idx"  # mounted, not yet read-only: small and writable
+    subprocess.run(["mount", "-o", "remount,size=160k", str(read_only_storage)], check=True)
+    result = cli("index", collection, "--index-dir", directory, "--method", "sift", "--vocab-size", "10",
+                 "--sample", "1000", "-q")
+    assert result.exit_code == 1 and "disk is full" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    engine = RetrievalEngine.open(directory)
+    engine.close()
