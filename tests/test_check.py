@@ -98,3 +98,19 @@ def test_a_vocabulary_deleted_behind_the_index_is_retrained(built):
     engine = RetrievalEngine.open(directory)
     assert all(f.ok for f in check_index(engine))
     engine.close()
+
+
+def test_a_deleted_feature_file_and_stale_vectors_are_both_named(built):
+    _, directory = built
+    engine = RetrievalEngine.open(directory)
+    row = engine.store.images()[0]
+    engine.close()
+    (directory / "features" / row["sha256"][:2] / f"{row['sha256']}.npz").unlink()
+    db = sqlite3.connect(directory / "index.sqlite")
+    db.execute("update index_info set value = '-1' where key = 'vectors_generation'")  # an update cut short
+    db.commit()
+    db.close()
+    code, findings = status(directory)
+    assert code == 1 and f"{row['path']} (missing)" in findings["features"]["detail"]
+    assert "lags the database" in findings["vectors"]["detail"]
+    assert status(directory, "--repair")[0] == 0 and status(directory)[0] == 0
