@@ -22,7 +22,8 @@ import numpy as np
 from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
-from .engine import VECTORS_FILE, RetrievalEngine
+from .directory import VECTORS_FILE
+from .engine import RetrievalEngine
 from .store import decode_words
 from .vector_index import VectorIndex
 

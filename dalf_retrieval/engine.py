@@ -31,21 +31,20 @@ from dalf_model.weights import file_sha256
 from . import __version__
 from .atomic import save_npy
 from .bovw import ENCODINGS, encode, inverse_document_frequency
-from .errors import DamagedIndexError, IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
+from .directory import CREATING_FILE, DB_FILE, FEATURES_DIR, VECTORS_FILE, index_exists, index_state, refuse_unusable, writer_lock
+from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
 from .rerank import DEFAULT_SHORTLIST
 from .rerank import expansion
 from .rerank import rerank as shortlist_rerank
 from .methods import DEFAULT_MAX_SIDE, ENGINE_METHODS, DALFMethod, FeatureMethod, bounded_features, make_method
 from .scan import ImageEntry, entry_for, mask_for, scan_images
-from .store import FORMAT_VERSION, READABLE_FORMATS, Store, connect_read_only, encode_words, now
+from .store import FORMAT_VERSION, READABLE_FORMATS, Store, encode_words, now
 from .vector_index import SEARCH_KINDS, VectorIndex
 from .vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH, Quantiser, sample_evenly, train_vocabulary
 
 logger = logging.getLogger(__name__)
 
-DB_FILE, VECTORS_FILE, FEATURES_DIR, LOCK_FILE = "index.sqlite", "vectors.faiss", "features", "index.lock"
-CREATING_FILE = "index.creating"  # present from before the database exists until its description is written
 Progress = Callable[[int, int, str], None]
 MethodSource = FeatureMethod | DALFExtractor | None
 
@@ -86,64 +85,6 @@ class Hit:
     score: float  # first-stage cosine; when re-ranked, plus the verified matches
     rank: int = 0
     verified: int | None = None  # verified local matches with the query (None: not re-ranked)
-
-
-def index_state(directory: Path) -> str:
-    """What ``directory`` holds: "absent" (no database), "creating" (a creation was cut
-    short: the marker written before anything else is still there), "ready" (a completely
-    created index), or else why its database is no usable index."""
-    if directory.exists() and not directory.is_dir():
-        return "not a directory"
-    if (directory / CREATING_FILE).exists():
-        return "creating"
-    path = directory / DB_FILE
-    if not path.exists():
-        return "absent"
-    try:
-        connection = connect_read_only(path)
-        try:
-            ours = connection.execute("select 1 from sqlite_master where type = 'table' and name = 'index_info'").fetchone()
-            found = ours and connection.execute("select 1 from index_info where key = 'format_version'").fetchone()
-        finally:
-            connection.close()
-    except sqlite3.Error as err:
-        return f"{DB_FILE} is damaged or not an SQLite database ({err})"
-    return "ready" if found else f"{DB_FILE} is not a dalf-retrieval index (no format_version recorded)"
-
-
-def index_exists(directory: Path) -> bool:
-    """Whether ``directory`` holds a completely created index."""
-    return index_state(directory) == "ready"
-
-
-def _refuse_unusable(directory: Path, state: str) -> None:
-    """Raise for a state that is neither absent, nor cut short, nor ready."""
-    if state == "not a directory":
-        raise RetrievalError(f"{directory}: not a directory")
-    if state not in ("absent", "creating", "ready"):
-        raise DamagedIndexError(
-            f"{directory}: {state}; it was left untouched: move it away, or use another index directory"
-        )
-
-
-def writer_lock(directory: Path):
-    """An exclusive lock on ``index.lock``: one writer per index; the OS frees it when the
-    process ends, however it ends. (No locking where fcntl does not exist.)"""
-    try:
-        import fcntl
-    except ImportError:
-        return None
-    try:
-        handle = open(directory / LOCK_FILE, "a")
-    except OSError as err:
-        reason = "it is read-only" if err.errno in (errno.EROFS, errno.EACCES, errno.EPERM) else err.strerror
-        raise RetrievalError(f"{directory}: cannot write to this index: {reason}") from None
-    try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        handle.close()
-        raise RetrievalError(f"{directory}: another process is writing to this index; wait for it to finish") from None
-    return handle
 
 
 def _disk_full(err: BaseException) -> bool:
@@ -215,7 +156,7 @@ class RetrievalEngine:
         method or DALF extractor) saves loading the one ``config`` names."""
         directory = Path(directory)
         validate(config)
-        _refuse_unusable(directory, index_state(directory))
+        refuse_unusable(directory, index_state(directory))
         try:
             directory.mkdir(parents=True, exist_ok=True)
         except OSError as err:
@@ -225,7 +166,7 @@ class RetrievalEngine:
             state = index_state(directory)  # again: another process may have created it meanwhile
             if state == "ready":
                 raise RetrievalError(f"{directory}: an index exists here already; open it instead")
-            _refuse_unusable(directory, state)
+            refuse_unusable(directory, state)
             if feature_method is None:
                 precision = resolve_precision(config.precision) if config.method == "dalf" else "float32"
                 feature_method = make_method(config.method, config.top_k, precision)
@@ -282,7 +223,7 @@ class RetrievalEngine:
             raise IndexNotFoundError(f"{directory}: no index here; build one with 'dalf-retrieve index DB_DIR'")
         if state == "creating":
             raise IndexNotFoundError(f"{directory}: the index's creation was cut short; run 'dalf-retrieve index DB_DIR' to create it")
-        _refuse_unusable(directory, state)
+        refuse_unusable(directory, state)
         lock, store = None if read_only else writer_lock(directory), None  # a writer's first check: may it write?
         try:
             store = Store(directory / DB_FILE, read_only=read_only)

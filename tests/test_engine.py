@@ -12,7 +12,8 @@ import pytest
 
 from dalf_retrieval.samples import make_sample_collection as make_collection
 from dalf_retrieval.bovw import inverse_document_frequency
-from dalf_retrieval.engine import CREATING_FILE, IndexConfig, RetrievalEngine
+from dalf_retrieval.directory import CREATING_FILE
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.store import decode_words, encode_words
 from dalf_retrieval.vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH
 from dalf_retrieval.errors import (

@@ -12,7 +12,8 @@ import pytest
 from typer.testing import CliRunner
 
 from dalf_retrieval.cli import app
-from dalf_retrieval.engine import CREATING_FILE, IndexConfig, RetrievalEngine, index_state, writer_lock
+from dalf_retrieval.directory import CREATING_FILE, index_state, writer_lock
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import DamagedIndexError, IndexNotFoundError, RetrievalError
 from dalf_retrieval.samples import make_sample_collection
 
