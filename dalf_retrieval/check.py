@@ -148,7 +148,9 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
         finding.repaired.append(f"retrained from the stored features: {engine.quantiser.size} words")
     findings.append(finding)
 
-    quantiser = engine.quantiser if _vocabulary_problem(engine, rows) is None else None
+    if finding.repaired:
+        problem = _vocabulary_problem(engine, rows)
+    quantiser = engine.quantiser if problem is None else None
     bad = _bad_histograms(engine, rows, quantiser.size) if quantiser else []
     finding = Finding("histograms", not bad, f"{len(rows) - len(bad)} of {len(rows)} current" if quantiser else "no vocabulary")
     if repair and bad:

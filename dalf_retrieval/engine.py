@@ -304,11 +304,12 @@ class RetrievalEngine:
     def _vocabulary_outgrown(self) -> bool:
         """No vocabulary yet, or the collection now supports one ``VOCABULARY_GROWTH`` times
         larger or of the full ``vocab_size``."""
-        if not self.store.images():
+        rows = self.store.images()
+        if not rows:
             return False
         if self.quantiser is None:
             return True
-        supported, size = self.vocabulary_size(), self.quantiser.size
+        supported, size = self.vocabulary_size(rows), self.quantiser.size
         return supported > size and (supported >= VOCABULARY_GROWTH * size or supported == self.config.vocab_size)
 
     def rebuild_vocabulary(self, progress: Progress | None = None) -> None:
