@@ -14,7 +14,9 @@ from pathlib import Path
 from .errors import DamagedIndexError, RetrievalError
 from .store import connect_read_only
 
-DB_FILE, VECTORS_FILE, FEATURES_DIR, LOCK_FILE = "index.sqlite", "vectors.faiss", "features", "index.lock"
+DB_FILE, VECTORS_FILE, FEATURES_DB, LOCK_FILE = "index.sqlite", "vectors.faiss", "features.sqlite", "index.lock"
+FEATURES_DIR = "features"  # the per-image .npz files of indexes of format 1 and 2 (features_store)
+# VECTORS_FILE: the vectors of formats 1 and 2, replaced by checkpoints (``vectors``)
 CREATING_FILE = "index.creating"  # present from before the database exists until its description is written
 
 
