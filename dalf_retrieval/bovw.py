@@ -17,8 +17,11 @@ ENCODINGS = ("paper", "tfidf", "sqrt-tfidf")
 
 def inverse_document_frequency(counts: np.ndarray) -> np.ndarray:
     """idf per word over the rows of an (images x words) count matrix."""
-    documents = len(counts)
-    frequency = (counts > 0).sum(axis=0)
+    return idf_from_frequency((counts > 0).sum(axis=0), len(counts))
+
+
+def idf_from_frequency(frequency: np.ndarray, documents: int) -> np.ndarray:
+    """idf per word from the number of ``documents`` each word occurs in (``frequency``)."""
     return np.log((1.0 + documents) / (1.0 + frequency)).astype(np.float32)
 
 

@@ -1,9 +1,10 @@
 """``dalf-retrieve check``: verify an index, and with ``repair`` rebuild what is derived.
 
-One finding per check: the database's integrity (SQLite's own check), every row's stored
-features (present, readable, as many as recorded), the vocabulary (present, readable, of
-the descriptors' size), the histograms (one per row once a vocabulary exists), the vectors
-file (current, one vector per histogram) and orphans (feature files no row uses, old
+One finding per check: the databases' integrity (SQLite's own check of ``index.sqlite`` and
+``features.sqlite``), every row's stored features (present, readable, as many as recorded),
+the vocabulary (present, readable, of the descriptors' size), the histograms (one per row
+once a vocabulary exists), the vectors file (current, one vector per histogram) and orphans
+(stored features no row uses, in the database or as files of an older index, old
 vocabularies, temporary files of writes cut short).
 
 Repair rebuilds derived data only: histograms and vectors from the stored features, the
@@ -22,10 +23,10 @@ import numpy as np
 from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
-from .directory import VECTORS_FILE
+from .directory import DB_FILE, FEATURES_DB, VECTORS_FILE
 from .engine import RetrievalEngine
 from .store import decode_words
-from .vector_index import VectorIndex
+from . import vectors as first_stage
 
 SHOWN = 3  # names quoted per finding
 
@@ -99,22 +100,27 @@ def _bad_histograms(engine: RetrievalEngine, rows: list[dict], words: int) -> li
     return bad
 
 
-def _orphans(engine: RetrievalEngine, rows: list[dict]) -> list[Path]:
-    used = {engine.features.path(r["sha256"]) for r in rows}
+def _orphans(engine: RetrievalEngine, rows: list[dict]) -> tuple[list[str], list[Path]]:
+    """The sha256s of stored features no row uses, and the files nothing uses."""
+    unused, files = engine.features.unused({r["sha256"] for r in rows})
     current = engine.store.info().get("vocabulary_file")
-    found = [p for p in engine.features.folder.rglob("*") if p.is_file() and p not in used]
-    found += [p for p in engine.directory.glob("vocabulary-*.npy") if p.name != current]
-    found += [p for p in engine.directory.glob(".*.tmp*") if p.is_file()]
-    return sorted(found)
+    files += [p for p in engine.directory.glob("vocabulary-*.npy") if p.name != current]
+    files += [p for p in engine.directory.glob(".*.tmp*") if p.is_file()]
+    info = engine.store.info()
+    checkpoint = first_stage.files(engine.directory, int(info["vectors_checkpoint"])) if "vectors_checkpoint" in info else ()
+    files += [p for p in [*engine.directory.glob("vectors-*"), engine.directory / VECTORS_FILE] if p.is_file() and p not in checkpoint]
+    return unused, sorted(files)
 
 
 def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
     """The findings, in the order of the module docstring; with ``repair`` (``engine`` open
     for writing) each also says what was rebuilt."""
     findings = []
-    integrity = [r[0] for r in engine.store.db.execute("pragma integrity_check").fetchall()]
-    findings.append(Finding("database", integrity == ["ok"], "; ".join(integrity[:SHOWN])))
-    if integrity != ["ok"]:
+    integrity = {DB_FILE: [r[0] for r in engine.store.db.execute("pragma integrity_check").fetchall()],
+                 FEATURES_DB: engine.features.integrity()}
+    damaged = {name: lines for name, lines in integrity.items() if lines != ["ok"]}
+    findings.append(Finding("database", not damaged, "; ".join(f"{name}: {'; '.join(lines[:SHOWN])}" for name, lines in damaged.items()) or "ok"))
+    if damaged:
         return findings  # nothing else can be trusted; SQLite damage is not ours to rewrite
     rows = engine.store.images()
 
@@ -158,37 +164,41 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
         finding.repaired.append(f"recomputed {len(bad)} from the stored features")
     findings.append(finding)
 
-    vectors = _vectors_problem(engine)
-    finding = Finding("vectors", vectors is None, vectors or f"{VECTORS_FILE} current")
+    vectors = _vectors_problem(engine) if quantiser is not None else None  # else: rebuilt with the vocabulary
+    finding = Finding("vectors", vectors is None, vectors or "current")
     derived_changed = any(f.repaired for f in findings)
     if repair and (vectors or derived_changed) and quantiser is not None:
-        engine.save_vectors()
-        finding.repaired.append(f"rewrote {VECTORS_FILE}")
+        engine.rebuild_vectors()
+        finding.repaired.append("rebuilt from the histograms")
     findings.append(finding)
 
-    orphans = _orphans(engine, engine.store.images())
-    finding = Finding("orphans", not orphans, "none" if not orphans else
-                      f"{len(orphans)} files: " + _names([p.relative_to(engine.directory).as_posix() for p in orphans]))
-    if repair and orphans:
-        for path in orphans:
+    unused, files = _orphans(engine, engine.store.images())
+    names = [f"{FEATURES_DB} row {sha}" for sha in unused] + [p.relative_to(engine.directory).as_posix() for p in files]
+    finding = Finding("orphans", not names, "none" if not names else
+                      f"{len(unused)} feature rows, {len(files)} files: " + _names(names))
+    if repair and names:
+        for sha in unused:
+            engine.features.remove(sha)
+        for path in files:
             path.unlink(missing_ok=True)
-        finding.repaired.append(f"deleted {len(orphans)} files")
+        finding.repaired.append(f"deleted {len(unused)} feature rows and {len(files)} files")
     findings.append(finding)
     return findings
 
 
 def _vectors_problem(engine: RetrievalEngine) -> str | None:
-    path = engine.directory / VECTORS_FILE
     with_words = engine.store.db.execute("select count(*) from images where words is not null").fetchone()[0]
-    if not path.is_file():
-        return f"{VECTORS_FILE} is missing" if with_words else None
-    if not engine._vectors_current():
-        return f"{VECTORS_FILE} lags the database (an update was cut short)"
+    if not engine.vectors_current():
+        return "no vector checkpoint for the current vocabulary (an update was cut short)" if with_words else None
+    info = engine.store.info()
     try:
-        stored = len(VectorIndex.load(path))
-    except RuntimeError as err:  # FAISS reports an unreadable file so
-        return f"{VECTORS_FILE} is unreadable ({str(err).splitlines()[0][:80]})"
-    return None if stored == with_words else f"{VECTORS_FILE} holds {stored} vectors for {with_words} histograms"
+        vectors = first_stage.load(engine.directory, engine.store, engine.quantiser.size, engine.config.encoding, info["vocabulary_file"])
+    except (OSError, ValueError, KeyError, RuntimeError) as err:  # FAISS reports an unreadable file as RuntimeError
+        return f"the vector checkpoint {info['vectors_checkpoint']} is unreadable ({str(err).splitlines()[0][:80]})"
+    if vectors is None:
+        return f"the vector checkpoint {info['vectors_checkpoint']} is missing or cannot be caught up"
+    stored = len(vectors.index)
+    return None if stored == with_words else f"the vectors hold {stored} images for {with_words} histograms"
 
 
 __all__ = ["Finding", "check_index"]

@@ -19,6 +19,7 @@ import click
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from dalf_model import DALFError, load_dalf
 from dalf_model.bench import MODES
@@ -56,7 +57,7 @@ def cli_errors(command):
         try:
             return command(*args, **kwargs)
         except DALFError as err:
-            console.print(f"[red]error:[/red] {err}", highlight=False, soft_wrap=True)
+            console.print(f"[red]error:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
             console.print("[yellow]interrupted[/yellow]")
@@ -69,7 +70,7 @@ def cli_errors(command):
                 traceback.print_exception(type(err), err, err.__traceback__)
             where = f"traceback in {logged}" if logged else "the traceback could not be written"
             summary = str(err).strip().splitlines()[0] if str(err).strip() else ""
-            console.print(f"[red]error:[/red] unexpected {type(err).__name__}: {summary} ({where}; --verbose prints it)",
+            console.print(f"[red]error:[/red] unexpected {type(err).__name__}: {escape(summary)} ({escape(where)}; --verbose prints it)",
                           highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
 
@@ -191,12 +192,14 @@ def index(
     vocab_size: Optional[int] = typer.Option(None, help="Visual words in the vocabulary (new index: 2000, fewer while the collection is small)."),
     sample: Optional[int] = typer.Option(None, help="Descriptors sampled evenly over the images to train it (new index: 100000)."),
     encoding: Optional[str] = typer.Option(None, help="Histogram encoding: sqrt-tfidf, tfidf or paper (new index: sqrt-tfidf)."),
-    search: Optional[str] = typer.Option(None, help="exact, hnsw (approximate, ~10x faster at 100k images) or auto (new index: auto)."),
+    search: Optional[str] = typer.Option(None, help="exact, compressed (IVF-PQ, for millions of images) or auto (new index: auto = compressed from 50,000 images)."),
     precision: Optional[str] = typer.Option(None, help="DALF precision: float32, bfloat16 (fast) or auto (new index: auto = whichever measured faster on this CPU)."),
     mask_margin: Optional[int] = typer.Option(None, help="Keep keypoints this many pixels inside their mask (new index: 0)."),
     max_side: Optional[int] = typer.Option(None, help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
+    use_ray: bool = typer.Option(False, "--ray", help='Decode and extract on a new local Ray instance, one worker per core (needs pip install "dalf-retrieval\\[ray]").'),  # the backslash: [ray] is not rich markup
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help="Decode and extract on the Ray cluster at ADDRESS (its head's host:port, or auto); implies --ray."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Index (or update the index of) every image under DB_DIR."""
@@ -204,18 +207,26 @@ def index(
 
     if not db_dir.is_dir():
         raise DALFError(f"{db_dir}: not a directory")
+    on_ray = use_ray or ray_address is not None
+    if on_ray:
+        from dalf_retrieval.distributed import import_ray, index_folder_on_ray
+
+        import_ray()  # without the extra, fail before an index is created
     start = time.perf_counter()
     given = {"method": method, "vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
              "precision": precision, "mask_margin": mask_margin, "max_side": max_side}
     engine = RetrievalEngine.open_or_create(index_dir, **{k: v for k, v in given.items() if v is not None})
     bar, update = _progress_bar("indexing", quiet)
     with bar:
-        report = engine.index_folder(db_dir, prune=prune, progress=update)
+        if on_ray:
+            report = index_folder_on_ray(engine, db_dir, ray_address, prune=prune, progress=update)
+        else:
+            report = engine.index_folder(db_dir, prune=prune, progress=update)
     if rebuild_vocab:
         engine.rebuild_vocabulary()
     seconds = time.perf_counter() - start
     for key, reason in report.skipped.items():
-        console.print(f"[yellow]skipped[/yellow] {key}: {reason}", highlight=False)
+        console.print(f"[yellow]skipped[/yellow] {escape(key)}: {escape(reason)}", highlight=False)
     typer.echo(
         f"{len(report.added)} indexed, {len(report.unchanged)} unchanged, {len(report.skipped)} skipped, "
         f"{len(report.removed)} removed in {seconds:.1f} s -> {index_dir}"
@@ -320,19 +331,35 @@ def remove(paths: list[str] = typer.Argument(..., help="Image files (or their in
 @app.command("bench-retrieval")
 @cli_errors
 def bench_retrieval(
-    search_size: int = typer.Option(100_000, help="Synthetic histograms to search over."),
-    search_words: int = typer.Option(2000, help="Visual words of the synthetic histograms (the engine's default: 2000; the paper's: 300)."),
-    indexing: bool = typer.Option(True, help="Also time indexing and queries on generated 640x480 images."),
+    images: Optional[list[int]] = typer.Option(None, "--images", help="Measure the engine at this many synthetic images (repeatable, e.g. --images 100000 --images 1000000): build, +1%, -100, latency, recall, memory, disk."),
+    as_json: bool = typer.Option(False, "--json", help="With --images: one JSON object per size, one per line."),
+    indexing: bool = typer.Option(True, help="Time indexing and queries on generated 640x480 images."),
     rerank_images: int = typer.Option(10_000, help="Images in the index the re-ranked vs plain query is timed on (0: skip)."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    workdir: Optional[Path] = typer.Option(None, help="Folder for the temporary indexes (default: the system's temporary folder)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
 ) -> None:
-    """Time search alone (exact vs HNSW), indexing overhead, and query latency with and without re-ranking."""
+    """Time indexing and queries with and without re-ranking; with --images, the engine at scale."""
+    if images:
+        from dalf_retrieval.benchmark import scale as bench_scale
+
+        if min(images) < 1000:
+            raise DALFError(f"--images must be at least 1000, got {min(images)}")
+        figures = []
+        for size in images:
+            with console.status(f"{size:,} images...") as status:
+                report = (lambda message: None) if quiet else (lambda message: status.update(f"{size:,} images: {message}"))
+                figures.append(bench_scale.bench_scale(size, report, workdir))
+            if as_json:
+                typer.echo(bench_scale.as_json(figures[-1]))
+        if not as_json:
+            typer.echo(bench_scale.format_scale(figures))
+        return
+    if as_json:
+        raise DALFError("--json goes with --images")
     from dalf_retrieval.benchmark import speed as bench
 
     if rerank_images < 0:
         raise DALFError(f"--rerank-images must be >= 0, got {rerank_images}")
-    with console.status("timing search..."):
-        search = bench.bench_search(search_size, search_words)
     with console.status("timing indexing and queries..."):
         figures = bench.bench_indexing() if indexing else None
     scale = None
@@ -340,7 +367,7 @@ def bench_retrieval(
         bar, update = _progress_bar(f"index of {rerank_images}", quiet)
         with bar:
             scale = bench.bench_rerank_at_scale(rerank_images, progress=update)
-    typer.echo(bench.format_report(search, figures, scale))
+    typer.echo(bench.format_report(figures, scale))
 
 
 DEFAULT_REAL = Path("../shared/data/real")

@@ -30,8 +30,9 @@ from dalf_model.weights import file_sha256
 
 from . import __version__
 from .atomic import save_npy
-from .bovw import ENCODINGS, encode, inverse_document_frequency
-from .directory import CREATING_FILE, DB_FILE, FEATURES_DIR, VECTORS_FILE, index_exists, index_state, refuse_unusable, writer_lock
+from . import vectors as first_stage
+from .bovw import ENCODINGS, encode
+from .directory import CREATING_FILE, DB_FILE, index_exists, index_state, refuse_unusable, writer_lock
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
 from .rerank import DEFAULT_SHORTLIST
@@ -39,8 +40,8 @@ from .rerank import expansion
 from .rerank import rerank as shortlist_rerank
 from .methods import DEFAULT_MAX_SIDE, ENGINE_METHODS, DALFMethod, FeatureMethod, bounded_features, make_method
 from .scan import ImageEntry, entry_for, mask_for, scan_images
-from .store import FORMAT_VERSION, READABLE_FORMATS, Store, encode_words, now
-from .vector_index import SEARCH_KINDS, VectorIndex
+from .store import FORMAT_VERSION, READABLE_FORMATS, Store, decode_words, encode_words, now
+from .vector_index import SEARCH_KINDS
 from .vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH, Quantiser, sample_evenly, train_vocabulary
 
 logger = logging.getLogger(__name__)
@@ -59,7 +60,7 @@ class IndexConfig:
     encoding: str = "sqrt-tfidf"  # "sqrt-tfidf" (measured best with 2000 words), "tfidf" or "paper"
     top_k: int = 1024  # keypoints per image
     seed: int = 0  # K-Means and sampling seed
-    search: str = "auto"  # "exact", "hnsw" (approximate, fast) or "auto" (hnsw from 200,000 images)
+    search: str = "auto"  # "exact", "compressed" (IVF-PQ, for millions) or "auto" (compressed from 50,000 images)
     precision: str = "auto"  # DALF: "float32", "bfloat16" (fast) or "auto" (whichever measured faster)
     mask_margin: int = 0  # keep keypoints this many pixels inside their mask (0: the paper's protocol)
     max_side: int = DEFAULT_MAX_SIDE  # extract from images downscaled to this longer side (0: full size)
@@ -92,6 +93,25 @@ def _disk_full(err: BaseException) -> bool:
     if isinstance(err, sqlite3.OperationalError):
         return "full" in str(err)
     return isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+# what reading or extracting one image may raise: the image is skipped with ``skip_reason``
+EXTRACTION_ERRORS = (ImageError, MaskError, MemoryError, RuntimeError, cv2.error)
+
+
+def skip_reason(err: BaseException, path: str | os.PathLike) -> str:
+    """Why the image at ``path`` is skipped after reading or extracting it raised ``err``
+    (one of ``EXTRACTION_ERRORS``): the same words wherever the extraction ran."""
+    if isinstance(err, (ImageError, MaskError)):
+        return str(err).removeprefix(f"{path}: ")
+    detail = str(err).strip().splitlines()[0] if str(err).strip() else "no details"  # out of memory, a torch or OpenCV failure
+    return f"extraction failed ({type(err).__name__}: {detail[:200]})"
+
+
+def _same_stat(row: dict, stat: os.stat_result) -> bool:
+    """Whether a file still has the size and modification time recorded when it was indexed
+    (rows of older indexes recorded neither: their files are hashed)."""
+    return row.get("file_size") == stat.st_size and row.get("file_mtime_ns") == stat.st_mtime_ns
 
 
 def _release(store: Store | None, lock) -> None:
@@ -144,10 +164,11 @@ class RetrievalEngine:
         self.config = config
         self.read_only = read_only
         self._method: FeatureMethod | None = None
-        self.features = FeatureStore(directory / FEATURES_DIR)
+        self.features = FeatureStore(directory, read_only)
         self._lock = lock if read_only or lock is not None else writer_lock(directory)
         self._quantiser: Quantiser | None = None
-        self._vectors: tuple[VectorIndex, np.ndarray, int] | None = None  # index, idf, generation
+        self._vectors: first_stage.Vectors | None = None
+        self._generation = -1  # of the database when the vectors were last caught up
 
     # opening ---------------------------------------------------------------------------
     @classmethod
@@ -241,6 +262,8 @@ class RetrievalEngine:
         config = IndexConfig(**{
             f.name: type(getattr(defaults, f.name))(info.get(f.name, getattr(defaults, f.name))) for f in fields(IndexConfig)
         })
+        if config.search == "hnsw":  # the former approximate kind; the compressed index replaces it
+            config = replace(config, search="compressed")
         engine = cls(directory, store, config, read_only, lock=lock)
         if not read_only and version < FORMAT_VERSION:  # older rows still read; new ones are written in this format
             store.set_info(format_version=FORMAT_VERSION)
@@ -297,19 +320,20 @@ class RetrievalEngine:
         """Words the stored features support: ``vocab_size``, but no more than one word per
         ``SAMPLES_PER_WORD`` descriptors available for training (at least 2), so a small
         collection gets a small vocabulary that grows with it."""
-        rows = self.store.images() if rows is None else rows
-        available = min(self.config.sample, sum(r["n_keypoints"] for r in rows))
+        keypoints = self.store.totals()[1] if rows is None else sum(r["n_keypoints"] for r in rows)
+        available = min(self.config.sample, keypoints)
         return min(self.config.vocab_size, max(2, available // SAMPLES_PER_WORD))
 
     def _vocabulary_outgrown(self) -> bool:
         """No vocabulary yet, or the collection now supports one ``VOCABULARY_GROWTH`` times
         larger or of the full ``vocab_size``."""
-        rows = self.store.images()
-        if not rows:
+        if self.quantiser is not None and self.quantiser.size >= self.config.vocab_size:
+            return False  # full size: no work per update once a collection is large
+        if self.store.totals()[0] == 0:
             return False
         if self.quantiser is None:
             return True
-        supported, size = self.vocabulary_size(rows), self.quantiser.size
+        supported, size = self.vocabulary_size(), self.quantiser.size
         return supported > size and (supported >= VOCABULARY_GROWTH * size or supported == self.config.vocab_size)
 
     def rebuild_vocabulary(self, progress: Progress | None = None) -> None:
@@ -336,7 +360,7 @@ class RetrievalEngine:
         self._quantiser = quantiser
         if previous and previous != name:
             (self.directory / previous).unlink(missing_ok=True)
-        self.save_vectors()
+        self.rebuild_vectors()
 
     # adding and removing ---------------------------------------------------------------
     def add(self, paths: Iterable[str | os.PathLike], root: str | os.PathLike | None = None, progress: Progress | None = None) -> AddReport:
@@ -367,15 +391,11 @@ class RetrievalEngine:
     def remove(self, paths: Iterable[str | os.PathLike]) -> list[str]:
         """Forget images, given as file paths or as their keys relative to their root."""
         self._writable()
-        rows = self.store.images()
-        by_file = {Path(r["root"], r["path"]).as_posix(): r for r in rows}
-        by_key: dict[str, list[dict]] = {}
-        for r in rows:
-            by_key.setdefault(r["path"], []).append(r)
         chosen, missing = {}, []
         for p in paths:
-            absolute = Path(os.path.abspath(p)).as_posix()  # as keys are made: links not followed
-            matches = [by_file[absolute]] if absolute in by_file else by_key.get(str(p), [])
+            absolute = Path(os.path.abspath(p))  # as keys are made: links not followed
+            as_file = (self.store.image(str(root), absolute.relative_to(root).as_posix()) for root in absolute.parents)
+            matches = [r for r in as_file if r is not None] or self.store.images_with_key(str(p))
             if not matches:
                 missing.append(str(p))
             chosen.update((r["id"], r) for r in matches)
@@ -391,9 +411,8 @@ class RetrievalEngine:
         for r in rows:
             if self.store.image_with_sha(r["sha256"]) is None:
                 self.features.remove(r["sha256"])
-        self._vectors = None
         if save:
-            self.save_vectors()
+            self._update_vectors()
         return [r["path"] for r in rows]
 
     def add_features(
@@ -406,6 +425,31 @@ class RetrievalEngine:
         if missing:
             raise RetrievalError(f"no features given for {', '.join(missing[:3])}")
         return self._add_entries(entries, Path(os.path.abspath(root)), progress, features)
+
+    def pending(self, entries: list[ImageEntry], root: str | os.PathLike) -> list[ImageEntry]:
+        """The entries ``add`` would extract: all but those indexed under ``root`` with the
+        same content. A file that cannot be read is pending, so that its reason is recorded.
+        Lets extraction run elsewhere (``distributed``) for only what needs it."""
+        indexed = {r["path"]: r for r in self.store.images(str(Path(os.path.abspath(root))))}
+        todo = []
+        for entry in entries:
+            row = indexed.get(entry.key)
+            try:
+                unchanged = row is not None and (_same_stat(row, entry.path.stat()) or file_sha256(entry.path) == row["sha256"])
+            except OSError:
+                unchanged = False
+            if not unchanged:
+                todo.append(entry)
+        return todo
+
+    def record_skipped(self, skipped: dict[str, str], root: str | os.PathLike) -> None:
+        """Record images (key -> reason) that could not be indexed, as ``add`` records its
+        own; for extraction that failed elsewhere."""
+        self._writable()
+        base = Path(os.path.abspath(root))
+        for key, reason in skipped.items():
+            self.store.record_skip(str(base), key, reason)
+            logger.warning("%s: skipped: %s", base / key, reason)
 
     def _add_entries(
         self, entries: list[ImageEntry], root: Path, progress: Progress | None, given: dict[str, Features] | None = None
@@ -427,8 +471,8 @@ class RetrievalEngine:
                     progress(done, len(entries), entry.key)
             if self._vocabulary_outgrown():
                 self.rebuild_vocabulary()
-            elif not self._vectors_current():  # new images, or an earlier run was cut short
-                self.save_vectors()
+            else:  # new images, or an earlier run was cut short
+                self._update_vectors()
         except (OSError, sqlite3.OperationalError) as err:
             if not _disk_full(err):
                 raise
@@ -441,12 +485,17 @@ class RetrievalEngine:
     def _add_one(self, entry: ImageEntry, root: str, features: Features | None = None) -> str:
         """Index one file (extracting its features unless given); returns "added",
         "unchanged" or the reason it was skipped."""
+        existing = self.store.image(root, entry.key)
         try:
+            stat = entry.path.stat()
+            if existing is not None and _same_stat(existing, stat):
+                return "unchanged"  # re-indexing a large folder must not re-read every file
             sha = file_sha256(entry.path)
         except OSError as err:
             return f"cannot read file ({err.strerror})"
-        existing = self.store.image(root, entry.key)
         if existing is not None and existing["sha256"] == sha:
+            if (existing["file_size"], existing["file_mtime_ns"]) != (stat.st_size, stat.st_mtime_ns):
+                self.store.db["images"].update(existing["id"], {"file_size": stat.st_size, "file_mtime_ns": stat.st_mtime_ns})
             return "unchanged"
         twin = self.store.image_with_sha(sha)
         if twin is not None and (existing is None or twin["id"] != existing["id"]):
@@ -454,11 +503,8 @@ class RetrievalEngine:
         try:
             if features is None:
                 features = self._extract(load_image(entry.path), entry.mask)
-        except (ImageError, MaskError) as err:
-            return str(err).removeprefix(f"{entry.path}: ")
-        except (MemoryError, RuntimeError, cv2.error) as err:  # out of memory, a torch or OpenCV failure
-            detail = str(err).strip().splitlines()[0] if str(err).strip() else "no details"
-            return f"extraction failed ({type(err).__name__}: {detail[:200]})"
+        except EXTRACTION_ERRORS as err:
+            return skip_reason(err, entry.path)
         if existing is not None:  # a changed file: its old row goes, vectors are saved at the end
             self._remove_rows([existing], save=False)
         features = self.features.save(sha, features)
@@ -476,9 +522,10 @@ class RetrievalEngine:
                 "mask_path": entry.mask.relative_to(root).as_posix() if entry.mask else None,
                 "indexed_at": now(),
                 "words": None if quantiser is None else encode_words(quantiser.counts(features.descriptors)),
+                "file_size": stat.st_size,
+                "file_mtime_ns": stat.st_mtime_ns,
             }
         )
-        self._vectors = None
         return "added"
 
     def _extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None) -> Features:
@@ -487,41 +534,61 @@ class RetrievalEngine:
 
     # vectors -------------------------------------------------------------------------------
     def _refresh(self) -> None:
-        """Drop cached vectors and vocabulary when the index changed since they were read
-        (another process wrote to it while this one stayed open)."""
-        if self._vectors is not None and self._vectors[2] != self.store.generation():
+        """Pick up what another process wrote since this one last looked: the changes alone
+        (``vectors.catch_up``), or everything when the vocabulary changed."""
+        generation = self.store.generation()
+        if self._vectors is None or generation == self._generation:
+            return
+        if self.store.info().get("vocabulary_file") != self._vectors.vocabulary:
+            self._vectors, self._quantiser = None, None
+        elif not first_stage.catch_up(self._vectors, self.store, self.quantiser.size, self.config.encoding):
             self._vectors = None
-            self._quantiser = None
+        self._generation = generation
 
-    def _encoded(self) -> tuple[VectorIndex, np.ndarray, int]:
-        """The FAISS index and the idf in force, from the file when it is current."""
+    def _encoded(self) -> first_stage.Vectors:
+        """The vectors in force: the checkpoint caught up with the database, or, where there
+        is none (an older index, a new vocabulary), built in memory."""
         if self._vectors is None:
-            generation, ids, counts, idf = self._histograms()
-            if self._vectors_current():
-                index = VectorIndex.load(self.directory / VECTORS_FILE)
-            else:  # the file lags the database (an update is running or was killed)
-                index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf), "exact")
-            self._vectors = (index, idf, generation)
+            generation = self.store.generation()
+            vocabulary, words = self.store.info().get("vocabulary_file", ""), self.quantiser.size
+            try:
+                vectors = first_stage.load(self.directory, self.store, words, self.config.encoding, vocabulary)
+            except (OSError, ValueError, KeyError, RuntimeError) as err:  # FAISS reports a damaged file as RuntimeError
+                logger.warning("%s: the vector checkpoint is unreadable (%s); searching without it; "
+                               "'dalf-retrieve check --repair' rewrites it", self.directory, type(err).__name__)
+                vectors = None
+            if vectors is None:  # a reader must not train a compressed index: it searches exactly
+                search = self.config.search if not self.read_only else "exact"
+                vectors = first_stage.build(self.store, words, self.config.encoding, search, vocabulary)
+            self._vectors, self._generation = vectors, generation
         return self._vectors
 
-    def _histograms(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-        """(generation, ids, counts, idf) of every stored histogram."""
-        generation = self.store.generation()
-        ids, counts = self.store.word_matrix(self.quantiser.size)
-        return generation, ids, counts, inverse_document_frequency(counts)
+    def _update_vectors(self) -> None:
+        """Bring the vectors up to date after a change, at a cost proportional to the change;
+        rebuild or write a checkpoint when the policy of ``vectors`` says so."""
+        if self.quantiser is None:
+            return
+        self._refresh()
+        vectors = self._encoded()
+        images = self.store.db.execute("select count(*) from images where words is not null").fetchone()[0]
+        if vectors.stale(images, self.config.search):
+            self.rebuild_vectors(previous=vectors)
+        elif vectors.due_checkpoint(images):
+            first_stage.save(vectors, self.directory, self.store)
 
-    def save_vectors(self) -> None:
-        """Re-encode every histogram (idf changes with the collection) and write the FAISS file."""
+    def rebuild_vectors(self, previous: first_stage.Vectors | None = None) -> None:
+        """Re-encode every histogram with a fresh idf and write the checkpoint (``previous``:
+        vectors whose compressed index's training may be kept)."""
         self._vectors = None
-        generation, ids, counts, idf = self._histograms()
-        index = VectorIndex.build(ids, encode(counts, self.config.encoding, idf), self.config.search)
-        index.save(self.directory / VECTORS_FILE)
-        self.store.set_info(vectors_generation=generation)
-        self._vectors = (index, idf, generation)
+        vocabulary = self.store.info().get("vocabulary_file", "")
+        vectors = first_stage.build(self.store, self.quantiser.size, self.config.encoding, self.config.search, vocabulary, previous)
+        first_stage.save(vectors, self.directory, self.store)
+        self._vectors, self._generation = vectors, self.store.generation()
 
-    def _vectors_current(self) -> bool:
+    def vectors_current(self) -> bool:
+        """Whether a checkpoint for the current vocabulary exists (a log since it is fine)."""
         info = self.store.info()
-        return (self.directory / VECTORS_FILE).is_file() and info["vectors_generation"] == info["generation"]
+        return "vectors_checkpoint" in info and info.get("vectors_vocabulary") == info.get("vocabulary_file")
 
     def _writable(self) -> None:
         if self.read_only:
@@ -578,11 +645,9 @@ class RetrievalEngine:
         """First stage, then re-ranking (and expansion); the caller has checked ``_ready_to_query``."""
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.config.method.upper()} keypoints found (inside the mask); cannot query")
-        index, idf, _ = self._encoded()
-        vector = encode(self.quantiser.counts(features.descriptors)[None], self.config.encoding, idf)
-        scores, ids = index.search(vector, max(k, rerank))
-        rows = self.store.images_by_id([int(i) for i in ids])
-        found = [(int(i), float(s)) for i, s in zip(ids, scores) if int(i) in rows]  # removed meanwhile
+        vector = encode(self.quantiser.counts(features.descriptors)[None], self.config.encoding, self._encoded().idf)
+        rows: dict[int, dict] = {}
+        found = self._first_stage(vector, max(k, rerank), rows)
         verified: dict[int, int] = {}
         if rerank:
             def load(image_id: int) -> Features:
@@ -609,15 +674,30 @@ class RetrievalEngine:
         """Query expansion (``rerank.expansion``): search again with the trusted ``anchors``
         added to the query ``vector``, shortlist up to ``rerank`` new candidates, and re-score
         them with the first shortlist ``head``. ``verified`` and ``rows`` gain the new ones."""
-        index, _, _ = self._encoded()
-        expanded = expansion.expanded_vector(vector, index.vectors(anchors))
+        expanded = expansion.expanded_vector(vector, self._exact_vectors(anchors, rows))
         shortlisted = [image_id for image_id, _, _ in head]
-        scores, ids = index.search(expanded, rerank + len(shortlisted))
-        new = [(int(i), float(s)) for i, s in zip(ids, scores) if int(i) not in verified][:rerank]
-        rows.update(self.store.images_by_id([i for i, _ in new if i not in rows]))
-        candidates = dict(zip(shortlisted, (float(s) for s in index.vectors(shortlisted) @ expanded[0])))
-        candidates.update((i, s) for i, s in new if i in rows)  # removed meanwhile: left out
+        new = [f for f in self._first_stage(expanded, rerank + len(shortlisted), rows) if f[0] not in verified][:rerank]
+        candidates = dict(zip(shortlisted, (float(s) for s in self._exact_vectors(shortlisted, rows) @ expanded[0])))
+        candidates.update(new)
         return expansion.rescore(features, list(candidates.items()), verified, anchors[0], load)
+
+    def _first_stage(self, vector: np.ndarray, count: int, rows: dict[int, dict]) -> list[tuple[int, float]]:
+        """The ``count`` best (id, cosine) for an encoded query; ``rows`` gains their rows.
+        A compressed index's candidates are re-scored exactly from their histograms."""
+        index = self._encoded().index
+        scores, ids = index.search(vector, count)
+        rows.update(self.store.images_by_id([int(i) for i in ids if int(i) not in rows]))
+        found = [(int(i), float(s)) for i, s in zip(ids, scores) if int(i) in rows]  # removed meanwhile: left out
+        if index.kind == "compressed" and found:
+            exact = self._exact_vectors([i for i, _ in found], rows) @ vector[0]
+            found = sorted(((i, float(s)) for (i, _), s in zip(found, exact)), key=lambda f: -f[1])
+        return found
+
+    def _exact_vectors(self, ids: list[int], rows: dict[int, dict]) -> np.ndarray:
+        """The exact encoded vectors of indexed images, from their rows' histograms."""
+        size = self.quantiser.size
+        counts = np.stack([decode_words(rows[i]["words"], size) for i in ids]) if ids else np.zeros((0, size), np.uint32)
+        return encode(counts, self.config.encoding, self._encoded().idf)
 
     def _ready_to_query(self, k: int, rerank: int, expand: bool = False) -> None:
         """Fail before any work when a query cannot be answered; pick up other writers' changes."""
@@ -649,6 +729,7 @@ class RetrievalEngine:
 
     def close(self) -> None:
         self.store.close()
+        self.features.close()
         if self._lock is not None:
             self._lock.close()
             self._lock = None

@@ -7,6 +7,12 @@ Tables:
   stored every word's count (dense); such rows still read.
 - ``skipped``: files that were not indexed and why (unreadable, duplicate, ...).
 - ``index_info``: key/value description of the index (format, vocabulary, encoding, model).
+- ``vector_changes``: the images added, removed or re-histogrammed, in order, since the
+  vector checkpoint last written (``vectors.py`` replays them: O(changes), not O(images)).
+
+Image ids are never reused (``last_image_id``), so a change log entry names one image.
+Commits use ``synchronous=NORMAL``: in WAL mode a process crash or kill loses nothing that
+was committed; a power cut may undo the last commits but never corrupts the database.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import os
 import sqlite3
 from datetime import datetime, timezone
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +28,9 @@ import sqlite_utils
 
 from .errors import RetrievalError
 
-FORMAT_VERSION = 2  # 2: sparse histograms; format 1 indexes read, and are upgraded on the first write
-READABLE_FORMATS = (1, 2)
+FORMAT_VERSION = 3  # 3: change log, vector checkpoints, feature database; 2: sparse histograms
+READABLE_FORMATS = (1, 2, 3)  # older indexes read, and are upgraded on the first write
+ADDED, REMOVED, CHANGED = 1, 0, 2  # vector_changes.change
 SPARSE_MAGIC = b"\x00SPW"  # as a dense format-1 blob, word 0's count would be 1.5e9: never confused
 
 
@@ -62,6 +70,7 @@ class Store:
         self.db = sqlite_utils.Database(connection)
         if not read_only:
             self.db.enable_wal()
+            self.db.execute("pragma synchronous = normal")
             self._create_tables()
 
     def _create_tables(self) -> None:
@@ -89,6 +98,15 @@ class Store:
             self.db["skipped"].create({"root": str, "path": str, "reason": str, "at": str}, pk=("root", "path"))
         if "index_info" not in self.db.table_names():
             self.db["index_info"].create({"key": str, "value": str}, pk="key")
+        if "vector_changes" not in self.db.table_names():
+            self.db.execute(
+                "create table vector_changes (seq integer primary key autoincrement, image_id integer not null, change integer not null)"
+            )
+        columns = self.db["images"].columns_dict
+        for name in ("file_size", "file_mtime_ns"):  # a quick check before hashing (older indexes lack them)
+            if name not in columns:
+                self.db.execute(f"alter table images add column {name} integer")
+        self.db.execute("create index if not exists images_path on images(path)")
 
     # index description -------------------------------------------------------------
     def info(self) -> dict[str, str]:
@@ -108,8 +126,19 @@ class Store:
         return rows[0] if rows else None
 
     def images(self, root: str | None = None) -> list[dict]:
+        """Rows without their histograms (a collection's histograms may not fit in memory)."""
         where, args = ("root = ?", [root]) if root is not None else (None, [])
-        return list(self.db["images"].rows_where(where, args, order_by="id"))
+        columns = [c for c in self.db["images"].columns_dict if c != "words"]
+        return list(self.db["images"].rows_where(where, args, order_by="id", select=", ".join(columns)))
+
+    def images_with_key(self, path: str) -> list[dict]:
+        """Rows whose key (path relative to their root) is ``path``, under any root."""
+        return list(self.db["images"].rows_where("path = ?", [path]))
+
+    def totals(self) -> tuple[int, int]:
+        """(images, keypoints) in the index."""
+        count, keypoints = self.db.execute("select count(*), coalesce(sum(n_keypoints), 0) from images").fetchone()
+        return int(count), int(keypoints)
 
     def images_by_id(self, ids: list[int], chunk: int = 500) -> dict[int, dict]:
         """Rows by id, in chunks that stay under SQLite's limit on bound variables."""
@@ -123,24 +152,62 @@ class Store:
     # one transaction together with a bump of ``generation``, so derived files can tell
     # whether they are current. Plain sqlite3 statements: sqlite-utils commits on its own.
     def add_image(self, row: dict) -> int:
-        columns = ", ".join(row)
+        return self.add_images([row])[0]
+
+    def add_images(self, rows: list[dict]) -> list[int]:
+        """Insert rows (all with the same columns) in one transaction; returns their ids."""
+        if not rows:
+            return []
         with self.db.conn as conn:
-            conn.execute("delete from skipped where root = ? and path = ?", [row["root"], row["path"]])
-            cursor = conn.execute(f"insert into images ({columns}) values ({', '.join('?' * len(row))})", list(row.values()))
+            conn.executemany("delete from skipped where root = ? and path = ?", [(r["root"], r["path"]) for r in rows])
+            (last,) = conn.execute(
+                "select max(coalesce((select cast(value as integer) from index_info where key = 'last_image_id'), 0),"
+                " coalesce((select max(id) from images), 0))"
+            ).fetchone()
+            ids = list(range(last + 1, last + 1 + len(rows)))
+            columns = ["id", *rows[0]]
+            conn.executemany(
+                f"insert into images ({', '.join(columns)}) values ({', '.join('?' * len(columns))})",
+                [(i, *r.values()) for i, r in zip(ids, rows)],
+            )
+            self._upsert_info(conn, {"last_image_id": ids[-1]})
+            conn.executemany("insert into vector_changes (image_id, change) values (?, ?)", [(i, ADDED) for i in ids])
             self._bump(conn)
-            return cursor.lastrowid
+            return ids
 
     def remove_images(self, ids: list[int]) -> None:
         with self.db.conn as conn:
             conn.executemany("delete from images where id = ?", [(i,) for i in ids])
+            conn.executemany("insert into vector_changes (image_id, change) values (?, ?)", [(i, REMOVED) for i in ids])
             self._bump(conn)
 
     def set_words(self, words: dict[int, np.ndarray], **info: object) -> None:
         """Store new histograms and the ``index_info`` entries that go with them, atomically."""
         with self.db.conn as conn:
             conn.executemany("update images set words = ? where id = ?", [(encode_words(c), i) for i, c in words.items()])
+            conn.executemany("insert into vector_changes (image_id, change) values (?, ?)", [(i, CHANGED) for i in words])
             self._upsert_info(conn, info)
             self._bump(conn)
+
+    # the change log ----------------------------------------------------------------------
+    def last_change(self) -> int:
+        """The newest change's sequence number (0: none; an index older than the log: 0)."""
+        if "vector_changes" not in self.db.table_names():
+            return 0
+        return int(self.db.execute("select coalesce(max(seq), 0) from vector_changes").fetchone()[0])
+
+    def changes(self, after: int, upto: int) -> list[tuple[int, int]]:
+        """(image id, change) of the changes after sequence number ``after`` up to ``upto``, in order."""
+        if "vector_changes" not in self.db.table_names():
+            return []
+        return self.db.execute(
+            "select image_id, change from vector_changes where seq > ? and seq <= ? order by seq", [after, upto]
+        ).fetchall()
+
+    def forget_changes(self, upto: int) -> None:
+        """Drop the log up to ``upto``: a checkpoint holds those changes now."""
+        with self.db.conn as conn:
+            conn.execute("delete from vector_changes where seq <= ?", [upto])
 
     def generation(self) -> int:
         return int(self.info()["generation"])
@@ -163,15 +230,53 @@ class Store:
     def skipped(self) -> list[dict]:
         return list(self.db["skipped"].rows)
 
-    def word_matrix(self, size: int) -> tuple[np.ndarray, np.ndarray]:
-        """(ids, counts) of every image with a histogram, ordered by id."""
-        rows = self.db.execute("select id, words from images where words is not null order by id").fetchall()
-        ids = np.array([r[0] for r in rows], np.int64)
-        counts = np.stack([decode_words(r[1], size) for r in rows]) if rows else np.zeros((0, size), np.uint32)
-        return ids, counts
+    def histograms(self, size: int, chunk: int = 10_000) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(ids, counts) of every image with a histogram, by id, ``chunk`` images at a time."""
+        last = -1
+        while True:
+            rows = self.db.execute(
+                "select id, words from images where words is not null and id > ? order by id limit ?", [last, chunk]
+            ).fetchall()
+            if not rows:
+                return
+            last = rows[-1][0]
+            yield _matrix(rows, size)
+
+    def histograms_of(self, ids: Iterable[int], size: int, chunk: int = 500) -> tuple[np.ndarray, np.ndarray]:
+        """(ids, counts) of those of ``ids`` that are indexed with a histogram, by id."""
+        ids = list(ids)
+        rows = []
+        for start in range(0, len(ids), chunk):
+            part = ids[start : start + chunk]
+            rows += self.db.execute(
+                f"select id, words from images where words is not null and id in ({','.join('?' * len(part))})", part
+            ).fetchall()
+        return _matrix(sorted(rows), size)
+
+    def snapshot(self) -> sqlite3.Connection:
+        """A context that reads one consistent state of the database (a read transaction)."""
+        return _Snapshot(self.db.conn)
 
     def close(self) -> None:
         self.db.conn.close()
+
+
+class _Snapshot:
+    def __init__(self, connection: sqlite3.Connection) -> None:
+        self.connection = connection
+
+    def __enter__(self) -> sqlite3.Connection:
+        self.connection.execute("begin")
+        return self.connection
+
+    def __exit__(self, *exc: object) -> None:
+        self.connection.execute("rollback")
+
+
+def _matrix(rows: list[tuple[int, bytes]], size: int) -> tuple[np.ndarray, np.ndarray]:
+    ids = np.array([r[0] for r in rows], np.int64)
+    counts = np.stack([decode_words(r[1], size) for r in rows]) if rows else np.zeros((0, size), np.uint32)
+    return ids, counts
 
 
 def encode_words(counts: np.ndarray) -> bytes:

@@ -1,15 +1,22 @@
 """FAISS inner-product search over encoded histograms; FAISS ids are SQLite image ids.
 
-Two structures, both over the exact (float32) vectors:
-- ``exact``: brute force (``IndexFlatIP``); memory-bound, about 130 ms a query at 100,000
-  images of 2,000 words on 2 cores (8.5 ms at 300 words).
-- ``hnsw``: an HNSW graph (M=32); a few ms a query, approximate. With 2,000 words it needs
-  efSearch 512 to find 98% of what exact search finds (128 found 61-81%), and its build takes
-  minutes at 100,000 images, after every change.
-``auto`` picks ``hnsw`` from ``HNSW_MIN_IMAGES`` images on: below that, exact search costs
-less than extracting the query's features. The index is rebuilt from
-SQLite after every change (tf-idf weights depend on the whole collection), so FAISS never
-has to delete, and ids never shift.
+Two structures:
+- ``exact``: brute force over float32 vectors (``IndexFlatIP``): 8 KB per image at 2,000
+  words, memory-bound (~60 ms a query at 100,000 images on 2 cores).
+- ``compressed``: for large collections (``auto`` picks it from ``COMPRESSED_MIN_IMAGES``
+  images on). ``PCA512,IVF<lists>,PQ128x4fs,Refine(SQ8)`` from ``index_factory``: a PCA to
+  512 dimensions, an inverted file of 4-bit fast-scan product codes (64 bytes an image),
+  half of whose lists are scanned for ``REFINE_FACTOR`` x k candidates, re-scored with
+  8-bit scalar-quantised vectors (2,000 bytes an image at 2,000 words). The engine then
+  re-scores the hits exactly from their histograms. BoW vectors of unrelated images are
+  all about equally similar, so an inverted file must scan many lists to find the exact
+  top 100 (a quarter found 90%, half 95% at 100,000 images). Trained once, on a sample;
+  vectors are appended after.
+  It cannot delete: removed ids are left in place and filtered (``search``'s
+  ``excluded``) until the next full rebuild.
+
+Measured recall against exact search and memory per image are in the README
+(``dalf-retrieve bench-retrieval --images``).
 """
 
 from __future__ import annotations
@@ -21,73 +28,147 @@ import numpy as np
 
 from .atomic import write_atomically
 
-SEARCH_KINDS = ("auto", "exact", "hnsw")
-HNSW_MIN_IMAGES = 200_000
-HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 512
+SEARCH_KINDS = ("auto", "exact", "compressed")
+COMPRESSED_MIN_IMAGES = 50_000
+PCA_DIMENSIONS, PQ_BYTES = 512, 64
+REFINE_FACTOR = 25  # shortlist of the product codes, in multiples of k
+PROBED_SHARE = 2  # half of the inverted lists is searched: recall vs latency measured in the README
+TRAINING_IMAGES = 100_000  # at most this many vectors train the compressed index
+COMPRESSED_MIN_TRAINING = 2 * PCA_DIMENSIONS  # fewer images than this are searched exactly, whatever the kind
 
 
 def resolve_kind(kind: str, size: int) -> str:
-    """``auto`` -> ``exact`` or ``hnsw`` by collection size."""
+    """``auto`` -> ``exact`` or ``compressed`` by collection size (``hnsw``, the former
+    approximate kind, is read as ``compressed``); a collection too small to train a
+    compressed index is searched exactly."""
+    kind = "compressed" if kind == "hnsw" else kind
     if kind not in SEARCH_KINDS:
         raise ValueError(f"unknown search kind {kind!r}")
     if kind == "auto":
-        return "hnsw" if size >= HNSW_MIN_IMAGES else "exact"
-    return kind
+        return "compressed" if size >= COMPRESSED_MIN_IMAGES else "exact"
+    return "exact" if kind == "compressed" and size < COMPRESSED_MIN_TRAINING else kind
 
 
-def _tune(index: faiss.Index) -> None:
-    inner = faiss.downcast_index(index.index)
-    if isinstance(inner, faiss.IndexHNSW):
-        inner.hnsw.efSearch = HNSW_EF_SEARCH
+def inverted_lists(size: int) -> int:
+    """Lists of the inverted file for ``size`` images: a power of two near 2 sqrt(size),
+    with at least 39 training vectors each, as FAISS's k-means wants."""
+    lists = 2 ** int(np.round(np.log2(max(2.0, 2 * np.sqrt(size)))))
+    while lists > 16 and lists * 39 > min(size, TRAINING_IMAGES):
+        lists //= 2
+    return lists
 
 
 class VectorIndex:
-    """``IndexIDMap2`` over a flat or HNSW inner-product index of unit vectors."""
+    """An ``IndexIDMap2`` over an exact or a compressed inner-product index of unit vectors,
+    and the ids removed from it that a compressed index still holds (``removed``)."""
 
-    def __init__(self, index: faiss.Index) -> None:
+    def __init__(self, index: faiss.Index, removed: np.ndarray | None = None) -> None:
         self.index = index
+        self.removed = np.zeros(0, np.int64)
+        self._params: faiss.SearchParameters | None = None
+        self._ids: np.ndarray | None = None
+        self._tune()
+        if removed is not None:
+            self.remove(removed)
 
     @classmethod
-    def build(cls, ids: np.ndarray, vectors: np.ndarray, kind: str = "exact") -> VectorIndex:
-        dim = vectors.shape[1]
-        if resolve_kind(kind, len(ids)) == "hnsw":
-            inner = faiss.IndexHNSWFlat(dim, HNSW_M, faiss.METRIC_INNER_PRODUCT)
-            inner.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
-        else:
-            inner = faiss.IndexFlatIP(dim)
-        index = faiss.IndexIDMap2(inner)
-        _tune(index)
-        if len(ids):
-            index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(ids, np.int64))
-        return cls(index)
+    def exact(cls, dim: int) -> VectorIndex:
+        return cls(faiss.IndexIDMap2(faiss.IndexFlatIP(dim)))
 
     @classmethod
-    def load(cls, path: Path) -> VectorIndex:
-        index = faiss.read_index(str(path))
-        _tune(index)
-        return cls(index)
+    def compressed(cls, training: np.ndarray, size: int) -> VectorIndex:
+        """An empty compressed index trained on ``training`` (unit vectors) for a
+        collection of about ``size`` images."""
+        dim = training.shape[1]
+        pca = min(PCA_DIMENSIONS, dim - dim % 2)  # 4-bit fast-scan codes want an even dimension
+        subquantisers = min(2 * PQ_BYTES, pca)
+        while pca % subquantisers:
+            subquantisers -= 1
+        spec = f"PCA{pca},IVF{inverted_lists(size)},PQ{subquantisers}x4fs,Refine(SQ8)"
+        inner = faiss.index_factory(dim, spec, faiss.METRIC_INNER_PRODUCT)
+        inner.train(np.ascontiguousarray(training, np.float32))
+        return cls(faiss.IndexIDMap2(inner))
+
+    @classmethod
+    def load(cls, path: Path, removed: np.ndarray | None = None) -> VectorIndex:
+        return cls(faiss.read_index(str(path)), removed)
 
     def save(self, path: Path) -> None:
         write_atomically(path, lambda tmp: faiss.write_index(self.index, str(tmp)))
 
+    def _tune(self) -> None:
+        if self.kind == "compressed":
+            ivf = faiss.extract_index_ivf(faiss.downcast_index(self.index.index))
+            ivf.nprobe = max(1, ivf.nlist // PROBED_SHARE)
+
     @property
     def kind(self) -> str:
-        return "hnsw" if isinstance(faiss.downcast_index(self.index.index), faiss.IndexHNSW) else "exact"
+        return "exact" if isinstance(faiss.downcast_index(self.index.index), faiss.IndexFlat) else "compressed"
 
     def __len__(self) -> int:
-        return self.index.ntotal
+        """Vectors searched (removed ones not counted)."""
+        return self.index.ntotal - len(self.removed)
+
+    def emptied(self) -> VectorIndex:
+        """The same structure and training, with no vectors."""
+        copy = faiss.clone_index(self.index)
+        copy.reset()
+        return VectorIndex(copy)
+
+    def add(self, ids: np.ndarray, vectors: np.ndarray) -> None:
+        if len(ids):
+            self.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(ids, np.int64))
+
+    def remove(self, ids: np.ndarray) -> None:
+        """Delete ``ids`` (exact), or leave them out of every search from now on (compressed:
+        the structure cannot delete; a rebuild drops them). Ids must not come back."""
+        ids = np.asarray(ids, np.int64)
+        if not len(ids):
+            return
+        if self.kind == "exact":
+            self.index.remove_ids(ids)
+            return
+        self.removed = np.union1d(self.removed, ids)
+        positions = np.flatnonzero(np.isin(self._id_map(), self.removed)).astype(np.int64)
+        batch = faiss.IDSelectorBatch(positions)
+        ivf = faiss.SearchParametersIVF()
+        ivf.nprobe = faiss.extract_index_ivf(faiss.downcast_index(self.index.index)).nprobe
+        ivf.sel = faiss.IDSelectorNot(batch)
+        params = faiss.IndexRefineSearchParameters()
+        params.base_index_params, params.k_factor, params.sel = ivf, REFINE_FACTOR, ivf.sel
+        self._params = params
+        self._kept = (batch, ivf)  # FAISS holds raw pointers to these: they must stay alive
+
+    def _id_map(self) -> np.ndarray:
+        """FAISS's position -> id table, read once per change."""
+        if self._ids is None or len(self._ids) != self.index.ntotal:
+            self._ids = faiss.vector_to_array(self.index.id_map)
+        return self._ids
 
     def search(self, vector: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Top-k (scores, ids); never more than exist, never FAISS's -1 padding."""
+        """Top-k (scores, ids); never more than exist, never removed ids or FAISS's -1 padding."""
         k = min(k, len(self))
-        if k == 0:
+        if k <= 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
-        scores, ids = self.index.search(np.ascontiguousarray(vector.reshape(1, -1), np.float32), k)
+        query = np.ascontiguousarray(vector.reshape(1, -1), np.float32)
+        if self.kind == "exact":
+            scores, ids = self.index.search(query, k)
+        else:
+            scores, ids = self._search_compressed(query, k)
         keep = ids[0] >= 0
         return scores[0][keep], ids[0][keep]
 
-    def vectors(self, ids: list[int]) -> np.ndarray:
-        """The stored vectors of ``ids`` (len(ids) x dim), as searched."""
-        if not ids:
-            return np.zeros((0, self.index.d), np.float32)
-        return np.stack([self.index.reconstruct(int(i)) for i in ids])
+    def _search_compressed(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """One query scans a few lists: OpenMP's start-up would cost more than a second
+        thread saves (7 ms against 0.3 ms measured at 200,000 images), so it runs on one."""
+        inner = faiss.downcast_index(self.index.index)
+        if self._params is None:
+            inner.k_factor = REFINE_FACTOR
+        threads = faiss.omp_get_max_threads()
+        faiss.omp_set_num_threads(1)
+        try:
+            scores, positions = inner.search(query, k, params=self._params)
+        finally:
+            faiss.omp_set_num_threads(threads)
+        ids = self._id_map()[np.maximum(positions, 0)]
+        return scores, np.where(positions >= 0, ids, -1)

@@ -57,24 +57,36 @@ def test_encodings():
         encode(counts, "bm25")
 
 
-@pytest.mark.parametrize("kind", ["exact", "hnsw"])
+def _built(kind: str, ids: np.ndarray, vectors: np.ndarray) -> VectorIndex:
+    index = VectorIndex.exact(vectors.shape[1]) if kind == "exact" else VectorIndex.compressed(vectors, len(vectors))
+    index.add(ids, vectors)
+    return index
+
+
+@pytest.mark.parametrize("kind", ["exact", "compressed"])
 def test_vector_index(kind, tmp_path):
-    vectors = encode(np.random.default_rng(0).integers(0, 5, size=(500, 50)), "paper")
-    ids = np.arange(1000, 1500)
-    index = VectorIndex.build(ids, vectors, kind)
+    vectors = encode(np.random.default_rng(0).integers(0, 5, size=(2000, 50)), "paper")
+    ids = np.arange(1000, 3000)
+    index = _built(kind, ids, vectors)
     scores, found = index.search(vectors[42], 5)
-    assert found[0] == 1042 and scores[0] == pytest.approx(1.0, abs=1e-5)
+    assert found[0] == 1042 and scores[0] == pytest.approx(1.0, abs=0.02)  # compressed: 8-bit re-scoring
     assert np.all(np.diff(scores) <= 1e-6)
+    index.remove(np.array([1042]))
+    assert len(index) == 1999 and 1042 not in index.search(vectors[42], 5)[1]
     index.save(tmp_path / "v.faiss")
-    loaded = VectorIndex.load(tmp_path / "v.faiss")
-    assert loaded.kind == kind and len(loaded) == 500
-    assert loaded.search(vectors[42], 5)[1].tolist() == found.tolist()
-    scores, found = VectorIndex.build(ids[:3], vectors[:3], kind).search(vectors[0], 10)
-    assert len(found) == 3 and (found >= 0).all()
-    assert len(VectorIndex.build(ids[:0], vectors[:0], kind).search(vectors[0], 10)[1]) == 0
+    loaded = VectorIndex.load(tmp_path / "v.faiss", index.removed)
+    assert loaded.kind == kind and len(loaded) == 1999
+    assert loaded.search(vectors[42], 5)[1].tolist() == index.search(vectors[42], 5)[1].tolist()
+    empty = loaded.emptied()
+    assert len(empty) == 0 and len(empty.search(vectors[0], 10)[1]) == 0
+    empty.add(ids[:3], vectors[:3])
+    found = empty.search(vectors[0], 10)[1]
+    assert found[0] == 1000 and set(found) <= {1000, 1001, 1002}  # compressed: only the lists probed
 
 
 def test_auto_kind():
-    assert resolve_kind("auto", 10) == "exact" and resolve_kind("auto", 10**6) == "hnsw"
+    assert resolve_kind("auto", 10) == "exact" and resolve_kind("auto", 10**6) == "compressed"
+    assert resolve_kind("hnsw", 10**4) == "compressed"  # the former approximate kind
+    assert resolve_kind("compressed", 100) == "exact"  # too few to train it
     with pytest.raises(ValueError):
         resolve_kind("ivf", 10)

@@ -11,8 +11,11 @@ from typer.testing import CliRunner
 
 from dalf_retrieval.check import check_index
 from dalf_retrieval.cli import app
+from dalf_retrieval.directory import FEATURES_DB
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.samples import make_sample_collection
+
+from legacy_layout import to_legacy_layout
 
 runner = CliRunner()
 
@@ -34,6 +37,14 @@ def status(directory, *extra):
     return result.exit_code, {f["check"]: f for f in json.loads(result.stdout)}
 
 
+def change_features(directory, sql, *args):
+    """Damage ``features.sqlite`` behind the index's back."""
+    db = sqlite3.connect(directory / FEATURES_DB)
+    db.execute(sql, args)
+    db.commit()
+    db.close()
+
+
 def test_a_healthy_index_passes(built):
     _, directory = built
     code, findings = status(directory)
@@ -48,16 +59,16 @@ def test_damage_is_found_and_repaired(built):
     engine = RetrievalEngine.open(directory)
     rows = {r["path"]: r for r in engine.store.images()}
     engine.close()
-    features = directory / "features"
     lost, garbled, changed = rows["flower_0/view0.png"], rows["flower_0/view1.png"], rows["china_0/view0.png"]
-    (features / lost["sha256"][:2] / f"{lost['sha256']}.npz").unlink()
-    (features / garbled["sha256"][:2] / f"{garbled['sha256']}.npz").write_bytes(b"not an npz")
-    (features / changed["sha256"][:2] / f"{changed['sha256']}.npz").unlink()
+    change_features(directory, "delete from features where sha256 in (?, ?)", lost["sha256"], changed["sha256"])
+    change_features(directory, "update features set data = x'00' where sha256 = ?", garbled["sha256"])
+    change_features(directory, "insert into features (sha256, data) values (?, x'00')", "f" * 64)  # no row uses it
     image = cv2.imread(str(root / "china_0" / "view0.png"))
     cv2.imwrite(str(root / "china_0" / "view0.png"), cv2.flip(image, 0))  # its file changed since
-    (directory / "vectors.faiss").unlink()
-    (features / "zz").mkdir()
-    (features / "zz" / "orphan.npz").write_bytes(b"x")
+    for checkpoint in directory.glob("vectors-*.faiss"):
+        checkpoint.unlink()
+    (directory / "features" / "zz").mkdir(parents=True)  # a feature file of an older index no row uses
+    (directory / "features" / "zz" / "orphan.npz").write_bytes(b"x")
     db = sqlite3.connect(directory / "index.sqlite")
     db.execute("update images set words = null where path = 'china_1/view1.png'")
     db.commit()
@@ -69,7 +80,8 @@ def test_damage_is_found_and_repaired(built):
     assert "missing" in findings["features"]["detail"] and "unreadable" in findings["features"]["detail"]
     assert not findings["histograms"]["ok"] and "7 of 8 current" in findings["histograms"]["detail"]
     assert not findings["vectors"]["ok"] and "missing" in findings["vectors"]["detail"]
-    assert not findings["orphans"]["ok"] and "features/zz/orphan.npz" in findings["orphans"]["detail"]
+    assert not findings["orphans"]["ok"] and "1 feature rows, 1 files" in findings["orphans"]["detail"]
+    assert f"{FEATURES_DB} row {'f' * 64}" in findings["orphans"]["detail"] and "features/zz/orphan.npz" in findings["orphans"]["detail"]
 
     code, findings = status(directory, "--repair")
     assert code == 0
@@ -105,12 +117,44 @@ def test_a_deleted_feature_file_and_stale_vectors_are_both_named(built):
     engine = RetrievalEngine.open(directory)
     row = engine.store.images()[0]
     engine.close()
-    (directory / "features" / row["sha256"][:2] / f"{row['sha256']}.npz").unlink()
+    change_features(directory, "delete from features where sha256 = ?", row["sha256"])
     db = sqlite3.connect(directory / "index.sqlite")
-    db.execute("update index_info set value = '-1' where key = 'vectors_generation'")  # an update cut short
+    db.execute("delete from index_info where key = 'vectors_checkpoint'")  # an update cut short
     db.commit()
     db.close()
     code, findings = status(directory)
     assert code == 1 and f"{row['path']} (missing)" in findings["features"]["detail"]
-    assert "lags the database" in findings["vectors"]["detail"]
+    assert "no vector checkpoint" in findings["vectors"]["detail"]
     assert status(directory, "--repair")[0] == 0 and status(directory)[0] == 0
+
+
+def test_an_index_with_the_feature_files_of_format_2(built):
+    """Per-image .npz files (formats 1 and 2) check as stored features; a lost one is
+    re-extracted into the database, and the file a row replaced is an orphan."""
+    root, directory = built
+    files = to_legacy_layout(directory)
+    assert status(directory)[0] == 0
+    files[0].unlink()
+    files[1].write_bytes(b"not an npz")
+    code, findings = status(directory)
+    assert code == 1 and "2 of 8 images" in findings["features"]["detail"]
+    assert "(missing)" in findings["features"]["detail"] and "(unreadable (ValueError))" in findings["features"]["detail"]
+    code, findings = status(directory, "--repair")
+    assert code == 0 and len(findings["features"]["repaired"]) == 2
+    assert findings["orphans"]["repaired"] == ["deleted 0 feature rows and 1 files"] and not files[1].exists()
+    assert status(directory)[0] == 0 and all(f.exists() for f in files[2:])
+    db = sqlite3.connect(directory / FEATURES_DB)
+    assert db.execute("select count(*) from features").fetchone() == (2,)
+    db.close()
+
+
+def test_a_damaged_features_database_is_reported_not_rewritten(built):
+    _, directory = built
+    with open(directory / FEATURES_DB, "r+b") as db:
+        db.write(b"\0" * 16)  # the SQLite header
+    before = (directory / FEATURES_DB).read_bytes()
+    for extra in ((), ("--repair",)):
+        code, findings = status(directory, *extra)
+        assert code == 1 and list(findings) == ["database"]
+        assert f"{FEATURES_DB}: " in findings["database"]["detail"] and "damaged or not a features database" in findings["database"]["detail"]
+    assert (directory / FEATURES_DB).read_bytes() == before

@@ -25,6 +25,8 @@ from dalf_retrieval.errors import (
     VocabularyError,
 )
 
+from legacy_layout import to_legacy_layout
+
 CONFIG = IndexConfig(vocab_size=40, sample=2000)
 
 
@@ -62,13 +64,16 @@ def test_one_writer_at_a_time(engine, extractor):
     RetrievalEngine.open(engine.directory, feature_method=extractor, read_only=False).close()
 
 
-def test_interrupted_write_of_vectors_is_repaired(engine, collection):
-    """Histograms committed but vectors.faiss not rewritten (killed in between): queries
-    still see every image, and the next indexing run rewrites the file."""
-    (engine.directory / "vectors.faiss").unlink()
-    assert len(engine.query(collection / "china_0" / "view1.png", k=100)) == 18
+def test_lost_vector_checkpoint_is_rebuilt(engine, collection):
+    """Histograms committed but the vector checkpoint lost: queries still see every image,
+    and the next indexing run writes a checkpoint again."""
+    for checkpoint in engine.directory.glob("vectors-*"):
+        checkpoint.unlink()
+    reader = RetrievalEngine.open(engine.directory, feature_method=engine.method)
+    assert len(reader.query(collection / "china_0" / "view1.png", k=100)) == 18
+    engine._vectors = None
     engine.index_folder(collection)
-    assert (engine.directory / "vectors.faiss").is_file() and engine._vectors_current()
+    assert engine.vectors_current() and len(list(engine.directory.glob("vectors-*"))) == 2
 
 
 def test_public_names():
@@ -122,7 +127,7 @@ def test_sqlite_contents(engine, collection):
     assert first["sha256"] == hashlib.sha256((collection / first["path"]).read_bytes()).hexdigest()
     assert first["mask_path"] is None and first["indexed_at"]
     info = dict(db.execute("select key, value from index_info").fetchall())
-    assert info["vocab_size"] == "40" and info["encoding"] == "sqrt-tfidf" and info["format_version"] == "2"
+    assert info["vocab_size"] == "40" and info["encoding"] == "sqrt-tfidf" and info["format_version"] == "3"
     assert info["precision"] == "float32"  # the fixture's exact extractor
     assert len(info["weights_sha256"]) == 64 and info["package_version"]
 
@@ -164,10 +169,10 @@ def test_remove_keeps_ids_and_idf(engine):
     assert sorted(removed) == ["china_0/view0.png", "flower_1/view2.png"]
     after = {r["path"]: r["id"] for r in engine.store.images()}
     assert after == {k: v for k, v in before.items() if k not in removed}
-    index, idf, _ = engine._encoded()
-    ids, counts = engine.store.word_matrix(40)
-    np.testing.assert_allclose(idf, inverse_document_frequency(counts))
-    assert len(index) == 16 and set(ids.tolist()) == set(after.values())
+    vectors = engine._encoded()
+    ids, counts = engine.store.histograms_of(list(after.values()), 40)
+    np.testing.assert_allclose(vectors.idf, inverse_document_frequency(counts))  # 2 of 18: past the 10% refresh
+    assert len(vectors.index) == 16 and set(ids.tolist()) == set(after.values())
     reopened = RetrievalEngine.open(engine.directory, feature_method=engine.method)
     hits = reopened.query(_any_image(engine), k=100)
     assert {h.id for h in hits} == set(after.values())
@@ -204,7 +209,7 @@ def test_zero_keypoint_image_and_featureless_query(engine, tmp_path):
     row = engine.store.image(str((tmp_path / "flat").resolve()), "blank/gray.png")
     assert row["n_keypoints"] == 0 and row["mask_path"] == "blank/gray.mask.png"
     assert not decode_words(row["words"], engine.quantiser.size).any()
-    index, _, _ = engine._encoded()
+    index = engine._encoded().index
     vectors = np.stack([index.index.reconstruct(r["id"]) for r in engine.store.images()])
     assert np.isfinite(vectors).all() and not index.index.reconstruct(row["id"]).any()
     with pytest.raises(NoFeaturesError, match="gray.png: no DALF keypoints"):
@@ -270,13 +275,8 @@ def test_format_1_index_reads_and_is_upgraded_on_write(engine, extractor, collec
     query = collection / "flower_0" / "view1.png"
     expected = [(h.path, h.verified) for h in engine.query(query, k=5)]
     rows, size, directory = engine.store.images(), engine.quantiser.size, engine.directory
-    for row in rows:  # format 1 stored float32 descriptors
-        path = engine.features.path(row["sha256"])
-        with np.load(path) as stored:
-            arrays = {name: stored[name] for name in stored.files}
-        assert arrays["descriptors"].dtype == np.float16
-        np.savez(path, **{**arrays, "descriptors": arrays["descriptors"].astype(np.float32)})
     engine.close()
+    files = to_legacy_layout(directory, np.float32)  # format 1 stored float32 descriptors, one file per image
     db = sqlite3.connect(directory / "index.sqlite")
     dense = [(decode_words(w, size).astype("<u4").tobytes(), i) for i, w in db.execute("select id, words from images")]
     db.executemany("update images set words = ? where id = ?", dense)  # format 1 stored dense histograms
@@ -288,8 +288,10 @@ def test_format_1_index_reads_and_is_upgraded_on_write(engine, extractor, collec
     assert reader.features.descriptors(rows[0]["sha256"]).dtype == np.float32
     reader.close()
     writer = RetrievalEngine.open(directory, feature_method=extractor, read_only=False)
-    assert writer.store.info()["format_version"] == "2"
+    assert writer.store.info()["format_version"] == "3"
     writer.remove([collection / "flower_0" / "view0.png"])
+    removed = next(r["sha256"] for r in rows if r["path"] == "flower_0/view0.png")
+    assert not writer.features.legacy_path(removed).exists() and len([f for f in files if f.exists()]) == len(rows) - 1
     remaining = [h.path for h in writer.query(query, k=4)]
     assert "flower_0/view0.png" not in remaining and remaining[0] == "flower_0/view1.png"
     writer.close()

@@ -9,14 +9,6 @@ from dalf_model import Features
 from dalf_retrieval.benchmark import speed
 
 
-def test_search_figures_on_a_small_collection():
-    figures = speed.bench_search(images=500, words=50, queries=10)
-    assert [f.kind for f in figures] == ["exact", "hnsw"] and all(f.images == 500 and f.words == 50 for f in figures)
-    assert figures[0].views_found > 0.5 and all(f.median_ms > 0 for f in figures)
-    report = speed.format_report(figures, None)
-    assert "50 words" in report and "hnsw is" in report
-
-
 def test_synthetic_views_stay_unit_vectors_and_disguised_ones_differ():
     rng = np.random.default_rng(0)
     descriptors = rng.normal(size=(50, 128)).astype(np.float32)
@@ -34,4 +26,4 @@ def test_rerank_at_scale_measures_both_modes(weights_path):
     figures = speed.bench_rerank_at_scale(images=40, repeats=1)
     assert figures.images == 40 and len(figures.plain_ms) == len(figures.reranked_ms) == 1
     assert figures.reranked_found == speed.SCALE_VIEWS  # the query's own object's views come first
-    assert "re-ranking 100 candidates" in speed.format_report([], None, figures)
+    assert "re-ranking 100 candidates" in speed.format_report(None, figures)

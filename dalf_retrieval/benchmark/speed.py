@@ -1,5 +1,6 @@
-"""Retrieval benchmarks: search alone over synthetic histograms, indexing overhead over
-extraction, and query latency (warm through the API, cold through the CLI).
+"""Retrieval benchmarks: indexing overhead over extraction, and query latency (warm
+through the API, cold through the CLI, with and without re-ranking at 10,000 images).
+Search at 10^5-10^7 images is ``scale``'s.
 
 Run as ``dalf-retrieve bench-retrieval`` or ``python -m dalf_retrieval.benchmark.speed``.
 """
@@ -21,56 +22,11 @@ import numpy as np
 from dalf_model import Features
 from dalf_model.image_io import load_image
 
-from ..bovw import encode, inverse_document_frequency
 from ..engine import IndexConfig, RetrievalEngine
 from ..methods import DALFMethod, FeatureMethod
 from ..rerank import DEFAULT_SHORTLIST
 from ..samples import make_sample_collection
 from ..scan import entry_for
-from ..vector_index import VectorIndex
-
-
-@dataclass(frozen=True)
-class SearchFigures:
-    kind: str
-    images: int
-    words: int
-    build_seconds: float
-    median_ms: float
-    views_found: float  # share of an object's other views found in the top 10
-
-
-def synthetic_histograms(objects: int, views: int, words: int, keypoints: int, seed: int = 0) -> np.ndarray:
-    """Word counts for ``objects`` x ``views`` images: views of one object share 60% of
-    their word distribution, like views of one real object do."""
-    rng = np.random.default_rng(seed)
-    base = rng.dirichlet(np.full(words, 0.3), size=objects)
-    mixture = 0.6 * np.repeat(base, views, axis=0) + 0.4 * rng.dirichlet(np.full(words, 0.3), size=objects * views)
-    return np.stack([rng.multinomial(keypoints, p) for p in mixture]).astype(np.uint32)
-
-
-def bench_search(images: int = 100_000, words: int = IndexConfig.vocab_size, queries: int = 200, views: int = 5) -> list[SearchFigures]:
-    """Median single-query search time, exact and HNSW, over ``images`` vectors encoded as
-    the engine encodes (``IndexConfig.encoding``)."""
-    counts = synthetic_histograms(images // views, views, words, 800)
-    vectors = encode(counts, IndexConfig.encoding, inverse_document_frequency(counts))
-    ids = np.arange(len(vectors), dtype=np.int64)
-    picks = np.random.default_rng(1).choice(len(vectors), queries, replace=False)
-    results = []
-    for kind in ("exact", "hnsw"):
-        start = time.perf_counter()
-        index = VectorIndex.build(ids, vectors, kind)
-        build = time.perf_counter() - start
-        times, found = [], []
-        for q in picks:
-            start = time.perf_counter()
-            _, top = index.search(vectors[q], 11)
-            times.append(time.perf_counter() - start)
-            first = q // views * views
-            others = [j for j in range(first, first + views) if j != q]
-            found.append(np.isin(others, top).mean())
-        results.append(SearchFigures(kind, len(vectors), words, build, 1000 * statistics.median(times), float(np.mean(found))))
-    return results
 
 
 class TimedMethod:
@@ -213,18 +169,11 @@ def bench_rerank_at_scale(images: int = 10_000, repeats: int = 7, progress: Call
     return RerankScaleFigures(images, keypoints, build, plain, reranked, found[False], found[True])
 
 
-def format_report(search: list[SearchFigures], indexing: IndexingFigures | None, scale: RerankScaleFigures | None = None) -> str:
-    words = f"{search[0].words} words, " if search else ""
-    lines = [f"search alone (synthetic {IndexConfig.encoding} histograms, {words}one query at a time)"]
-    lines.append(f"{'kind':<6} {'images':>8} {'build s':>8} {'median ms':>10} {'views found':>12}")
-    for s in search:
-        lines.append(f"{s.kind:<6} {s.images:>8} {s.build_seconds:>8.1f} {s.median_ms:>10.3f} {s.views_found:>11.1%}")
-    if len(search) == 2:
-        lines.append(f"hnsw is {search[0].median_ms / search[1].median_ms:.1f}x faster than exact")
+def format_report(indexing: IndexingFigures | None, scale: RerankScaleFigures | None = None) -> str:
+    lines: list[str] = []
     if indexing is not None:
         i = indexing
         lines += [
-            "",
             f"indexing {i.images} images of 640x480 (vocabulary, histograms, writes included)",
             f"inside extraction {i.extraction_seconds:.1f} s, index end to end {i.indexing_seconds:.1f} s, "
             f"overhead {i.overhead:.1%} (decoding, hashing, K-Means, histograms, writes)",
@@ -247,4 +196,4 @@ def format_report(search: list[SearchFigures], indexing: IndexingFigures | None,
 
 
 if __name__ == "__main__":
-    print(format_report(bench_search(), bench_indexing()))
+    print(format_report(bench_indexing()))

@@ -1,0 +1,277 @@
+"""The engine at 10^5-10^7 images: build, incremental add and remove, search latency,
+recall against exact search, memory and disk, all through the engine's own code.
+
+No machine here extracts a million images, so the collection is synthetic, made to behave
+like BoW histograms of real photographs: each image's keypoints fall 40% on words of its
+own object (shared by its ``VIEWS`` views) and 60% on a few "textures" (topics of 100
+words drawn with Zipf-like popularity) that unrelated images share too, 1,000 keypoints,
+~500 distinct words of 2,000. The bulk is inserted as histograms (features of a million
+images would be 270 GB); the images added afterwards come with synthetic features (each
+descriptor a vocabulary word plus noise), so adding them runs the whole engine path:
+hashing, quantising, storing features and rows, updating the vectors.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dalf_model import Features
+
+from ..bovw import encode
+from ..engine import IndexConfig, RetrievalEngine
+from ..scan import ImageEntry
+from ..store import encode_words, now
+
+VIEWS = 5
+KEYPOINTS = 1000
+BULK_BATCH = 5000
+ADD_BATCH = 500  # images per add_features call while adding 1%
+QUERIES = 200
+RECALL_AT = 100
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class ScaleFigures:
+    images: int
+    kind: str  # the search structure auto picked
+    build_s: float  # full rebuild of the vectors from the stored histograms (idf, training, encoding)
+    add_1pct_s: float  # add_features of 1% more images, features given (quantising, storing, vectors)
+    add_1pct_vectors_s: float  # of which the vector update (log replay, checkpoint)
+    remove_100_s: float
+    query_p50_ms: float  # the search stage, k=100: encoded query -> FAISS -> rows -> exact re-scoring
+    query_p95_ms: float
+    query_features_p50_ms: float  # the whole query_features (k=100, no re-ranking): quantising included
+    recall_at_100: float  # of the exact top 100 (brute force over every vector, same idf)
+    index_one_image_s: float  # 'dalf-retrieve index' of a folder with one new image, as a new process
+    rss_bytes: int  # peak resident memory of a fresh process that opens the index and queries it
+    disk_bytes_per_image: int  # database and vectors, per image
+    feature_bytes_per_image: int  # stored features of an added image (1,000 keypoints)
+
+
+class Collection:
+    """The synthetic collection: word ids per image, a deterministic function of its number."""
+
+    def __init__(self, words: int, seed: int = 0, topics: int = 500, topic_words: int = 100, own_words: int = 600) -> None:
+        rng = np.random.default_rng(seed)
+        popularity = np.minimum(rng.zipf(1.3, size=words).astype(float), 200)
+        self.topics = rng.choice(words, size=(topics, topic_words), p=popularity / popularity.sum())
+        self.table = rng.integers(0, words, 1 << 20)
+        self.topic_table = rng.integers(0, topics, 1 << 20)
+        self.words, self.own_words, self.seed = words, own_words, seed
+
+    def word_ids(self, images: np.ndarray, seed: int) -> np.ndarray:
+        """(len(images) x KEYPOINTS) word ids of the given image numbers (``seed``: which
+        draw of their views)."""
+        rng = np.random.default_rng([self.seed, seed, int(images[0]) if len(images) else 0])
+        slot = ((images // VIEWS) * 2654435761) % len(self.table)
+        m = len(images)
+        own = self.table[(slot[:, None] + rng.integers(0, self.own_words, (m, KEYPOINTS))) % len(self.table)]
+        topic = self.topic_table[(slot[:, None] + rng.integers(0, 6, (m, KEYPOINTS))) % len(self.topic_table)]
+        textured = self.topics[topic, rng.integers(0, self.topics.shape[1], (m, KEYPOINTS))]
+        return np.where(rng.random((m, KEYPOINTS)) < 0.4, own, textured)
+
+    def histograms(self, images: np.ndarray, seed: int = 0) -> np.ndarray:
+        ids = self.word_ids(images, seed)
+        rows = np.repeat(np.arange(len(images)), KEYPOINTS)
+        return np.bincount(rows * self.words + ids.ravel(), minlength=len(images) * self.words).reshape(len(images), -1).astype(np.uint32)
+
+
+def features_for(words: np.ndarray, centroids: np.ndarray, rng: np.random.Generator) -> Features:
+    """Features whose descriptors quantise to ``words``: each one its word's centroid plus noise."""
+    descriptors = centroids[words] + rng.normal(0, 0.01, (len(words), centroids.shape[1])).astype(np.float32)
+    keypoints = rng.uniform(0, 640, (len(words), 2)).astype(np.float32)
+    return Features(keypoints, np.ones(len(words), np.float32), descriptors.astype(np.float32), (480, 640))
+
+
+def _bootstrap(engine: RetrievalEngine, root: Path, rng: np.random.Generator, progress: Progress) -> np.ndarray:
+    """Let the engine train its full vocabulary from 40 images of clustered synthetic
+    descriptors; returns the centroids it learnt."""
+    words = engine.config.vocab_size
+    anchors = rng.normal(size=(words, 128)).astype(np.float32)
+    anchors /= np.linalg.norm(anchors, axis=1, keepdims=True)
+    entries, given = [], {}
+    for n in range(40):
+        entry = _file(root, f"bootstrap/{n}.bin", n)
+        entries.append(entry)
+        given[entry.key] = features_for(rng.integers(0, words, KEYPOINTS), anchors, rng)
+    progress("training the vocabulary")
+    engine.add_features(entries, given, root)
+    return engine.quantiser.centroids
+
+
+def _file(root: Path, key: str, number: int) -> ImageEntry:
+    """A tiny distinct file standing for an image whose features are given (the engine hashes files)."""
+    path = root / key
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(number.to_bytes(8, "little"))
+    return ImageEntry(path=path, key=key, label=key.split("/")[0], mask=None)
+
+
+def _bulk_insert(engine: RetrievalEngine, collection: Collection, images: int, root: Path, progress: Progress) -> None:
+    """The bulk of the collection as rows with histograms (no features stored)."""
+    for first in range(0, images, BULK_BATCH):
+        numbers = np.arange(first, min(first + BULK_BATCH, images))
+        counts = collection.histograms(numbers)
+        engine.store.add_images([
+            {"path": f"bulk/{n}.png", "root": str(root), "label": f"object_{n // VIEWS}", "width": 640, "height": 480,
+             "n_keypoints": KEYPOINTS, "sha256": f"bulk-{n}", "indexed_at": now(), "words": encode_words(c)}
+            for n, c in zip(numbers, counts)
+        ])
+        progress(f"inserted {numbers[-1] + 1:,} of {images:,} histograms")
+
+
+def _exact_top(engine: RetrievalEngine, queries: np.ndarray, k: int) -> list[set[int]]:
+    """The exact top-k ids of each encoded query, by brute force over every histogram."""
+    vectors = engine._encoded()
+    best_scores = np.full((len(queries), 0), -np.inf, np.float32)
+    best_ids = np.zeros((len(queries), 0), np.int64)
+    for ids, counts in engine.store.histograms(engine.quantiser.size, chunk=20_000):
+        scores = queries @ encode(counts, engine.config.encoding, vectors.idf).T
+        best_scores = np.concatenate([best_scores, scores], axis=1)
+        best_ids = np.concatenate([best_ids, np.broadcast_to(ids, scores.shape)], axis=1)
+        keep = np.argsort(-best_scores, axis=1)[:, :k]
+        best_scores, best_ids = np.take_along_axis(best_scores, keep, 1), np.take_along_axis(best_ids, keep, 1)
+    return [set(row.tolist()) for row in best_ids]
+
+
+def _reader_rss(index_dir: Path, query_file: Path) -> int:
+    """Peak resident bytes of a new process that opens the index read-only and queries it
+    (Linux's VmHWM: getrusage's maxrss would include this process's peak, kept across exec)."""
+    script = (
+        "import sys, numpy as np\n"
+        "from dalf_model import Features\n"
+        "from dalf_retrieval.engine import RetrievalEngine\n"
+        "engine = RetrievalEngine.open(sys.argv[1])\n"
+        "with np.load(sys.argv[2]) as q:\n"
+        "    features = Features(q['keypoints'], q['scores'], q['descriptors'], (480, 640))\n"
+        "engine.query_features(features, k=100, rerank=0)\n"
+        "print(next(l for l in open('/proc/self/status') if l.startswith('VmHWM')).split()[1])\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script, str(index_dir), str(query_file)], check=True, capture_output=True, text=True)
+    return 1024 * int(done.stdout.strip().splitlines()[-1])
+
+
+def _index_one_image(index_dir: Path, folder: Path) -> float:
+    """Seconds a new process takes to index a folder holding one new photo-like image."""
+    folder.mkdir()
+    noise = np.random.default_rng(3).integers(0, 256, (60, 80, 3), np.uint8)
+    cv2.imwrite(str(folder / "new.png"), cv2.resize(noise, (640, 480), interpolation=cv2.INTER_CUBIC))
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "dalf_retrieval", "index", str(folder), "--index-dir", str(index_dir), "--quiet"],
+                   check=True, capture_output=True)
+    return time.perf_counter() - start
+
+
+def bench_scale(
+    images: int, progress: Progress = lambda message: None, workdir: Path | None = None, queries: int = QUERIES, search: str = "auto"
+) -> ScaleFigures:
+    """Build an engine index of ``images`` synthetic images and measure it (module docstring);
+    ``search`` as ``IndexConfig.search``."""
+    with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+        root, index_dir = Path(tmp) / "db", Path(tmp) / "idx"
+        rng = np.random.default_rng(1)
+        engine = RetrievalEngine.create(index_dir, IndexConfig(method="sift", search=search))  # the descriptors are synthetic anyway
+        centroids = _bootstrap(engine, root, rng, progress)
+        collection = Collection(len(centroids))
+        _bulk_insert(engine, collection, images, root, progress)
+        progress("building the vectors")
+        start = time.perf_counter()
+        engine.rebuild_vectors()
+        build = time.perf_counter() - start
+        kind = engine._encoded().index.kind
+
+        added = max(1, images // 100)
+        start, vector_seconds = time.perf_counter(), 0.0
+        update = engine._update_vectors
+
+        def timed_update() -> None:
+            nonlocal vector_seconds
+            began = time.perf_counter()
+            update()
+            vector_seconds += time.perf_counter() - began
+
+        engine._update_vectors = timed_update
+        for first in range(images, images + added, ADD_BATCH):
+            numbers = np.arange(first, min(first + ADD_BATCH, images + added))
+            word_ids = collection.word_ids(numbers, seed=1)
+            entries = [_file(root, f"added/{n}.bin", int(n)) for n in numbers]
+            given = {e.key: features_for(w, centroids, rng) for e, w in zip(entries, word_ids)}
+            engine.add_features(entries, given, root)
+            progress(f"added {numbers[-1] + 1 - images:,} of {added:,} images")
+        add = time.perf_counter() - start
+        engine._update_vectors = update
+
+        removed = [f"bulk/{n}.png" for n in rng.choice(images, min(100, images // 2), replace=False)]
+        start = time.perf_counter()
+        engine.remove(removed)
+        remove = time.perf_counter() - start
+
+        progress("querying")
+        picks = rng.choice(images, queries, replace=False)
+        query_features = [features_for(w, centroids, rng) for w in collection.word_ids(picks, seed=2)]  # other views
+        engine.query_features(query_features[0], k=RECALL_AT, rerank=0)  # warm
+        whole, times, found = [], [], []
+        for features in query_features:
+            began = time.perf_counter()
+            engine.query_features(features, k=RECALL_AT, rerank=0)
+            whole.append(1000 * (time.perf_counter() - began))
+        idf = engine._encoded().idf
+        encoded = np.concatenate([encode(engine.quantiser.counts(f.descriptors)[None], engine.config.encoding, idf) for f in query_features])
+        for vector in encoded:  # the stage query_features runs once the query is quantised
+            began = time.perf_counter()
+            hits = engine._first_stage(vector[None], RECALL_AT, {})
+            times.append(1000 * (time.perf_counter() - began))
+            found.append({image_id for image_id, _ in hits})
+        progress("exact search for recall")
+        exact = _exact_top(engine, encoded, RECALL_AT)
+        recall = float(np.mean([len(f & e) / len(e) for f, e in zip(found, exact)]))
+
+        query_file = Path(tmp) / "query.npz"
+        np.savez(query_file, keypoints=query_features[0].keypoints, scores=query_features[0].scores, descriptors=query_features[0].descriptors)
+        engine.close()
+        progress("indexing one more image with the CLI")
+        one_image = _index_one_image(index_dir, Path(tmp) / "one")
+        progress("measuring a reader's memory")
+        rss = _reader_rss(index_dir, query_file)
+        sizes = {p.name: p.stat().st_size for p in index_dir.iterdir() if p.is_file()}
+        features_bytes = sum(v for k, v in sizes.items() if k.startswith("features"))
+        index_bytes = sum(sizes.values()) - features_bytes
+        total = images + added - len(removed) + 41
+    return ScaleFigures(
+        images, kind, build, add, vector_seconds, remove,
+        float(np.median(times)), float(np.percentile(times, 95)), float(np.median(whole)), recall, one_image, rss,
+        index_bytes // total, features_bytes // (added + 41),
+    )
+
+
+def format_scale(figures: list[ScaleFigures]) -> str:
+    lines = ["engine at scale (synthetic histograms; benchmark/scale.py)",
+             f"{'images':>9} {'kind':>10} {'build s':>8} {'+1% s':>7} {'(vectors)':>9} {'-100 s':>7} "
+             f"{'p50 ms':>7} {'p95 ms':>7} {'recall@100':>10} {'+1 CLI s':>8} {'RSS MB':>7} {'B/image':>8} {'feat B/img':>10}"]
+    for f in figures:
+        lines.append(
+            f"{f.images:>9,} {f.kind:>10} {f.build_s:>8.1f} {f.add_1pct_s:>7.1f} {f.add_1pct_vectors_s:>9.2f} {f.remove_100_s:>7.2f} "
+            f"{f.query_p50_ms:>7.2f} {f.query_p95_ms:>7.2f} {f.recall_at_100:>10.3f} {f.index_one_image_s:>8.1f} {f.rss_bytes / 2**20:>7.0f} "
+            f"{f.disk_bytes_per_image:>8,} {f.feature_bytes_per_image:>10,}"
+        )
+    for f in figures:
+        lines.append(f"{f.images:,} images: adding 1% took {f.add_1pct_s / f.build_s:.1%} of a full rebuild of the vectors")
+    return "\n".join(lines)
+
+
+def as_json(figures: ScaleFigures) -> str:
+    return json.dumps(asdict(figures))
+
+
+__all__ = ["ScaleFigures", "bench_scale", "format_scale", "as_json"]
