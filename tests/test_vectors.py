@@ -98,3 +98,27 @@ def test_ids_are_never_reused(store):
     first = _add(store, 3, 0)
     store.remove_images([first[-1]])
     assert _add(store, 1, 1) == [first[-1] + 1]  # a log entry always names one image
+
+
+def test_an_engine_update_appends_and_open_readers_catch_up(tmp_path):
+    """Adding images to an index appends their vectors with the idf in force (no rebuild),
+    and a reader opened before finds them on its next query."""
+    from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+    from dalf_retrieval.samples import make_sample_collection
+
+    db = tmp_path / "db"
+    make_sample_collection(db / "old", objects_per_photo=4, views=4, size=(256, 192))
+    writer = RetrievalEngine.create(tmp_path / "idx", IndexConfig(method="sift", vocab_size=20, sample=2000))
+    writer.index_folder(db)
+    idf, seq = writer._encoded().idf.copy(), writer._encoded().seq
+    reader = RetrievalEngine.open(tmp_path / "idx")
+    assert len(reader.query(db / "old" / "china_0" / "view0.png", k=100)) == 32
+    new = make_sample_collection(db / "new", objects_per_photo=1, views=1, size=(320, 240))  # 2 of 34: under 10%
+    writer.index_folder(db)
+    after = writer._encoded()
+    np.testing.assert_array_equal(after.idf, idf)  # appended with the idf in force
+    assert after.seq == seq + 2 and len(after.index) == 34
+    hits = reader.query(new[0], k=100)  # caught up from the log
+    assert len(hits) == 34 and hits[0].path == "new/" + new[0].relative_to(db / "new").as_posix()
+    reader.close()
+    writer.close()
