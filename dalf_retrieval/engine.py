@@ -552,14 +552,15 @@ class RetrievalEngine:
             generation = self.store.generation()
             vocabulary, words = self.store.info().get("vocabulary_file", ""), self.quantiser.size
             try:
-                vectors = first_stage.load(self.directory, self.store, words, self.config.encoding, vocabulary)
+                vectors = first_stage.load(self.directory, self.store, words, self.config.encoding, vocabulary, self.read_only)
             except (OSError, ValueError, KeyError, RuntimeError) as err:  # FAISS reports a damaged file as RuntimeError
                 logger.warning("%s: the vector checkpoint is unreadable (%s); searching without it; "
                                "'dalf-retrieve check --repair' rewrites it", self.directory, type(err).__name__)
                 vectors = None
-            if vectors is None:  # a reader must not train a compressed index: it searches exactly
-                search = self.config.search if not self.read_only else "exact"
-                vectors = first_stage.build(self.store, words, self.config.encoding, search, vocabulary)
+            if vectors is None:  # bounded memory at any size: a large collection's is compressed
+                vectors = first_stage.build(self.store, words, self.config.encoding, self.config.search, vocabulary)
+                if self.read_only:
+                    vectors.index.keep_appends_apart()
             self._vectors, self._generation = vectors, generation
         return self._vectors
 

@@ -67,6 +67,7 @@ class VectorIndex:
         self.removed = np.zeros(0, np.int64)
         self._params: faiss.SearchParameters | None = None
         self._ids: np.ndarray | None = None
+        self._appended: VectorIndex | None = None  # see keep_appends_apart
         self._tune()
         if removed is not None:
             self.remove(removed)
@@ -94,6 +95,8 @@ class VectorIndex:
         return cls(faiss.read_index(str(path)), removed)
 
     def save(self, path: Path) -> None:
+        if self._appended is not None:
+            raise RuntimeError("an index that keeps its appends apart cannot be saved")
         write_atomically(path, lambda tmp: faiss.write_index(self.index, str(tmp)))
 
     def _tune(self) -> None:
@@ -107,7 +110,14 @@ class VectorIndex:
 
     def __len__(self) -> int:
         """Vectors searched (removed ones not counted)."""
-        return self.index.ntotal - len(self.removed)
+        return self.index.ntotal - len(self.removed) + (len(self._appended) if self._appended else 0)
+
+    def keep_appends_apart(self) -> None:
+        """Append to a second, small index from now on (compressed only). FAISS grows a code
+        array by copying it: appending one image to a loaded 10^6-image index would hold its
+        2 GB of codes twice for a moment. For readers, which never save."""
+        if self.kind == "compressed" and self._appended is None:
+            self._appended = self.emptied()
 
     def emptied(self) -> VectorIndex:
         """The same structure and training, with no vectors."""
@@ -116,7 +126,9 @@ class VectorIndex:
         return VectorIndex(copy)
 
     def add(self, ids: np.ndarray, vectors: np.ndarray) -> None:
-        if len(ids):
+        if self._appended is not None:
+            self._appended.add(ids, vectors)
+        elif len(ids):
             self.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(ids, np.int64))
 
     def remove(self, ids: np.ndarray) -> None:
@@ -125,6 +137,8 @@ class VectorIndex:
         ids = np.asarray(ids, np.int64)
         if not len(ids):
             return
+        if self._appended is not None:
+            self._appended.remove(ids)
         if self.kind == "exact":
             self.index.remove_ids(ids)
             return
@@ -156,7 +170,12 @@ class VectorIndex:
         else:
             scores, ids = self._search_compressed(query, k)
         keep = ids[0] >= 0
-        return scores[0][keep], ids[0][keep]
+        scores, ids = scores[0][keep], ids[0][keep]
+        if self._appended is not None and len(self._appended):
+            more_scores, more_ids = self._appended.search(vector, k)
+            order = np.argsort(-np.concatenate([scores, more_scores]), kind="stable")[:k]
+            scores, ids = np.concatenate([scores, more_scores])[order], np.concatenate([ids, more_ids])[order]
+        return scores, ids
 
     def _search_compressed(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """One query scans a few lists: OpenMP's start-up would cost more than a second

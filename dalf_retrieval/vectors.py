@@ -122,9 +122,10 @@ def catch_up(vectors: Vectors, store: Store, words: int, encoding: str) -> bool:
     return True
 
 
-def load(directory: Path, store: Store, words: int, encoding: str, vocabulary: str) -> Vectors | None:
+def load(directory: Path, store: Store, words: int, encoding: str, vocabulary: str, reader: bool = False) -> Vectors | None:
     """The checkpoint the database names, caught up; None when there is none for this
-    vocabulary or it needs a rebuild."""
+    vocabulary or it needs a rebuild. A ``reader`` (never saves) keeps what it appends apart
+    (``VectorIndex.keep_appends_apart``)."""
     for _ in range(3):  # a writer may replace the checkpoint between reading its name and its files
         info = store.info()
         if info.get("vectors_vocabulary") != vocabulary or "vectors_checkpoint" not in info:
@@ -136,6 +137,8 @@ def load(directory: Path, store: Store, words: int, encoding: str, vocabulary: s
         with np.load(state_file) as state:
             idf, removed, sizes = state["idf"], state["removed"], state["sizes"]
         index = VectorIndex.load(faiss_file, removed)
+        if reader:
+            index.keep_appends_apart()
         vectors = Vectors(index, idf, int(sizes[0]), int(sizes[1]), seq, seq, vocabulary)
         return vectors if catch_up(vectors, store, words, encoding) else None
     return None

@@ -77,6 +77,11 @@ def test_vector_index(kind, tmp_path):
     loaded = VectorIndex.load(tmp_path / "v.faiss", index.removed)
     assert loaded.kind == kind and len(loaded) == 1999
     assert loaded.search(vectors[42], 5)[1].tolist() == index.search(vectors[42], 5)[1].tolist()
+    loaded.keep_appends_apart()  # a reader's: compressed appends go to a second index
+    loaded.add(np.array([5000]), vectors[42:43])
+    assert loaded.search(vectors[42], 1)[1][0] == 5000 and len(loaded) == 2000
+    loaded.remove(np.array([5000]))
+    assert 5000 not in loaded.search(vectors[42], 5)[1]
     empty = loaded.emptied()
     assert len(empty) == 0 and len(empty.search(vectors[0], 10)[1]) == 0
     empty.add(ids[:3], vectors[:3])
