@@ -120,10 +120,18 @@ class VectorIndex:
             self._appended = self.emptied()
 
     def emptied(self) -> VectorIndex:
-        """The same structure and training, with no vectors."""
-        copy = faiss.clone_index(self.index)
-        copy.reset()
-        return VectorIndex(copy)
+        """The same structure and training, with no vectors, made without copying the
+        vectors first (a clone of a 10^6-image index would copy its 2 GB of SQ8 codes)."""
+        if self.kind == "exact":
+            return VectorIndex.exact(self.index.d)
+        refine = faiss.downcast_index(self.index.index)
+        base = faiss.clone_index(refine.base_index)  # the fast-scan codes: 64 bytes an image
+        base.reset()
+        codes = faiss.downcast_index(refine.refine_index)
+        rescoring = faiss.IndexScalarQuantizer(codes.d, codes.sq.qtype, codes.metric_type)
+        rescoring.sq.trained = codes.sq.trained
+        rescoring.is_trained = True
+        return VectorIndex(faiss.IndexIDMap2(faiss.IndexRefine(base, rescoring)))
 
     def add(self, ids: np.ndarray, vectors: np.ndarray) -> None:
         if self._appended is not None:
