@@ -416,15 +416,18 @@ class RetrievalEngine:
         return [r["path"] for r in rows]
 
     def add_features(
-        self, entries: list[ImageEntry], features: dict[str, Features], root: str | os.PathLike, progress: Progress | None = None
+        self, entries: list[ImageEntry], features: dict[str, Features], root: str | os.PathLike, progress: Progress | None = None,
+        *, finish: bool = True,
     ) -> AddReport:
         """Index images whose features were extracted already, with this index's method and
         settings (``features`` by entry key); the benchmark builds its indexes this way from
-        its cached features. Everything else is as ``add``."""
+        its cached features. Everything else is as ``add``. An update made of several calls
+        (``distributed`` commits batch by batch) passes ``finish=False`` to all but the last,
+        so that the vocabulary and vectors are brought up to date once, as by one call."""
         missing = [e.key for e in entries if e.key not in features]
         if missing:
             raise RetrievalError(f"no features given for {', '.join(missing[:3])}")
-        return self._add_entries(entries, Path(os.path.abspath(root)), progress, features)
+        return self._add_entries(entries, Path(os.path.abspath(root)), progress, features, finish)
 
     def pending(self, entries: list[ImageEntry], root: str | os.PathLike) -> list[ImageEntry]:
         """The entries ``add`` would extract: all but those indexed under ``root`` with the
@@ -452,7 +455,8 @@ class RetrievalEngine:
             logger.warning("%s: skipped: %s", base / key, reason)
 
     def _add_entries(
-        self, entries: list[ImageEntry], root: Path, progress: Progress | None, given: dict[str, Features] | None = None
+        self, entries: list[ImageEntry], root: Path, progress: Progress | None, given: dict[str, Features] | None = None,
+        finish: bool = True,
     ) -> AddReport:
         self._writable()
         report = AddReport([], [], {}, [])
@@ -469,9 +473,9 @@ class RetrievalEngine:
                     logger.warning("%s: skipped: %s", entry.path, outcome)
                 if progress:
                     progress(done, len(entries), entry.key)
-            if self._vocabulary_outgrown():
+            if finish and self._vocabulary_outgrown():
                 self.rebuild_vocabulary()
-            else:  # new images, or an earlier run was cut short
+            elif finish:  # new images, or an earlier run was cut short
                 self._update_vectors()
         except (OSError, sqlite3.OperationalError) as err:
             if not _disk_full(err):
