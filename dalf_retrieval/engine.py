@@ -1,13 +1,13 @@
 """``RetrievalEngine``: build, update and query a Bag-of-Visual-Words index of local
 features (DALF by default, or any method of ``methods``).
 
-An index directory holds ``index.sqlite`` (metadata, histograms, description),
-``vocabulary-<hash>.npy`` (words x descriptor-size centroids), ``vectors.faiss`` (encoded histograms),
-``features/`` (per-image keypoints and descriptors) and ``index.lock`` (held by the one
-process allowed to write). SQLite is the source of truth: every image is committed on its
-own, together with a bump of the index's generation, so a crash loses at most the image in
-flight; the FAISS file, derived data, is rebuilt whenever its generation lags.
-"""
+An index directory holds ``index.sqlite`` (metadata, histograms, the change log,
+description), ``vocabulary-<hash>.npy`` (words x descriptor-size centroids),
+``vectors-<seq>.faiss``/``.npz`` (the vector checkpoint, ``vectors``), ``features.sqlite``
+(per-image keypoints and descriptors; ``features/`` in formats 1 and 2) and ``index.lock``
+(held by the one process allowed to write). SQLite is the source of truth: every image is
+committed on its own, with its change logged, so a crash loses at most the image in flight;
+the vectors, derived data, are a checkpoint that opening catches up with the log."""
 
 from __future__ import annotations
 
