@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -82,3 +83,14 @@ def tiny_dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("tiny")
     make_dataset(root, DatasetSpec(objects=3, views=3, distractors=1, size=(200, 150), seed=1))
     return root
+
+
+@pytest.fixture
+def read_only_storage(tmp_path):
+    """A tmpfs to fill and then remount read-only, as an index on a DVD or a read-only share."""
+    point = tmp_path / "media"
+    point.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=32m", "tmpfs", str(point)], capture_output=True).returncode:
+        pytest.skip("read-only storage needs permission to mount a tmpfs (root, privileged)")
+    yield point
+    subprocess.run(["umount", "-l", str(point)], capture_output=True)

@@ -115,17 +115,6 @@ def test_the_writer_lock_comes_before_any_file(tmp_path):
     assert index_state(directory) == "ready"
 
 
-@pytest.fixture
-def read_only_storage(tmp_path):
-    """A tmpfs to fill and then remount read-only, as an index on a DVD or a read-only share."""
-    point = tmp_path / "media"
-    point.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=32m", "tmpfs", str(point)], capture_output=True).returncode:
-        pytest.skip("read-only storage needs permission to mount a tmpfs (root, privileged)")
-    yield point
-    subprocess.run(["umount", "-l", str(point)], capture_output=True)
-
-
 @pytest.mark.parametrize("with_wal", [False, True])
 def test_a_read_only_index_answers_queries_and_refuses_writes(built, collection, read_only_storage, with_wal):
     media = read_only_storage / "idx"

@@ -148,17 +148,6 @@ def test_the_files_of_formats_1_and_2(tmp_path, descriptors):
     writer.close()
 
 
-@pytest.fixture
-def read_only_storage(tmp_path):
-    """A tmpfs to remount read-only."""
-    point = tmp_path / "media"
-    point.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=32m", "tmpfs", str(point)], capture_output=True).returncode:
-        pytest.skip("read-only storage needs permission to mount a tmpfs (root, privileged)")
-    yield point
-    subprocess.run(["umount", "-l", str(point)], capture_output=True)
-
-
 @pytest.mark.parametrize("with_wal", [False, True])
 def test_read_only_media(tmp_path, read_only_storage, with_wal):
     store = FeatureStore(tmp_path / "idx")
