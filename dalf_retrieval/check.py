@@ -187,7 +187,7 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
 
 
 def _vectors_problem(engine: RetrievalEngine) -> str | None:
-    with_words = engine.store.db.execute("select count(*) from images where words is not null").fetchone()[0]
+    with_words = engine.store.histogrammed()
     if not engine.vectors_current():
         return "no vector checkpoint for the current vocabulary (an update was cut short)" if with_words else None
     info = engine.store.info()

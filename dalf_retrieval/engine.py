@@ -575,7 +575,7 @@ class RetrievalEngine:
             return
         self._refresh()
         vectors = self._encoded()
-        images = self.store.db.execute("select count(*) from images where words is not null").fetchone()[0]
+        images = self.store.histogrammed()
         if vectors.stale(images, self.config.search):
             self.rebuild_vectors(previous=vectors)
         elif vectors.due_checkpoint(images):

@@ -135,6 +135,10 @@ class Store:
         """Rows whose key (path relative to their root) is ``path``, under any root."""
         return list(self.db["images"].rows_where("path = ?", [path]))
 
+    def histogrammed(self) -> int:
+        """Images that have a histogram (all of them once a vocabulary exists)."""
+        return int(self.db.execute("select count(*) from images where words is not null").fetchone()[0])
+
     def totals(self) -> tuple[int, int]:
         """(images, keypoints) in the index."""
         count, keypoints = self.db.execute("select count(*), coalesce(sum(n_keypoints), 0) from images").fetchone()
