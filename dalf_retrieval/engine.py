@@ -5,9 +5,10 @@ An index directory holds ``index.sqlite`` (metadata, histograms, the change log,
 description), ``vocabulary-<hash>.npy`` (words x descriptor-size centroids),
 ``vectors-<seq>.faiss``/``.npz`` (the vector checkpoint, ``vectors``), ``features.sqlite``
 (per-image keypoints and descriptors; ``features/`` in formats 1 and 2) and ``index.lock``
-(held by the one process allowed to write). SQLite is the source of truth: every image is
-committed on its own, with its change logged, so a crash loses at most the image in flight;
-the vectors, derived data, are a checkpoint that opening catches up with the log."""
+(held by the one process allowed to write). SQLite is the source of truth: images are
+committed in small batches (``_Batch``), with their changes logged, so a crash loses at most
+the batch in flight; the vectors, derived data, are a checkpoint that opening catches up with
+the log."""
 
 from __future__ import annotations
 
@@ -16,8 +17,9 @@ import hashlib
 import logging
 import os
 import sqlite3
+import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import cv2
@@ -48,6 +50,7 @@ logger = logging.getLogger(__name__)
 
 Progress = Callable[[int, int, str], None]
 MethodSource = FeatureMethod | DALFExtractor | None
+COMMIT_IMAGES, COMMIT_SECONDS = 100, 1.0  # a batch of images committed together (``_Batch``)
 
 
 @dataclass(frozen=True)
@@ -86,6 +89,41 @@ class Hit:
     score: float  # first-stage cosine; when re-ranked, plus the verified matches
     rank: int = 0
     verified: int | None = None  # verified local matches with the query (None: not re-ranked)
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """An image read and extracted, waiting in a ``_Batch`` to be committed."""
+
+    entry: ImageEntry
+    sha: str
+    stat: os.stat_result
+    features: Features
+    existing: dict | None  # the row of the file's previous content, replaced on commit
+
+
+@dataclass
+class _Batch:
+    """Images committed together, one fsync for all: at most ``COMMIT_IMAGES`` of them, or
+    as many as ``COMMIT_SECONDS`` of reading and extraction gave, so that a crash or Ctrl-C
+    loses little work (it is redone by the next run) and never a committed image."""
+
+    images: list[_Prepared] = field(default_factory=list)
+    keys_by_sha: dict[str, str] = field(default_factory=dict)
+    started: float = 0.0
+
+    def add(self, prepared: _Prepared) -> None:
+        if not self.images:
+            self.started = time.monotonic()
+        self.images.append(prepared)
+        self.keys_by_sha[prepared.sha] = prepared.entry.key
+
+    def full(self) -> bool:
+        return len(self.images) >= COMMIT_IMAGES or (bool(self.images) and time.monotonic() - self.started >= COMMIT_SECONDS)
+
+    def take(self) -> list[_Prepared]:
+        images, self.images, self.keys_by_sha = self.images, [], {}
+        return images
 
 
 def _disk_full(err: BaseException) -> bool:
@@ -460,19 +498,21 @@ class RetrievalEngine:
     ) -> AddReport:
         self._writable()
         report = AddReport([], [], {}, [])
+        batch = _Batch()
         try:
             for done, entry in enumerate(entries, 1):
-                outcome = self._add_one(entry, str(root), None if given is None else given[entry.key])
-                if outcome == "added":
-                    report.added.append(entry.key)
-                elif outcome == "unchanged":
+                outcome = self._prepare(entry, str(root), batch, None if given is None else given[entry.key])
+                if outcome == "unchanged":
                     report.unchanged.append(entry.key)
-                else:
+                elif outcome is not None:
                     report.skipped[entry.key] = outcome
                     self.store.record_skip(str(root), entry.key, outcome)
                     logger.warning("%s: skipped: %s", entry.path, outcome)
+                if batch.full():
+                    report.added += self._commit(batch, str(root))
                 if progress:
                     progress(done, len(entries), entry.key)
+            report.added += self._commit(batch, str(root))
             if finish and self._vocabulary_outgrown():
                 self.rebuild_vocabulary()
             elif finish:  # new images, or an earlier run was cut short
@@ -486,9 +526,9 @@ class RetrievalEngine:
             ) from None
         return report
 
-    def _add_one(self, entry: ImageEntry, root: str, features: Features | None = None) -> str:
-        """Index one file (extracting its features unless given); returns "added",
-        "unchanged" or the reason it was skipped."""
+    def _prepare(self, entry: ImageEntry, root: str, batch: _Batch, features: Features | None = None) -> str | None:
+        """Read one file and extract its features (unless given) into ``batch``; returns
+        None when it joined the batch, else "unchanged" or the reason it is skipped."""
         existing = self.store.image(root, entry.key)
         try:
             stat = entry.path.stat()
@@ -504,33 +544,43 @@ class RetrievalEngine:
         twin = self.store.image_with_sha(sha)
         if twin is not None and (existing is None or twin["id"] != existing["id"]):
             return f"duplicate of {twin['path']}"
+        if sha in batch.keys_by_sha:
+            return f"duplicate of {batch.keys_by_sha[sha]}"
         try:
             if features is None:
                 features = self._extract(load_image(entry.path), entry.mask)
         except EXTRACTION_ERRORS as err:
             return skip_reason(err, entry.path)
-        if existing is not None:  # a changed file: its old row goes, vectors are saved at the end
-            self._remove_rows([existing], save=False)
-        features = self.features.save(sha, features)
-        height, width = features.image_size
-        quantiser = self.quantiser
-        self.store.add_image(
+        batch.add(_Prepared(entry, sha, stat, features, existing))
+        return None
+
+    def _commit(self, batch: _Batch, root: str) -> list[str]:
+        """Index the images of ``batch`` and empty it: their features in one transaction,
+        then their rows in one (a crash between leaves unused features, which ``check``
+        finds); returns their keys. A changed file's old row goes first."""
+        if not batch.images:
+            return []
+        images, quantiser = batch.take(), self.quantiser
+        self._remove_rows([p.existing for p in images if p.existing is not None], save=False)  # vectors are saved at the end
+        stored = self.features.save_many([(p.sha, p.features) for p in images])
+        self.store.add_images([
             {
-                "path": entry.key,
+                "path": p.entry.key,
                 "root": root,
-                "label": entry.label,
-                "width": width,
-                "height": height,
+                "label": p.entry.label,
+                "width": features.image_size[1],
+                "height": features.image_size[0],
                 "n_keypoints": len(features),
-                "sha256": sha,
-                "mask_path": entry.mask.relative_to(root).as_posix() if entry.mask else None,
+                "sha256": p.sha,
+                "mask_path": p.entry.mask.relative_to(root).as_posix() if p.entry.mask else None,
                 "indexed_at": now(),
                 "words": None if quantiser is None else encode_words(quantiser.counts(features.descriptors)),
-                "file_size": stat.st_size,
-                "file_mtime_ns": stat.st_mtime_ns,
+                "file_size": p.stat.st_size,
+                "file_mtime_ns": p.stat.st_mtime_ns,
             }
-        )
-        return "added"
+            for p, features in zip(images, stored)
+        ])
+        return [p.entry.key for p in images]
 
     def _extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None) -> Features:
         """The index's features: inside the mask shrunk by ``mask_margin``, at most ``max_side``."""

@@ -4,12 +4,12 @@ holding one blob (``encode_features``). Millions of images make one file, not mi
 a shortlist's features are as many indexed lookups.
 
 The database is WAL, so readers (queries, other processes) read while the one writer writes;
-each save is its own transaction. ``synchronous = FULL``: a commit is fsynced before ``save``
+each ``save_many`` is one transaction. ``synchronous = FULL``: a commit is fsynced before it
 returns. NORMAL would already survive a killed process (a commit is in the WAL the moment it
 returns) and keep the file consistent on power loss, but could then lose the last commits,
-while ``index.sqlite`` (FULL too) may have kept image rows committed after them: with FULL,
-the engine's order (features first, then the image row) holds across both files whatever
-stops the machine. It costs one fsync per image, as the atomic ``.npz`` writes before it did.
+while ``index.sqlite`` may have kept image rows committed after them: with FULL, the engine's
+order (features first, then the image rows) holds across both files whatever stops the
+machine. It costs one fsync per batch of images the engine commits together.
 ``auto_vacuum = INCREMENTAL`` and an incremental vacuum after each removal hand freed pages
 back to the file system (the file shrinks at the next checkpoint), instead of leaving them
 on a free list.
@@ -131,18 +131,21 @@ class FeatureStore:
         return DamagedIndexError(f"{self.database}: damaged or not a features database ({err})")
 
     def save(self, sha256: str, features: Features) -> Features:
-        """Store ``features`` (replacing any stored for ``sha256``), committed when it
-        returns; returns them as stored (descriptors rounded to float16), so what the caller
-        quantises is what later reads give back."""
-        blob = encode_features(features.keypoints, features.scores, features.descriptors)
+        """``save_many`` of one image."""
+        return self.save_many([(sha256, features)])[0]
+
+    def save_many(self, items: list[tuple[str, Features]]) -> list[Features]:
+        """Store each (sha256, features), replacing any stored for that sha256, in one
+        transaction committed when it returns; returns the features as stored (descriptors
+        rounded to float16), so what the caller quantises is what later reads give back."""
+        blobs = [(sha256, encode_features(f.keypoints, f.scores, f.descriptors)) for sha256, f in items]
         db = self._connection(create=True)
         with db:
-            db.execute(
+            db.executemany(
                 "insert into features (sha256, data) values (?, ?) on conflict (sha256) do update set data = excluded.data",
-                (sha256, blob),
+                blobs,
             )
-        keypoints, scores, descriptors = decode_features(blob)
-        return Features(keypoints, scores, descriptors, features.image_size)
+        return [Features(*decode_features(blob), f.image_size) for (_, blob), (_, f) in zip(blobs, items)]
 
     def _read(self, sha256: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(keypoints, scores, float32 descriptors) of an image: its row, else its legacy

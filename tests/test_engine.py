@@ -132,6 +132,33 @@ def test_sqlite_contents(engine, collection):
     assert len(info["weights_sha256"]) == 64 and info["package_version"]
 
 
+def test_images_are_committed_in_batches(engine, collection, tmp_path, monkeypatch):
+    from dalf_retrieval import engine as engine_module
+    from dalf_retrieval.features_store import FeatureStore
+
+    extra = tmp_path / "extra" / "shifted"
+    extra.mkdir(parents=True)
+    image = cv2.imread(str(collection / "flower_0" / "view1.png"))
+    for n in range(5):
+        cv2.imwrite(str(extra / f"{n}.png"), np.roll(image, 9 * (n + 1), axis=1))
+    shutil.copy(extra / "0.png", extra / "0b.png")  # the same content, in the same batch as its original
+    save_many, batches = FeatureStore.save_many, []
+
+    def recorded(self, items):
+        batches.append([sha for sha, _ in items])
+        return save_many(self, items)
+
+    monkeypatch.setattr(engine_module, "COMMIT_IMAGES", 2)
+    monkeypatch.setattr(FeatureStore, "save_many", recorded)
+    report = engine.add(sorted(extra.iterdir()), root=tmp_path / "extra")
+    assert report.added == [f"shifted/{n}.png" for n in range(5)]
+    assert report.skipped == {"shifted/0b.png": "duplicate of shifted/0.png"}
+    assert [len(b) for b in batches] == [2, 2, 1]  # one features transaction a batch
+    rows = {r["path"]: r for r in engine.store.images()}
+    assert [rows[f"shifted/{n}.png"]["sha256"] for n in range(5)] == [sha for b in batches for sha in b]
+    assert engine.query(extra / "3.png", k=1)[0].path == "shifted/3.png"
+
+
 def test_incremental_add_and_change(engine, collection, tmp_path):
     extra = tmp_path / "extra" / "flower_9"
     extra.mkdir(parents=True)

@@ -161,25 +161,27 @@ def test_an_unexpected_error_is_one_line_with_its_traceback_logged(monkeypatch, 
 
 
 def test_a_full_disk_mid_update_keeps_what_was_committed(built, collection, tmp_path, monkeypatch):
+    from dalf_retrieval import engine as engine_module
     from dalf_retrieval.features_store import FeatureStore
 
     more = tmp_path / "more"
     make_sample_collection(more, objects_per_photo=3, views=2, size=(320, 240))  # other pixels: no duplicates
-    save, calls = FeatureStore.save, {"n": 0}
+    save_many, calls = FeatureStore.save_many, {"n": 0}
 
-    def fills_up(self, sha256, features):
+    def fills_up(self, items):
         calls["n"] += 1
         if calls["n"] >= 3:
             raise OSError(errno.ENOSPC, "No space left on device")
-        return save(self, sha256, features)
+        return save_many(self, items)
 
     engine = RetrievalEngine.open(built, read_only=False)
     before = len(engine.store.images())
-    monkeypatch.setattr(FeatureStore, "save", fills_up)
+    monkeypatch.setattr(engine_module, "COMMIT_IMAGES", 1)  # one commit an image: the count below is exact
+    monkeypatch.setattr(FeatureStore, "save_many", fills_up)
     with pytest.raises(RetrievalError, match="the disk is full; the 2 images indexed before are kept"):
         engine.index_folder(more, prune=False)
     engine.close()
-    monkeypatch.setattr(FeatureStore, "save", save)
+    monkeypatch.setattr(FeatureStore, "save_many", save_many)
     reader = RetrievalEngine.open(built)
     assert len(reader.store.images()) == before + 2
     assert reader.query(collection / "flower_0" / "view0.png", k=1)[0].path == "flower_0/view0.png"
