@@ -6,12 +6,11 @@ Two structures:
 - ``compressed``: for large collections (``auto`` picks it from ``COMPRESSED_MIN_IMAGES``
   images on). ``PCA512,IVF<lists>,PQ128x4fs,Refine(SQ8)`` from ``index_factory``: a PCA to
   512 dimensions, an inverted file of 4-bit fast-scan product codes (64 bytes an image),
-  half of whose lists are scanned for ``REFINE_FACTOR`` x k candidates, re-scored with
-  8-bit scalar-quantised vectors (2,000 bytes an image at 2,000 words). The engine then
-  re-scores the hits exactly from their histograms. BoW vectors of unrelated images are
-  all about equally similar, so an inverted file must scan many lists to find the exact
-  top 100 (a quarter found 90%, half 95% at 100,000 images). Trained once, on a sample;
-  vectors are appended after.
+  some of whose lists (``probed_lists``) are scanned for ``REFINE_FACTOR`` x k candidates,
+  re-scored with 8-bit scalar-quantised vectors (2,000 bytes an image at 2,000 words). The
+  engine then re-scores the hits exactly from their histograms. BoW vectors of unrelated
+  images are all about equally similar, so a small inverted file must scan many of its
+  lists to find the exact top 100. Trained once, on a sample; vectors are appended after.
   It cannot delete: removed ids are left in place and filtered (``search``'s
   ``excluded``) until the next full rebuild.
 
@@ -32,7 +31,7 @@ SEARCH_KINDS = ("auto", "exact", "compressed")
 COMPRESSED_MIN_IMAGES = 50_000
 PCA_DIMENSIONS, PQ_BYTES = 512, 64
 REFINE_FACTOR = 25  # shortlist of the product codes, in multiples of k
-PROBED_SHARE = 2  # half of the inverted lists is searched: recall vs latency measured in the README
+MIN_SCANNED, MIN_PROBED_SHARE = 50_000, 16  # a search scans this many vectors, and this share of the lists, at least (probed_lists)
 TRAINING_IMAGES = 100_000  # at most this many vectors train the compressed index
 COMPRESSED_MIN_TRAINING = 2 * PCA_DIMENSIONS  # fewer images than this are searched exactly, whatever the kind
 
@@ -56,6 +55,16 @@ def inverted_lists(size: int) -> int:
     while lists > 16 and lists * 39 > min(size, TRAINING_IMAGES):
         lists //= 2
     return lists
+
+
+def probed_lists(lists: int, size: int) -> int:
+    """Inverted lists one search scans in a collection of ``size`` images: enough for
+    ``MIN_SCANNED`` vectors, and at least one in ``MIN_PROBED_SHARE``. Measured against exact
+    search (top 100): at 10^5 images, half of the 512 lists found 0.946 and all of them 0.957
+    (the PCA, not the lists, limits it there); at 10^6, a sixteenth of the 2,048 found 0.998,
+    as many as half did, in a third of the time."""
+    per_list = max(1.0, size / lists)
+    return int(min(lists, max(lists // MIN_PROBED_SHARE, np.ceil(MIN_SCANNED / per_list))))
 
 
 class VectorIndex:
@@ -100,9 +109,12 @@ class VectorIndex:
         write_atomically(path, lambda tmp: faiss.write_index(self.index, str(tmp)))
 
     def _tune(self) -> None:
+        """Set the lists a search scans for the vectors held now (``probed_lists``)."""
         if self.kind == "compressed":
             ivf = faiss.extract_index_ivf(faiss.downcast_index(self.index.index))
-            ivf.nprobe = max(1, ivf.nlist // PROBED_SHARE)
+            ivf.nprobe = probed_lists(ivf.nlist, self.index.ntotal)
+            if self._params is not None:
+                self._params.base_index_params.nprobe = ivf.nprobe
 
     @property
     def kind(self) -> str:
@@ -138,6 +150,7 @@ class VectorIndex:
             self._appended.add(ids, vectors)
         elif len(ids):
             self.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(ids, np.int64))
+            self._tune()
 
     def remove(self, ids: np.ndarray) -> None:
         """Delete ``ids`` (exact), or leave them out of every search from now on (compressed:

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import logging
 
+import faiss
 import numpy as np
 import pytest
 
 from dalf_retrieval.bovw import encode, inverse_document_frequency
 from dalf_retrieval.errors import VocabularyError
-from dalf_retrieval.vector_index import VectorIndex, resolve_kind
+from dalf_retrieval.vector_index import VectorIndex, probed_lists, resolve_kind
 from dalf_retrieval.vocabulary import Quantiser, sample_evenly, train_vocabulary
 
 
@@ -87,6 +88,17 @@ def test_vector_index(kind, tmp_path):
     empty.add(ids[:3], vectors[:3])
     found = empty.search(vectors[0], 10)[1]
     assert found[0] == 1000 and set(found) <= {1000, 1001, 1002}  # compressed: only the lists probed
+
+
+def test_probed_lists_cover_enough_vectors():
+    assert probed_lists(512, 100_000) == 256  # 50,000 of 100,000 vectors: half the lists
+    assert probed_lists(2048, 10**6) == 128  # 10^6: a sixteenth already covers 62,500
+    assert probed_lists(2048, 10**7) == 128 and probed_lists(64, 2_000) == 64  # floor; all of a small one
+    index = VectorIndex.compressed(encode(np.random.default_rng(0).integers(0, 5, size=(2000, 50)), "paper"), 2000)
+    ivf = faiss.extract_index_ivf(faiss.downcast_index(index.index.index))
+    assert ivf.nprobe == ivf.nlist  # empty: tuned again as vectors arrive
+    index.add(np.arange(2000), encode(np.random.default_rng(1).integers(0, 5, size=(2000, 50)), "paper"))
+    assert ivf.nprobe == probed_lists(ivf.nlist, 2000)
 
 
 def test_auto_kind():
