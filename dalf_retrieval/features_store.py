@@ -109,7 +109,10 @@ class FeatureStore:
                     return None
                 for stale in ("-wal", "-shm"):  # of a database deleted behind the index's back: never replayed onto this one
                     self.database.with_name(self.database.name + stale).unlink(missing_ok=True)
-                write_atomically(self.database, _create)
+                try:
+                    write_atomically(self.database, _create)
+                except sqlite3.DatabaseError as err:  # a full disk, as below
+                    raise self._open_error(err) from None
             try:
                 db = connect_read_only(self.database) if self.read_only else sqlite3.connect(self.database)
                 if not self.read_only:
