@@ -474,14 +474,29 @@ class RetrievalEngine:
         indexed = {r["path"]: r for r in self.store.images(str(Path(os.path.abspath(root))))}
         todo = []
         for entry in entries:
-            row = indexed.get(entry.key)
             try:
-                unchanged = row is not None and (_same_stat(row, entry.path.stat()) or file_sha256(entry.path) == row["sha256"])
+                unchanged = self._unchanged(indexed.get(entry.key), entry.path)[0]
             except OSError:
                 unchanged = False
             if not unchanged:
                 todo.append(entry)
         return todo
+
+    def _unchanged(self, row: dict | None, path: Path) -> tuple[bool, os.stat_result, str | None]:
+        """Whether the file at ``path`` still holds what ``row`` indexed (None: nothing yet):
+        the same size and modification time, so that re-indexing a large folder reads no
+        file, or else the same sha256, and then the row's size and time are brought up to
+        date for the next run. With the file's stat and its sha256 where it was computed;
+        OSError when the file cannot be read."""
+        stat = path.stat()
+        if row is None or _same_stat(row, stat):
+            return row is not None, stat, None
+        sha = file_sha256(path)
+        if sha != row["sha256"]:
+            return False, stat, sha
+        if not self.read_only:
+            self.store.db["images"].update(row["id"], {"file_size": stat.st_size, "file_mtime_ns": stat.st_mtime_ns})
+        return True, stat, sha
 
     def record_skipped(self, skipped: dict[str, str], root: str | os.PathLike) -> None:
         """Record images (key -> reason) that could not be indexed, as ``add`` records its
@@ -531,16 +546,12 @@ class RetrievalEngine:
         None when it joined the batch, else "unchanged" or the reason it is skipped."""
         existing = self.store.image(root, entry.key)
         try:
-            stat = entry.path.stat()
-            if existing is not None and _same_stat(existing, stat):
-                return "unchanged"  # re-indexing a large folder must not re-read every file
-            sha = file_sha256(entry.path)
+            unchanged, stat, sha = self._unchanged(existing, entry.path)
+            if unchanged:
+                return "unchanged"
+            sha = sha or file_sha256(entry.path)
         except OSError as err:
             return f"cannot read file ({err.strerror})"
-        if existing is not None and existing["sha256"] == sha:
-            if (existing["file_size"], existing["file_mtime_ns"]) != (stat.st_size, stat.st_mtime_ns):
-                self.store.db["images"].update(existing["id"], {"file_size": stat.st_size, "file_mtime_ns": stat.st_mtime_ns})
-            return "unchanged"
         twin = self.store.image_with_sha(sha)
         if twin is not None and (existing is None or twin["id"] != existing["id"]):
             return f"duplicate of {twin['path']}"
@@ -625,7 +636,7 @@ class RetrievalEngine:
             return
         self._refresh()
         vectors = self._encoded()
-        images = self.store.histogrammed()
+        images = len(vectors.index)  # caught up: every image with a histogram (counting them in SQL reads every row)
         if vectors.stale(images, self.config.search):
             self.rebuild_vectors(previous=vectors)
         elif vectors.due_checkpoint(images):

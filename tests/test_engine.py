@@ -159,6 +159,26 @@ def test_images_are_committed_in_batches(engine, collection, tmp_path, monkeypat
     assert engine.query(extra / "3.png", k=1)[0].path == "shifted/3.png"
 
 
+def test_a_touched_file_is_hashed_once(engine, collection, monkeypatch):
+    import os
+
+    from dalf_retrieval import engine as engine_module
+    from dalf_retrieval.scan import entry_for
+
+    path = collection / "flower_0" / "view1.png"
+    before = path.stat()
+    os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns + 10**9))  # the same content, a newer time
+    try:
+        real, hashed = engine_module.file_sha256, []
+        monkeypatch.setattr(engine_module, "file_sha256", lambda p: hashed.append(p) or real(p))
+        entry = entry_for(path, collection.resolve())
+        assert engine.pending([entry], collection) == [] and len(hashed) == 1  # unchanged: hashed, stat recorded
+        assert engine.pending([entry], collection) == [] and len(hashed) == 1  # then the stat alone tells
+        assert engine.add([path], root=collection).unchanged == ["flower_0/view1.png"] and len(hashed) == 1
+    finally:
+        os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
+
+
 def test_incremental_add_and_change(engine, collection, tmp_path):
     extra = tmp_path / "extra" / "flower_9"
     extra.mkdir(parents=True)
