@@ -11,7 +11,7 @@ import errno
 import sqlite3
 from pathlib import Path
 
-from .errors import DamagedIndexError, RetrievalError
+from .errors import DamagedIndexError, IndexLockedError, RetrievalError
 from .store import connect_read_only
 
 DB_FILE, VECTORS_FILE, FEATURES_DB, LOCK_FILE = "index.sqlite", "vectors.faiss", "features.sqlite", "index.lock"
@@ -74,5 +74,5 @@ def writer_lock(directory: Path):
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         handle.close()
-        raise RetrievalError(f"{directory}: another process is writing to this index; wait for it to finish") from None
+        raise IndexLockedError(f"{directory}: another process is writing to this index; wait for it to finish") from None
     return handle

@@ -17,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import torch
@@ -28,7 +28,7 @@ from dalf_model.image_io import load_image
 from .engine import EXTRACTION_ERRORS, AddReport, Progress, RetrievalEngine, skip_reason
 from .errors import IncompatibleIndexError, RetrievalError
 from .methods import bounded_features, make_method
-from .scan import ImageEntry, scan_images
+from .scan import ImageEntry
 
 BATCH_SIZE = 4  # images per call to a worker: few round trips, little redone when one dies
 QUEUED_PER_WORKER = 2  # batches waiting on each worker, so that it never waits for the writer
@@ -50,12 +50,14 @@ class Extractor:
     """A Ray worker: the index's feature method, built once, extracting image files exactly
     as the engine does (``load_image`` then ``bounded_features``)."""
 
-    def __init__(self, method: str, top_k: int, precision: str, mask_margin: int, max_side: int, threads: int) -> None:
+    def __init__(
+        self, method: str, top_k: int, precision: str, mask_margin: int, max_side: int, threads: int, weights: str | None = None,
+    ) -> None:
         torch.set_num_threads(threads)
         self.mask_margin, self.max_side = mask_margin, max_side
         self.method, self.failure = None, None
         try:
-            self.method = make_method(method, top_k, precision)
+            self.method = make_method(method, top_k, precision, weights)
         except DALFError as err:  # e.g. no weights on this node: reported by describe(), no restarts
             self.failure = str(err)
 
@@ -85,14 +87,20 @@ def index_folder_on_ray(
     workers: int | None = None,
     threads: int = 1,
     batch_size: int = BATCH_SIZE,
+    exclude: Sequence[str] = (),
+    include_removed: bool = False,
 ) -> AddReport:
-    """Index every image under ``folder`` as ``engine.index_folder`` does, extracting on Ray.
+    """Index every image under ``folder`` as ``engine.index_folder`` does (the same files
+    left out: ``exclude`` globs, and files removed on purpose unless ``include_removed``),
+    extracting on Ray.
 
     ``address``: None uses the Ray instance this process has initialised already, else starts
     a local one (shut down at the end); "host:port" (or "auto") joins that cluster, whose
     nodes must read ``folder`` at the same path. ``workers`` actors (default: one per
     ``threads`` available CPUs) each run ``threads`` torch threads; features equal the plain
     path's bit for bit where the thread counts are equal, and differ by float rounding else.
+    The workers load the DALF checkpoint ``engine.weights`` where set (a path every node
+    reads), else resolve it as ``load_dalf`` does.
     """
     ray = import_ray()
     for name, value in (("threads", threads), ("batch_size", batch_size), ("workers", 1 if workers is None else workers)):
@@ -100,14 +108,12 @@ def index_folder_on_ray(
             raise RetrievalError(f"{name} must be at least 1, got {value}")
     if engine.read_only:
         raise RetrievalError(f"{engine.directory}: opened read-only")
-    root = Path(os.path.abspath(folder))
-    if not root.is_dir():
-        raise RetrievalError(f"{folder}: not a directory")
-    entries = scan_images(root)
-    removed = _prune(engine, root, entries) if prune else []
+    scan = engine.scan_folder(folder, exclude, include_removed)
+    root, entries = scan.root, scan.entries
+    removed = engine.prune(scan, save=False) if prune else []  # the vectors: at the end, below
     todo = engine.pending(entries, root)
     waiting = {e.key for e in todo}
-    report = AddReport([], [e.key for e in entries if e.key not in waiting], {}, removed)
+    report = AddReport([], [e.key for e in entries if e.key not in waiting], {}, removed, scan.excluded)
     if progress and report.unchanged:
         progress(len(report.unchanged), len(entries), report.unchanged[-1])
     if todo:  # else Ray is not even started
@@ -119,13 +125,6 @@ def index_folder_on_ray(
     # (a run cut short leaves them to the next run, as the plain path does)
     engine.add_features([], {}, root)
     return report
-
-
-def _prune(engine: RetrievalEngine, root: Path, entries: list[ImageEntry]) -> list[str]:
-    """Forget the rows of files under ``root`` that are no longer there; their keys."""
-    present = {e.key for e in entries}
-    gone = [r["path"] for r in engine.store.images(str(root)) if r["path"] not in present]
-    return engine.remove([root / key for key in gone]) if gone else []
 
 
 def _worker_count(ray, workers: int | None, threads: int, batches: int) -> int:
@@ -181,7 +180,8 @@ def _workers(ray, engine: RetrievalEngine, count: int, threads: int) -> Iterator
     actor = ray.remote(Extractor).options(
         num_cpus=threads, max_restarts=MAX_RESTARTS, max_task_retries=-1, runtime_env={"env_vars": env}
     )
-    args = (config.method, config.top_k, config.precision, config.mask_margin, config.max_side, threads)
+    weights = None if engine.weights is None else os.path.abspath(os.path.expanduser(engine.weights))
+    args = (config.method, config.top_k, config.precision, config.mask_margin, config.max_side, threads, weights)
     pool = [actor.remote(*args)]
     try:
         # the first one alone: on a new machine it measures the CPU tuning the others then read

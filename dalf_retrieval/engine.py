@@ -18,7 +18,7 @@ import logging
 import os
 import sqlite3
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -41,7 +41,7 @@ from .rerank import DEFAULT_SHORTLIST
 from .rerank import expansion
 from .rerank import rerank as shortlist_rerank
 from .methods import DEFAULT_MAX_SIDE, ENGINE_METHODS, DALFMethod, FeatureMethod, bounded_features, make_method
-from .scan import ImageEntry, entry_for, mask_for, scan_images
+from .scan import ImageEntry, check_patterns, entry_for, label_for, mask_for, matches_pattern, scan_images
 from .store import FORMAT_VERSION, READABLE_FORMATS, Store, decode_words, encode_words, now
 from .vector_index import SEARCH_KINDS
 from .vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH, Quantiser, sample_evenly, train_vocabulary
@@ -77,6 +77,40 @@ class AddReport:
     unchanged: list[str]
     skipped: dict[str, str]  # key -> reason
     removed: list[str]
+    excluded: list[str] = field(default_factory=list)  # left out: removed earlier (``remove``), or matching a pattern
+
+
+@dataclass(frozen=True)
+class FolderScan:
+    """What an update of a folder looks at (``RetrievalEngine.scan_folder``)."""
+
+    root: Path  # absolute
+    entries: list[ImageEntry]  # the images to index
+    present: set[str]  # the keys of every image there, left out or not: pruning keeps their rows
+    excluded: list[str]  # the keys left out
+
+
+@dataclass(frozen=True)
+class IndexedImage:
+    """One indexed image, as ``dalf-retrieve list`` shows it."""
+
+    id: int
+    path: str  # the key: relative to its collection root
+    absolute_path: str
+    label: str
+    keypoints: int
+    width: int
+    height: int
+    indexed_at: str | None  # ISO 8601, UTC
+
+
+@dataclass(frozen=True)
+class RemovedImage:
+    """A file removed on purpose, which indexing its folder leaves out."""
+
+    path: str
+    absolute_path: str
+    removed_at: str
 
 
 @dataclass(frozen=True)
@@ -89,6 +123,7 @@ class Hit:
     score: float  # first-stage cosine; when re-ranked, plus the verified matches
     rank: int = 0
     verified: int | None = None  # verified local matches with the query (None: not re-ranked)
+    absolute_path: str = ""  # the indexed file: its collection root joined with ``path``
 
 
 @dataclass(frozen=True)
@@ -146,6 +181,17 @@ def skip_reason(err: BaseException, path: str | os.PathLike) -> str:
     return f"extraction failed ({type(err).__name__}: {detail[:200]})"
 
 
+def _label(row: dict) -> str:
+    """A row's label; rows of images at the root of older indexes recorded "" (``label_for``)."""
+    return row["label"] or label_for(row["path"])
+
+
+# index_info values are text; these are numbers (the configuration's, by its fields' types)
+NUMERIC_INFO = {"format_version", "last_image_id", "vectors_checkpoint"} | {
+    f.name for f in fields(IndexConfig) if isinstance(f.default, int)
+}
+
+
 def _same_stat(row: dict, stat: os.stat_result) -> bool:
     """Whether a file still has the size and modification time recorded when it was indexed
     (rows of older indexes recorded neither: their files are hashed)."""
@@ -196,11 +242,15 @@ def as_method(method: FeatureMethod | DALFExtractor, config: IndexConfig) -> Fea
 class RetrievalEngine:
     """An index directory and the operations on it."""
 
-    def __init__(self, directory: Path, store: Store, config: IndexConfig, read_only: bool, lock=None):
+    def __init__(
+        self, directory: Path, store: Store, config: IndexConfig, read_only: bool, lock=None,
+        weights: str | os.PathLike | None = None,
+    ):
         self.directory = directory
         self.store = store
         self.config = config
         self.read_only = read_only
+        self.weights = weights  # the DALF checkpoint the method is loaded from (None: resolved as load_dalf does)
         self._method: FeatureMethod | None = None
         self.features = FeatureStore(directory, read_only)
         self._lock = lock if read_only or lock is not None else writer_lock(directory)
@@ -210,9 +260,13 @@ class RetrievalEngine:
 
     # opening ---------------------------------------------------------------------------
     @classmethod
-    def create(cls, directory: str | os.PathLike, config: IndexConfig = IndexConfig(), feature_method: MethodSource = None) -> RetrievalEngine:
+    def create(
+        cls, directory: str | os.PathLike, config: IndexConfig = IndexConfig(), feature_method: MethodSource = None,
+        weights: str | os.PathLike | None = None,
+    ) -> RetrievalEngine:
         """Create a new, empty index in ``directory``; ``feature_method`` (a loaded feature
-        method or DALF extractor) saves loading the one ``config`` names."""
+        method or DALF extractor) saves loading the one ``config`` names, from the DALF
+        checkpoint ``weights`` (default: resolved as ``load_dalf`` does)."""
         directory = Path(directory)
         validate(config)
         refuse_unusable(directory, index_state(directory))
@@ -228,7 +282,7 @@ class RetrievalEngine:
             refuse_unusable(directory, state)
             if feature_method is None:
                 precision = resolve_precision(config.precision) if config.method == "dalf" else "float32"
-                feature_method = make_method(config.method, config.top_k, precision)
+                feature_method = make_method(config.method, config.top_k, precision, weights)
             method = as_method(feature_method, config)
             config = replace(config, precision=method.precision)
             (directory / CREATING_FILE).touch()
@@ -249,18 +303,21 @@ class RetrievalEngine:
         except BaseException:
             _release(store, lock)
             raise
-        engine = cls(directory, store, config, read_only=False, lock=lock)
+        engine = cls(directory, store, config, read_only=False, lock=lock, weights=weights)
         engine._method = method
         return engine
 
     @classmethod
-    def open_or_create(cls, directory: str | os.PathLike, feature_method: MethodSource = None, **options: object) -> RetrievalEngine:
+    def open_or_create(
+        cls, directory: str | os.PathLike, feature_method: MethodSource = None, weights: str | os.PathLike | None = None,
+        **options: object,
+    ) -> RetrievalEngine:
         """Open the index in ``directory`` for writing, or create it. ``options`` are
         ``IndexConfig`` fields; for an existing index they must agree with its own."""
         directory = Path(directory)
         if not index_exists(directory):
-            return cls.create(directory, IndexConfig(**options), feature_method)
-        engine = cls.open(directory, feature_method, read_only=False)
+            return cls.create(directory, IndexConfig(**options), feature_method, weights)
+        engine = cls.open(directory, feature_method, read_only=False, weights=weights)
         if "precision" in options and engine.config.method == "dalf":
             options["precision"] = resolve_precision(str(options["precision"]))
         clashes = {k: v for k, v in options.items() if getattr(engine.config, k) != v}
@@ -273,9 +330,13 @@ class RetrievalEngine:
         return engine
 
     @classmethod
-    def open(cls, directory: str | os.PathLike, feature_method: MethodSource = None, read_only: bool = True) -> RetrievalEngine:
+    def open(
+        cls, directory: str | os.PathLike, feature_method: MethodSource = None, read_only: bool = True,
+        weights: str | os.PathLike | None = None,
+    ) -> RetrievalEngine:
         """Open an existing index; ``read_only`` (the default) never writes to it. A given
-        ``feature_method`` must be the one the index was built with."""
+        ``feature_method`` must be the one the index was built with; else it is loaded on
+        first use, a DALF one from the checkpoint ``weights`` (default: as ``load_dalf``)."""
         directory = Path(directory)
         state = index_state(directory)
         if state == "absent":
@@ -302,7 +363,7 @@ class RetrievalEngine:
         })
         if config.search == "hnsw":  # the former approximate kind; the compressed index replaces it
             config = replace(config, search="compressed")
-        engine = cls(directory, store, config, read_only, lock=lock)
+        engine = cls(directory, store, config, read_only, lock=lock, weights=weights)
         if not read_only and version < FORMAT_VERSION:  # older rows still read; new ones are written in this format
             store.set_info(format_version=FORMAT_VERSION)
         if feature_method is not None:
@@ -317,7 +378,7 @@ class RetrievalEngine:
     def method(self) -> FeatureMethod:
         """The feature method, loaded on first use and checked against the index's."""
         if self._method is None:
-            self._use_method(make_method(self.config.method, self.config.top_k, self.config.precision))
+            self._use_method(make_method(self.config.method, self.config.top_k, self.config.precision, self.weights))
         return self._method
 
     def _use_method(self, method: FeatureMethod) -> None:
@@ -411,41 +472,103 @@ class RetrievalEngine:
         base = Path(os.path.abspath(root)) if root is not None else Path(os.path.commonpath([f.parent for f in files]))
         return self._add_entries([entry_for(f, base) for f in files], base, progress)
 
-    def index_folder(self, folder: str | os.PathLike, prune: bool = True, progress: Progress | None = None) -> AddReport:
-        """Index every image under ``folder``; with ``prune``, forget files that disappeared."""
+    def index_folder(
+        self, folder: str | os.PathLike, prune: bool = True, progress: Progress | None = None,
+        exclude: Sequence[str] = (), include_removed: bool = False,
+    ) -> AddReport:
+        """Index every image under ``folder`` that ``scan_folder`` does not leave out; with
+        ``prune``, forget files that disappeared."""
+        self._writable()
+        scan = self.scan_folder(folder, exclude, include_removed)
+        removed = self.prune(scan, save=False) if prune else []
+        report = self._add_entries(scan.entries, scan.root, progress)
+        report.removed, report.excluded = removed, scan.excluded
+        return report
+
+    def scan_folder(self, folder: str | os.PathLike, exclude: Sequence[str] = (), include_removed: bool = False) -> FolderScan:
+        """The images under ``folder`` an update indexes: all but those matching one of the
+        ``exclude`` globs (``scan.matches_pattern``) and, unless ``include_removed``, those
+        removed on purpose (``remove``). Left out is not removed: an indexed file a pattern
+        matches stays indexed."""
+        check_patterns(exclude)
         root = Path(os.path.abspath(folder))
         if not root.is_dir():
             raise RetrievalError(f"{folder}: not a directory")
-        entries = scan_images(root)
-        removed = []
-        if prune:
-            present = {e.key for e in entries}
-            gone = [r for r in self.store.images(str(root)) if r["path"] not in present]
-            removed = self._remove_rows(gone, save=False)
-        report = self._add_entries(entries, root, progress)
-        report.removed = removed
-        return report
+        everything = scan_images(root)
+        removed = set() if include_removed else {r["path"] for r in self.store.exclusions(str(root))}
+        left_out = {e.key for e in everything if e.key in removed or matches_pattern(e.key, exclude)}
+        return FolderScan(root, [e for e in everything if e.key not in left_out], {e.key for e in everything}, sorted(left_out))
 
-    def remove(self, paths: Iterable[str | os.PathLike]) -> list[str]:
-        """Forget images, given as file paths or as their keys relative to their root."""
+    def prune(self, scan: FolderScan, save: bool = True) -> list[str]:
+        """Forget the rows of files under the scanned root that are no longer there, and the
+        recorded removals of such files; their keys. ``save=False`` leaves the vectors to
+        the end of the update, as indexing a folder does."""
+        root = str(scan.root)
+        self.store.forget_exclusions([(root, r["path"]) for r in self.store.exclusions(root) if r["path"] not in scan.present])
+        return self._remove_rows([r for r in self.store.images(root) if r["path"] not in scan.present], save=save)
+
+    def remove(self, paths: Iterable[str | os.PathLike], keep_out: bool = True) -> list[str]:
+        """Forget images, given as file paths or as their keys relative to their root. With
+        ``keep_out`` (the default) the removal is recorded, so that indexing their folder
+        leaves them out until ``restore`` or an ``add`` by name brings them back."""
         self._writable()
         chosen, missing = {}, []
         for p in paths:
-            absolute = Path(os.path.abspath(p))  # as keys are made: links not followed
-            as_file = (self.store.image(str(root), absolute.relative_to(root).as_posix()) for root in absolute.parents)
-            matches = [r for r in as_file if r is not None] or self.store.images_with_key(str(p))
-            if not matches:
+            found = self._named(p, self._image_at, self.store.images_with_key)
+            if not found:
                 missing.append(str(p))
-            chosen.update((r["id"], r) for r in matches)
+            chosen.update((r["id"], r) for r in found)
         if missing:
             raise RetrievalError(f"not in the index: {', '.join(missing)}")
-        return self._remove_rows(list(chosen.values()))
+        return self._remove_rows(list(chosen.values()), keep_out=keep_out)
 
-    def _remove_rows(self, rows: list[dict], save: bool = True) -> list[str]:
-        """Forget rows (and features no other row shares); ``save`` rewrites the vectors."""
+    def restore(self, paths: Iterable[str | os.PathLike], progress: Progress | None = None) -> AddReport:
+        """Undo ``remove`` for files given as paths or keys: forget their recorded removal
+        and index them again (a file that is gone is reported skipped)."""
+        self._writable()
+        chosen: dict[tuple[str, str], None] = {}
+        missing = []
+        for p in paths:
+            found = self._named(p, lambda root, key: self.store.exclusions(root, key), lambda key: self.store.exclusions(path=key))
+            if not found:
+                missing.append(str(p))
+            chosen.update(((r["root"], r["path"]), None) for r in found)
+        if missing:
+            raise RetrievalError(f"not removed from the index: {', '.join(missing)}")
+        self.store.forget_exclusions(chosen)
+        report = AddReport([], [], {}, [])
+        for root in sorted({root for root, _ in chosen}):
+            base = Path(root)
+            part = self._add_entries([entry_for(base / key, base) for at, key in chosen if at == root], base, progress)
+            report.added += part.added
+            report.unchanged += part.unchanged
+            report.skipped.update(part.skipped)
+        return report
+
+    def removed(self) -> list[RemovedImage]:
+        """The files removed on purpose, by root and key."""
+        return [RemovedImage(r["path"], os.path.join(r["root"], r["path"]), r["at"]) for r in self.store.exclusions()]
+
+    def _image_at(self, root: str, key: str) -> list[dict]:
+        row = self.store.image(root, key)
+        return [] if row is None else [row]
+
+    @staticmethod
+    def _named(
+        name: str | os.PathLike, at: Callable[[str, str], list[dict]], keyed: Callable[[str], list[dict]],
+    ) -> list[dict]:
+        """The rows ``name`` names: as a file, those ``at`` (root, key) for each folder above
+        it as the root (links not followed, as keys are made); else those ``keyed`` by it."""
+        absolute = Path(os.path.abspath(name))
+        found = [r for root in absolute.parents for r in at(str(root), absolute.relative_to(root).as_posix())]
+        return found or keyed(str(name))
+
+    def _remove_rows(self, rows: list[dict], save: bool = True, keep_out: bool = False) -> list[str]:
+        """Forget rows (and features no other row shares); ``save`` rewrites the vectors;
+        ``keep_out`` records them as removed on purpose (``remove``)."""
         if not rows:
             return []
-        self.store.remove_images([r["id"] for r in rows])
+        self.store.remove_images([r["id"] for r in rows], exclude=[(r["root"], r["path"]) for r in rows] if keep_out else ())
         for r in rows:
             if self.store.image_with_sha(r["sha256"]) is None:
                 self.features.remove(r["sha256"])
@@ -663,9 +786,10 @@ class RetrievalEngine:
     # querying --------------------------------------------------------------------------------
     def query(
         self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None,
-        rerank: int = DEFAULT_SHORTLIST, expand: bool = False,
+        rerank: int = DEFAULT_SHORTLIST, expand: bool = False, exclude: Collection[int] = (),
     ) -> list[Hit]:
-        """The ``k`` most similar indexed images (fewer if the index holds fewer).
+        """The ``k`` most similar indexed images (fewer if the index holds fewer), leaving
+        out the ids in ``exclude`` (e.g. ``identical(image)``: the query's own file).
 
         Like indexing, a query file's ``<stem>.mask.png`` beside it is its mask unless
         ``mask`` is given. The first ``rerank`` candidates are re-scored by verified local
@@ -675,7 +799,21 @@ class RetrievalEngine:
         self._ready_to_query(k, rerank, expand)
         features = self.query_image_features(image, mask)
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
-        return self._search(features, k, name, rerank, expand)
+        return self._search(features, k, name, rerank, expand, frozenset(exclude))
+
+    def identical(self, image: str | os.PathLike | bytes) -> set[int]:
+        """The ids of the indexed images that are ``image`` itself: the same file (its
+        absolute or its resolved path) or a byte-identical copy (the same sha256; given
+        ``bytes``, such as an upload, only that). Re-encoded or resized copies are others."""
+        if isinstance(image, bytes):
+            return {r["id"] for r in [self.store.image_with_sha(hashlib.sha256(image).hexdigest())] if r}
+        paths = {Path(os.path.abspath(image)), Path(os.path.realpath(image))}
+        ids = {r["id"] for path in paths for r in self._named(path, self._image_at, lambda key: [])}
+        try:
+            twin = self.store.image_with_sha(file_sha256(Path(image)))
+        except OSError:
+            twin = None  # unreadable: the query itself reports it
+        return ids | ({twin["id"]} if twin else set())
 
     def query_image_features(
         self, image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None = None
@@ -697,23 +835,28 @@ class RetrievalEngine:
         return self.features.load(row["sha256"], (row["height"], row["width"]))
 
     def query_features(
-        self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST, expand: bool = False
+        self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST, expand: bool = False,
+        exclude: Collection[int] = (),
     ) -> list[Hit]:
         """The query path after extraction: ``query`` ends here, and the benchmark queries
         its cached features through it. The first ``rerank`` candidates of the first stage
         are re-scored by verified local matches (0: the first stage alone); ``expand``
         adds query expansion from verified results (``rerank.expansion``). ``name``
-        prefixes the no-features error."""
+        prefixes the no-features error; the ids in ``exclude`` are left out, ``k`` hits
+        still returned where the index holds enough others."""
         self._ready_to_query(k, rerank, expand)
-        return self._search(features, k, name, rerank, expand)
+        return self._search(features, k, name, rerank, expand, frozenset(exclude))
 
-    def _search(self, features: Features, k: int, name: str, rerank: int, expand: bool = False) -> list[Hit]:
-        """First stage, then re-ranking (and expansion); the caller has checked ``_ready_to_query``."""
+    def _search(
+        self, features: Features, k: int, name: str, rerank: int, expand: bool = False, exclude: frozenset[int] = frozenset(),
+    ) -> list[Hit]:
+        """First stage, then re-ranking (and expansion), without the ids in ``exclude``;
+        the caller has checked ``_ready_to_query``."""
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.config.method.upper()} keypoints found (inside the mask); cannot query")
         vector = encode(self.quantiser.counts(features.descriptors)[None], self.config.encoding, self._encoded().idf)
         rows: dict[int, dict] = {}
-        found = self._first_stage(vector, max(k, rerank), rows)
+        found = self._first_stage(vector, max(k, rerank), rows, exclude)
         verified: dict[int, int] = {}
         if rerank:
             def load(image_id: int) -> Features:
@@ -726,34 +869,39 @@ class RetrievalEngine:
             verified = {image_id: count for image_id, _, count in head}
             anchors = expansion.trusted(head) if expand else []
             if anchors:
-                head = self._expanded(features, vector, anchors, head, verified, rows, rerank, load)
+                head = self._expanded(features, vector, anchors, head, verified, rows, rerank, load, exclude)
             found = [(image_id, score) for image_id, score, _ in head] + [f for f in found[rerank:] if f[0] not in verified]
         return [
-            Hit(i, rows[i]["path"], rows[i]["label"], score, rank, verified.get(i))
+            Hit(i, rows[i]["path"], _label(rows[i]), score, rank, verified.get(i), str(Path(rows[i]["root"], rows[i]["path"])))
             for rank, (i, score) in enumerate(found[:k], 1)
         ]
 
     def _expanded(
         self, features: Features, vector: np.ndarray, anchors: list[int], head: list[tuple[int, float, int]],
         verified: dict[int, int], rows: dict[int, dict], rerank: int, load: Callable[[int], Features],
+        exclude: frozenset[int] = frozenset(),
     ) -> list[tuple[int, float, int]]:
         """Query expansion (``rerank.expansion``): search again with the trusted ``anchors``
         added to the query ``vector``, shortlist up to ``rerank`` new candidates, and re-score
         them with the first shortlist ``head``. ``verified`` and ``rows`` gain the new ones."""
         expanded = expansion.expanded_vector(vector, self._exact_vectors(anchors, rows))
         shortlisted = [image_id for image_id, _, _ in head]
-        new = [f for f in self._first_stage(expanded, rerank + len(shortlisted), rows) if f[0] not in verified][:rerank]
+        new = [f for f in self._first_stage(expanded, rerank + len(shortlisted), rows, exclude) if f[0] not in verified][:rerank]
         candidates = dict(zip(shortlisted, (float(s) for s in self._exact_vectors(shortlisted, rows) @ expanded[0])))
         candidates.update(new)
         return expansion.rescore(features, list(candidates.items()), verified, anchors[0], load)
 
-    def _first_stage(self, vector: np.ndarray, count: int, rows: dict[int, dict]) -> list[tuple[int, float]]:
-        """The ``count`` best (id, cosine) for an encoded query; ``rows`` gains their rows.
-        A compressed index's candidates are re-scored exactly from their histograms."""
+    def _first_stage(
+        self, vector: np.ndarray, count: int, rows: dict[int, dict], exclude: frozenset[int] = frozenset(),
+    ) -> list[tuple[int, float]]:
+        """The ``count`` best (id, cosine) for an encoded query, none of ``exclude``; ``rows``
+        gains their rows. A compressed index's candidates are re-scored exactly from their
+        histograms."""
         index = self._encoded().index
-        scores, ids = index.search(vector, count)
-        rows.update(self.store.images_by_id([int(i) for i in ids if int(i) not in rows]))
-        found = [(int(i), float(s)) for i, s in zip(ids, scores) if int(i) in rows]  # removed meanwhile: left out
+        scores, ids = index.search(vector, count + len(exclude))
+        kept = [(int(i), float(s)) for i, s in zip(ids, scores) if int(i) not in exclude][:count]
+        rows.update(self.store.images_by_id([i for i, _ in kept if i not in rows]))
+        found = [(i, s) for i, s in kept if i in rows]  # removed meanwhile: left out
         if index.kind == "compressed" and found:
             exact = self._exact_vectors([i for i, _ in found], rows) @ vector[0]
             found = sorted(((i, float(s)) for (i, _), s in zip(found, exact)), key=lambda f: -f[1])
@@ -778,20 +926,26 @@ class RetrievalEngine:
             raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")
 
     def summary(self) -> dict:
-        """What is in the index, for ``dalf-retrieve info``."""
-        rows = self.store.images()
+        """What is in the index, for ``dalf-retrieve info``: counts, sizes and the stored
+        description, numbers as numbers (``NUMERIC_INFO``)."""
         size = sum(f.stat().st_size for f in self.directory.rglob("*") if f.is_file())
+        info = self.store.info()
         return {
             "directory": str(self.directory),
-            "images": len(rows),
-            "labels": len({r["label"] for r in rows}),
-            "keypoints": int(sum(r["n_keypoints"] for r in rows)),
-            "images_without_keypoints": sum(1 for r in rows if r["n_keypoints"] == 0),
+            **self.store.counts(),
+            "removed": len(self.store.exclusions()),
             "skipped": len(self.store.skipped()),
             "vocabulary": self.quantiser.size if self.quantiser else None,
             "disk_bytes": size,
-            **{k: v for k, v in self.store.info().items() if k not in ("generation", "vectors_generation")},
+            **{k: int(v) if k in NUMERIC_INFO else v for k, v in info.items() if k not in ("generation", "vectors_generation")},
         }
+
+    def images(self) -> Iterator[IndexedImage]:
+        """Every indexed image, by id, read page by page (memory does not grow with the index)."""
+        for r in self.store.iter_images():
+            yield IndexedImage(
+                r["id"], r["path"], os.path.join(r["root"], r["path"]), _label(r), r["n_keypoints"], r["width"], r["height"], r["indexed_at"],
+            )
 
     def close(self) -> None:
         self.store.close()
@@ -799,3 +953,9 @@ class RetrievalEngine:
         if self._lock is not None:
             self._lock.close()
             self._lock = None
+
+    def __enter__(self) -> RetrievalEngine:
+        return self
+
+    def __exit__(self, *exc: object) -> None:  # closed, writer lock freed, even after an error
+        self.close()

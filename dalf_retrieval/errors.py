@@ -11,6 +11,10 @@ class IndexNotFoundError(RetrievalError):
     """No index exists in the given directory."""
 
 
+class IndexLockedError(RetrievalError):
+    """Another process holds the index's writer lock (the service answers 409 Conflict)."""
+
+
 class IncompatibleIndexError(RetrievalError):
     """The index was built with another model, format or configuration."""
 

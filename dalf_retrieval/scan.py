@@ -1,9 +1,12 @@
-"""Finding the images of a collection: recursive, deterministic, masks beside images."""
+"""Finding the images of a collection: recursive, deterministic, masks beside images,
+labels from folders, and the glob patterns that leave files out of a scan."""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
+from fnmatch import fnmatchcase
 from pathlib import Path
 
 from .errors import RetrievalError
@@ -18,7 +21,7 @@ class ImageEntry:
 
     path: Path  # absolute
     key: str  # relative to the root, forward slashes
-    label: str  # parent folder relative to the root ("" at the root)
+    label: str  # ``label_for(key)``
     mask: Path | None
 
 
@@ -32,6 +35,38 @@ def mask_for(image: Path) -> Path | None:
     return candidate if candidate.is_file() else None
 
 
+def label_for(key: str) -> str:
+    """The object an image shows: its folder relative to the root; an image directly under
+    the root is an object of its own, labelled by its file name (as the benchmark counts it).
+    Rows of older indexes recorded "" there; reading them goes through this too."""
+    folder, _, name = key.rpartition("/")
+    return folder or name
+
+
+def matches_pattern(key: str, patterns: Sequence[str]) -> bool:
+    """Whether the image keyed ``key`` is left out by one of the glob ``patterns``: a pattern
+    without "/" matches any one file or folder name on the way (``*.tif``, ``thumbs``); one
+    with "/" matches, from the root, the key or a folder it is in (``raw/2019-*``). Case
+    sensitive, as file names are."""
+    parts = key.split("/")
+    for pattern in patterns:
+        anchored = pattern.strip("/")
+        if "/" in anchored:
+            candidates = ("/".join(parts[: n + 1]) for n in range(len(parts)))
+        else:
+            candidates = iter(parts)
+        if any(fnmatchcase(candidate, anchored) for candidate in candidates):
+            return True
+    return False
+
+
+def check_patterns(patterns: Sequence[str]) -> None:
+    """Refuse a pattern that names nothing (empty, or only slashes)."""
+    for pattern in patterns:
+        if not pattern.strip("/"):
+            raise RetrievalError(f"exclusion pattern {pattern!r} matches no name; give a glob such as '*.tif' or 'thumbs'")
+
+
 def entry_for(path: Path, root: Path) -> ImageEntry:
     """The entry of one image file under ``root`` (links are not followed: a linked file
     is keyed by where the link is)."""
@@ -40,8 +75,8 @@ def entry_for(path: Path, root: Path) -> ImageEntry:
         relative = path.relative_to(root)
     except ValueError:
         raise RetrievalError(f"{path}: not inside {root}") from None
-    label = relative.parent.as_posix()
-    return ImageEntry(path, relative.as_posix(), "" if label == "." else label, mask_for(path))
+    key = relative.as_posix()
+    return ImageEntry(path, key, label_for(key), mask_for(path))
 
 
 def scan_images(root: Path) -> list[ImageEntry]:

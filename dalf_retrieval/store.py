@@ -9,6 +9,10 @@ Tables:
 - ``index_info``: key/value description of the index (format, vocabulary, encoding, model).
 - ``vector_changes``: the images added, removed or re-histogrammed, in order, since the
   vector checkpoint last written (``vectors.py`` replays them: O(changes), not O(images)).
+- ``excluded``: files removed on purpose (root, key, when), which indexing their folder
+  leaves out until they are added again by name. Added without a format change: older
+  versions ignore it, the first write of this version creates it in an older index, and a
+  read-only opener of an index without it reads no exclusions.
 
 Image ids are never reused (``last_image_id``), so a change log entry names one image.
 Commits use ``synchronous=NORMAL``: in WAL mode a process crash or kill loses nothing that
@@ -102,6 +106,8 @@ class Store:
             self.db.execute(
                 "create table vector_changes (seq integer primary key autoincrement, image_id integer not null, change integer not null)"
             )
+        if "excluded" not in self.db.table_names():
+            self.db["excluded"].create({"root": str, "path": str, "at": str}, pk=("root", "path"))
         columns = self.db["images"].columns_dict
         for name in ("file_size", "file_mtime_ns"):  # a quick check before hashing (older indexes lack them)
             if name not in columns:
@@ -131,6 +137,42 @@ class Store:
         columns = [c for c in self.db["images"].columns_dict if c != "words"]
         return list(self.db["images"].rows_where(where, args, order_by="id", select=", ".join(columns)))
 
+    def iter_images(self, chunk: int = 1000) -> Iterator[dict]:
+        """Every row without its histogram, by id, read ``chunk`` rows at a time: listing a
+        collection of millions holds one page in memory, never the whole table."""
+        columns = ", ".join(c for c in self.db["images"].columns_dict if c != "words")
+        last = 0
+        while True:
+            rows = list(self.db["images"].rows_where("id > ?", [last], order_by="id", select=columns, limit=chunk))
+            yield from rows
+            if len(rows) < chunk:
+                return
+            last = rows[-1]["id"]
+
+    def page_images(self, after: int, limit: int, label: str | None = None, containing: str | None = None) -> tuple[list[dict], int]:
+        """Up to ``limit`` rows (without histograms) by id after ``after``, of one ``label``
+        and/or with ``containing`` in their key, and how many rows match in all. Keyset
+        pagination: a page deep into millions costs what the first does."""
+        where, args = [], []
+        if label is not None:
+            where.append("label = ?")
+            args.append(label)
+        if containing:
+            where.append("path like ? escape '\\'")
+            args.append("%" + containing.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%")
+        columns = ", ".join(c for c in self.db["images"].columns_dict if c != "words")
+        matching = " and ".join(where) or "1"
+        rows = self.db.execute(
+            f"select {columns} from images where id > ? and {matching} order by id limit ?", [after, *args, limit]
+        ).fetchall()
+        names = [c for c in self.db["images"].columns_dict if c != "words"]
+        (total,) = self.db.execute(f"select count(*) from images where {matching}", args).fetchone()
+        return [dict(zip(names, r)) for r in rows], int(total)
+
+    def roots(self, most: int) -> list[str]:
+        """Up to ``most`` of the collection folders images are indexed under."""
+        return [root for (root,) in self.db.execute("select distinct root from images limit ?", [most])]
+
     def images_with_key(self, path: str) -> list[dict]:
         """Rows whose key (path relative to their root) is ``path``, under any root."""
         return list(self.db["images"].rows_where("path = ?", [path]))
@@ -139,10 +181,24 @@ class Store:
         """Images that have a histogram (all of them once a vocabulary exists)."""
         return int(self.db.execute("select count(*) from images where words is not null").fetchone()[0])
 
+    def histogrammed_ids(self) -> np.ndarray:
+        """The ids of the images that have a histogram, ascending."""
+        rows = self.db.execute("select id from images where words is not null order by id").fetchall()
+        return np.array([i for (i,) in rows], np.int64)
+
     def totals(self) -> tuple[int, int]:
         """(images, keypoints) in the index."""
         count, keypoints = self.db.execute("select count(*), coalesce(sum(n_keypoints), 0) from images").fetchone()
         return int(count), int(keypoints)
+
+    def counts(self) -> dict[str, int]:
+        """images, labels, keypoints and images_without_keypoints, in one pass over the rows;
+        a root image of an older index, labelled "", counts as its own label (``scan.label_for``)."""
+        images, labels, keypoints, empty = self.db.execute(
+            "select count(*), count(distinct case when label = '' then path else label end),"
+            " coalesce(sum(n_keypoints), 0), coalesce(sum(n_keypoints = 0), 0) from images"
+        ).fetchone()
+        return {"images": images, "labels": labels, "keypoints": keypoints, "images_without_keypoints": empty}
 
     def images_by_id(self, ids: list[int], chunk: int = 500) -> dict[int, dict]:
         """Rows by id, in chunks that stay under SQLite's limit on bound variables."""
@@ -163,7 +219,9 @@ class Store:
         if not rows:
             return []
         with self.db.conn as conn:
-            conn.executemany("delete from skipped where root = ? and path = ?", [(r["root"], r["path"]) for r in rows])
+            keys = [(r["root"], r["path"]) for r in rows]
+            conn.executemany("delete from skipped where root = ? and path = ?", keys)
+            conn.executemany("delete from excluded where root = ? and path = ?", keys)  # added by name: welcome again
             (last,) = conn.execute(
                 "select max(coalesce((select cast(value as integer) from index_info where key = 'last_image_id'), 0),"
                 " coalesce((select max(id) from images), 0))"
@@ -179,9 +237,16 @@ class Store:
             self._bump(conn)
             return ids
 
-    def remove_images(self, ids: list[int]) -> None:
+    def remove_images(self, ids: list[int], exclude: Iterable[tuple[str, str]] = ()) -> None:
+        """Delete rows; the (root, key) pairs of ``exclude`` are recorded in ``excluded`` in
+        the same transaction, so a removal that sticks is never half done."""
+        at = now()
         with self.db.conn as conn:
             conn.executemany("delete from images where id = ?", [(i,) for i in ids])
+            conn.executemany(
+                "insert into excluded (root, path, at) values (?, ?, ?) on conflict(root, path) do update set at = excluded.at",
+                [(root, path, at) for root, path in exclude],
+            )
             conn.executemany("insert into vector_changes (image_id, change) values (?, ?)", [(i, REMOVED) for i in ids])
             self._bump(conn)
 
@@ -233,6 +298,21 @@ class Store:
 
     def skipped(self) -> list[dict]:
         return list(self.db["skipped"].rows)
+
+    # files removed on purpose ------------------------------------------------------------
+    def exclusions(self, root: str | None = None, path: str | None = None) -> list[dict]:
+        """The recorded exclusions (root, path, at), by root and key: all, or those under
+        ``root``, or keyed ``path``; none in an index opened read-only from before the table."""
+        if "excluded" not in self.db.table_names():
+            return []
+        given = {name: value for name, value in (("root", root), ("path", path)) if value is not None}
+        where = " and ".join(f"{name} = ?" for name in given) or None
+        return list(self.db["excluded"].rows_where(where, list(given.values()), order_by="root, path"))
+
+    def forget_exclusions(self, keys: Iterable[tuple[str, str]]) -> None:
+        """Drop the exclusions of these (root, key) pairs: indexing may add them again."""
+        with self.db.conn as conn:
+            conn.executemany("delete from excluded where root = ? and path = ?", list(keys))
 
     def histograms(self, size: int, chunk: int = 10_000) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """(ids, counts) of every image with a histogram, by id, ``chunk`` images at a time."""

@@ -89,7 +89,7 @@ def build(store: Store, words: int, encoding: str, search: str, vocabulary: str,
 
 
 def _training_vectors(store: Store, words: int, encoding: str, idf: np.ndarray) -> np.ndarray:
-    ids = np.array([r[0] for r in store.db.execute("select id from images where words is not null").fetchall()], np.int64)
+    ids = store.histogrammed_ids()
     picked = np.random.default_rng(0).choice(ids, min(len(ids), TRAINING_IMAGES), replace=False)
     _, counts = store.histograms_of(picked.tolist(), words)
     return encode(counts, encoding, idf)

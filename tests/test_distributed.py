@@ -300,6 +300,19 @@ def test_failed_images_are_skipped_as_without_ray_and_a_rerun_resumes(ray_module
     engine.close()
 
 
+def test_removed_files_and_patterns_stay_out_as_without_ray(ray_module, corpus, tmp_path):
+    engine = RetrievalEngine.create(tmp_path / "ray", IndexConfig(method="sift", vocab_size=20, sample=200))
+    first = index_folder_on_ray(engine, corpus, workers=1, exclude=["view01.png", "z_*", "*.jpg", "wrong_*", "zero.png"])
+    assert sorted(first.added) == ["one_pixel.png", "view00.png", "view02.png"]  # SIFT finds keypoints in one pixel
+    assert first.excluded == ["text.jpg", "view01.png", "wrong_mask.png", "z_copy.png", "zero.png"] and first.skipped == {}
+    engine.remove([corpus / "view00.png"])
+    again = index_folder_on_ray(engine, corpus, workers=1, exclude=["z_*"])  # the copy of view00 is no duplicate now
+    assert again.added == ["view01.png"] and again.excluded == ["view00.png", "z_copy.png"] and again.removed == []
+    back = index_folder_on_ray(engine, corpus, workers=1, exclude=["z_*"], include_removed=True)
+    assert back.added == ["view00.png"] and back.excluded == ["z_copy.png"] and engine.removed() == []
+    engine.close()
+
+
 def test_cli_index_on_a_local_ray_instance(corpus, in_shared_cache, tmp_path):
     pytest.importorskip("ray")  # the command starts its own local instance
     command = [sys.executable, "-m", "dalf_retrieval", "index", str(corpus), "--index-dir", str(tmp_path / "idx"), "--ray",

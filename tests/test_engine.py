@@ -508,3 +508,173 @@ def test_precomputed_features_give_the_same_index(built, extractor, collection, 
     assert [(h.path, round(h.score, 5)) for h in engine.query_features(features[query.key], k=5)] == expected
     with pytest.raises(NoFeaturesError, match="q.png: no DALF keypoints"):
         engine.query_features(features[query.key].empty(features[query.key].image_size), k=5, name="q.png: ")
+
+
+# files removed on purpose, exclusion patterns, exclude-self, listing, labels, typed summary ---------------------------
+ORB = IndexConfig(method="orb", vocab_size=20, sample=1000)
+
+
+@pytest.fixture
+def small(tmp_path):
+    """A fresh ORB index (quick) of a small collection with one image directly at its root."""
+    root = tmp_path / "db"
+    make_collection(root, objects_per_photo=2, views=2)
+    cv2.imwrite(str(root / "loose.png"), cv2.imread(str(root / "china_0" / "view0.png"))[:, ::-1])
+    engine = RetrievalEngine.create(tmp_path / "idx", ORB)
+    engine.index_folder(root)
+    yield engine, root
+    engine.close()
+
+
+def test_a_removed_file_stays_out_until_asked_for(small):
+    engine, root = small
+    assert engine.remove([root / "china_0" / "view1.png", "loose.png"]) == ["china_0/view1.png", "loose.png"]
+    assert [r.path for r in engine.removed()] == ["china_0/view1.png", "loose.png"]
+    assert engine.removed()[1].absolute_path == str(root.resolve() / "loose.png") and engine.removed()[1].removed_at
+    again = engine.index_folder(root)
+    assert again.added == [] and again.excluded == ["china_0/view1.png", "loose.png"] and len(again.unchanged) == 7
+    assert "loose.png" not in {r["path"] for r in engine.store.images()}
+    restored = engine.restore(["loose.png"])  # by key, or by path as below
+    assert restored.added == ["loose.png"] and [r.path for r in engine.removed()] == ["china_0/view1.png"]
+    with pytest.raises(RetrievalError, match="not removed from the index: loose.png"):
+        engine.restore(["loose.png"])
+    everything = engine.index_folder(root, include_removed=True)
+    assert everything.added == ["china_0/view1.png"] and everything.excluded == [] and engine.removed() == []
+    engine.remove([root / "china_1" / "view0.png"])
+    assert engine.add([root / "china_1" / "view0.png"], root=root).added == ["china_1/view0.png"]  # added by name: welcome again
+    assert engine.removed() == []
+
+
+def test_a_removal_is_forgotten_once_the_file_is_gone(small):
+    engine, root = small
+    engine.remove([root / "flower_1" / "view0.png"])
+    (root / "flower_1" / "view0.png").unlink()
+    report = engine.index_folder(root)
+    assert report.excluded == [] and report.removed == [] and engine.removed() == []
+    engine.remove([root / "flower_1" / "view1.png"])
+    engine.index_folder(root, prune=False)
+    assert [r.path for r in engine.removed()] == ["flower_1/view1.png"]  # the file is there: still out
+    engine.remove([root / "china_1" / "view1.png"], keep_out=False)  # forgotten only: the next run adds it again
+    assert [r.path for r in engine.removed()] == ["flower_1/view1.png"] and engine.index_folder(root).added == ["china_1/view1.png"]
+
+
+def test_exclusion_patterns():
+    from dalf_retrieval.scan import check_patterns, matches_pattern
+
+    assert matches_pattern("a/thumbs/x.png", ["thumbs"]) and matches_pattern("x.tif", ["*.tif"]) and matches_pattern("a/b/x.tif", ["*.tif"])
+    assert not matches_pattern("a/thumbsup/x.png", ["thumbs"]) and not matches_pattern("x.TIF", ["*.tif"])
+    assert matches_pattern("raw/2019-05/x.png", ["raw/2019-*"]) and matches_pattern("raw/2019-05/x.png", ["/raw/2019-05/"])
+    assert not matches_pattern("old/raw/2019-05/x.png", ["raw/2019-*"]) and matches_pattern("raw/x.png", ["raw/x.png"])
+    with pytest.raises(RetrievalError, match="pattern '/' matches no name"):
+        check_patterns(["*.png", "/"])
+
+
+def test_patterns_leave_files_out_and_keep_indexed_ones(small, tmp_path):
+    engine, root = small
+    fresh = RetrievalEngine.create(tmp_path / "fresh", ORB)
+    report = fresh.index_folder(root, exclude=["flower_*", "loose.png"])
+    assert sorted(report.added) == ["china_0/view0.png", "china_0/view1.png", "china_1/view0.png", "china_1/view1.png"]
+    assert report.excluded == ["flower_0/view0.png", "flower_0/view1.png", "flower_1/view0.png", "flower_1/view1.png", "loose.png"]
+    assert fresh.removed() == []  # a pattern is for the run it is given to: nothing recorded
+    fresh.close()
+    kept = engine.index_folder(root, exclude=["flower_0"])
+    assert kept.removed == [] and kept.excluded == ["flower_0/view0.png", "flower_0/view1.png"]
+    assert engine.summary()["images"] == 9  # left out is not removed
+    with pytest.raises(RetrievalError, match="matches no name"):
+        engine.index_folder(root, exclude=[""])
+
+
+def test_an_index_from_before_the_exclusion_table(small):
+    engine, root = small
+    engine.remove(["loose.png"])
+    engine.close()
+    db = sqlite3.connect(engine.directory / "index.sqlite")
+    db.execute("drop table excluded")
+    db.commit()
+    db.close()
+    reader = RetrievalEngine.open(engine.directory)  # read-only: no table, no exclusions, nothing written
+    assert reader.removed() == [] and reader.summary()["removed"] == 0
+    reader.close()
+    assert "excluded" not in sqlite3.connect(engine.directory / "index.sqlite").execute(
+        "select group_concat(name) from sqlite_master where type = 'table'").fetchone()[0]
+    writer = RetrievalEngine.open(engine.directory, read_only=False)  # the first write creates it
+    assert writer.index_folder(root).added == ["loose.png"]
+    writer.remove(["loose.png"])
+    assert [r.path for r in writer.removed()] == ["loose.png"]
+    writer.close()
+
+
+def test_exclude_self_leaves_the_query_out_and_keeps_k(small, tmp_path):
+    engine, root = small
+    query = root / "china_0" / "view0.png"
+    own = engine.identical(query)
+    assert len(own) == 1 and engine.query(query, k=3)[0].id in own
+    hits = engine.query(query, k=3, exclude=own)
+    assert len(hits) == 3 and own.isdisjoint(h.id for h in hits) and [h.rank for h in hits] == [1, 2, 3]
+    plain = engine.query(query, k=3, exclude=own, rerank=0, expand=False)
+    assert len(plain) == 3 and own.isdisjoint(h.id for h in plain)
+    assert len(engine.query(query, k=100, exclude=own)) == 8  # all the others
+    copy = tmp_path / "elsewhere.png"
+    shutil.copy(query, copy)
+    assert engine.identical(copy) == own == engine.identical(query.read_bytes())  # byte-identical content
+    link = tmp_path / "link"
+    link.symlink_to(root)
+    assert engine.identical(link / "china_0" / "view0.png") == own
+    cv2.imwrite(str(tmp_path / "other.png"), cv2.imread(str(query))[:, :, ::-1])
+    assert engine.identical(tmp_path / "other.png") == set() and engine.identical(tmp_path / "missing.png") == set()
+    expanded = engine.query(query, k=3, exclude=own, expand=True)
+    assert len(expanded) == 3 and own.isdisjoint(h.id for h in expanded)
+
+
+def test_listing_reads_page_by_page(small, monkeypatch):
+    engine, root = small
+    pages = []
+    rows_where = type(engine.store.db["images"]).rows_where
+
+    def counted(table, *args, **kwargs):
+        pages.append(kwargs.get("limit"))
+        return rows_where(table, *args, **kwargs)
+
+    monkeypatch.setattr(type(engine.store.db["images"]), "rows_where", counted)
+    listed = list(engine.store.iter_images(chunk=4))
+    assert [r["id"] for r in listed] == list(range(1, 10)) and pages == [4, 4, 4] and "words" not in listed[0]
+    images = list(engine.images())
+    loose = next(i for i in images if i.path == "loose.png")
+    assert loose.label == "loose.png" and loose.absolute_path == str(root.resolve() / "loose.png")
+    assert loose.keypoints > 0 and (loose.width, loose.height) == (256, 192) and loose.indexed_at
+    assert images[0].label == "china_0"
+
+
+def test_images_at_the_root_are_labelled_by_name_in_new_and_older_indexes(small):
+    from dalf_retrieval.scan import label_for
+
+    assert label_for("loose.png") == "loose.png" and label_for("a/b/c.png") == "a/b" and label_for("a/c.png") == "a"
+    engine, root = small
+    assert engine.query(root / "loose.png", k=1)[0].label == "loose.png"
+    assert engine.summary()["labels"] == 5
+    with engine.store.db.conn:  # an older index recorded "" for them
+        engine.store.db.execute("update images set label = '' where path = 'loose.png'")
+    assert engine.query(root / "loose.png", k=1)[0].label == "loose.png"
+    assert engine.summary()["labels"] == 5 and {i.label for i in engine.images()} >= {"loose.png"}
+
+
+def test_summary_numbers_are_numbers(small):
+    engine, _ = small
+    summary = engine.summary()
+    for key in ("images", "labels", "keypoints", "removed", "skipped", "vocabulary", "disk_bytes", "format_version",
+                "vocab_size", "sample", "top_k", "seed", "mask_margin", "max_side", "last_image_id", "vectors_checkpoint"):
+        assert type(summary[key]) is int, key
+    assert summary["format_version"] == 3 and summary["vocab_size"] == 20 and summary["images"] == 9
+    assert isinstance(summary["method_identity"], str) and isinstance(summary["created_at"], str)
+
+
+def test_weights_are_loaded_from_the_given_checkpoint(built, weights_path, collection, tmp_path, monkeypatch):
+    from dalf_model.errors import WeightsError
+
+    monkeypatch.delenv("DALF_WEIGHTS", raising=False)
+    reader = RetrievalEngine.open(built, weights=tmp_path / "missing.pth")
+    assert reader.summary()["images"] == 18  # no model needed
+    with pytest.raises(WeightsError, match="missing.pth: weights file not found"):
+        reader.query(collection / "china_0" / "view0.png")
+    reader = RetrievalEngine.open(built, weights=weights_path)
+    assert reader.query(collection / "china_0" / "view0.png", k=1)[0].path == "china_0/view0.png"

@@ -64,8 +64,8 @@ def load_dataset(root: str | Path, check_masks: bool = True) -> Dataset:
     if not root.is_dir():
         raise DatasetError(f"{root}: not a directory")
     entries = {e.key: e for e in scan_images(root)}
-    # an image directly under the root is its own object (a distractor)
-    labels = {key: (e.label or key) for key, e in entries.items()}
+    # an image directly under the root is its own object, a distractor (``scan.label_for``)
+    labels = {key: e.label for key, e in entries.items()}
     by_object = defaultdict(list)
     for key in entries:
         by_object[labels[key]].append(key)

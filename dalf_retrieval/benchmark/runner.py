@@ -241,13 +241,15 @@ def run_benchmark(
     query_masks: bool = True,
     expand: bool = False,
     max_side: int = DEFAULT_MAX_SIDE,
+    weights: str | Path | None = None,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
     """Extract (or load cached) features per method, evaluate, write the outputs.
     ``vocab_size`` and ``sample`` default to the engine's; ``rerank=0`` with
     ``PAPER_VOCABULARY`` words and ``PAPER_SAMPLE`` samples (the ``paper`` encoding's row) is
     the DALF paper's protocol. Without
     ``query_masks`` the queries are whole photos, as users take them, against the masked
-    database. ``expand`` queries with expansion from verified results."""
+    database. ``expand`` queries with expansion from verified results. ``weights``: the DALF
+    checkpoint (default: resolved as ``load_dalf`` does)."""
     from .dataset import load_dataset
     from ..methods import make_method
 
@@ -257,7 +259,7 @@ def run_benchmark(
     sample = IndexConfig.sample if sample is None else sample
     if not method_names:
         raise RetrievalError("no methods given")
-    methods = [make_method(name, top_k) for name in method_names]  # fail early on a bad name
+    methods = [make_method(name, top_k, weights=weights) for name in method_names]  # fail early on a bad name
     results = []
     for method in methods:
         progress = progress_for(method.name) if progress_for else None

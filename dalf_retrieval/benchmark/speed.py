@@ -57,9 +57,13 @@ class IndexingFigures:
     cli_query_seconds: float  # 'dalf-retrieve query' as a new process, model load included
 
 
-def bench_indexing(objects_per_photo: int = 4, views: int = 4, size: tuple[int, int] = (640, 480), repeats: int = 5) -> IndexingFigures:
-    """Index a generated collection and compare with extraction alone."""
-    method = TimedMethod(DALFMethod())
+def bench_indexing(
+    objects_per_photo: int = 4, views: int = 4, size: tuple[int, int] = (640, 480), repeats: int = 5,
+    weights: str | Path | None = None,
+) -> IndexingFigures:
+    """Index a generated collection and compare with extraction alone (DALF from the
+    checkpoint ``weights``; default: resolved as ``load_dalf`` does)."""
+    method = TimedMethod(DALFMethod(weights=weights))
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "db"
         paths = make_sample_collection(root, objects_per_photo, views, size)
@@ -79,6 +83,7 @@ def bench_indexing(objects_per_photo: int = 4, views: int = 4, size: tuple[int, 
                 times.append(time.perf_counter() - start)
         engine.close()
         command = [sys.executable, "-m", "dalf_retrieval", "query", str(query), "--index-dir", str(Path(tmp) / "idx")]
+        command += [] if weights is None else ["--weights", str(weights)]
         cold = []
         for _ in range(3):
             start = time.perf_counter()
@@ -123,13 +128,17 @@ def disguised(features: Features, rng: np.random.Generator) -> Features:
     return Features(keypoints, features.scores, descriptors, features.image_size)
 
 
-def bench_rerank_at_scale(images: int = 10_000, repeats: int = 7, progress: Callable[[int, int, str], None] | None = None) -> RerankScaleFigures:
+def bench_rerank_at_scale(
+    images: int = 10_000, repeats: int = 7, progress: Callable[[int, int, str], None] | None = None,
+    weights: str | Path | None = None,
+) -> RerankScaleFigures:
     """A warm query with and without re-ranking over an index of ``images`` images, built
     by the engine from the DALF features of 16 generated 640x480 views: objects of
     ``SCALE_VIEWS`` jittered copies each, the first one per real view, the rest disguised
     (``disguised``) so that a query's shortlist holds its own views and unrelated ones, as
-    in a real collection. Each synthetic image gets a small file (the engine hashes files)."""
-    method = DALFMethod()
+    in a real collection. Each synthetic image gets a small file (the engine hashes files).
+    ``weights``: the DALF checkpoint, as for ``bench_indexing``."""
+    method = DALFMethod(weights=weights)
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         views = make_sample_collection(Path(tmp) / "views", 4, 4, (640, 480))

@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import os
+
 from ..errors import RetrievalError
 from .base import FeatureMethod
 from .bounded import DEFAULT_MAX_SIDE, bounded_features
@@ -20,14 +22,15 @@ ENGINE_METHODS = ("dalf", *OPENCV_METHODS)  # what an index can be built with
 METHODS = ("dalf", "dalf-fast", *OPENCV_METHODS)  # what the benchmark compares
 
 
-def make_method(name: str, top_k: int = 1024, precision: str = "float32") -> FeatureMethod:
-    """The method called ``name``; ``precision`` applies to DALF (``dalf-fast`` is bfloat16)."""
+def make_method(name: str, top_k: int = 1024, precision: str = "float32", weights: str | os.PathLike | None = None) -> FeatureMethod:
+    """The method called ``name``; ``precision`` and ``weights`` (the checkpoint; default:
+    resolved as ``load_dalf`` does) apply to DALF (``dalf-fast`` is bfloat16)."""
     if name not in METHODS:
         raise RetrievalError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
     if name == "dalf-fast":
-        return DALFMethod(top_k=top_k, precision="bfloat16")
+        return DALFMethod(top_k=top_k, precision="bfloat16", weights=weights)
     if name == "dalf":
-        return DALFMethod(top_k=top_k, precision=precision)
+        return DALFMethod(top_k=top_k, precision=precision, weights=weights)
     return OpenCVMethod(name, top_k)
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from dalf_model import DALFExtractor, Features, load_dalf
@@ -9,13 +11,17 @@ from dalf_model.descriptor import DESCRIPTOR_DIM
 
 
 class DALFMethod:
-    """DALF keypoints and descriptors; pass ``extractor`` to reuse a loaded one."""
+    """DALF keypoints and descriptors; pass ``extractor`` to reuse a loaded one, else the
+    checkpoint at ``weights`` (default: resolved as ``load_dalf`` does) is loaded."""
 
     engine_name = "dalf"
     descriptor_dim = DESCRIPTOR_DIM
 
-    def __init__(self, extractor: DALFExtractor | None = None, top_k: int = 1024, precision: str = "float32") -> None:
-        self.extractor = extractor or load_dalf(precision=precision)
+    def __init__(
+        self, extractor: DALFExtractor | None = None, top_k: int = 1024, precision: str = "float32",
+        weights: str | os.PathLike | None = None,
+    ) -> None:
+        self.extractor = extractor or load_dalf(weights, precision=precision)
         self.precision = self.extractor.precision
         self.name = "dalf" if self.precision == "float32" else "dalf-fast"
         self.top_k = top_k
