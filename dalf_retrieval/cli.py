@@ -10,6 +10,7 @@ import functools
 import json
 import logging
 import os
+import sys
 import time
 import traceback
 from pathlib import Path
@@ -20,9 +21,11 @@ import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from dalf_model import DALFError, load_dalf
+from dalf_model import DALFError, ImageError, MaskError, load_dalf
 from dalf_model.bench import MODES
+from dalf_retrieval.errors import NoFeaturesError
 from dalf_retrieval.methods.bounded import DEFAULT_MAX_SIDE
 from dalf_retrieval.rerank import DEFAULT_SHORTLIST
 
@@ -31,6 +34,8 @@ console = Console(stderr=True)
 
 
 VERBOSE = {"on": False}  # set by --verbose, read when an unexpected error is reported
+INDEX_DIR = typer.Option(Path("index_data"), "--index-dir", metavar="DIR", help="Index directory.")
+WEIGHTS = typer.Option(None, "--weights", metavar="PATH", help="DALF checkpoint (default: $DALF_WEIGHTS, the cache, a checked download).")
 
 
 def _log_traceback(err: BaseException) -> Path | None:
@@ -50,7 +55,8 @@ def _log_traceback(err: BaseException) -> Path | None:
 
 def cli_errors(command):
     """Turn library exceptions into a one-line error and exit code 1; anything unexpected
-    into one line saying where its traceback was written (printed too with --verbose)."""
+    into one line saying where its traceback was written (printed too with --verbose); a
+    closed output pipe into a quiet exit."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
@@ -62,6 +68,9 @@ def cli_errors(command):
         except KeyboardInterrupt:
             console.print("[yellow]interrupted[/yellow]")
             raise typer.Exit(130) from None
+        except BrokenPipeError:  # the reader went away (| head): stop quietly, as other tools do
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+            raise typer.Exit(1) from None
         except (typer.Exit, typer.Abort, click.ClickException):
             raise
         except Exception as err:  # a bug or an unforeseen fault: never a bare traceback
@@ -86,13 +95,13 @@ def main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log what t
 @app.command()
 @cli_errors
 def extract(
-    image: Path = typer.Argument(..., help="Image file to extract features from."),
-    mask: Optional[Path] = typer.Option(None, help="Object mask (non-zero = object), same size as the image."),
-    top_k: int = typer.Option(1024, "--top-k", "-k", help="Most keypoints to keep."),
-    out: Optional[Path] = typer.Option(None, help="Write keypoints, scores and descriptors to this .npz file."),
+    image: Path = typer.Argument(..., metavar="IMAGE", help="Image file to extract features from."),
+    mask: Optional[Path] = typer.Option(None, metavar="PATH", help="Object mask (non-zero = object), same size as the image."),
+    top_k: int = typer.Option(1024, "--top-k", "-k", metavar="N", help="Most keypoints to keep."),
+    out: Optional[Path] = typer.Option(None, metavar="PATH", help="Write keypoints, scores and descriptors to this .npz file."),
     fast: bool = typer.Option(False, help="bfloat16 fast mode (close to, not identical with, the reference)."),
-    max_side: Optional[int] = typer.Option(None, help="Downscale images whose longer side exceeds this."),
-    weights: Optional[Path] = typer.Option(None, help="DALF checkpoint (default: $DALF_WEIGHTS, cache, download)."),
+    max_side: Optional[int] = typer.Option(None, metavar="PX", help="Downscale images whose longer side exceeds this."),
+    weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary instead of text."),
 ) -> None:
     """Extract DALF keypoints and descriptors from one image."""
@@ -116,14 +125,14 @@ def extract(
 @app.command("bench-extract")
 @cli_errors
 def bench_extract(
-    width: int = typer.Option(640, help="Image width."),
-    height: int = typer.Option(480, help="Image height."),
-    repeats: int = typer.Option(5, help="Timed runs per image (the median is reported)."),
-    top_k: int = typer.Option(1024, "--top-k", "-k", help="Keypoints per image."),
-    threads: Optional[int] = typer.Option(None, help="Torch threads (default: all cores)."),
-    modes: str = typer.Option(",".join(MODES), help="Comma-separated: literal (the unoptimised baseline), float32, bfloat16."),
+    width: int = typer.Option(640, metavar="PX", help="Image width."),
+    height: int = typer.Option(480, metavar="PX", help="Image height."),
+    repeats: int = typer.Option(5, metavar="N", help="Timed runs per image (the median is reported)."),
+    top_k: int = typer.Option(1024, "--top-k", "-k", metavar="N", help="Keypoints per image."),
+    threads: Optional[int] = typer.Option(None, metavar="N", help="Torch threads (default: all cores)."),
+    modes: str = typer.Option(",".join(MODES), metavar="MODE,...", help="Comma-separated: literal (the unoptimised baseline), float32, bfloat16."),
     profile: bool = typer.Option(False, help="Also print a per-stage profile (time, GFLOP, GFLOP/s) of each precision."),
-    weights: Optional[Path] = typer.Option(None, help="DALF checkpoint (default: $DALF_WEIGHTS, cache, download)."),
+    weights: Optional[Path] = WEIGHTS,
 ) -> None:
     """Time extraction in each mode on bundled photographs, on this CPU (described first)."""
     from dalf_model import bench
@@ -143,14 +152,29 @@ def bench_extract(
             typer.echo("\n" + bench.format_profile(stages, precision))
 
 
+class _DeferredProgress(Progress):
+    """A progress bar shown from its first update, so that a command failing before any
+    work prints its error alone, without an empty bar."""
+
+    def start(self) -> None:  # entering the context shows nothing yet
+        pass
+
+    def stop(self) -> None:
+        if self.live.is_started:  # else rich would still print an empty line
+            super().stop()
+
+    def update(self, *args, **kwargs) -> None:
+        super().start()  # does nothing once started
+        super().update(*args, **kwargs)
+
+
 def _progress_bar(description: str, quiet: bool):
     """A rich progress bar (rate, ETA) and the callback the engine reports to."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    bar = Progress(
+    bar = _DeferredProgress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
         TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
         console=console, disable=quiet,
+        redirect_stdout=sys.stdout.isatty(),  # output to a file or pipe goes there, not above the bar
     )
     task = bar.add_task(description, total=None, rate="")
     start = time.perf_counter()
@@ -169,7 +193,6 @@ def _method_bars(quiet: bool):
 
     def progress_for(name: str):
         bar, update = _progress_bar(f"{name:<6}", quiet)
-        bar.start()
         bars.append(bar)
         return update
 
@@ -180,29 +203,36 @@ def _method_bars(quiet: bool):
             bar.stop()
 
 
-INDEX_DIR = typer.Option(Path("index_data"), "--index-dir", help="Index directory.")
-
 
 @app.command()
 @cli_errors
 def index(
-    db_dir: Path = typer.Argument(..., help="Folder of images to index (recursively)."),
+    db_dir: Path = typer.Argument(..., metavar="DB_DIR", help="Folder of images to index (recursively)."),
     index_dir: Path = INDEX_DIR,
-    method: Optional[str] = typer.Option(None, help="Local features: dalf, sift, orb or akaze (new index: dalf)."),
-    vocab_size: Optional[int] = typer.Option(None, help="Visual words in the vocabulary (new index: 2000, fewer while the collection is small)."),
-    sample: Optional[int] = typer.Option(None, help="Descriptors sampled evenly over the images to train it (new index: 100000)."),
-    encoding: Optional[str] = typer.Option(None, help="Histogram encoding: sqrt-tfidf, tfidf or paper (new index: sqrt-tfidf)."),
-    search: Optional[str] = typer.Option(None, help="exact, compressed (IVF-PQ, for millions of images) or auto (new index: auto = compressed from 50,000 images)."),
-    precision: Optional[str] = typer.Option(None, help="DALF precision: float32, bfloat16 (fast) or auto (new index: auto = whichever measured faster on this CPU)."),
-    mask_margin: Optional[int] = typer.Option(None, help="Keep keypoints this many pixels inside their mask (new index: 0)."),
-    max_side: Optional[int] = typer.Option(None, help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
+    method: Optional[str] = typer.Option(None, metavar="NAME", help="Local features: dalf, sift, orb or akaze (new index: dalf)."),
+    vocab_size: Optional[int] = typer.Option(None, metavar="N", help="Visual words in the vocabulary (new index: 2000, fewer while the collection is small)."),
+    sample: Optional[int] = typer.Option(None, metavar="N", help="Descriptors sampled evenly over the images to train it (new index: 100000)."),
+    encoding: Optional[str] = typer.Option(None, metavar="NAME", help="Histogram encoding: sqrt-tfidf, tfidf or paper (new index: sqrt-tfidf)."),
+    search: Optional[str] = typer.Option(None, metavar="KIND", help="exact, compressed (IVF-PQ, for millions of images) or auto (new index: auto = compressed from 50,000 images)."),
+    precision: Optional[str] = typer.Option(None, metavar="NAME", help="DALF precision: float32, bfloat16 (fast) or auto (new index: auto = whichever measured faster on this CPU)."),
+    mask_margin: Optional[int] = typer.Option(None, metavar="PX", help="Keep keypoints this many pixels inside their mask (new index: 0)."),
+    max_side: Optional[int] = typer.Option(None, metavar="PX", help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
+    exclude: Optional[list[str]] = typer.Option(
+        None, "--exclude", metavar="PATTERN",
+        help="Leave out images matching this glob, for this run (repeatable): without '/' it matches any file or folder name "
+             "('*.tif', 'thumbs'), with '/' the path from DB_DIR ('raw/2019-*'). Indexed ones stay; 'remove' them.",
+    ),
+    include_removed: bool = typer.Option(False, "--include-removed", help="Index again the files of DB_DIR removed earlier with 'remove', which are otherwise left out."),
+    weights: Optional[Path] = WEIGHTS,
     use_ray: bool = typer.Option(False, "--ray", help='Decode and extract on a new local Ray instance, one worker per core (needs pip install "dalf-retrieval\\[ray]").'),  # the backslash: [ray] is not rich markup
     ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help="Decode and extract on the Ray cluster at ADDRESS (its head's host:port, or auto); implies --ray."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
-    """Index (or update the index of) every image under DB_DIR."""
+    """Index (or update the index of) every image under DB_DIR.
+
+    Files removed with 'remove' stay out (--include-removed or 'restore' brings them back), as do those matching an --exclude pattern; the summary counts both as excluded."""
     from dalf_retrieval.engine import RetrievalEngine
 
     if not db_dir.is_dir():
@@ -215,37 +245,64 @@ def index(
     start = time.perf_counter()
     given = {"method": method, "vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
              "precision": precision, "mask_margin": mask_margin, "max_side": max_side}
-    engine = RetrievalEngine.open_or_create(index_dir, **{k: v for k, v in given.items() if v is not None})
-    bar, update = _progress_bar("indexing", quiet)
-    with bar:
-        if on_ray:
-            report = index_folder_on_ray(engine, db_dir, ray_address, prune=prune, progress=update)
-        else:
-            report = engine.index_folder(db_dir, prune=prune, progress=update)
-    if rebuild_vocab:
-        engine.rebuild_vocabulary()
+    scope = {"prune": prune, "exclude": exclude or (), "include_removed": include_removed}
+    with RetrievalEngine.open_or_create(index_dir, weights=weights, **{k: v for k, v in given.items() if v is not None}) as engine:
+        bar, update = _progress_bar("indexing", quiet)
+        with bar:
+            if on_ray:
+                report = index_folder_on_ray(engine, db_dir, ray_address, progress=update, **scope)
+            else:
+                report = engine.index_folder(db_dir, progress=update, **scope)
+        if rebuild_vocab:
+            engine.rebuild_vocabulary()
     seconds = time.perf_counter() - start
     for key, reason in report.skipped.items():
         console.print(f"[yellow]skipped[/yellow] {escape(key)}: {escape(reason)}", highlight=False)
+    excluded = f", {len(report.excluded)} excluded" if report.excluded else ""
     typer.echo(
         f"{len(report.added)} indexed, {len(report.unchanged)} unchanged, {len(report.skipped)} skipped, "
-        f"{len(report.removed)} removed in {seconds:.1f} s -> {index_dir}"
+        f"{len(report.removed)} removed{excluded} in {seconds:.1f} s -> {index_dir}"
     )
+
+
+def _queries(arguments: list[Path]) -> list[tuple[Path, str | None]]:
+    """The query files the arguments name, each with why it cannot be queried (None: it
+    can): a file as given, a folder's images as indexing finds them (masks left out)."""
+    from dalf_retrieval.scan import scan_images
+
+    queries: list[tuple[Path, str | None]] = []
+    for argument in arguments:
+        if argument.is_dir():
+            found = [(argument / entry.key, None) for entry in scan_images(argument)]
+            queries += found or [(argument, "no images in this folder")]
+        else:
+            queries.append((argument, None if argument.is_file() else "no such file"))
+    return queries
+
+
+def _hit_json(hit) -> dict:
+    return {"rank": hit.rank, "id": hit.id, "score": round(hit.score, 6), "verified": hit.verified,
+            "path": hit.path, "absolute_path": hit.absolute_path, "label": hit.label}
 
 
 @app.command()
 @cli_errors
 def query(
-    image: Path = typer.Argument(..., help="Query image."),
-    k: int = typer.Option(20, "-k", help="How many results."),
-    mask: Optional[Path] = typer.Option(None, help="Object mask of the query image."),
+    images: list[Path] = typer.Argument(..., metavar="IMAGE", help="Query images, or folders searched recursively for them (*.mask.png files are masks, not queries)."),
+    k: int = typer.Option(20, "-k", metavar="N", help="How many results per query."),
+    mask: Optional[Path] = typer.Option(None, metavar="PATH", help="Object mask of the query image (one query only; otherwise the <stem>.mask.png beside each is used)."),
     index_dir: Path = INDEX_DIR,
-    rerank: int = typer.Option(DEFAULT_SHORTLIST, help="Re-score this many first-stage candidates by verified local matches (0: the paper's plain BoVW ranking)."),
+    rerank: int = typer.Option(DEFAULT_SHORTLIST, metavar="N", help="Re-score this many first-stage candidates by verified local matches (0: the paper's plain BoVW ranking)."),
     expand: bool = typer.Option(False, "--expand", help="Query expansion from verified results: a second search with the best verified hits added to the query (slower, finds more views)."),
-    explain: Optional[Path] = typer.Option(None, help="Write a picture of the verified matches with each hit into this folder."),
-    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    exclude_self: bool = typer.Option(False, "--exclude-self", help="Leave each query's own image out of its results: the same file, or a byte-identical copy, indexed; still K results."),
+    explain: Optional[Path] = typer.Option(None, metavar="DIR", help="Write a picture of the verified matches with each hit into this folder (a subfolder per query when there are several)."),
+    weights: Optional[Path] = WEIGHTS,
+    as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "hits": [...]}, or {"query": IMAGE, "error": why}.'),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown on stderr for several queries)."),
 ) -> None:
-    """The K indexed images most similar to IMAGE."""
+    """The K indexed images most similar to each IMAGE, the model loaded once.
+
+    A query that fails (unreadable, no keypoints) is reported, on stderr and as an error line with --json, and the others go on; the exit code is then 1."""
     from dalf_retrieval.engine import RetrievalEngine
 
     if k <= 0:
@@ -254,21 +311,49 @@ def query(
         raise DALFError(f"--rerank must be >= 0, got {rerank}")
     if expand and rerank == 0:
         raise DALFError("--expand needs re-ranking; drop --rerank 0")
-    if not image.is_file():
-        raise DALFError(f"{image}: no such file")
-    engine = RetrievalEngine.open(index_dir)
-    hits = engine.query(image, k=k, mask=mask, rerank=rerank, expand=expand)
+    queries = _queries(images)
+    several = len(queries) > 1 or any(image.is_dir() for image in images)
+    if mask is not None and several:
+        raise DALFError("--mask goes with one query image; with several, each uses the <stem>.mask.png beside it")
+    failed = 0
+    bar, update = _progress_bar("querying", quiet or len(queries) < 2)
+    with RetrievalEngine.open(index_dir, weights=weights) as engine, bar:
+        for done, (image, problem) in enumerate(queries, 1):
+            message = None if problem is None else f"{image}: {problem}"
+            try:
+                if message is None:
+                    exclude = engine.identical(image) if exclude_self else ()
+                    hits = engine.query(image, k=k, mask=mask, rerank=rerank, expand=expand, exclude=exclude)
+            except (ImageError, MaskError, NoFeaturesError) as err:  # this query's own: the others go on
+                message = str(err)
+            if message is not None:
+                failed += 1
+                console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
+                if as_json:
+                    typer.echo(json.dumps({"query": str(image), "error": message.removeprefix(f"{image}: ")}))
+            else:
+                _print_hits(engine, image, mask, hits, explain, as_json, several, first=done == 1)
+            update(done, len(queries), str(image))
+    if failed:
+        if several:
+            console.print(f"{failed} of {len(queries)} queries failed", highlight=False)
+        raise typer.Exit(1)
+
+
+def _print_hits(engine, image: Path, mask: Optional[Path], hits: list, explain: Optional[Path], as_json: bool, several: bool, first: bool) -> None:
+    """One query's results: a JSON line, or a text line per hit (under a header when there
+    are several queries); with ``explain``, the match pictures (a subfolder per query)."""
     if explain is not None:
         from dalf_retrieval.rerank.pair import explain_hits
 
-        written = explain_hits(engine, image, mask, hits, explain)
-        console.print(f"{len(written)} match pictures -> {explain}", highlight=False)
+        folder = explain / image.with_suffix("").as_posix().strip("/").replace("/", "_") if several else explain
+        written = explain_hits(engine, image, mask, hits, folder)
+        console.print(f"{len(written)} match pictures -> {folder}", highlight=False)
     if as_json:
-        typer.echo(json.dumps([
-            {"rank": h.rank, "id": h.id, "score": round(h.score, 6), "verified": h.verified, "path": h.path, "label": h.label}
-            for h in hits
-        ]))
+        typer.echo(json.dumps({"query": str(image), "hits": [_hit_json(h) for h in hits]}))
         return
+    if several:
+        typer.echo(("" if first else "\n") + f"==> {image} <==")
     for h in hits:
         verified = "" if h.verified is None else f"  {h.verified:>4} matches"
         typer.echo(f"{h.rank:>3}  {h.score:>9.4f}{verified}  {h.path}  [{h.label}]")
@@ -277,12 +362,13 @@ def query(
 @app.command()
 @cli_errors
 def match(
-    image_a: Path = typer.Argument(..., help="First image."),
-    image_b: Path = typer.Argument(..., help="Second image."),
-    out: Optional[Path] = typer.Option(None, help="Write the two images side by side with the verified matches (PNG)."),
-    method: str = typer.Option("dalf", help="Local features: dalf, dalf-fast, sift, orb or akaze."),
-    mask_a: Optional[Path] = typer.Option(None, help="Mask of the first image (default: <stem>.mask.png beside it)."),
-    mask_b: Optional[Path] = typer.Option(None, help="Mask of the second image (default: <stem>.mask.png beside it)."),
+    image_a: Path = typer.Argument(..., metavar="IMAGE_A", help="First image."),
+    image_b: Path = typer.Argument(..., metavar="IMAGE_B", help="Second image."),
+    out: Optional[Path] = typer.Option(None, metavar="PATH", help="Write the two images side by side with the verified matches (PNG)."),
+    method: str = typer.Option("dalf", metavar="NAME", help="Local features: dalf, dalf-fast, sift, orb or akaze."),
+    mask_a: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the first image (default: <stem>.mask.png beside it)."),
+    mask_b: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the second image (default: <stem>.mask.png beside it)."),
+    weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """The verified correspondences between two images, as re-ranking counts them."""
@@ -290,7 +376,7 @@ def match(
     from dalf_retrieval.rerank.draw import draw_matches
     from dalf_retrieval.rerank.pair import match_pair
 
-    result = match_pair(make_method(method), image_a, image_b, mask_a, mask_b)
+    result = match_pair(make_method(method, weights=weights), image_a, image_b, mask_a, mask_b)
     if out is not None:
         draw_matches(result.image_a, result.image_b, *result.points, out)
     summary = {"a": str(image_a), "b": str(image_b), "keypoints_a": len(result.features_a),
@@ -306,11 +392,12 @@ def match(
 
 @app.command()
 @cli_errors
-def info(index_dir: Path = INDEX_DIR, as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
-    """What is in an index: images, labels, vocabulary, encoding, sizes."""
+def info(index_dir: Path = INDEX_DIR, as_json: bool = typer.Option(False, "--json", help="Machine-readable output: numbers as numbers.")) -> None:
+    """What is in an index: images, labels, files removed, vocabulary, encoding, sizes."""
     from dalf_retrieval.engine import RetrievalEngine
 
-    summary = RetrievalEngine.open(index_dir).summary()
+    with RetrievalEngine.open(index_dir) as engine:
+        summary = engine.summary()
     if as_json:
         typer.echo(json.dumps(summary))
         return
@@ -320,22 +407,69 @@ def info(index_dir: Path = INDEX_DIR, as_json: bool = typer.Option(False, "--jso
 
 @app.command()
 @cli_errors
-def remove(paths: list[str] = typer.Argument(..., help="Image files (or their indexed keys) to forget."), index_dir: Path = INDEX_DIR) -> None:
-    """Remove images from the index; other images keep their ids."""
+def remove(paths: list[str] = typer.Argument(..., metavar="IMAGE", help="Image files (or their indexed keys) to forget."), index_dir: Path = INDEX_DIR) -> None:
+    """Remove images from the index; other images keep their ids.
+
+    The removal sticks: it is recorded in the index, and 'index' of their folder leaves them out until 'restore IMAGE...' or 'index --include-removed' brings them back ('list --removed' shows them)."""
     from dalf_retrieval.engine import RetrievalEngine
 
-    removed = RetrievalEngine.open(index_dir, read_only=False).remove(paths)
-    typer.echo(f"{len(removed)} removed")
+    with RetrievalEngine.open(index_dir, read_only=False) as engine:
+        removed = engine.remove(paths)
+    typer.echo(f"{len(removed)} removed (kept out of later runs of 'index'; 'restore' brings them back)")
+
+
+@app.command()
+@cli_errors
+def restore(
+    paths: list[str] = typer.Argument(..., metavar="IMAGE", help="Files removed earlier (paths, or their indexed keys) to index again."),
+    index_dir: Path = INDEX_DIR,
+    weights: Optional[Path] = WEIGHTS,
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Undo 'remove': index the files again, and let 'index' of their folder keep them."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    bar, update = _progress_bar("restoring", quiet)
+    with RetrievalEngine.open(index_dir, read_only=False, weights=weights) as engine, bar:
+        report = engine.restore(paths, progress=update)
+    for key, reason in report.skipped.items():
+        console.print(f"[yellow]skipped[/yellow] {escape(key)}: {escape(reason)}", highlight=False)
+    typer.echo(f"{len(report.added)} restored, {len(report.unchanged)} unchanged, {len(report.skipped)} skipped")
+
+
+@app.command("list")
+@cli_errors
+def list_images(
+    index_dir: Path = INDEX_DIR,
+    removed: bool = typer.Option(False, "--removed", help="List the files removed with 'remove' instead, which 'index' leaves out."),
+    as_json: bool = typer.Option(False, "--json", help="JSON Lines: one object per image."),
+) -> None:
+    """What is indexed: one line per image, by id.
+
+    Text: id, keypoints, when indexed (UTC), path in its collection and label. --json: one object per line with the absolute path and the size too. Rows are read page by page, so an index of any size lists in little memory."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    out = sys.stdout  # written to as is, buffered: millions of lines, one flush per buffer
+    with RetrievalEngine.open(index_dir) as engine:
+        if removed:
+            lines = ((json.dumps(vars(r)) if as_json else f"{r.removed_at}  {r.absolute_path}") for r in engine.removed())
+        else:
+            lines = (json.dumps(vars(i)) if as_json else f"{i.id:>7}  {i.keypoints:>5}  {i.indexed_at or '-':<25}  {i.path}  [{i.label}]"
+                     for i in engine.images())
+        for line in lines:
+            out.write(line + "\n")
+    out.flush()  # here, where a reader gone away (| head) is still a quiet exit
 
 
 @app.command("bench-retrieval")
 @cli_errors
 def bench_retrieval(
-    images: Optional[list[int]] = typer.Option(None, "--images", help="Measure the engine at this many synthetic images (repeatable, e.g. --images 100000 --images 1000000): build, +1%, -100, latency, recall, memory, disk."),
+    images: Optional[list[int]] = typer.Option(None, "--images", metavar="N", help="Measure the engine at this many synthetic images (repeatable, e.g. --images 100000 --images 1000000): build, +1%, -100, latency, recall, memory, disk."),
     as_json: bool = typer.Option(False, "--json", help="With --images: one JSON object per size, one per line."),
     indexing: bool = typer.Option(True, help="Time indexing and queries on generated 640x480 images."),
-    rerank_images: int = typer.Option(10_000, help="Images in the index the re-ranked vs plain query is timed on (0: skip)."),
-    workdir: Optional[Path] = typer.Option(None, help="Folder for the temporary indexes (default: the system's temporary folder)."),
+    rerank_images: int = typer.Option(10_000, metavar="N", help="Images in the index the re-ranked vs plain query is timed on (0: skip)."),
+    workdir: Optional[Path] = typer.Option(None, metavar="DIR", help="Folder for the temporary indexes (default: the system's temporary folder)."),
+    weights: Optional[Path] = typer.Option(None, "--weights", metavar="PATH", help="DALF checkpoint (default: $DALF_WEIGHTS, the cache, a checked download); --images loads no model."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
 ) -> None:
     """Time indexing and queries with and without re-ranking; with --images, the engine at scale."""
@@ -361,12 +495,12 @@ def bench_retrieval(
     if rerank_images < 0:
         raise DALFError(f"--rerank-images must be >= 0, got {rerank_images}")
     with console.status("timing indexing and queries..."):
-        figures = bench.bench_indexing() if indexing else None
+        figures = bench.bench_indexing(weights=weights) if indexing else None
     scale = None
     if rerank_images:
         bar, update = _progress_bar(f"index of {rerank_images}", quiet)
         with bar:
-            scale = bench.bench_rerank_at_scale(rerank_images, progress=update)
+            scale = bench.bench_rerank_at_scale(rerank_images, progress=update, weights=weights)
     typer.echo(bench.format_report(figures, scale))
 
 
@@ -387,14 +521,14 @@ def _real_folder(real: Optional[Path], use_real: bool) -> Optional[Path]:
 @app.command("make-dataset")
 @cli_errors
 def make_dataset(
-    out: Path = typer.Argument(..., help="Folder to write the dataset into."),
-    objects: int = typer.Option(40, help="Objects (folders with several views)."),
-    views: int = typer.Option(8, help="Views per object, from mild to strong deformation."),
-    distractors: int = typer.Option(20, help="Single-image distractor folders."),
-    seed: int = typer.Option(0, help="Random seed: the same seed gives the same dataset."),
-    width: int = typer.Option(400, help="Image width."),
-    height: int = typer.Option(300, help="Image height."),
-    real: Optional[Path] = typer.Option(None, help="Folder with deform_bag.mp4 / kanagawa_*.png (default: ../shared/data/real if present)."),
+    out: Path = typer.Argument(..., metavar="DIR", help="Folder to write the dataset into."),
+    objects: int = typer.Option(40, metavar="N", help="Objects (folders with several views)."),
+    views: int = typer.Option(8, metavar="N", help="Views per object, from mild to strong deformation."),
+    distractors: int = typer.Option(20, metavar="N", help="Single-image distractor folders."),
+    seed: int = typer.Option(0, metavar="N", help="Random seed: the same seed gives the same dataset."),
+    width: int = typer.Option(400, metavar="PX", help="Image width."),
+    height: int = typer.Option(300, metavar="PX", help="Image height."),
+    real: Optional[Path] = typer.Option(None, metavar="DIR", help="Folder with deform_bag.mp4 / kanagawa_*.png (default: ../shared/data/real if present)."),
     use_real: bool = typer.Option(True, "--real-objects/--no-real-objects", help="Add the real sequences as extra objects."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -421,13 +555,14 @@ def make_dataset(
 def check(
     index_dir: Path = INDEX_DIR,
     repair: bool = typer.Option(False, "--repair", help="Rebuild what is derived (features of unchanged files, vocabulary, histograms, vectors) and delete orphan files; a row whose file is gone is removed and named."),
+    weights: Optional[Path] = typer.Option(None, "--weights", metavar="PATH", help="DALF checkpoint to re-extract with under --repair (default: $DALF_WEIGHTS, the cache, a checked download)."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """Verify an index: database integrity, stored features, vocabulary, histograms, vectors, orphan files."""
     from dalf_retrieval.check import check_index
     from dalf_retrieval.engine import RetrievalEngine
 
-    engine = RetrievalEngine.open(index_dir, read_only=not repair)
+    engine = RetrievalEngine.open(index_dir, read_only=not repair, weights=weights)
     try:
         findings = check_index(engine, repair=repair)
         after = check_index(engine) if repair else findings
@@ -448,20 +583,21 @@ def check(
 @app.command()
 @cli_errors
 def benchmark(
-    dataset: Path = typer.Argument(..., help="Dataset folder (one folder per object; see README)."),
-    methods: str = typer.Option("dalf,sift,orb", help="Comma-separated: dalf, sift, orb, akaze."),
-    out: Path = typer.Option(Path("benchmark_results"), help="Folder for results.json/.md and the plots."),
-    vocab_size: Optional[int] = typer.Option(None, help="Visual words per method (default: the engine's, 2000; paper protocol: 300)."),
-    sample: Optional[int] = typer.Option(None, help="Descriptors sampled evenly over the database images (default: the engine's, 100000; paper protocol: 10000)."),
-    top_k: int = typer.Option(1024, "--top-k", help="Keypoints per image."),
-    seed: int = typer.Option(0, help="Sampling and K-Means seed."),
+    dataset: Path = typer.Argument(..., metavar="DATASET", help="Dataset folder (one folder per object; see README)."),
+    methods: str = typer.Option("dalf,sift,orb", metavar="NAME,...", help="Comma-separated: dalf, dalf-fast, sift, orb, akaze."),
+    out: Path = typer.Option(Path("benchmark_results"), metavar="DIR", help="Folder for results.json/.md and the plots."),
+    vocab_size: Optional[int] = typer.Option(None, metavar="N", help="Visual words per method (default: the engine's, 2000; paper protocol: 300)."),
+    sample: Optional[int] = typer.Option(None, metavar="N", help="Descriptors sampled evenly over the database images (default: the engine's, 100000; paper protocol: 10000)."),
+    top_k: int = typer.Option(1024, "--top-k", metavar="N", help="Keypoints per image."),
+    seed: int = typer.Option(0, metavar="N", help="Sampling and K-Means seed."),
     cache: bool = typer.Option(True, help="Reuse features extracted by an earlier run on the same files."),
-    mask_margin: int = typer.Option(0, help="Keep keypoints this many pixels inside the masks (0: the paper's protocol)."),
-    max_side: int = typer.Option(DEFAULT_MAX_SIDE, help="Extract from images downscaled to this longer side, as indexes do (0: full size)."),
-    rerank: int = typer.Option(DEFAULT_SHORTLIST, help="Re-score this many first-stage candidates per query, as 'query' does."),
-    protocol: str = typer.Option("engine", help="engine (the engine's query path with its defaults) or paper (300 words, 10,000 samples, no re-ranking)."),
-    query_masks: str = typer.Option("use", help="use: queries inside their masks; none: whole query photos against the masked database."),
+    mask_margin: int = typer.Option(0, metavar="PX", help="Keep keypoints this many pixels inside the masks (0: the paper's protocol)."),
+    max_side: int = typer.Option(DEFAULT_MAX_SIDE, metavar="PX", help="Extract from images downscaled to this longer side, as indexes do (0: full size)."),
+    rerank: int = typer.Option(DEFAULT_SHORTLIST, metavar="N", help="Re-score this many first-stage candidates per query, as 'query' does."),
+    protocol: str = typer.Option("engine", metavar="NAME", help="engine (the engine's query path with its defaults) or paper (300 words, 10,000 samples, no re-ranking)."),
+    query_masks: str = typer.Option("use", metavar="use|none", help="use: queries inside their masks; none: whole query photos against the masked database."),
     expand: bool = typer.Option(False, "--expand", help="Query with expansion from verified results, as 'query --expand' does."),
+    weights: Optional[Path] = WEIGHTS,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Accuracy@K and AUC of each method on DATASET, through the engine's query path."""
@@ -480,7 +616,7 @@ def benchmark(
     with _method_bars(quiet) as progress_for:
         results, paths = run_benchmark(
             dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin, rerank,
-            query_masks == "use", expand, max_side,
+            query_masks == "use", expand, max_side, weights,
         )
     typer.echo(paths["results.md"].read_text())
     for r in results:
@@ -492,10 +628,11 @@ def benchmark(
 @app.command()
 @cli_errors
 def demo(
-    folder: Path = typer.Option(Path("dalf_demo"), "--dir", help="Where the demo writes its dataset, index and results."),
-    objects: int = typer.Option(8, help="Objects in the demo dataset."),
-    views: int = typer.Option(4, help="Views per object."),
-    real: Optional[Path] = typer.Option(None, help="Folder with the real sequences (default: ../shared/data/real if present)."),
+    folder: Path = typer.Option(Path("dalf_demo"), "--dir", metavar="DIR", help="Where the demo writes its dataset, index and results."),
+    objects: int = typer.Option(8, metavar="N", help="Objects in the demo dataset."),
+    views: int = typer.Option(4, metavar="N", help="Views per object."),
+    real: Optional[Path] = typer.Option(None, metavar="DIR", help="Folder with the real sequences (default: ../shared/data/real if present)."),
+    weights: Optional[Path] = WEIGHTS,
 ) -> None:
     """Make a small dataset, index it, run a few queries and the DALF vs SIFT benchmark."""
     import shutil
@@ -513,7 +650,7 @@ def demo(
     generate(data, DatasetSpec(objects, views, max(2, objects // 2), (320, 240), 0), _real_folder(real, True))
     parsed = load_dataset(data)
     typer.echo(f"2/4 indexing the {len(parsed.database)} database images (queries left out) -> {index_dir}")
-    engine = RetrievalEngine.create(index_dir, IndexConfig())
+    engine = RetrievalEngine.create(index_dir, IndexConfig(), weights=weights)
     bar, update = _progress_bar("indexing", False)
     with bar:
         engine.add([parsed.entries[k].path for k in parsed.database], root=data, progress=update)
@@ -524,7 +661,64 @@ def demo(
         typer.echo(f"    {query}: {marks}")
     typer.echo("4/4 benchmark, DALF vs SIFT")
     with _method_bars(quiet=False) as progress_for:
-        results, paths = run_benchmark(data, ["dalf", "sift"], results_dir, progress_for=progress_for)
+        results, paths = run_benchmark(data, ["dalf", "sift"], results_dir, progress_for=progress_for, weights=weights)
     typer.echo(paths["results.md"].read_text())
     typer.echo(f"done in {time.perf_counter() - start:.0f} s. Pictures: {paths['accuracy_at_k.png']} and {paths['retrievals.png']}")
 
+
+
+@app.command()
+@cli_errors
+def serve(
+    index_dir: Path = INDEX_DIR,
+    collection: Optional[Path] = typer.Option(None, metavar="DIR", help="Folder uploads are written into and server-side paths must be in (default: the index's folder, when it has one)."),
+    host: str = typer.Option("127.0.0.1", metavar="ADDRESS", help="Address to listen on; beyond loopback, writes need --token (or use --read-only)."),
+    port: int = typer.Option(8000, metavar="PORT", help="Port to listen on (0: any free one)."),
+    token: Optional[str] = typer.Option(None, envvar="DALF_SERVE_TOKEN", show_envvar=True, metavar="TOKEN", help="Token that write requests must send as 'Authorization: Bearer TOKEN' (at least 8 characters)."),
+    read_only: bool = typer.Option(False, "--read-only", help="Serve queries only: no uploads, adds or removals."),
+    workers: int = typer.Option(2, metavar="N", help="Queries extracted and searched at the same time."),
+    weights: Optional[Path] = typer.Option(None, metavar="PATH", help="DALF checkpoint (default: $DALF_WEIGHTS, cache, download)."),
+    max_upload_mb: float = typer.Option(32.0, metavar="MB", help="Largest request body accepted."),
+    max_pixels: int = typer.Option(40_000_000, metavar="PIXELS", help="Largest uploaded image (width x height), read from its header before it is decoded."),
+    thumbnail_dir: Optional[Path] = typer.Option(None, metavar="DIR", help="Thumbnail cache (default: thumbnails/ in the user cache)."),
+    thumbnail_cache_mb: int = typer.Option(512, metavar="MB", help="Most disk space the thumbnails take; the least recently used go first."),
+    allowed_host: Optional[list[str]] = typer.Option(None, metavar="NAME", help="A host name the page may be reached by besides localhost, when listening on loopback (repeatable)."),
+) -> None:
+    """Serve the search page and the HTTP API (OpenAPI schema at /openapi.json) on an index."""
+    from dalf_retrieval.server.run import serve as run_server
+    from dalf_retrieval.server.settings import ServerSettings
+
+    settings = ServerSettings(
+        index_dir, collection=collection, host=host, port=port, token=token or None, read_only=read_only, workers=workers,
+        weights=weights, max_upload_bytes=int(max_upload_mb * (1 << 20)), max_pixels=max_pixels, thumbnail_dir=thumbnail_dir,
+        thumbnail_cache_bytes=thumbnail_cache_mb << 20, allowed_hosts=tuple(allowed_host or ()),
+    )
+
+    def announce(url: str, service) -> None:
+        writes = {"off": "read-only", "token": "writes need the token", "open": "writes open to this machine"}[service.settings.writes]
+        console.print(f"serving {escape(str(index_dir))} at {url} ({writes}); Ctrl-C stops", highlight=False, soft_wrap=True)
+
+    console.print("loading the model...", highlight=False)
+    run_server(settings, log_level="info" if VERBOSE["on"] else "warning", announce=announce)
+
+
+@app.command("bench-serve")
+@cli_errors
+def bench_serve(
+    index_dir: Optional[Path] = typer.Option(None, "--index-dir", metavar="DIR", help="Index to query (default: a temporary index of the built-in 640x480 sample photos)."),
+    clients: int = typer.Option(8, metavar="N", help="Concurrent clients, each on its own connection."),
+    queries: int = typer.Option(200, metavar="N", help="Queries in all."),
+    workers: int = typer.Option(2, metavar="N", help="The server's query workers."),
+    k: int = typer.Option(20, "-k", metavar="K", help="Hits per query."),
+    rerank: int = typer.Option(DEFAULT_SHORTLIST, metavar="N", help="First-stage candidates re-scored per query (0: none)."),
+    timeout: float = typer.Option(600.0, metavar="SECONDS", help="Stop sending after this long, whatever is left."),
+    weights: Optional[Path] = typer.Option(None, metavar="PATH", help="DALF checkpoint (default: $DALF_WEIGHTS, cache, download)."),
+) -> None:
+    """Load-test the HTTP service on 127.0.0.1: errors, p50/p95 latency and throughput."""
+    from dalf_retrieval.benchmark import serve_load
+
+    with console.status("load test...") as status:
+        report = serve_load.bench_serve(index_dir, clients, queries, workers, k, rerank, timeout, weights, status.update)
+    typer.echo(serve_load.format_report(report, k, rerank))
+    if report.errors:
+        raise typer.Exit(1)

@@ -28,6 +28,16 @@ def test_every_command_has_help():
         assert result.exit_code == 0
 
 
+def test_every_argument_and_option_has_a_placeholder_and_help():
+    """--help names what each value is (IMAGE, DIR, N, PATH, ...), never a bare type."""
+    from typer.main import get_command
+
+    for name, command in get_command(app).commands.items():
+        for param in command.params:
+            assert param.help, f"{name} {param.opts[0]}: no help"
+            assert getattr(param, "is_flag", False) or param.metavar, f"{name} {param.opts[0]}: no placeholder"
+
+
 def test_extract_writes_npz_and_json(weights_path, photo_file, tmp_path):
     out = tmp_path / "f.npz"
     result = runner.invoke(app, ["extract", str(photo_file), "-k", "50", "--out", str(out), "--json"])

@@ -38,13 +38,17 @@ def test_query_text_and_json(indexed):
     plain = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--rerank", "0", "--index-dir", str(index_dir)])
     assert plain.stdout.splitlines()[0].split() == ["1", "1.0000", "flower_1/view0.png", "[flower_1]"]
     result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "-k", "2", "--json", "--index-dir", str(index_dir)])
-    hits = json.loads(result.stdout)
+    (line,) = result.stdout.splitlines()  # JSON Lines: one object per query
+    answer = json.loads(line)
+    hits = answer["hits"]
+    assert answer["query"] == str(db / "flower_1" / "view0.png")
     assert [h["rank"] for h in hits] == [1, 2] and hits[0]["verified"] > hits[1]["verified"]
-    assert set(hits[0]) == {"rank", "id", "score", "verified", "path", "label"}
+    assert set(hits[0]) == {"rank", "id", "score", "verified", "path", "absolute_path", "label"}
     assert hits[0]["path"] == "flower_1/view0.png" and hits[0]["label"] == "flower_1"
+    assert hits[0]["absolute_path"] == str(db.resolve() / "flower_1" / "view0.png")
     expanded = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--expand", "--json", "--index-dir", str(index_dir)])
     assert expanded.exit_code == 0, expanded.output
-    hits = json.loads(expanded.stdout)
+    hits = json.loads(expanded.stdout)["hits"]
     assert hits[0]["path"] == "flower_1/view0.png" and len(hits) == 8 and all(h["verified"] is not None for h in hits)
 
 
@@ -52,7 +56,8 @@ def test_info(indexed):
     _, index_dir = indexed
     result = runner.invoke(app, ["info", "--json", "--index-dir", str(index_dir)])
     summary = json.loads(result.stdout)
-    assert summary["images"] == 8 and summary["labels"] == 4 and summary["vocabulary"] == 30
+    assert summary["images"] == 8 and summary["labels"] == 4 and summary["vocabulary"] == 30 and summary["removed"] == 0
+    assert summary["vocab_size"] == 30 and summary["sample"] == 1500 and summary["format_version"] == 3  # numbers, not text
     assert summary["encoding"] == "sqrt-tfidf" and summary["disk_bytes"] > 0
     from dalf_model.extractor import resolve_precision
 
@@ -90,7 +95,7 @@ def test_remove_then_query(indexed, tmp_path):
     shutil.copytree(index_dir, copy)
     result = runner.invoke(app, ["remove", str(db / "china_0" / "view0.png"), "--index-dir", str(copy)])
     assert result.exit_code == 0 and "1 removed" in result.stdout
-    hits = json.loads(runner.invoke(app, ["query", str(db / "china_0" / "view0.png"), "--json", "--index-dir", str(copy)]).stdout)
+    hits = json.loads(runner.invoke(app, ["query", str(db / "china_0" / "view0.png"), "--json", "--index-dir", str(copy)]).stdout)["hits"]
     assert "china_0/view0.png" not in [h["path"] for h in hits] and len(hits) == 7
 
 
@@ -115,7 +120,7 @@ def test_exif_orientation_is_applied(weights_path, tmp_path, photo):
     ).fetchone()
     assert row == (400, 320)
     cv2.imwrite(str(tmp_path / "q.png"), cv2.cvtColor(upright, cv2.COLOR_RGB2BGR))
-    hits = json.loads(runner.invoke(app, ["query", str(tmp_path / "q.png"), "--json", "--index-dir", str(index_dir)]).stdout)
+    hits = json.loads(runner.invoke(app, ["query", str(tmp_path / "q.png"), "--json", "--index-dir", str(index_dir)]).stdout)["hits"]
     assert hits[0]["path"] == "obj/rotated.jpg"
 
 
@@ -126,7 +131,7 @@ def test_index_and_query_with_another_method(indexed, tmp_path):
     assert result.exit_code == 0, result.output
     summary = json.loads(runner.invoke(app, ["info", "--json", "--index-dir", str(index_dir)]).stdout)
     assert summary["method"] == "orb" and summary["method_identity"].startswith("opencv") and "weights_sha256" not in summary
-    hits = json.loads(runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--json", "-k", "1", "--index-dir", str(index_dir)]).stdout)
+    hits = json.loads(runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--json", "-k", "1", "--index-dir", str(index_dir)]).stdout)["hits"]
     assert hits[0]["path"] == "flower_1/view0.png"
     again = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--method", "sift", "-q"])
     assert again.exit_code == 1 and "built with method=orb" in again.output
@@ -142,3 +147,106 @@ def test_query_explain_writes_match_pictures(indexed, tmp_path):
     pictures = sorted(p.name for p in out.glob("*.png"))
     assert pictures == ["01_flower_1_view0.png", "02_flower_1_view1.png", pictures[2]] and len(pictures) == 3
     assert cv2.imread(str(out / pictures[0])) is not None
+
+
+@pytest.fixture
+def orb_indexed(tmp_path):
+    """A fresh ORB index (quick to build) of a small collection with an image at its root."""
+    db = tmp_path / "db"
+    make_collection(db, objects_per_photo=2, views=2)
+    cv2.imwrite(str(db / "loose.png"), cv2.imread(str(db / "china_0" / "view0.png"))[:, ::-1])
+    index_dir = tmp_path / "idx"
+    result = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--method", "orb", "--vocab-size", "20", "--sample", "1000", "-q"])
+    assert result.exit_code == 0, result.output
+    return db, index_dir
+
+
+def test_batch_queries_give_one_json_line_each_and_go_on_after_a_failure(orb_indexed, tmp_path):
+    db, index_dir = orb_indexed
+    (db / "china_0" / "view0.mask.png").write_bytes(b"")  # a mask file is never a query (an unreadable one fails its image)
+    (tmp_path / "bad.png").write_text("not an image")
+    result = runner.invoke(app, ["query", str(db / "china_1"), str(tmp_path / "bad.png"), str(tmp_path / "missing.png"),
+                                 str(db / "loose.png"), "-k", "2", "--json", "--index-dir", str(index_dir)])
+    assert result.exit_code == 1
+    lines = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [line["query"] for line in lines] == [str(db / "china_1" / "view0.png"), str(db / "china_1" / "view1.png"),
+                                                 str(tmp_path / "bad.png"), str(tmp_path / "missing.png"), str(db / "loose.png")]
+    assert lines[0]["hits"][0]["path"] == "china_1/view0.png" and len(lines[0]["hits"]) == 2
+    assert lines[2] == {"query": str(tmp_path / "bad.png"), "error": "not a readable image"}
+    assert lines[3] == {"query": str(tmp_path / "missing.png"), "error": "no such file"}
+    assert lines[4]["hits"][0] | {"score": 0, "id": 0, "verified": 0} == {
+        "rank": 1, "id": 0, "score": 0, "verified": 0, "path": "loose.png", "absolute_path": str(db.resolve() / "loose.png"), "label": "loose.png"}
+    assert "bad.png: not a readable image" in result.stderr and "2 of 5 queries failed" in result.stderr
+    text = runner.invoke(app, ["query", str(db / "china_1"), "-k", "1", "--index-dir", str(index_dir), "-q"])
+    assert text.exit_code == 0 and text.stderr == ""
+    assert text.stdout.splitlines() == [
+        f"==> {db / 'china_1' / 'view0.png'} <==", text.stdout.splitlines()[1], "", f"==> {db / 'china_1' / 'view1.png'} <==", text.stdout.splitlines()[4]]
+    assert text.stdout.splitlines()[1].split()[-2:] == ["china_1/view0.png", "[china_1]"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    nothing = runner.invoke(app, ["query", str(empty), "--index-dir", str(index_dir)])
+    assert nothing.exit_code == 1 and f"{empty}: no images in this folder" in nothing.stderr
+    several = runner.invoke(app, ["query", str(db / "china_1"), "--mask", str(db / "loose.png"), "--index-dir", str(index_dir)])
+    assert several.exit_code == 1 and "--mask goes with one query image" in several.output
+
+
+def test_exclude_self_still_gives_k_results(orb_indexed, tmp_path):
+    db, index_dir = orb_indexed
+    copy = tmp_path / "copy.png"
+    copy.write_bytes((db / "china_0" / "view0.png").read_bytes())
+    result = runner.invoke(app, ["query", str(db / "china_0" / "view0.png"), str(copy), "-k", "3", "--exclude-self", "--json", "--index-dir", str(index_dir)])
+    assert result.exit_code == 0, result.output
+    for line in result.stdout.splitlines():
+        hits = json.loads(line)["hits"]
+        assert len(hits) == 3 and "china_0/view0.png" not in [h["path"] for h in hits] and hits[0]["path"] == "china_0/view1.png"
+
+
+def test_list_streams_what_is_indexed(orb_indexed):
+    db, index_dir = orb_indexed
+    result = runner.invoke(app, ["list", "--json", "--index-dir", str(index_dir)])
+    assert result.exit_code == 0, result.output
+    rows = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [r["id"] for r in rows] == list(range(1, 10))
+    assert set(rows[0]) == {"id", "path", "absolute_path", "label", "keypoints", "width", "height", "indexed_at"}
+    assert rows[0]["path"] == "china_0/view0.png" and rows[0]["absolute_path"] == str(db.resolve() / "china_0" / "view0.png")
+    assert rows[-1]["label"] == "loose.png" and type(rows[0]["keypoints"]) is int and rows[0]["indexed_at"].endswith("+00:00")
+    text = runner.invoke(app, ["list", "--index-dir", str(index_dir)]).stdout.splitlines()
+    assert len(text) == 9 and text[0].split()[0] == "1" and text[0].split()[-2:] == ["china_0/view0.png", "[china_0]"]
+
+
+def test_remove_sticks_until_restored(orb_indexed):
+    db, index_dir = orb_indexed
+    removed = runner.invoke(app, ["remove", str(db / "loose.png"), "china_1/view0.png", "--index-dir", str(index_dir)])
+    assert removed.exit_code == 0 and removed.stdout.startswith("2 removed")
+    again = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "-q"])
+    assert again.exit_code == 0 and again.stdout.startswith("0 indexed, 7 unchanged, 0 skipped, 0 removed, 2 excluded in ")
+    listed = runner.invoke(app, ["list", "--removed", "--index-dir", str(index_dir)]).stdout.splitlines()
+    assert [line.split()[-1] for line in listed] == [str(db.resolve() / "china_1" / "view0.png"), str(db.resolve() / "loose.png")]
+    info = json.loads(runner.invoke(app, ["info", "--json", "--index-dir", str(index_dir)]).stdout)
+    assert info["images"] == 7 and info["removed"] == 2
+    restored = runner.invoke(app, ["restore", str(db / "loose.png"), "--index-dir", str(index_dir), "-q"])
+    assert restored.exit_code == 0 and restored.stdout.strip() == "1 restored, 0 unchanged, 0 skipped"
+    unknown = runner.invoke(app, ["restore", "nope.png", "--index-dir", str(index_dir)])
+    assert unknown.exit_code == 1 and unknown.output.strip() == "error: not removed from the index: nope.png"
+    patterns = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--include-removed", "--exclude", "flower_*", "--exclude", "*.tif", "-q"])
+    assert patterns.exit_code == 0, patterns.output
+    assert patterns.stdout.startswith("1 indexed, 4 unchanged, 0 skipped, 0 removed, 4 excluded in ")
+    assert runner.invoke(app, ["list", "--removed", "--json", "--index-dir", str(index_dir)]).stdout == ""
+    bad = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--exclude", "/"])
+    assert bad.exit_code == 1 and bad.output.strip() == "error: exclusion pattern '/' matches no name; give a glob such as '*.tif' or 'thumbs'"
+
+
+def test_weights_option_loads_that_checkpoint(indexed, weights_path, tmp_path, monkeypatch):
+    db, index_dir = indexed
+    monkeypatch.delenv("DALF_WEIGHTS")  # and the private cache is empty: only --weights can find them
+    query = db / "flower_1" / "view0.png"
+    missing = runner.invoke(app, ["query", str(query), "--weights", str(tmp_path / "no.pth"), "--index-dir", str(index_dir)])
+    assert missing.exit_code == 1 and missing.output.strip() == f"error: {tmp_path / 'no.pth'}: weights file not found"
+    found = runner.invoke(app, ["query", str(query), "-k", "1", "--weights", str(weights_path), "--index-dir", str(index_dir)])
+    assert found.exit_code == 0, found.output
+    assert found.stdout.split()[-2:] == ["flower_1/view0.png", "[flower_1]"]
+    for command in (["match", str(query), str(query)], ["restore", "x.png"], ["check", "--repair"], ["index", str(db)],
+                    ["benchmark", str(db)], ["demo"], ["bench-retrieval"], ["extract", str(query)]):
+        assert "--weights" in runner.invoke(app, [*command, "--help"]).stdout, command
+    matched = runner.invoke(app, ["match", str(query), str(query), "--weights", str(tmp_path / "no.pth")])
+    assert matched.exit_code == 1 and "no.pth: weights file not found" in matched.output

@@ -1,0 +1,209 @@
+"""The HTTP API and the web page (FastAPI): routes, the guards in front of them, and one
+JSON error line for every failure, never a traceback.
+
+The schema is at ``/openapi.json``; FastAPI's ``/docs`` pages are off because they load
+their scripts from a CDN (the page's "API" tab lists the endpoints from the schema instead).
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
+from fastapi import Path as PathParam
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from dalf_model import DALFError, ImageError, MaskError
+
+from .. import __version__
+from ..directory import index_state
+from ..errors import (DamagedIndexError, IncompatibleIndexError, IndexLockedError, IndexNotFoundError, NoFeaturesError,
+                      VocabularyError)
+from ..rerank import DEFAULT_SHORTLIST
+from . import schemas
+from .errors import ServiceError
+from .limits import BodyLimit, check_declared_type, decode_image, decode_mask
+from .security import HostGuard, safe_filename, write_refusal
+from .service import MAX_PAGE, RetrievalService, Upload
+from .settings import ServerSettings
+from .thumbnails import SIZES
+
+logger = logging.getLogger(__name__)
+STATIC = Path(__file__).parent / "static"
+MAX_K, MAX_RERANK = 1000, 1000
+ERRORS = {status: {"model": schemas.Error} for status in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
+# library errors -> HTTP status (the first match in order wins; anything else of DALFError's: 400)
+STATUSES = [(IndexLockedError, 409), (IncompatibleIndexError, 409), (IndexNotFoundError, 503), (DamagedIndexError, 503),
+            (VocabularyError, 503), (NoFeaturesError, 422), (ImageError, 400), (MaskError, 400)]
+
+
+def _error(status: int, message: str) -> JSONResponse:
+    line = " ".join(str(message).split()) or "error"
+    return JSONResponse({"error": line}, status_code=status)
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ServiceError)
+    async def refused(request: Request, err: ServiceError) -> JSONResponse:
+        return _error(err.status, str(err))
+
+    @app.exception_handler(DALFError)
+    async def library(request: Request, err: DALFError) -> JSONResponse:
+        status = next((code for kind, code in STATUSES if isinstance(err, kind)), 400)
+        return _error(status, str(err))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http(request: Request, err: StarletteHTTPException) -> JSONResponse:
+        return _error(err.status_code, str(err.detail))
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, err: RequestValidationError) -> JSONResponse:
+        first = err.errors()[0] if err.errors() else {}
+        where = ".".join(str(part) for part in first.get("loc", ()) if part not in ("body", "query", "path"))
+        return _error(422, f"{where}: {first.get('msg', 'invalid request')}" if where else first.get("msg", "invalid request"))
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, err: Exception) -> JSONResponse:
+        logger.exception("%s %s failed", request.method, request.url.path)
+        return _error(500, f"internal error ({type(err).__name__}); the server's log has the details")
+
+
+def create_app(settings: ServerSettings, service: RetrievalService | None = None) -> FastAPI:
+    """The ASGI application for ``settings`` (``service``: one already made, e.g. by a test)."""
+    service = service or RetrievalService(settings)
+    settings = service.settings
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        yield
+        service.close()
+
+    app = FastAPI(
+        title="dalf-retrieval", version=__version__, docs_url=None, redoc_url=None, lifespan=lifespan,
+        description="Search an index of deformable-object photographs by photo (DALF local features).",
+    )
+    app.state.service = service
+    _install_error_handlers(app)
+    app.add_middleware(BodyLimit, limit=settings.max_upload_bytes)
+    app.add_middleware(HostGuard, settings=settings)  # added last: runs first
+
+    def writer(request: Request) -> None:
+        """Refuse a write the settings, the token or the request's origin do not allow."""
+        headers = request.headers
+        refusal = write_refusal(settings, headers.get("authorization"), headers.get("origin"), headers.get("host"))
+        if refusal:
+            raise ServiceError(*refusal)
+
+    async def read_upload(upload: UploadFile, what: str) -> tuple[str, bytes]:
+        name = upload.filename or what
+        check_declared_type(name, upload.content_type)
+        return name, await upload.read()
+
+    @app.get("/", include_in_schema=False)
+    async def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.get("/healthz", response_model=schemas.Health, summary="Liveness, and whether the index is there")
+    async def healthz() -> dict:
+        return {"status": "ok", "index": index_state(settings.index_dir), "version": __version__}
+
+    @app.get("/api/info", summary="The index's summary and the server's limits")
+    async def info() -> dict:
+        return {
+            **await service.summary(),
+            "server": {
+                "version": __version__, "writes": settings.writes, "collection": str(settings.collection or "") or None,
+                "workers": settings.workers, "max_upload_bytes": settings.max_upload_bytes, "max_pixels": settings.max_pixels,
+                "thumbnail_sizes": list(SIZES), "max_k": MAX_K, "default_rerank": DEFAULT_SHORTLIST,
+            },
+        }
+
+    @app.post("/api/query", response_model=schemas.QueryOut, responses=ERRORS, summary="Search by photo")
+    async def query(
+        image: UploadFile = File(..., description="The query photo (PNG, JPEG, WebP, BMP or TIFF)."),
+        mask: UploadFile | None = File(None, description="Optional mask of the query's object, same size; non-zero = object."),
+        k: int = Query(20, ge=1, le=MAX_K, description="How many hits."),
+        rerank: int = Query(DEFAULT_SHORTLIST, ge=0, le=MAX_RERANK, description="First-stage candidates re-scored by verified matches (0: none)."),
+        expand: bool = Query(False, description="Query expansion from verified hits (needs rerank > 0)."),
+    ) -> dict:
+        name, data = await read_upload(image, "image")
+        pixels = await run_in_threadpool(decode_image, data, name, settings.max_pixels)
+        keep = None
+        if mask is not None:
+            mask_name, mask_data = await read_upload(mask, "mask")
+            keep = await run_in_threadpool(decode_mask, mask_data, mask_name, settings.max_pixels)
+        if expand and rerank == 0:
+            raise ServiceError(400, "query expansion uses verified hits: it needs rerank > 0")
+        result = await service.query(pixels, keep, k, rerank, expand)
+        height, width = result.image_size
+        return {
+            "query_id": result.query_id, "keypoints": result.keypoints, "width": width, "height": height,
+            "seconds": {"extract": round(result.extract_seconds, 4), "search": round(result.search_seconds, 4),
+                        "total": round(result.extract_seconds + result.search_seconds, 4)},
+            "hits": [{"rank": h.rank, "id": h.id, "score": round(h.score, 6), "verified": h.verified, "path": h.path,
+                      "absolute_path": h.absolute_path, "label": h.label, "thumbnail": f"/api/images/{h.id}/thumbnail"}
+                     for h in result.hits],
+        }
+
+    @app.get("/api/match", response_model=schemas.MatchOut, responses=ERRORS,
+             summary="The verified correspondences between a recent query and an indexed image")
+    async def match(query_id: str = Query(..., min_length=32, max_length=32, pattern="^[0-9a-f]+$"),
+                    image_id: int = Query(..., ge=1)) -> dict:
+        return await service.matches(query_id, image_id)
+
+    @app.get("/api/images", response_model=schemas.ImagesPage, responses=ERRORS, summary="Indexed images, a page at a time")
+    async def images(
+        after: int = Query(0, ge=0, description="The `next` of the previous page (0: the first page)."),
+        limit: int = Query(50, ge=1, le=MAX_PAGE),
+        label: str | None = Query(None, max_length=1000, description="Only this label."),
+        search: str | None = Query(None, max_length=200, description="Only paths containing this text."),
+    ) -> dict:
+        return await service.images(after, limit, label, search)
+
+    @app.get("/api/images/{image_id}", response_model=schemas.ImageOut, responses=ERRORS, summary="One indexed image")
+    async def image(image_id: int = PathParam(..., ge=1)) -> dict:
+        return await service.image(image_id)
+
+    @app.get("/api/images/{image_id}/thumbnail", responses={**ERRORS, 200: {"content": {"image/jpeg": {}}}},
+             response_class=Response, summary="A JPEG of an indexed image (cached)")
+    async def thumbnail(image_id: int = PathParam(..., ge=1),
+                        size: int = Query(256, description=f"Longer side: one of {', '.join(map(str, SIZES))}.")) -> Response:
+        if size not in SIZES:
+            raise ServiceError(422, f"size: one of {', '.join(map(str, SIZES))}, not {size}")
+        data = await service.thumbnail(image_id, size)
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=300"})
+
+    @app.post("/api/images", response_model=schemas.AddOut, responses=ERRORS, dependencies=[Depends(writer)],
+              summary="Upload images into the collection folder and index them")
+    async def upload(
+        files: list[UploadFile] = File(..., description="Images, and masks named <stem>.mask.png beside their image."),
+        folder: str = Form("", max_length=500, description="Sub-folder of the collection (the images' label); '' for its top."),
+    ) -> dict:
+        uploads = []
+        for item in files:
+            name, data = await read_upload(item, "file")
+            name = safe_filename(name)
+            checker = decode_mask if name.lower().endswith(".mask.png") else decode_image
+            await run_in_threadpool(checker, data, name, settings.max_pixels)
+            uploads.append(Upload(name, data))
+        return await service.add_uploads(uploads, folder)
+
+    @app.post("/api/images/paths", response_model=schemas.AddOut, responses=ERRORS, dependencies=[Depends(writer)],
+              summary="Index files or folders that are in the collection folder already")
+    async def add_paths(body: schemas.PathsIn) -> dict:
+        return await service.add_paths(body.paths)
+
+    @app.delete("/api/images/{image_id}", response_model=schemas.RemoveOut, responses=ERRORS, dependencies=[Depends(writer)],
+                summary="Forget an indexed image (its file is left alone)")
+    async def remove(image_id: int = PathParam(..., ge=1)) -> dict:
+        return await service.remove(image_id)
+
+    return app

@@ -1,0 +1,11 @@
+"""The service's own refusals, each with the HTTP status it is answered with."""
+
+from __future__ import annotations
+
+
+class ServiceError(Exception):
+    """A request the service refuses; ``status`` is the HTTP status, the message one line."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status

@@ -1,0 +1,79 @@
+"""The JSON the API answers with, as pydantic models: they make the OpenAPI schema."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+
+class Error(BaseModel):
+    error: str = Field(description="What went wrong, in one line.")
+
+
+class Health(BaseModel):
+    status: str = Field(description='"ok" while the process serves requests.')
+    index: str = Field(description='"ready", "absent", "creating" or why the index directory is unusable.')
+    version: str
+
+
+class HitOut(BaseModel):
+    rank: int
+    id: int = Field(description="The image's id in the index (stable; never reused).")
+    score: float = Field(description="First-stage cosine; when re-ranked, plus the verified matches.")
+    verified: int | None = Field(description="Verified local matches with the query (null: not re-ranked).")
+    path: str = Field(description="The file relative to its collection folder.")
+    absolute_path: str
+    label: str = Field(description="The folder the file is in, relative to the collection.")
+    thumbnail: str = Field(description="URL of the image's thumbnail.")
+
+
+class QueryOut(BaseModel):
+    query_id: str = Field(description="Names the query's features for /api/match while they are kept (the last few queries).")
+    hits: list[HitOut]
+    keypoints: int = Field(description="Keypoints found in the query (inside its mask).")
+    width: int
+    height: int
+    seconds: dict[str, float] = Field(description="extract, search and total time on the server.")
+
+
+class MatchOut(BaseModel):
+    query_id: str
+    image_id: int
+    path: str
+    verified: int
+    query_size: list[int] = Field(description="[width, height] of the query image.")
+    image_size: list[int] = Field(description="[width, height] of the indexed image.")
+    query_keypoints: int
+    image_keypoints: int
+    matches: list[list[float]] = Field(description="[x_query, y_query, x_image, y_image] per verified match, in each image's pixels.")
+
+
+class ImageOut(BaseModel):
+    id: int
+    path: str
+    absolute_path: str
+    label: str
+    width: int
+    height: int
+    keypoints: int
+    indexed_at: str
+
+
+class ImagesPage(BaseModel):
+    images: list[ImageOut]
+    next: int | None = Field(description="Pass as `after` for the next page; null on the last.")
+    total: int = Field(description="Images matching the filters.")
+
+
+class AddOut(BaseModel):
+    added: list[ImageOut]
+    unchanged: list[str]
+    skipped: dict[str, str] = Field(description="Path -> why it was not indexed (an uploaded file skipped is deleted again).")
+
+
+class PathsIn(BaseModel):
+    paths: list[str] = Field(min_length=1, max_length=10_000,
+                             description="Files or folders in the collection folder, relative to it or absolute.")
+
+
+class RemoveOut(BaseModel):
+    removed: list[str]

@@ -1,0 +1,408 @@
+"""The retrieval service behind the HTTP API, free of HTTP.
+
+Concurrency: SQLite connections belong to the thread that opened them, so every worker
+thread holds its own read-only ``RetrievalEngine`` (opened on its first job, reopened when
+the index's database file is replaced). Queries run on ``workers`` threads; thumbnails,
+listings, summaries and match views on ``io_workers`` others, so that a grid of thumbnails
+never waits behind extractions. The DALF network is loaded once per index setting and
+shared by every thread (its inference keeps no state); OpenCV detectors, cheap to make, are
+made per thread. Each read-only engine picks up what another process (or this one's writer)
+committed before each query (``RetrievalEngine._ready_to_query``).
+
+Writes run one at a time on their own thread, each opening the index for writing (which
+takes the engine's writer lock, refused with ``IndexLockedError`` while another process
+holds it) and closing it after, so that the CLI can update the index while the server runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import os
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TypeVar
+
+import numpy as np
+
+from dalf_model import Features, load_dalf
+from dalf_model.extractor import resolve_precision
+from dalf_model.weights import cache_dir
+
+from ..directory import DB_FILE, index_exists, index_state
+from ..engine import Hit, IndexConfig, RetrievalEngine
+from ..methods import DALFMethod, FeatureMethod, make_method
+from ..rerank import verified_matches
+from ..scan import IMAGE_SUFFIXES, is_mask, label_for, scan_images
+from .errors import ServiceError
+from .security import inside, safe_folder
+from .settings import ServerSettings
+from .thumbnails import ThumbnailCache
+
+T = TypeVar("T")
+MAX_PAGE = 200  # images per listing page
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    """One answered query; ``query_id`` names its features for the match view."""
+
+    query_id: str
+    hits: list[Hit]
+    keypoints: int
+    image_size: tuple[int, int]  # height, width
+    extract_seconds: float
+    search_seconds: float
+
+
+@dataclass(frozen=True)
+class Upload:
+    """One uploaded file, checked: its safe name and bytes."""
+
+    name: str
+    data: bytes
+
+
+class QueryCache:
+    """The features of the last ``capacity`` queries, by query id (least recent first out)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._entries: OrderedDict[str, Features] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def put(self, features: Features) -> str:
+        query_id = uuid.uuid4().hex
+        with self._lock:
+            self._entries[query_id] = features
+            while len(self._entries) > self.capacity:
+                self._entries.popitem(last=False)
+        return query_id
+
+    def get(self, query_id: str) -> Features:
+        with self._lock:
+            features = self._entries.get(query_id)
+            if features is not None:
+                self._entries.move_to_end(query_id)
+        if features is None:
+            raise ServiceError(404, f"query {query_id} is no longer kept; run the query again")
+        return features
+
+
+def _identity(directory: Path) -> tuple[int, int] | None:
+    """The index database file's (device, inode): it changes when the index is rebuilt anew."""
+    try:
+        stat = (directory / DB_FILE).stat()
+    except OSError:
+        return None
+    return stat.st_dev, stat.st_ino
+
+
+class _EnginePool:
+    """Worker threads that each keep a read-only engine on the index."""
+
+    def __init__(self, name: str, threads: int, open_engine: Callable[[], RetrievalEngine], directory: Path) -> None:
+        self.executor = ThreadPoolExecutor(threads, thread_name_prefix=name)
+        self._open, self._directory = open_engine, directory
+        self._local = threading.local()
+
+    def run(self, job: Callable[[RetrievalEngine], T]) -> asyncio.Future:
+        """``job(engine)`` on a worker thread, as an awaitable."""
+        return asyncio.wrap_future(self.executor.submit(self._call, job))
+
+    def _call(self, job: Callable[[RetrievalEngine], T]) -> T:
+        return job(self._engine())
+
+    def _engine(self) -> RetrievalEngine:
+        identity = _identity(self._directory)
+        engine = getattr(self._local, "engine", None)
+        if engine is not None and self._local.identity != identity:  # rebuilt from scratch, or deleted
+            engine.close()
+            engine = self._local.engine = None
+        if engine is None:
+            engine = self._open()
+            self._local.engine, self._local.identity = engine, identity
+        return engine
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=False, cancel_futures=True)
+
+
+class RetrievalService:
+    """Queries, listings, thumbnails, match views and writes on one index directory."""
+
+    def __init__(self, settings: ServerSettings, method: FeatureMethod | None = None) -> None:
+        settings.validate()
+        self.settings = settings = settings.with_defaults()
+        self.directory = settings.index_dir
+        self._lock = threading.Lock()  # held while a model loads
+        self._pending_lock = threading.Lock()  # taken on the event loop: never held for long
+        self._dalf: dict[tuple[str, int], DALFMethod] = {}
+        self._local = threading.local()  # per-thread OpenCV methods
+        if method is not None and method.engine_name == "dalf":
+            self._dalf[(method.precision, method.top_k)] = method
+        self._queries = QueryCache(settings.query_cache)
+        self._pending = 0
+        self._summary: tuple[tuple, dict] | None = None
+        self.thumbnails = ThumbnailCache(settings.thumbnail_dir or cache_dir() / "thumbnails", settings.thumbnail_cache_bytes)
+        self._search = _EnginePool("dalf-query", settings.workers, self._open_for_queries, self.directory)
+        self._io = _EnginePool("dalf-io", settings.io_workers, lambda: RetrievalEngine.open(self.directory), self.directory)
+        self._writer = ThreadPoolExecutor(1, thread_name_prefix="dalf-write")
+        if index_exists(self.directory):  # load the model now: the first query is not slow, bad weights fail at start
+            self.method_for(self.index_config())
+
+    # methods and engines -------------------------------------------------------------------
+    def index_config(self) -> IndexConfig:
+        """The settings the index was built with (the defaults of a new one when absent)."""
+        if not index_exists(self.directory):
+            return replace(IndexConfig(), precision=resolve_precision(IndexConfig().precision))
+        engine = RetrievalEngine.open(self.directory)
+        try:
+            return engine.config
+        finally:
+            engine.close()
+
+    def method_for(self, config: IndexConfig) -> FeatureMethod:
+        """The feature method of an index built with ``config``: DALF loaded once per
+        precision and shared by all threads; an OpenCV detector per thread."""
+        if config.method != "dalf":
+            methods = self._local.__dict__.setdefault("methods", {})
+            key = (config.method, config.top_k)
+            if key not in methods:
+                methods[key] = make_method(config.method, config.top_k)
+            return methods[key]
+        key = (resolve_precision(config.precision), config.top_k)
+        with self._lock:
+            if key not in self._dalf:
+                self._dalf[key] = DALFMethod(load_dalf(self.settings.weights, precision=key[0]), top_k=key[1])
+            return self._dalf[key]
+
+    def _open_for_queries(self) -> RetrievalEngine:
+        return RetrievalEngine.open(self.directory, feature_method=self.method_for(self.index_config()))
+
+    def close(self) -> None:
+        """Stop the worker threads (jobs not started are dropped)."""
+        self._search.close()
+        self._io.close()
+        self._writer.shutdown(wait=False, cancel_futures=True)
+
+    # reading -------------------------------------------------------------------------------
+    async def query(self, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool) -> QueryResult:
+        """The ``k`` best hits for an image (RGB array) and optional mask (bool array)."""
+        with self._pending_lock:
+            if self._pending >= self.settings.max_pending:
+                raise ServiceError(503, f"busy: {self._pending} queries are waiting; try again shortly")
+            self._pending += 1
+        try:
+            return await self._search.run(lambda engine: self._query(engine, pixels, mask, k, rerank, expand))
+        finally:
+            with self._pending_lock:
+                self._pending -= 1
+
+    def _query(self, engine: RetrievalEngine, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool) -> QueryResult:
+        start = time.perf_counter()
+        features = engine.query_image_features(pixels, mask)
+        extracted = time.perf_counter()
+        hits = engine.query_features(features, k, rerank=rerank, expand=expand)
+        searched = time.perf_counter()
+        return QueryResult(self._queries.put(features), hits, len(features), features.image_size,
+                           extracted - start, searched - extracted)
+
+    async def matches(self, query_id: str, image_id: int) -> dict:
+        """The correspondences re-ranking verifies between a recent query and an indexed image."""
+        query = self._queries.get(query_id)
+
+        def job(engine: RetrievalEngine) -> dict:
+            row = self._row(engine, image_id)
+            try:
+                _, stored = engine.stored(image_id)
+            except OSError:
+                raise ServiceError(404, f"{row['path']}: no stored features ('dalf-retrieve check' tells why)") from None
+            pairs = verified_matches(query, stored)
+            points = np.concatenate([query.keypoints[pairs[:, 0]], stored.keypoints[pairs[:, 1]]], axis=1)
+            return {
+                "query_id": query_id, "image_id": image_id, "path": row["path"], "verified": len(pairs),
+                "query_size": [query.image_size[1], query.image_size[0]], "image_size": [row["width"], row["height"]],
+                "query_keypoints": len(query), "image_keypoints": len(stored),
+                "matches": np.round(points, 2).tolist(),
+            }
+
+        return await self._io.run(job)
+
+    @staticmethod
+    def _row(engine: RetrievalEngine, image_id: int) -> dict:
+        row = engine.store.images_by_id([image_id]).get(image_id)
+        if row is None:
+            raise ServiceError(404, f"no indexed image with id {image_id}")
+        return row
+
+    async def image(self, image_id: int) -> dict:
+        """One indexed image's description."""
+        return await self._io.run(lambda engine: _described(self._row(engine, image_id)))
+
+    async def images(self, after: int, limit: int, label: str | None, search: str | None) -> dict:
+        """A page of indexed images by id after ``after`` (keyset pagination: as fast on
+        page 1,000 as on page 1), optionally of one label or with ``search`` in the path."""
+        limit = max(1, min(limit, MAX_PAGE))
+
+        def job(engine: RetrievalEngine) -> dict:
+            rows, total = engine.store.page_images(after, limit + 1, label, search)
+            page = [_described(r) for r in rows[:limit]]
+            return {"images": page, "next": page[-1]["id"] if len(rows) > limit else None, "total": total}
+
+        return await self._io.run(job)
+
+    async def thumbnail(self, image_id: int, size: int) -> bytes:
+        """A JPEG of an indexed image, its longer side at most ``size`` (cached)."""
+
+        def job(engine: RetrievalEngine) -> bytes:
+            row = self._row(engine, image_id)
+            try:
+                return self.thumbnails.get(Path(row["root"], row["path"]), size)
+            except FileNotFoundError:
+                raise ServiceError(404, f"{row['path']}: the file is no longer there") from None
+
+        return await self._io.run(job)
+
+    async def summary(self) -> dict:
+        """The index's summary (as ``dalf-retrieve info``), computed once per change."""
+        state = index_state(self.directory)
+        if state != "ready":
+            return {"directory": str(self.directory), "state": state}
+
+        def job(engine: RetrievalEngine) -> dict:
+            key = (_identity(self.directory), engine.store.generation())
+            cached = self._summary
+            if cached is None or cached[0] != key:
+                summary = {"state": "ready", **engine.summary(), "roots": engine.store.roots(2)}
+                self._summary = cached = (key, summary)
+            return cached[1]
+
+        return await self._io.run(job)
+
+    def collection(self, engine: RetrievalEngine | None) -> Path:
+        """The folder uploads go to: the configured one, else the index's only root."""
+        if self.settings.collection is not None:
+            return self.settings.collection
+        roots = engine.store.roots(2) if engine is not None else []
+        if len(roots) != 1:
+            why = "the index has images under several folders" if roots else "the index has no images yet"
+            raise ServiceError(409, f"no collection folder to add to: {why}, and the server was started without one")
+        return Path(roots[0])
+
+    # writing -------------------------------------------------------------------------------
+    async def _write(self, job: Callable[[RetrievalEngine], T], create: bool = False) -> T:
+        """``job(engine)`` with the index open for writing, one write at a time; ``create``
+        makes the index (with the default settings) when there is none yet."""
+        if self.settings.read_only:
+            raise ServiceError(403, "this server is read-only")
+
+        def run() -> T:
+            if not create and not index_exists(self.directory):
+                raise ServiceError(503, f"{self.directory}: no index here yet")
+            method = self.method_for(self.index_config())
+            engine = (RetrievalEngine.open_or_create(self.directory, feature_method=method) if create
+                      else RetrievalEngine.open(self.directory, feature_method=method, read_only=False))
+            try:
+                return job(engine)
+            finally:
+                engine.close()
+
+        return await asyncio.wrap_future(self._writer.submit(run))
+
+    async def add_uploads(self, uploads: list[Upload], folder: str) -> dict:
+        """Write uploaded images (and ``<stem>.mask.png`` masks) into ``folder`` of the
+        collection and index them; a name that exists there already is refused (409), and
+        an upload the engine skips (a duplicate, no keypoints) is deleted again."""
+        names = [u.name for u in uploads]
+        if len(set(names)) != len(names):
+            raise ServiceError(400, "two uploaded files have the same name")
+        stems = {Path(n).stem for n in names if not is_mask(Path(n))}
+        for name in names:
+            if is_mask(Path(name)) and name[: -len(".mask.png")] not in stems:
+                raise ServiceError(400, f"{name}: a mask needs its image in the same upload")
+            if not is_mask(Path(name)) and Path(name).suffix.lower() not in IMAGE_SUFFIXES:
+                raise ServiceError(415, f"{name}: not an image file name ({', '.join(sorted(IMAGE_SUFFIXES))})")
+
+        def job(engine: RetrievalEngine) -> dict:
+            root = self.collection(engine)
+            target = safe_folder(root, folder)
+            paths = [target / name for name in names]
+            clash = next((p for p in paths if os.path.lexists(p)), None)
+            if clash is not None:
+                raise ServiceError(409, f"{clash.relative_to(root).as_posix()}: a file of that name is in the collection already")
+            target.mkdir(parents=True, exist_ok=True)
+            written = []
+            try:
+                for path, upload in zip(paths, uploads):
+                    with open(path, "xb") as out:
+                        out.write(upload.data)
+                    written.append(path)
+            except OSError as err:
+                for path in written:
+                    path.unlink(missing_ok=True)
+                raise ServiceError(507 if err.errno == errno.ENOSPC else 500, f"cannot write into the collection ({err.strerror})") from None
+            images = [p for p in paths if not is_mask(p)]
+            report = engine.add(images, root=root)
+            for key in report.skipped:  # not indexed: not left behind either
+                (root / key).unlink(missing_ok=True)
+                (root / key).with_name(Path(key).stem + ".mask.png").unlink(missing_ok=True)
+            return _add_summary(engine, root, report)
+
+        return await self._write(job, create=self.settings.collection is not None)
+
+    async def add_paths(self, requested: list[str]) -> dict:
+        """Index image files, or every image under folders, already in the collection."""
+        if not requested:
+            raise ServiceError(400, "no paths given")
+
+        def job(engine: RetrievalEngine) -> dict:
+            root = self.collection(engine)
+            real_root, files = root.resolve(), []
+            for text in requested:
+                path = inside(root, text)
+                if path.is_dir():
+                    files += [e.path for e in scan_images(path) if e.path.resolve().is_relative_to(real_root)]
+                elif path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES and not is_mask(path):
+                    files.append(path)
+                elif path.exists():
+                    raise ServiceError(415, f"{text}: not an image file")
+                else:
+                    raise ServiceError(404, f"{text}: no such file or folder in the collection")
+            return _add_summary(engine, root, engine.add(files, root=root))
+
+        return await self._write(job, create=self.settings.collection is not None)
+
+    async def remove(self, image_id: int) -> dict:
+        """Forget an indexed image (its file stays where it is)."""
+
+        def job(engine: RetrievalEngine) -> dict:
+            row = self._row(engine, image_id)
+            return {"removed": engine.remove([Path(row["root"], row["path"])])}
+
+        return await self._write(job)
+
+
+def _described(row: dict) -> dict:
+    """An image row as the API shows it."""
+    return {
+        "id": row["id"], "path": row["path"], "absolute_path": str(Path(row["root"], row["path"])),
+        "label": row["label"] or label_for(row["path"]),  # "" in older indexes' root images
+        "width": row["width"], "height": row["height"], "keypoints": row["n_keypoints"], "indexed_at": row["indexed_at"],
+    }
+
+
+def _add_summary(engine: RetrievalEngine, root: Path, report) -> dict:
+    """What an add did, with the ids of the images added."""
+    added = [engine.store.image(str(root), key) for key in report.added]
+    return {
+        "added": [_described(row) for row in added if row is not None],
+        "unchanged": report.unchanged,
+        "skipped": report.skipped,
+    }

@@ -1,0 +1,510 @@
+"""The HTTP service in-process (FastAPI's TestClient): every endpoint, and every way a
+request can be refused: bad images, oversized bodies, decompression bombs, tokens,
+origins, host names, a missing index, another writer holding the lock, paths escaping the
+collection, bad parameters. Also: another writer's changes show up, queries overlap."""
+
+from __future__ import annotations
+
+import io
+import shutil
+import struct
+import threading
+import time
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from typer.testing import CliRunner
+
+from dalf_retrieval.check import check_index
+from dalf_retrieval.cli import app as cli
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.methods import DALFMethod
+from dalf_retrieval.samples import make_sample_collection
+from dalf_retrieval.server import RetrievalService, ServerSettings, create_app
+from dalf_retrieval.server.thumbnails import ThumbnailCache
+
+CONFIG = IndexConfig(vocab_size=30, sample=1500)
+LOCAL = "http://127.0.0.1"
+TOKEN = "s3cret-token-for-tests"
+
+
+def build(root: Path, method, objects: int = 2, views: int = 2) -> tuple[Path, Path]:
+    """A collection of sample photos and its index: (collection, index directory)."""
+    photos = root / "photos"
+    make_sample_collection(photos, objects_per_photo=objects, views=views)
+    engine = RetrievalEngine.create(root / "index", CONFIG, method)
+    engine.index_folder(photos)
+    engine.close()
+    return photos, root / "index"
+
+
+def png(pixels: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".png", pixels)
+    assert ok
+    return data.tobytes()
+
+
+@pytest.fixture(scope="session")
+def method(extractor):
+    return DALFMethod(extractor, top_k=CONFIG.top_k)
+
+
+@pytest.fixture(scope="module")
+def shared_index(tmp_path_factory, method):
+    """An index of 8 photos that tests only read."""
+    return build(tmp_path_factory.mktemp("served"), method)
+
+
+@pytest.fixture
+def fresh_index(tmp_path, method):
+    """An index of 4 photos of its own, for tests that write."""
+    return build(tmp_path, method, objects=2, views=1)
+
+
+@pytest.fixture
+def serve(method, tmp_path):
+    """serve(index_dir, **settings) -> a TestClient on a new service; all closed after."""
+    clients = []
+
+    def start(index_dir: Path, raise_errors: bool = True, **options) -> TestClient:
+        options.setdefault("thumbnail_dir", tmp_path / "thumbnails")
+        settings = ServerSettings(index_dir, **options)
+        client = TestClient(create_app(settings, RetrievalService(settings, method)), base_url=LOCAL,
+                            raise_server_exceptions=raise_errors)
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield start
+    for client in clients:
+        client.__exit__(None, None, None)
+
+
+def query(client: TestClient, path: Path, mask: bytes | None = None, **params) -> dict:
+    files = {"image": (path.name, path.read_bytes(), "image/png")}
+    if mask is not None:
+        files["mask"] = ("mask.png", mask, "image/png")
+    response = client.post("/api/query", files=files, params=params)
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def refused(response, status: int, words: str) -> None:
+    """The response is ``status`` with a one-line JSON error containing ``words``."""
+    assert response.status_code == status, response.text
+    message = response.json()["error"]
+    assert words in message and "\n" not in message and "Traceback" not in message
+
+
+# reading ---------------------------------------------------------------------------------
+def test_health_info_page_and_schema(shared_index, serve):
+    photos, index_dir = shared_index
+    client = serve(index_dir)
+    assert client.get("/healthz").json() == {"status": "ok", "index": "ready", "version": "0.1.0"}
+    info = client.get("/api/info").json()
+    assert info["images"] == 8 and info["labels"] == 4 and info["method"] == "dalf"
+    assert info["server"]["writes"] == "open" and info["roots"] == [str(photos)]
+    page = client.get("/")
+    assert page.status_code == 200 and '<script src="/static/app.js"' in page.text
+    assert "https://" not in page.text and "http://" not in page.text  # nothing from elsewhere
+    for asset, kind in (("app.js", "javascript"), ("style.css", "css")):
+        response = client.get(f"/static/{asset}")
+        assert response.status_code == 200 and kind in response.headers["content-type"]
+        assert "//cdn" not in response.text and "https://" not in response.text
+    assert "default-src 'self'" in page.headers["content-security-policy"]
+    schema = client.get("/openapi.json").json()
+    assert {"/api/query", "/api/match", "/api/images", "/api/images/{image_id}", "/api/images/{image_id}/thumbnail",
+            "/api/images/paths", "/api/info", "/healthz"} <= set(schema["paths"])
+    assert client.get("/docs").status_code == 404  # FastAPI's docs pages load a CDN: off
+    refused(client.get("/api/nothing"), 404, "Not Found")
+
+
+def test_query_hits_thumbnails_and_match_view(shared_index, serve):
+    photos, index_dir = shared_index
+    client = serve(index_dir)
+    result = query(client, photos / "flower_1" / "view1.png", k=3)
+    top = result["hits"][0]
+    assert [h["rank"] for h in result["hits"]] == [1, 2, 3] and len(result["query_id"]) == 32
+    assert (top["path"], top["label"]) == ("flower_1/view1.png", "flower_1")
+    assert top["absolute_path"] == str(photos / "flower_1" / "view1.png") and top["verified"] > 50
+    assert top["score"] == pytest.approx(top["verified"] + 1.0, abs=1e-3)
+    assert result["hits"][1]["label"] == "flower_1"  # the object's other view
+    assert (result["width"], result["height"]) == (256, 192) and result["keypoints"] > 50
+    assert set(result["seconds"]) == {"extract", "search", "total"}
+
+    thumb = client.get(top["thumbnail"])
+    assert thumb.status_code == 200 and thumb.headers["content-type"] == "image/jpeg"
+    assert max(cv2.imdecode(np.frombuffer(thumb.content, np.uint8), cv2.IMREAD_COLOR).shape[:2]) == 256
+    small = client.get(top["thumbnail"], params={"size": 128})
+    assert max(cv2.imdecode(np.frombuffer(small.content, np.uint8), cv2.IMREAD_COLOR).shape[:2]) == 128
+    refused(client.get(top["thumbnail"], params={"size": 300}), 422, "one of 128")
+    refused(client.get("/api/images/999/thumbnail"), 404, "no indexed image with id 999")
+
+    match = client.get("/api/match", params={"query_id": result["query_id"], "image_id": top["id"]}).json()
+    assert match["verified"] == top["verified"] == len(match["matches"])
+    assert match["image_size"] == match["query_size"] == [256, 192]
+    points = np.array(match["matches"])
+    assert points.shape[1] == 4 and (points >= -1).all() and (points[:, [0, 2]] <= 256).all()
+    other = result["hits"][2]
+    assert client.get("/api/match", params={"query_id": result["query_id"], "image_id": other["id"]}).json()["verified"] == other["verified"]
+    refused(client.get("/api/match", params={"query_id": "0" * 32, "image_id": top["id"]}), 404, "no longer kept")
+    refused(client.get("/api/match", params={"query_id": result["query_id"], "image_id": 999}), 404, "no indexed image")
+    refused(client.get("/api/match", params={"query_id": "../../etc", "image_id": 1}), 422, "query_id")
+
+    plain = query(client, photos / "flower_1" / "view1.png", k=8, rerank=0)
+    assert len(plain["hits"]) == 8 and all(h["verified"] is None for h in plain["hits"])
+    expanded = query(client, photos / "flower_1" / "view1.png", k=2, expand="true")
+    assert expanded["hits"][0]["path"] == "flower_1/view1.png"
+
+
+def test_query_mask(shared_index, serve):
+    photos, index_dir = shared_index
+    client = serve(index_dir)
+    image = photos / "china_0" / "view0.png"
+    whole = query(client, image)["keypoints"]
+    left = np.zeros((192, 256), np.uint8)
+    left[:, :128] = 255
+    masked = query(client, image, mask=png(left))
+    assert 0 < masked["keypoints"] < whole and masked["hits"][0]["path"] == "china_0/view0.png"
+    response = client.post("/api/query", files={"image": (image.name, image.read_bytes(), "image/png"),
+                                                 "mask": ("m.png", png(np.full((50, 60), 255, np.uint8)), "image/png")})
+    refused(response, 400, "mask is 60 x 50 pixels but the image is 256 x 192")
+    response = client.post("/api/query", files={"image": (image.name, image.read_bytes(), "image/png"),
+                                                 "mask": ("m.png", b"not a mask", "image/png")})
+    refused(response, 415, "m.png: not a PNG")
+
+
+def test_listing_pages(shared_index, serve):
+    _, index_dir = shared_index
+    client = serve(index_dir)
+    seen, after = [], 0
+    while after is not None:
+        page = client.get("/api/images", params={"after": after, "limit": 3}).json()
+        assert page["total"] == 8 and len(page["images"]) <= 3
+        seen += [image["id"] for image in page["images"]]
+        after = page["next"]
+    assert seen == sorted(seen) and len(seen) == 8
+    flowers = client.get("/api/images", params={"label": "flower_0"}).json()
+    assert flowers["total"] == 2 and {i["label"] for i in flowers["images"]} == {"flower_0"}
+    found = client.get("/api/images", params={"search": "china_1/view1"}).json()
+    assert [i["path"] for i in found["images"]] == ["china_1/view1.png"]
+    assert client.get("/api/images", params={"search": "%"}).json()["total"] == 0  # a literal %, not a wildcard
+    one = client.get(f"/api/images/{seen[0]}").json()
+    assert one["id"] == seen[0] and one["keypoints"] > 0 and one["width"] == 256
+    refused(client.get("/api/images", params={"limit": 0}), 422, "limit")
+    refused(client.get("/api/images", params={"limit": 100_000}), 422, "limit")
+    refused(client.get("/api/images/12345"), 404, "no indexed image with id 12345")
+    refused(client.get("/api/images/abc"), 422, "image_id")
+
+
+# bad input ---------------------------------------------------------------------------------
+def test_bad_queries_get_one_line_errors(shared_index, serve):
+    photos, index_dir = shared_index
+    client = serve(index_dir)
+    good = (photos / "china_0" / "view0.png").read_bytes()
+
+    def post(data: bytes, content_type: str = "image/png", **params):
+        return client.post("/api/query", files={"image": ("q.png", data, content_type)}, params=params)
+
+    refused(post(b"\x89PNG\r\n\x1a\n garbage"), 415, "q.png: not a PNG, JPEG")
+    refused(post(b"GIF89a" + bytes(100), "image/gif"), 415, "image/gif is not an image type")
+    refused(post(b"<svg xmlns='http://www.w3.org/2000/svg'/>", "image/svg+xml"), 415, "not an image type")
+    refused(post(good[: len(good) // 3]), 400, "could not be decoded")
+    refused(post(b""), 400, "the file is empty")
+    refused(post(png(np.zeros((10, 10, 3), np.uint8))), 400, "too small")
+    nothing = client.post("/api/query", files={"image": ("q.png", good, "image/png"),
+                                               "mask": ("m.png", png(np.zeros((192, 256), np.uint8)), "image/png")})
+    refused(nothing, 422, "no DALF keypoints found (inside the mask)")
+    refused(post(good, k=0), 422, "k: Input should be greater than or equal to 1")
+    refused(post(good, k="ten"), 422, "k: Input should be a valid integer")
+    refused(post(good, k=5000), 422, "k: Input should be less than or equal to 1000")
+    refused(post(good, rerank=-1), 422, "rerank")
+    refused(post(good, rerank=0, expand="true"), 400, "needs rerank > 0")
+    refused(client.post("/api/query"), 422, "image: Field required")
+    refused(client.post("/api/query", content=b"{}", headers={"content-type": "application/json"}), 422, "image")
+    gif = io.BytesIO()
+    from PIL import Image
+
+    Image.new("RGB", (64, 64)).save(gif, "GIF")
+    refused(post(gif.getvalue(), "application/octet-stream"), 415, "GIF images are not accepted")
+    assert query(client, photos / "china_0" / "view0.png")["hits"]  # still serving
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG whose header claims ``width`` x ``height`` (its pixel data is a few bytes)."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
+
+
+def test_size_and_pixel_limits(shared_index, serve):
+    photos, index_dir = shared_index
+    client = serve(index_dir, max_upload_bytes=200_000, max_pixels=5_000_000)
+    refused(client.post("/api/query", files={"image": ("bomb.png", _png_header(3000, 3000), "image/png")}),
+            413, "3000 x 3000 pixels is more than the 5,000,000 accepted")
+    refused(client.post("/api/query", files={"image": ("huge.png", _png_header(200_000, 200_000), "image/png")}),
+            413, "decompression bomb")  # past Pillow's own limit too
+    big = np.random.default_rng(0).integers(0, 255, (300, 300, 3), np.uint8)  # ~270 kB of noise as PNG
+    refused(client.post("/api/query", files={"image": ("big.png", png(big), "image/png")}), 413, "larger than the 200,000 bytes")
+
+    def streamed():  # no Content-Length: the limit applies as the body arrives
+        for _ in range(30):
+            yield b"x" * 10_000
+
+    refused(client.post("/api/query", content=streamed(), headers={"content-type": "multipart/form-data; boundary=b"}),
+            413, "larger than the 200,000 bytes")
+    strict = serve(index_dir, max_pixels=10_000)
+    refused(strict.post("/api/query", files={"image": ("q.png", (photos / "china_0" / "view0.png").read_bytes(), "image/png")}),
+            413, "256 x 192 pixels is more than the 10,000 accepted")
+    assert query(client, photos / "china_0" / "view0.png")["hits"]
+
+
+def test_missing_index(tmp_path, serve):
+    client = serve(tmp_path / "nowhere")
+    assert client.get("/healthz").json()["index"] == "absent"
+    assert client.get("/api/info").json()["state"] == "absent"
+    image = png(np.random.default_rng(1).integers(0, 255, (96, 128, 3), np.uint8))
+    refused(client.post("/api/query", files={"image": ("q.png", image, "image/png")}), 503, "no index here")
+    refused(client.get("/api/images"), 503, "no index here")
+    refused(client.delete("/api/images/1"), 503, "no index here yet")
+    refused(client.post("/api/images", files={"files": ("a.png", image, "image/png")}), 503, "no index here yet")
+
+
+def test_uploads_create_a_missing_index(tmp_path, serve):
+    """With a collection folder, the first upload creates the index (default settings)."""
+    make_sample_collection(tmp_path / "photos", objects_per_photo=1, views=2)
+    (tmp_path / "collection").mkdir()
+    client = serve(tmp_path / "new_index", collection=tmp_path / "collection")
+    files = [("files", (f"view{i}.png", (tmp_path / "photos" / "china_0" / f"view{i}.png").read_bytes(), "image/png")) for i in (0, 1)]
+    response = client.post("/api/images", files=files, data={"folder": "china"})
+    assert response.status_code == 200, response.text
+    assert len(response.json()["added"]) == 2 and client.get("/healthz").json()["index"] == "ready"
+    assert query(client, tmp_path / "collection" / "china" / "view1.png", k=1)["hits"][0]["path"] == "china/view1.png"
+
+
+def test_unexpected_failure_is_one_line(shared_index, serve, monkeypatch):
+    _, index_dir = shared_index
+    client = serve(index_dir, raise_errors=False)
+
+    async def broken():
+        raise RuntimeError("disk on fire\nline two")
+
+    monkeypatch.setattr(client.app.state.service, "summary", broken)
+    refused(client.get("/api/info"), 500, "internal error (RuntimeError)")
+    assert "disk on fire" not in client.get("/api/info").text
+    assert client.get("/healthz").status_code == 200
+
+
+# security ---------------------------------------------------------------------------------
+def test_exposure_rules(tmp_path):
+    with pytest.raises(Exception, match="give a write token, or serve read-only"):
+        ServerSettings(tmp_path, host="0.0.0.0").validate()
+    ServerSettings(tmp_path, host="0.0.0.0", token=TOKEN).validate()
+    ServerSettings(tmp_path, host="::", read_only=True).validate()
+    with pytest.raises(Exception, match="at least 8 characters"):
+        ServerSettings(tmp_path, token="short").validate()
+    result = CliRunner().invoke(cli, ["serve", "--index-dir", str(tmp_path), "--host", "0.0.0.0"], env={"DALF_SERVE_TOKEN": ""})
+    assert result.exit_code == 1 and "give a write token" in result.output and "Traceback" not in result.output
+
+
+def test_host_names_and_origins(shared_index, serve):
+    _, index_dir = shared_index
+    client = serve(index_dir)
+    refused(client.get("/api/info", headers={"host": "attacker.example:8000"}), 421, "host name")
+    assert client.get("/healthz", headers={"host": "localhost:8000"}).status_code == 200
+    assert client.get("/healthz", headers={"host": "[::1]:8000"}).status_code == 200
+    refused(client.delete("/api/images/1", headers={"origin": "http://attacker.example"}), 403, "cross-site write")
+    refused(client.delete("/api/images/1", headers={"origin": "null"}), 403, "opaque origin")
+    named = serve(index_dir, allowed_hosts=("photos.lan",))
+    assert named.get("/healthz", headers={"host": "photos.lan"}).status_code == 200
+
+
+def test_tokens_and_read_only(fresh_index, serve):
+    photos, index_dir = fresh_index
+    client = serve(index_dir, token=TOKEN)
+    assert client.get("/api/info").json()["server"]["writes"] == "token"
+    refused(client.delete("/api/images/1"), 401, "needs the server's token")
+    refused(client.delete("/api/images/1", headers={"authorization": "Bearer wrong-token-value"}), 401, "wrong token")
+    refused(client.delete("/api/images/1", headers={"authorization": f"Basic {TOKEN}"}), 401, "needs the server's token")
+    refused(client.post("/api/images/paths", json={"paths": ["x"]}), 401, "token")
+    assert query(client, photos / "china_0" / "view0.png")["hits"]  # reads need no token
+    ok = client.delete("/api/images/1", headers={"authorization": f"Bearer {TOKEN}", "origin": LOCAL})
+    assert ok.status_code == 200 and ok.json()["removed"] == ["china_0/view0.png"]
+    read_only = serve(index_dir, read_only=True)
+    refused(read_only.delete("/api/images/2"), 403, "read-only")
+    assert read_only.get("/api/info").json()["server"]["writes"] == "off"
+
+
+# writing ---------------------------------------------------------------------------------
+def test_upload_adds_and_finds(fresh_index, serve):
+    photos, index_dir = fresh_index
+    client = serve(index_dir)
+    new = photos.parent / "elsewhere"
+    make_sample_collection(new, objects_per_photo=3, views=2)  # china_2 and flower_2 are new objects
+    view = (new / "flower_2" / "view0.png").read_bytes()
+    mask = np.zeros((192, 256), np.uint8)
+    mask[:, :200] = 255
+    files = [("files", ("view0.png", view, "image/png")), ("files", ("view0.mask.png", png(mask), "image/png")),
+             ("files", ("view1.png", (new / "flower_2" / "view1.png").read_bytes(), "image/png"))]
+    response = client.post("/api/images", files=files, data={"folder": "flower_2"})
+    assert response.status_code == 200, response.text
+    added = response.json()["added"]
+    assert [(a["path"], a["label"]) for a in added] == [("flower_2/view0.png", "flower_2"), ("flower_2/view1.png", "flower_2")]
+    assert (photos / "flower_2" / "view0.mask.png").is_file()
+    hits = query(client, new / "flower_2" / "view1.png", k=2)["hits"]
+    assert [h["id"] for h in hits] == [added[1]["id"], added[0]["id"]]
+    assert client.get("/api/info").json()["images"] == 6
+
+    refused(client.post("/api/images", files=[files[0]], data={"folder": "flower_2"}), 409, "flower_2/view0.png: a file of that name")
+    twin = client.post("/api/images", files=[("files", ("twin.png", view, "image/png"))]).json()
+    assert twin["added"] == [] and "duplicate of flower_2/view0.png" in twin["skipped"]["twin.png"]
+    assert not (photos / "twin.png").exists()  # a skipped upload is not left behind
+    refused(client.post("/api/images", files=[("files", (".hidden.png", view, "image/png"))]), 400, "not an acceptable file name")
+    refused(client.post("/api/images", files=[("files", ("a.png", view, "image/png"))], data={"folder": "../out"}), 400, "not an acceptable folder")
+    refused(client.post("/api/images", files=[("files", ("notes.txt", view, "image/png"))]), 415, "not an image file name")
+    refused(client.post("/api/images", files=[("files", ("b.png", b"nope", "image/png"))]), 415, "b.png: not a PNG")
+    refused(client.post("/api/images", files=[("files", ("lonely.mask.png", png(mask), "image/png"))]), 400, "needs its image")
+    refused(client.post("/api/images", files=[files[2], ("files", ("view1.png", view, "image/png"))]), 400, "same name")
+    outside = photos.parent / "outside"
+    outside.mkdir()
+    (photos / "link").symlink_to(outside)
+    refused(client.post("/api/images", files=[("files", ("c.png", view, "image/png"))], data={"folder": "link"}), 403, "outside the collection")
+    assert not list(outside.iterdir())
+    upload_only = client.post("/api/images", files=[("files", ("basename.png", (new / "china_2" / "view0.png").read_bytes(), "image/png"))])
+    assert upload_only.json()["added"][0]["path"] == "basename.png"  # directly under the collection
+
+
+def test_add_server_paths(fresh_index, serve, tmp_path):
+    photos, index_dir = fresh_index
+    client = serve(index_dir)
+    make_sample_collection(tmp_path / "more", objects_per_photo=3, views=2)
+    shutil.copytree(tmp_path / "more" / "china_2", photos / "batch" / "china_2")
+    response = client.post("/api/images/paths", json={"paths": ["batch"]})
+    assert response.status_code == 200, response.text
+    assert [a["path"] for a in response.json()["added"]] == ["batch/china_2/view0.png", "batch/china_2/view1.png"]
+    again = client.post("/api/images/paths", json={"paths": [str(photos / "batch" / "china_2" / "view0.png")]}).json()
+    assert again["unchanged"] == ["batch/china_2/view0.png"]
+    (tmp_path / "secret.png").write_bytes((tmp_path / "more" / "flower_2" / "view0.png").read_bytes())
+    (photos / "sneaky.png").symlink_to(tmp_path / "secret.png")
+    refused(client.post("/api/images/paths", json={"paths": ["../secret.png"]}), 403, "outside the collection")
+    refused(client.post("/api/images/paths", json={"paths": [str(tmp_path / "secret.png")]}), 403, "outside the collection")
+    refused(client.post("/api/images/paths", json={"paths": ["sneaky.png"]}), 403, "outside the collection")
+    refused(client.post("/api/images/paths", json={"paths": ["nothing/here.png"]}), 404, "no such file")
+    (photos / "notes.txt").write_text("hello")
+    refused(client.post("/api/images/paths", json={"paths": ["notes.txt"]}), 415, "not an image file")
+    refused(client.post("/api/images/paths", json={"paths": []}), 422, "paths")
+    refused(client.post("/api/images/paths", json={"paths": ["a\x00b"]}), 400, "NUL")
+    assert client.get("/api/info").json()["images"] == 6
+
+
+def test_remove(fresh_index, serve):
+    photos, index_dir = fresh_index
+    client = serve(index_dir)
+    target = client.get("/api/images", params={"search": "flower_0"}).json()["images"][0]
+    removed = client.delete(f"/api/images/{target['id']}")
+    assert removed.status_code == 200 and removed.json() == {"removed": ["flower_0/view0.png"]}
+    assert (photos / "flower_0" / "view0.png").is_file()  # the file stays
+    refused(client.get(f"/api/images/{target['id']}"), 404, "no indexed image")
+    refused(client.delete(f"/api/images/{target['id']}"), 404, "no indexed image")
+    assert target["id"] not in [h["id"] for h in query(client, photos / "flower_0" / "view0.png")["hits"]]
+
+
+def test_writes_refused_while_another_writer_holds_the_index(fresh_index, serve, method):
+    photos, index_dir = fresh_index
+    client = serve(index_dir)
+    writer = RetrievalEngine.open(index_dir, method, read_only=False)
+    try:
+        refused(client.delete("/api/images/1"), 409, "another process is writing to this index")
+        view = (photos / "china_0" / "view0.png").read_bytes()
+        refused(client.post("/api/images", files=[("files", ("x.png", view, "image/png"))]), 409, "another process is writing")
+        assert not (photos / "x.png").exists()
+        assert query(client, photos / "china_0" / "view0.png")["hits"]  # reads go on
+    finally:
+        writer.close()
+    assert client.delete("/api/images/1").status_code == 200
+
+
+def test_changes_by_another_writer_show_up(fresh_index, serve, method, tmp_path):
+    photos, index_dir = fresh_index
+    client = serve(index_dir, workers=2)
+    probe = photos.parent / "probe"
+    make_sample_collection(probe, objects_per_photo=3, views=1)
+    shutil.copy(probe / "flower_2" / "view0.png", photos / "new.png")
+    assert "new.png" not in [h["path"] for h in query(client, photos / "new.png")["hits"]]
+    writer = RetrievalEngine.open(index_dir, method, read_only=False)
+    writer.add([photos / "new.png"], root=photos)
+    writer.close()
+    for _ in range(3):  # whichever worker thread answers, it sees the new image
+        assert query(client, photos / "new.png")["hits"][0]["path"] == "new.png"
+
+    shutil.rmtree(index_dir)  # the index rebuilt from scratch, from other photos
+    engine = RetrievalEngine.create(index_dir, CONFIG, method)
+    engine.index_folder(probe)
+    engine.close()
+    for _ in range(3):
+        assert query(client, probe / "china_2" / "view0.png")["hits"][0]["path"] == "china_2/view0.png"
+    assert client.get("/api/info").json()["images"] == 6
+
+
+def test_concurrent_queries_overlap(shared_index, serve):
+    photos, index_dir = shared_index
+    spans = {}
+    for workers in (1, 2):
+        client = serve(index_dir, workers=workers)
+        service, intervals = client.app.state.service, []
+        original = service._query
+
+        def timed(*args, original=original, intervals=intervals):
+            start = time.perf_counter()
+            result = original(*args)
+            intervals.append((start, time.perf_counter()))
+            return result
+
+        service._query = timed
+        query(client, photos / "china_0" / "view0.png")  # both threads' engines are opened below, this warms one
+        intervals.clear()
+        threads = [threading.Thread(target=query, args=(client, photos / f"{name}" / "view1.png")) for name in ("china_0", "flower_1")]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        (a0, a1), (b0, b1) = sorted(intervals)
+        spans[workers] = min(a1, b1) - max(a0, b0)
+    assert spans[1] <= 0 < spans[2]  # one worker serialises; two run at once
+
+
+def test_thumbnails_are_bounded_and_outside_the_index(shared_index, serve, tmp_path):
+    photos, index_dir = shared_index
+    client = serve(index_dir, thumbnail_dir=tmp_path / "thumbs")
+    for image_id in range(1, 9):
+        assert client.get(f"/api/images/{image_id}/thumbnail", params={"size": 512}).status_code == 200
+    stored = list((tmp_path / "thumbs").glob("*/*.jpg"))
+    assert len(stored) == 8 and not list(index_dir.rglob("*.jpg"))
+    engine = RetrievalEngine.open(index_dir)
+    assert all(f.ok for f in check_index(engine))  # nothing for 'dalf-retrieve check' to call an orphan
+    engine.close()
+
+    budget = sum(p.stat().st_size for p in stored) // 3
+    cache = ThumbnailCache(tmp_path / "thumbs", budget)
+    sources = sorted(photos.rglob("view*.png"))
+    for source in sources:
+        assert cache.get(source, 128)[:2] == b"\xff\xd8"
+        assert cache.total_bytes <= budget
+    assert sum(p.stat().st_size for p in (tmp_path / "thumbs").glob("*/*.jpg")) <= budget
+    assert cache.get(sources[-1], 128) == cache.get(sources[-1], 128)  # the newest is kept
+
+
+def test_bench_serve_runs_the_real_server(shared_index):
+    from dalf_retrieval.benchmark import serve_load
+
+    _, index_dir = shared_index
+    report = serve_load.bench_serve(index_dir, clients=2, queries=6, workers=2, k=5, timeout=120)
+    assert not report.errors and len(report.latencies) == 6 and report.sent == 6 and report.images == 8
+    text = serve_load.format_report(report, 5, 100)
+    assert "6 sent by 2 clients, 6 answered, errors: none" in text and "p95" in text and "queries/s" in text
