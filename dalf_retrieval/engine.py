@@ -225,7 +225,7 @@ def validate(config: IndexConfig) -> None:
         raise RetrievalError(f"unknown search {config.search!r}; choose one of {', '.join(SEARCH_KINDS)}")
     resolve_precision(config.precision)  # raises on an unknown name
     if config.mask_margin < 0:
-        raise RetrievalError(f"--mask-margin must be >= 0, got {config.mask_margin}")
+        raise RetrievalError(f"mask_margin must be >= 0, got {config.mask_margin}")
     if config.top_k < 1:
         raise RetrievalError(f"top_k must be positive, got {config.top_k}")
 
