@@ -159,6 +159,9 @@ def test_query_hits_thumbnails_and_match_view(shared_index, serve):
     assert len(plain["hits"]) == 8 and all(h["verified"] is None for h in plain["hits"])
     expanded = query(client, photos / "flower_1" / "view1.png", k=2, expand="true")
     assert expanded["hits"][0]["path"] == "flower_1/view1.png"
+    others = query(client, photos / "flower_1" / "view1.png", k=3, exclude_self="true")  # the upload's own bytes left out
+    assert [h["path"] for h in others["hits"]] == [h["path"] for h in result["hits"][1:]] + [others["hits"][2]["path"]]
+    assert "flower_1/view1.png" not in {h["path"] for h in others["hits"]} and len(others["hits"]) == 3
 
 
 def test_query_mask(shared_index, serve):

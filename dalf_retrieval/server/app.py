@@ -133,6 +133,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
         k: int = Query(20, ge=1, le=MAX_K, description="How many hits."),
         rerank: int = Query(DEFAULT_SHORTLIST, ge=0, le=MAX_RERANK, description="First-stage candidates re-scored by verified matches (0: none)."),
         expand: bool = Query(False, description="Query expansion from verified hits (needs rerank > 0)."),
+        exclude_self: bool = Query(False, description="Leave out indexed images byte-identical to the uploaded file."),
     ) -> dict:
         name, data = await read_upload(image, "image")
         pixels = await run_in_threadpool(decode_image, data, name, settings.max_pixels)
@@ -142,7 +143,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
             keep = await run_in_threadpool(decode_mask, mask_data, mask_name, settings.max_pixels)
         if expand and rerank == 0:
             raise ServiceError(400, "query expansion uses verified hits: it needs rerank > 0")
-        result = await service.query(pixels, keep, k, rerank, expand)
+        result = await service.query(pixels, keep, k, rerank, expand, data if exclude_self else None)
         height, width = result.image_size
         return {
             "query_id": result.query_id, "keypoints": result.keypoints, "width": width, "height": height,

@@ -193,23 +193,30 @@ class RetrievalService:
         self._writer.shutdown(wait=False, cancel_futures=True)
 
     # reading -------------------------------------------------------------------------------
-    async def query(self, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool) -> QueryResult:
-        """The ``k`` best hits for an image (RGB array) and optional mask (bool array)."""
+    async def query(
+        self, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool, itself: bytes | None = None,
+    ) -> QueryResult:
+        """The ``k`` best hits for an image (RGB array) and optional mask (bool array);
+        ``itself``: the uploaded file, whose byte-identical indexed copies are left out."""
         with self._pending_lock:
             if self._pending >= self.settings.max_pending:
                 raise ServiceError(503, f"busy: {self._pending} queries are waiting; try again shortly")
             self._pending += 1
         try:
-            return await self._search.run(lambda engine: self._query(engine, pixels, mask, k, rerank, expand))
+            return await self._search.run(lambda engine: self._query(engine, pixels, mask, k, rerank, expand, itself))
         finally:
             with self._pending_lock:
                 self._pending -= 1
 
-    def _query(self, engine: RetrievalEngine, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool) -> QueryResult:
+    def _query(
+        self, engine: RetrievalEngine, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool,
+        itself: bytes | None,
+    ) -> QueryResult:
         start = time.perf_counter()
         features = engine.query_image_features(pixels, mask)
         extracted = time.perf_counter()
-        hits = engine.query_features(features, k, rerank=rerank, expand=expand)
+        exclude = engine.identical(itself) if itself is not None else ()
+        hits = engine.query_features(features, k, rerank=rerank, expand=expand, exclude=exclude)
         searched = time.perf_counter()
         return QueryResult(self._queries.put(features), hits, len(features), features.image_size,
                            extracted - start, searched - extracted)
