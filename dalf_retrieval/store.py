@@ -113,6 +113,7 @@ class Store:
             if name not in columns:
                 self.db.execute(f"alter table images add column {name} integer")
         self.db.execute("create index if not exists images_path on images(path)")
+        self.db.execute("create index if not exists images_label on images(label)")  # a label's images, page by page
 
     # index description -------------------------------------------------------------
     def info(self) -> dict[str, str]:
