@@ -10,9 +10,9 @@ from dalf_model.train.sampler import KeypointSample, cell_logits, sample_keypoin
 
 
 def identity_flow(height: int, width: int) -> torch.Tensor:
-    """H x W x 2 flow mapping every pixel (x, y) of A to (x, y) in B."""
-    ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
-    return torch.stack([xs, ys], dim=-1).float()
+    """H x W x 2 flow (displacements, as ``pairs`` makes them) mapping every pixel (x, y) of
+    A to (x, y) in B."""
+    return torch.zeros(height, width, 2)
 
 
 def fixed_sample(xy: list[list[float]]) -> KeypointSample:
@@ -156,3 +156,24 @@ def test_reinforce_raises_rewarded_logits_and_penalises_unrewarded_ones():
         (detector.keypoint + detector.penalty).backward()
         assert detector.mean_reward == (1.0 if rewarded else 0.0)  # both images' keypoints
         assert (logits.grad[y, x] < 0) if rewarded else (logits.grad[y, x] > 0)
+
+
+def test_rewards_read_the_flow_as_the_pair_generator_makes_it():
+    import numpy as np
+
+    from dalf_model.train.pairs import Perturbations, make_pair
+
+    source = np.random.default_rng(0).random((96, 96)).astype(np.float32)
+    pair = make_pair(source, (64, 64), 1.0, np.random.default_rng(1), Perturbations(photometric=False))
+    rows, columns = np.nonzero(pair.valid[16:48, 16:48])
+    chosen = np.random.default_rng(2).choice(len(rows), 10, replace=False)
+    ys, xs = rows[chosen] + 16, columns[chosen] + 16
+    a = torch.tensor(np.stack([xs, ys], axis=1), dtype=torch.float32)
+    b = a + torch.from_numpy(pair.flow[ys, xs])  # where the generator says A's pixels went
+    flow, valid = torch.from_numpy(pair.flow), torch.from_numpy(pair.valid)
+    descriptors = torch.eye(10)
+    reward_a, reward_b = losses.keypoint_rewards(a, b, descriptors, descriptors, flow, valid, 0.0, tau=0.5)
+    assert reward_a.tolist() == [1.0] * 10 and reward_b.tolist() == [1.0] * 10
+    moved = np.linalg.norm(pair.flow[ys, xs], axis=1) > 1.0
+    unwarped, _ = losses.keypoint_rewards(a, a, descriptors, descriptors, flow, valid, 0.0, tau=0.5)
+    assert moved.any() and (unwarped.numpy()[moved] == 0).all()  # B at A's own pixels is wrong where the warp moved them

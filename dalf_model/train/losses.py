@@ -50,7 +50,8 @@ def warp_keypoints(
 
     Args:
         xy: N x 2 (x, y) pixels of A (integer-valued; rounded to the nearest pixel).
-        flow: H x W x 2, ``flow[y, x]`` = (x, y) in B of A's pixel (x, y).
+        flow: H x W x 2 displacements (``pairs.Pair.flow``): A's pixel (x, y) lies at
+            (x, y) + ``flow[y, x]`` in B.
         valid: H x W bool, where the flow is defined.
 
     Returns:
@@ -59,7 +60,8 @@ def warp_keypoints(
     height, width = valid.shape
     column = xy[:, 0].round().long().clamp(0, width - 1)
     row = xy[:, 1].round().long().clamp(0, height - 1)
-    return flow[row, column].to(xy.dtype), valid[row, column].bool()
+    pixel = torch.stack([column, row], dim=1).to(xy.dtype)
+    return pixel + flow[row, column].to(xy.dtype), valid[row, column].bool()
 
 
 def geometric_matches(
