@@ -122,6 +122,31 @@ def extract(
         typer.echo(f"{image}: {len(features)} keypoints in {width}x{height} ({seconds:.2f} s)" + (f" -> {out}" if out else ""))
 
 
+@app.command()
+@cli_errors
+def validate(
+    images_dir: Path = typer.Argument(..., metavar="IMAGES_DIR", help="Photos to make the validation pairs from (recursively)."),
+    pairs: int = typer.Option(16, metavar="N", help="Synthetic pairs, at the hardest difficulty, the same on every run."),
+    size: int = typer.Option(256, metavar="PX", help="Side of the square crops the pairs are made of."),
+    fast: bool = typer.Option(False, help="bfloat16 fast mode (close to, not identical with, the reference)."),
+    weights: Optional[Path] = WEIGHTS,
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON object instead of text."),
+) -> None:
+    """Matching score and mean matching accuracy at 3 px of a DALF checkpoint on fixed synthetic pairs
+    (photometric change, homography, thin-plate-spline warp) of IMAGES_DIR: the figure that tells whether training helps."""
+    from dalf_model.train.validation import evaluate, validation_pairs
+
+    extractor = load_dalf(weights, precision="bfloat16" if fast else "float32")
+    start = time.perf_counter()
+    figures = evaluate(extractor.extract, validation_pairs(images_dir, pairs, (size, size)))
+    seconds = time.perf_counter() - start
+    if as_json:
+        typer.echo(json.dumps({"matching_score": round(figures.matching_score, 4), "mean_matching_accuracy": round(figures.mean_matching_accuracy, 4),
+                               "pairs": figures.pairs, "matches": figures.matches, "seconds": round(seconds, 2)}))
+    else:
+        typer.echo(f"{figures} over {figures.pairs} pairs of {size} x {size} ({figures.matches} matches, {seconds:.1f} s)")
+
+
 @app.command("bench-extract")
 @cli_errors
 def bench_extract(
