@@ -50,7 +50,7 @@ logger = logging.getLogger(__name__)
 
 Progress = Callable[[int, int, str], None]
 MethodSource = FeatureMethod | DALFExtractor | None
-COMMIT_IMAGES, COMMIT_SECONDS = 100, 1.0  # a batch of images committed together (``_Batch``)
+COMMIT_IMAGES, COMMIT_SECONDS = 100, 0.25  # a batch of images committed together (``_Batch``)
 
 
 @dataclass(frozen=True)
@@ -140,8 +140,9 @@ class _Prepared:
 @dataclass
 class _Batch:
     """Images committed together, one fsync for all: at most ``COMMIT_IMAGES`` of them, or
-    as many as ``COMMIT_SECONDS`` of reading and extraction gave, so that a crash or Ctrl-C
-    loses little work (it is redone by the next run) and never a committed image."""
+    as many as ``COMMIT_SECONDS`` of reading and extraction gave (a few DALF images: batches
+    pay off where features are given and an image costs milliseconds), so that a crash or
+    Ctrl-C loses little work (it is redone by the next run) and never a committed image."""
 
     images: list[_Prepared] = field(default_factory=list)
     keys_by_sha: dict[str, str] = field(default_factory=dict)
