@@ -163,7 +163,7 @@ class VectorIndex:
         if self.kind == "exact":
             self.index.remove_ids(ids)
             return
-        self.removed = np.union1d(self.removed, ids)
+        self.removed = np.union1d(self.removed, ids[np.isin(ids, self._id_map())])  # those held here: __len__ counts them
         positions = np.flatnonzero(np.isin(self._id_map(), self.removed)).astype(np.int64)
         batch = faiss.IDSelectorBatch(positions)
         ivf = faiss.SearchParametersIVF()

@@ -82,7 +82,7 @@ def test_vector_index(kind, tmp_path):
     loaded.add(np.array([5000]), vectors[42:43])
     assert loaded.search(vectors[42], 1)[1][0] == 5000 and len(loaded) == 2000
     loaded.remove(np.array([5000]))
-    assert 5000 not in loaded.search(vectors[42], 5)[1]
+    assert 5000 not in loaded.search(vectors[42], 5)[1] and len(loaded) == 1999  # removed from the appended part only
     empty = loaded.emptied()
     assert len(empty) == 0 and len(empty.search(vectors[0], 10)[1]) == 0
     empty.add(ids[:3], vectors[:3])
