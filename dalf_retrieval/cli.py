@@ -662,7 +662,7 @@ def demo(
     """Make a small dataset, index it, run a few queries and the DALF vs SIFT benchmark."""
     import shutil
 
-    from dalf_retrieval.benchmark import PAPER_SAMPLE, PAPER_VOCABULARY, run_benchmark
+    from dalf_retrieval.benchmark import run_benchmark
     from dalf_retrieval.benchmark.dataset import load_dataset
     from dalf_retrieval.engine import IndexConfig, RetrievalEngine
     from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset as generate

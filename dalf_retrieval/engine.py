@@ -41,7 +41,7 @@ from .rerank import DEFAULT_SHORTLIST
 from .rerank import expansion
 from .rerank import rerank as shortlist_rerank
 from .methods import DEFAULT_MAX_SIDE, ENGINE_METHODS, DALFMethod, FeatureMethod, bounded_features, make_method
-from .scan import ImageEntry, check_patterns, entry_for, label_for, mask_for, matches_pattern, scan_images
+from .scan import ImageEntry, check_patterns, entry_for, mask_for, matches_pattern, row_file, row_label, scan_images
 from .store import FORMAT_VERSION, READABLE_FORMATS, Store, decode_words, encode_words, now
 from .vector_index import SEARCH_KINDS
 from .vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH, Quantiser, sample_evenly, train_vocabulary
@@ -145,20 +145,22 @@ class _Batch:
     Ctrl-C loses little work (it is redone by the next run) and never a committed image."""
 
     images: list[_Prepared] = field(default_factory=list)
-    keys_by_sha: dict[str, str] = field(default_factory=dict)
     started: float = 0.0
 
     def add(self, prepared: _Prepared) -> None:
         if not self.images:
             self.started = time.monotonic()
         self.images.append(prepared)
-        self.keys_by_sha[prepared.sha] = prepared.entry.key
+
+    def key_of(self, sha: str) -> str | None:
+        """The key of the image in the batch with this content, if any."""
+        return next((p.entry.key for p in self.images if p.sha == sha), None)
 
     def full(self) -> bool:
         return len(self.images) >= COMMIT_IMAGES or (bool(self.images) and time.monotonic() - self.started >= COMMIT_SECONDS)
 
     def take(self) -> list[_Prepared]:
-        images, self.images, self.keys_by_sha = self.images, [], {}
+        images, self.images = self.images, []
         return images
 
 
@@ -180,11 +182,6 @@ def skip_reason(err: BaseException, path: str | os.PathLike) -> str:
         return str(err).removeprefix(f"{path}: ")
     detail = str(err).strip().splitlines()[0] if str(err).strip() else "no details"  # out of memory, a torch or OpenCV failure
     return f"extraction failed ({type(err).__name__}: {detail[:200]})"
-
-
-def _label(row: dict) -> str:
-    """A row's label; rows of images at the root of older indexes recorded "" (``label_for``)."""
-    return row["label"] or label_for(row["path"])
 
 
 # index_info values are text; these are numbers (the configuration's, by its fields' types)
@@ -548,7 +545,7 @@ class RetrievalEngine:
 
     def removed(self) -> list[RemovedImage]:
         """The files removed on purpose, by root and key."""
-        return [RemovedImage(r["path"], os.path.join(r["root"], r["path"]), r["at"]) for r in self.store.exclusions()]
+        return [RemovedImage(r["path"], row_file(r), r["at"]) for r in self.store.exclusions()]
 
     def _image_at(self, root: str, key: str) -> list[dict]:
         row = self.store.image(root, key)
@@ -623,8 +620,8 @@ class RetrievalEngine:
         return True, stat, sha
 
     def record_skipped(self, skipped: dict[str, str], root: str | os.PathLike) -> None:
-        """Record images (key -> reason) that could not be indexed, as ``add`` records its
-        own; for extraction that failed elsewhere."""
+        """Record images (key -> reason) that could not be indexed: ``add``'s own, and
+        those whose extraction failed elsewhere (``distributed``)."""
         self._writable()
         base = Path(os.path.abspath(root))
         for key, reason in skipped.items():
@@ -645,8 +642,7 @@ class RetrievalEngine:
                     report.unchanged.append(entry.key)
                 elif outcome is not None:
                     report.skipped[entry.key] = outcome
-                    self.store.record_skip(str(root), entry.key, outcome)
-                    logger.warning("%s: skipped: %s", entry.path, outcome)
+                    self.record_skipped({entry.key: outcome}, root)
                 if batch.full():
                     report.added += self._commit(batch, str(root))
                 if progress:
@@ -679,8 +675,8 @@ class RetrievalEngine:
         twin = self.store.image_with_sha(sha)
         if twin is not None and (existing is None or twin["id"] != existing["id"]):
             return f"duplicate of {twin['path']}"
-        if sha in batch.keys_by_sha:
-            return f"duplicate of {batch.keys_by_sha[sha]}"
+        if batch.key_of(sha) is not None:
+            return f"duplicate of {batch.key_of(sha)}"
         try:
             if features is None:
                 features = self._extract(load_image(entry.path), entry.mask)
@@ -807,14 +803,17 @@ class RetrievalEngine:
         absolute or its resolved path) or a byte-identical copy (the same sha256; given
         ``bytes``, such as an upload, only that). Re-encoded or resized copies are others."""
         if isinstance(image, bytes):
-            return {r["id"] for r in [self.store.image_with_sha(hashlib.sha256(image).hexdigest())] if r}
+            return self._ids_with_sha(hashlib.sha256(image).hexdigest())
         paths = {Path(os.path.abspath(image)), Path(os.path.realpath(image))}
         ids = {r["id"] for path in paths for r in self._named(path, self._image_at, lambda key: [])}
         try:
-            twin = self.store.image_with_sha(file_sha256(Path(image)))
-        except OSError:
-            twin = None  # unreadable: the query itself reports it
-        return ids | ({twin["id"]} if twin else set())
+            return ids | self._ids_with_sha(file_sha256(Path(image)))
+        except OSError:  # unreadable: the query itself reports it
+            return ids
+
+    def _ids_with_sha(self, sha256: str) -> set[int]:
+        twin = self.store.image_with_sha(sha256)
+        return set() if twin is None else {twin["id"]}
 
     def query_image_features(
         self, image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None = None
@@ -873,7 +872,7 @@ class RetrievalEngine:
                 head = self._expanded(features, vector, anchors, head, verified, rows, rerank, load, exclude)
             found = [(image_id, score) for image_id, score, _ in head] + [f for f in found[rerank:] if f[0] not in verified]
         return [
-            Hit(i, rows[i]["path"], _label(rows[i]), score, rank, verified.get(i), str(Path(rows[i]["root"], rows[i]["path"])))
+            Hit(i, rows[i]["path"], row_label(rows[i]), score, rank, verified.get(i), row_file(rows[i]))
             for rank, (i, score) in enumerate(found[:k], 1)
         ]
 
@@ -945,7 +944,7 @@ class RetrievalEngine:
         """Every indexed image, by id, read page by page (memory does not grow with the index)."""
         for r in self.store.iter_images():
             yield IndexedImage(
-                r["id"], r["path"], os.path.join(r["root"], r["path"]), _label(r), r["n_keypoints"], r["width"], r["height"], r["indexed_at"],
+                r["id"], r["path"], row_file(r), row_label(r), r["n_keypoints"], r["width"], r["height"], r["indexed_at"],
             )
 
     def close(self) -> None:

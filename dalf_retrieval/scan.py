@@ -43,6 +43,16 @@ def label_for(key: str) -> str:
     return folder or name
 
 
+def row_label(row: dict) -> str:
+    """An indexed row's label: rows of images at the root of older indexes recorded ""."""
+    return row["label"] or label_for(row["path"])
+
+
+def row_file(row: dict) -> str:
+    """An indexed (or removed) row's file: its collection root joined with its key."""
+    return os.path.join(row["root"], row["path"])
+
+
 def matches_pattern(key: str, patterns: Sequence[str]) -> bool:
     """Whether the image keyed ``key`` is left out by one of the glob ``patterns``: a pattern
     without "/" matches any one file or folder name on the way (``*.tif``, ``thumbs``); one

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from dalf_model import Features
-from dalf_model.train.pairs import Pair, Perturbations, make_pair
+from dalf_model.train.pairs import Perturbations, make_pair
 from dalf_model.train.validation import evaluate, mutual_nearest, pair_counts, validation_pairs
 
 from conftest import SHARED, require

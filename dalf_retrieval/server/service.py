@@ -39,7 +39,7 @@ from ..directory import DB_FILE, index_exists, index_state
 from ..engine import Hit, IndexConfig, RetrievalEngine
 from ..methods import DALFMethod, FeatureMethod, make_method
 from ..rerank import verified_matches
-from ..scan import IMAGE_SUFFIXES, is_mask, label_for, scan_images
+from ..scan import IMAGE_SUFFIXES, is_mask, row_file, row_label, scan_images
 from .errors import ServiceError
 from .security import inside, safe_folder
 from .settings import ServerSettings
@@ -399,8 +399,7 @@ class RetrievalService:
 def _described(row: dict) -> dict:
     """An image row as the API shows it."""
     return {
-        "id": row["id"], "path": row["path"], "absolute_path": str(Path(row["root"], row["path"])),
-        "label": row["label"] or label_for(row["path"]),  # "" in older indexes' root images
+        "id": row["id"], "path": row["path"], "absolute_path": row_file(row), "label": row_label(row),
         "width": row["width"], "height": row["height"], "keypoints": row["n_keypoints"], "indexed_at": row["indexed_at"],
     }
 
