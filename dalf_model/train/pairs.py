@@ -351,12 +351,16 @@ class SyntheticPairs(IterableDataset):
     def __len__(self) -> int:
         return max(self.total_steps - self.start_step, 0)
 
-    def batch(self, step: int) -> PairBatch:
-        """The batch of a training step, at that step's difficulty."""
+    def pairs(self, step: int) -> list[Pair]:
+        """The pairs of a training step, at that step's difficulty."""
         rng = np.random.default_rng([self.seed, step])
         difficulty = difficulty_at(step, self.total_steps, self.start_difficulty)
         chosen = rng.integers(0, len(self.sources), self.batch_size)
-        pairs = [make_pair(self.sources[i], self.size, difficulty, rng, self.limits) for i in chosen]
+        return [make_pair(self.sources[i], self.size, difficulty, rng, self.limits) for i in chosen]
+
+    def batch(self, step: int) -> PairBatch:
+        """The pairs of a training step as one batch of tensors."""
+        pairs = self.pairs(step)
         return PairBatch(
             torch.from_numpy(np.stack([p.a for p in pairs]))[:, None],
             torch.from_numpy(np.stack([p.b for p in pairs]))[:, None],

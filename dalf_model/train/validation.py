@@ -19,6 +19,7 @@ import torch
 
 from dalf_model import Features
 
+from .losses import warp_keypoints
 from .pairs import Pair, SyntheticPairs, TrainingDataError
 
 THRESHOLD = 3.0  # pixels, the paper's MMA@3
@@ -44,8 +45,7 @@ def validation_pairs(folder: str | os.PathLike, count: int = 16, size: tuple[int
     if count < 1 or min(size) < 32:
         raise TrainingDataError(f"validation needs at least one pair of at least 32 x 32 pixels, got {count} of {size[1]} x {size[0]}")
     source = SyntheticPairs(folder, total_steps=1, size=size, batch_size=count, seed=VALIDATION_SEED, start_difficulty=1.0)
-    batch = source.batch(0)
-    return [Pair(a[0].numpy(), b[0].numpy(), flow.numpy(), valid.numpy()) for a, b, flow, valid in zip(*batch)]
+    return source.pairs(0)
 
 
 def mutual_nearest(descriptors_a: np.ndarray, descriptors_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -60,11 +60,8 @@ def mutual_nearest(descriptors_a: np.ndarray, descriptors_b: np.ndarray) -> tupl
 
 def pair_counts(features_a: Features, features_b: Features, pair: Pair, threshold: float = THRESHOLD) -> tuple[int, int, int]:
     """(correct matches, matches, A keypoints that land inside B) of one pair."""
-    height, width = pair.valid.shape
-    columns = np.clip(np.round(features_a.keypoints[:, 0]).astype(int), 0, width - 1)
-    rows = np.clip(np.round(features_a.keypoints[:, 1]).astype(int), 0, height - 1)
-    truth = np.stack([columns, rows], axis=1) + pair.flow[rows, columns]
-    inside = pair.valid[rows, columns]
+    truth, inside = (t.numpy() for t in warp_keypoints(
+        torch.from_numpy(features_a.keypoints), torch.from_numpy(pair.flow), torch.from_numpy(pair.valid)))
     index_a, index_b = mutual_nearest(features_a.descriptors, features_b.descriptors)
     error = np.linalg.norm(truth[index_a] - features_b.keypoints[index_b], axis=1)
     correct = int(np.count_nonzero(inside[index_a] & (error <= threshold)))

@@ -27,6 +27,7 @@ from ..engine import IndexConfig, RetrievalEngine
 from ..errors import RetrievalError
 from ..rerank import DEFAULT_SHORTLIST
 from ..samples import make_sample_collection
+from ..scan import row_file
 
 HOST = "127.0.0.1"  # never anything else: the load goes to this machine only
 SAMPLE_SIZE = (640, 480)
@@ -81,7 +82,7 @@ def query_photos(index_dir: Path, most: int = 32) -> tuple[list[tuple[str, bytes
     chosen = rows[:: max(1, len(rows) // most)][:most]
     photos = []
     for row in chosen:
-        path = Path(row["root"], row["path"])
+        path = Path(row_file(row))
         try:
             photos.append((path.name, path.read_bytes()))
         except OSError:

@@ -271,7 +271,7 @@ class RetrievalService:
         def job(engine: RetrievalEngine) -> bytes:
             row = self._row(engine, image_id)
             try:
-                return self.thumbnails.get(Path(row["root"], row["path"]), size)
+                return self.thumbnails.get(Path(row_file(row)), size)
             except FileNotFoundError:
                 raise ServiceError(404, f"{row['path']}: the file is no longer there") from None
 
@@ -391,7 +391,7 @@ class RetrievalService:
 
         def job(engine: RetrievalEngine) -> dict:
             row = self._row(engine, image_id)
-            return {"removed": engine.remove([Path(row["root"], row["path"])])}
+            return {"removed": engine.remove([row_file(row)])}
 
         return await self._write(job)
 
