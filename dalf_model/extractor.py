@@ -222,13 +222,14 @@ def load_dalf(
 ) -> DALFExtractor:
     """Build the network, load the released weights and wrap them in an extractor.
 
-    Weights resolve as ``weights`` > $DALF_WEIGHTS > user cache > checked download; pass
-    ``sha256=None`` to load a checkpoint you trained yourself.
+    Weights resolve as ``weights`` > $DALF_WEIGHTS > user cache > checked download; a
+    checkpoint written by training loads as it is, and ``sha256=None`` skips the check of
+    any other file.
     """
     path = resolve_weights(weights, sha256=sha256)
     network = DALF()
     load_state(network, path)
-    checksum = sha256 if sha256 is not None else file_sha256(path)  # resolve_weights verified it
+    checksum = file_sha256(path)  # the released one's or a trained one's: what indexes record
     return DALFExtractor(
         network, precision=precision, max_side=max_side, device=device, weights_sha256=checksum
     )

@@ -3,8 +3,10 @@
 Resolution order: an explicit path, then the ``DALF_WEIGHTS`` environment variable, then
 the user cache directory (``DALF_CACHE_DIR`` or ``$XDG_CACHE_HOME/dalf_retrieval`` or
 ``~/.cache/dalf_retrieval``), then a download from the official URL. Every file is checked
-against the official sha256 before use unless the caller passes ``sha256=None`` (for
-weights it trained itself).
+against the official sha256 before use unless the caller passes ``sha256=None``, or it is a
+checkpoint ``dalf-retrieve train`` wrote: those carry their training state beside the
+weights (``TRAINING_CHECKPOINT_KEY``) and are checked by their zip records' CRCs and the
+strict load instead.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ WEIGHTS_SHA256 = "ffe8160a64a3f33b267e5a7d5a0390ab1703674305cda7626c4fce8fbcae29
 ENV_WEIGHTS = "DALF_WEIGHTS"
 ENV_CACHE_DIR = "DALF_CACHE_DIR"
 DOWNLOAD_TIMEOUT_S = 30
+TRAINING_CHECKPOINT_KEY = "dalf_training_checkpoint"  # its value: the checkpoint format version
 
 
 def cache_dir() -> Path:
@@ -55,7 +58,7 @@ def verify(path: Path, sha256: str | None) -> Path:
         raise WeightsError(f"{path}: weights file not found")
     if sha256 is not None:
         actual = file_sha256(path)
-        if actual != sha256:
+        if actual != sha256 and not is_training_checkpoint(path):
             raise WeightsError(
                 f"{path}: sha256 {actual[:12]}... does not match the DALF weights ({sha256[:12]}...); "
                 "refusing to load it"
@@ -107,11 +110,27 @@ def resolve_weights(
     return download(url, cached, sha256)
 
 
-def load_state(model: nn.Module, path: Path) -> None:
-    """Load a plain state dict (``weights_only=True``) strictly into ``model``."""
+def read_checkpoint(path: Path) -> dict:
+    """The file's contents (``weights_only=True``): a plain state dict like the released
+    weights, or a training checkpoint whose ``"model"`` is one."""
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def is_training_checkpoint(path: Path) -> bool:
+    """Whether ``path`` is a checkpoint written by the training code."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        model.load_state_dict(state, strict=True)
-    except (RuntimeError, OSError, ValueError, KeyError, EOFError, pickle.UnpicklingError) as err:
+        contents = read_checkpoint(path)
+        return isinstance(contents, dict) and TRAINING_CHECKPOINT_KEY in contents
+    except Exception:  # noqa: BLE001 - anything unreadable is simply not one
+        return False
+
+
+def load_state(model: nn.Module, path: Path) -> None:
+    """Load the weights of a plain state dict or a training checkpoint strictly into ``model``."""
+    try:
+        state = read_checkpoint(path)
+        trained = isinstance(state, dict) and TRAINING_CHECKPOINT_KEY in state
+        model.load_state_dict(state["model"] if trained else state, strict=True)
+    except (RuntimeError, OSError, ValueError, KeyError, TypeError, AttributeError, EOFError, pickle.UnpicklingError) as err:
         first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise WeightsError(f"{path}: not a DALF checkpoint ({first_line})") from None
