@@ -162,29 +162,38 @@ def descriptor_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.sqrt((2.0 - 2.0 * similarity).clamp(min=1e-6))
 
 
-def descriptor_loss(a: torch.Tensor, b: torch.Tensor, margin: float = MARGIN) -> torch.Tensor:
+def descriptor_loss(
+    a: torch.Tensor, b: torch.Tensor, margin: float = MARGIN, not_negative: torch.Tensor | None = None
+) -> torch.Tensor:
     """HardNet's hard-negative margin ranking loss over corresponding rows of a and b.
 
     For each positive pair (a_i, b_i) the hardest negative is the closest non-matching
     descriptor in row i or column i of the distance matrix; the loss is
-    ``mean(relu(margin + d_pos - d_neg))``. With fewer than two pairs there are no
-    negatives and the loss is zero.
+    ``mean(relu(margin + d_pos - d_neg))``. ``not_negative`` (N x N bool) marks further
+    pairs that may not serve as negatives, such as keypoints a pixel or two apart, whose
+    patches are nearly the same. With fewer than two pairs there are no negatives and the
+    loss is zero.
     """
     if a.shape[0] < 2:
         return (a.sum() + b.sum()) * 0.0
     distance = descriptor_distances(a, b)
     positive = distance.diagonal()
-    negatives = distance + 4.0 * torch.eye(distance.shape[0], dtype=distance.dtype, device=distance.device)
+    excluded = torch.eye(distance.shape[0], dtype=torch.bool, device=distance.device)
+    if not_negative is not None:
+        excluded = excluded | not_negative
+    negatives = distance + 4.0 * excluded.to(distance.dtype)  # 4 > any distance of unit vectors
     hardest = torch.minimum(negatives.min(dim=1).values, negatives.min(dim=0).values)
     return F.relu(margin + positive - hardest).mean()
 
 
 def combined_descriptor_loss(
-    pairs: Sequence[tuple[torch.Tensor, torch.Tensor]], margin: float = MARGIN
+    pairs: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    margin: float = MARGIN,
+    not_negative: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``L_d``: the ranking loss summed over (A, B) descriptor pairs, e.g. the distinct,
     invariant and fused descriptors of the same corresponding keypoints."""
-    return torch.stack([descriptor_loss(a, b, margin) for a, b in pairs]).sum()
+    return torch.stack([descriptor_loss(a, b, margin, not_negative) for a, b in pairs]).sum()
 
 
 def total_loss(detector: DetectorLoss, descriptor: torch.Tensor, lam: float = LAMBDA) -> torch.Tensor:
