@@ -1,5 +1,8 @@
-"""Training DALF (issue #12): synthetic pairs, detector sampling and the loss terms.
+"""Training DALF: synthetic pairs (``pairs``), keypoint sampling (``sampler``), the loss
+terms (``losses``), the forward pass of a batch (``objective``), the loop with its stages,
+checkpoints and resumption (``trainer``, ``checkpoint``) and the validation figure
+(``validation``).
 
-Submodules are imported explicitly (``from dalf_model.train.pairs import ...``), so that
+Submodules are imported explicitly (``from dalf_model.train.trainer import Trainer``), so that
 importing one piece of the training code does not pull in the others.
 """

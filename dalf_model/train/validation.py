@@ -34,9 +34,22 @@ class MatchingFigures:
     mean_matching_accuracy: float
     pairs: int
     matches: int  # mutual nearest neighbours, over all pairs
+    scores: tuple[float, ...] = ()  # MS of each pair
+    accuracies: tuple[float, ...] = ()  # MMA of each pair
 
     def __str__(self) -> str:
         return f"MS {self.matching_score:.3f}  MMA@{THRESHOLD:g}px {self.mean_matching_accuracy:.3f}"
+
+
+def paired_change(before: list[float], after: list[float]) -> tuple[float, float]:
+    """Mean change of a per-pair figure between two checkpoints on the same pairs, and its
+    standard error: the noise against which a change of MS or MMA is judged (pairs vary far
+    more among themselves than one pair does between two close checkpoints)."""
+    change = np.asarray(after, np.float64) - np.asarray(before, np.float64)
+    if len(change) == 0 or len(change) != len(before):
+        raise ValueError("the two figures must come from the same pairs")
+    error = change.std(ddof=1) / np.sqrt(len(change)) if len(change) > 1 else float("nan")
+    return float(change.mean()), float(error)
 
 
 def validation_pairs(folder: str | os.PathLike, count: int = 16, size: tuple[int, int] = (256, 256)) -> list[Pair]:
@@ -77,4 +90,4 @@ def evaluate(extract, pairs: list[Pair], threshold: float = THRESHOLD) -> Matchi
         scores.append(correct / visible if visible else 0.0)
         accuracies.append(correct / found if found else 0.0)
         matches += found
-    return MatchingFigures(float(np.mean(scores)), float(np.mean(accuracies)), len(pairs), matches)
+    return MatchingFigures(float(np.mean(scores)), float(np.mean(accuracies)), len(pairs), matches, tuple(scores), tuple(accuracies))
