@@ -10,6 +10,7 @@ import functools
 import json
 import logging
 import os
+import signal
 import sys
 import time
 import traceback
@@ -145,6 +146,113 @@ def validate(
                                "pairs": figures.pairs, "matches": figures.matches, "seconds": round(seconds, 2)}))
     else:
         typer.echo(f"{figures} over {figures.pairs} pairs of {size} x {size} ({figures.matches} matches, {seconds:.1f} s)")
+
+
+@app.command()
+@cli_errors
+def train(
+    images_dir: Path = typer.Argument(..., metavar="IMAGES_DIR", help="Photos to train on (recursively); no labels needed."),
+    out: Path = typer.Option(..., "--out", metavar="PATH", help="Checkpoint file, saved periodically and at the end; loads with --weights."),
+    init: str = typer.Option("released", metavar="FROM", help="released: fine-tune the released weights (or --weights); scratch: random weights."),
+    stage: str = typer.Option("both", metavar="STAGE", help="1: the backbone; 2: heat-map decoder, warper, polar HardNet, fusion; both: 1 for the first half of the steps, then 2."),
+    steps: int = typer.Option(1000, metavar="N", help="Training steps."),
+    batch: int = typer.Option(4, metavar="B", help="Synthetic pairs per step."),
+    size: int = typer.Option(256, metavar="PX", help="Side of the square training and validation crops."),
+    lr: Optional[float] = typer.Option(None, metavar="X", help="Adam learning rate (default: 1e-5 from released weights, 1e-4 from scratch)."),
+    freeze_batchnorm: Optional[bool] = typer.Option(None, "--freeze-batchnorm/--update-batchnorm", help="Keep the BatchNorm statistics as loaded (default when fine-tuning), or update them (default from scratch)."),
+    device: str = typer.Option("auto", metavar="DEVICE", help="auto (the GPU when there is one), cpu or cuda."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run saved in --out, with the settings it started with."),
+    checkpoint_every: int = typer.Option(100, metavar="N", help="Save the checkpoint every N steps (0: at the end only)."),
+    validate_every: int = typer.Option(100, metavar="N", help="Print the validation figure every N steps (0: before and after only)."),
+    validation_pairs: int = typer.Option(16, metavar="N", help="Fixed synthetic validation pairs."),
+    validation_dir: Optional[Path] = typer.Option(None, metavar="DIR", help="Photos for the validation pairs (default: IMAGES_DIR)."),
+    workers: int = typer.Option(0, metavar="N", help="Processes making pairs ahead of training (0: in the training loop)."),
+    seed: int = typer.Option(0, metavar="N", help="Seed of the pairs, keypoint draws and dropout."),
+    weights: Optional[Path] = WEIGHTS,
+) -> None:
+    """Train or fine-tune DALF on synthetic deformations of IMAGES_DIR (photometric change, homography, thin-plate spline):
+    REINFORCE for the detector, the hard-negative ranking loss for the descriptors, in two stages.
+
+    The progress bar shows the loss terms; the validation figure (MS and MMA at 3 px, as 'validate' prints) comes
+    before, every --validate-every steps and after. Ctrl-C stops after the current step and saves; --resume goes on."""
+    from dalf_model.train.trainer import Trainer, TrainingConfig
+
+    options = {"device": device, "validation_images": validation_dir, "workers": workers}
+    if resume:
+        trainer = Trainer.resume(images_dir, out, **options)
+    else:
+        if out.exists():
+            raise DALFError(f"{out}: already exists; --resume continues that run, or choose another --out")
+        config = TrainingConfig(steps=steps, batch=batch, size=size, stages=stage, init=init, learning_rate=lr, freeze_batchnorm=freeze_batchnorm, seed=seed,
+                                checkpoint_every=checkpoint_every, validate_every=validate_every, validation_pairs=validation_pairs)
+        trainer = Trainer.start(images_dir, out, config, weights=weights, **options)
+    config = trainer.config
+    if trainer.done:
+        typer.echo(f"{out}: all {config.steps} steps of this run are done; " + _validation_change(trainer.state.history[0], trainer.state.history[-1]))
+        return
+    console.print(f"training on {trainer.device.type}: {config.steps} steps of {config.batch} pairs of {config.size} x {config.size}, "
+                  f"stage {config.stages}, from {config.init}, lr {config.lr:g}, BatchNorm statistics {'frozen' if config.frozen_batchnorm else 'updated'}" + (f", resuming at step {trainer.state.step}" if resume else ""),
+                  highlight=False, soft_wrap=True)
+    bar = Progress(TextColumn("stage {task.fields[stage]}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[losses]}"),
+                   TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+    task = bar.add_task("train", total=config.steps, completed=trainer.state.step, stage=config.stage_at(trainer.state.step), losses="")
+
+    def show_step(report) -> None:
+        terms = report.losses
+        bar.update(task, completed=report.step, stage=report.stage,
+                   losses=f"L_k {terms.keypoint:+.4f}  L_p {terms.penalty:+.5f}  L_d {terms.descriptor:.3f}  reward {terms.reward:.2f}  {report.seconds:.1f} s/step")
+
+    def show_validation(step: int, figures) -> None:
+        bar.console.print(f"step {step}: {figures} ({figures.matches} matches on {figures.pairs} validation pairs)", highlight=False, soft_wrap=True)
+
+    stop = _StopRequest()
+    with bar, stop.installed():
+        result = trainer.run(show_step, show_validation, stop.requested)
+    timing = ", ".join(f"stage {stage} {result.median_step_seconds(stage):.2f}" for stage in sorted(result.step_seconds))
+    typer.echo(f"{result.steps_done}/{result.total_steps} steps" + (f", median s/step on {trainer.device.type}: {timing}" if timing else "")
+               + f"; checkpoint {result.checkpoint}")
+    typer.echo(_validation_change(result.history[0], result.history[-1]))
+    if result.stopped:
+        console.print(f"[yellow]stopped[/yellow] at step {result.steps_done}; the checkpoint is saved, --resume goes on", soft_wrap=True)
+        raise typer.Exit(130)
+
+
+def _validation_change(first: dict, last: dict) -> str:
+    """The validation figures at two steps of a run, with the paired change over the pairs."""
+    from dalf_model.train.validation import paired_change
+
+    parts = []
+    for name, key, per_pair in (("MS", "matching_score", "scores"), ("MMA@3px", "mean_matching_accuracy", "accuracies")):
+        text = f"{name} {first[key]:.3f} -> {last[key]:.3f}"
+        if last["step"] != first["step"]:
+            change, error = paired_change(first[per_pair], last[per_pair])
+            text += f" ({change:+.3f} +- {error:.3f} over the pairs)"
+        parts.append(text)
+    return f"validation, step {first['step']} -> {last['step']}: " + ", ".join(parts)
+
+
+class _StopRequest:
+    """The first Ctrl-C asks a long job to stop at its next safe point; a second one
+    interrupts at once."""
+
+    def __init__(self) -> None:
+        self._asked = False
+
+    def requested(self) -> bool:
+        return self._asked
+
+    @contextlib.contextmanager
+    def installed(self):
+        def ask(signum, frame) -> None:
+            self._asked = True
+            signal.signal(signal.SIGINT, previous)
+            console.print("[yellow]stopping after this step[/yellow] (Ctrl-C again to abort at once)")
+
+        previous = signal.signal(signal.SIGINT, ask)
+        try:
+            yield self
+        finally:
+            signal.signal(signal.SIGINT, previous)
 
 
 @app.command("bench-extract")
