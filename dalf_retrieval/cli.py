@@ -131,21 +131,36 @@ def validate(
     size: int = typer.Option(256, metavar="PX", help="Side of the square crops the pairs are made of."),
     fast: bool = typer.Option(False, help="bfloat16 fast mode (close to, not identical with, the reference)."),
     weights: Optional[Path] = WEIGHTS,
+    against: Optional[str] = typer.Option(None, metavar="PATH", help="Also run this checkpoint ('released': the released weights) on the same pairs and print the change, pair by pair."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON object instead of text."),
 ) -> None:
     """Matching score and mean matching accuracy at 3 px of a DALF checkpoint on fixed synthetic pairs
     (photometric change, homography, thin-plate-spline warp) of IMAGES_DIR: the figure that tells whether training helps."""
-    from dalf_model.train.validation import evaluate, validation_pairs
+    from dalf_model.train.validation import evaluate, paired_change, validation_pairs
 
-    extractor = load_dalf(weights, precision="bfloat16" if fast else "float32")
+    precision = "bfloat16" if fast else "float32"
+    extractor = load_dalf(weights, precision=precision)
     start = time.perf_counter()
-    figures = evaluate(extractor.extract, validation_pairs(images_dir, pairs, (size, size)))
+    chosen = validation_pairs(images_dir, pairs, (size, size))
+    figures = evaluate(extractor.extract, chosen)
     seconds = time.perf_counter() - start
+    other = None
+    if against is not None:
+        other = evaluate(load_dalf(None if against == "released" else Path(against), precision=precision).extract, chosen).as_dict()
     if as_json:
-        typer.echo(json.dumps({"matching_score": round(figures.matching_score, 4), "mean_matching_accuracy": round(figures.mean_matching_accuracy, 4),
-                               "pairs": figures.pairs, "matches": figures.matches, "seconds": round(seconds, 2)}))
+        summary = {"matching_score": round(figures.matching_score, 4), "mean_matching_accuracy": round(figures.mean_matching_accuracy, 4),
+                   "pairs": figures.pairs, "matches": figures.matches, "seconds": round(seconds, 2)}
+        if other is not None:
+            summary["against"] = {"weights": against, "matching_score": round(other["matching_score"], 4),
+                                  "mean_matching_accuracy": round(other["mean_matching_accuracy"], 4)}
+            for key, per_pair in (("matching_score", "scores"), ("mean_matching_accuracy", "accuracies")):
+                change, error = paired_change(other[per_pair], figures.as_dict()[per_pair])
+                summary["against"][f"{key}_change"] = {"mean": round(change, 4), "standard_error": round(error, 4)}
+        typer.echo(json.dumps(summary))
     else:
         typer.echo(f"{figures} over {figures.pairs} pairs of {size} x {size} ({figures.matches} matches, {seconds:.1f} s)")
+        if other is not None:
+            typer.echo(f"against {against}: " + _figures_change(other, figures.as_dict()))
 
 
 @app.command()
@@ -217,18 +232,23 @@ def train(
         raise typer.Exit(130)
 
 
-def _validation_change(first: dict, last: dict) -> str:
-    """The validation figures at two steps of a run, with the paired change over the pairs."""
+def _figures_change(before: dict, after: dict) -> str:
+    """Two validation figures (``MatchingFigures.as_dict``) of the same pairs, with the mean
+    change pair by pair and its standard error."""
     from dalf_model.train.validation import paired_change
 
     parts = []
     for name, key, per_pair in (("MS", "matching_score", "scores"), ("MMA@3px", "mean_matching_accuracy", "accuracies")):
-        text = f"{name} {first[key]:.3f} -> {last[key]:.3f}"
-        if last["step"] != first["step"]:
-            change, error = paired_change(first[per_pair], last[per_pair])
-            text += f" ({change:+.3f} +- {error:.3f} over the pairs)"
-        parts.append(text)
-    return f"validation, step {first['step']} -> {last['step']}: " + ", ".join(parts)
+        change, error = paired_change(before[per_pair], after[per_pair])
+        parts.append(f"{name} {before[key]:.3f} -> {after[key]:.3f} ({change:+.3f} +- {error:.3f} over the pairs)")
+    return ", ".join(parts)
+
+
+def _validation_change(first: dict, last: dict) -> str:
+    """The validation figures at the first and last recorded steps of a run."""
+    if first["step"] == last["step"]:
+        return f"validation, step {last['step']}: MS {last['matching_score']:.3f}, MMA@3px {last['mean_matching_accuracy']:.3f}"
+    return f"validation, step {first['step']} -> {last['step']}: " + _figures_change(first, last)
 
 
 class _StopRequest:

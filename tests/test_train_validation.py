@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from dalf_model import Features
 from dalf_model.train.pairs import Perturbations, make_pair
-from dalf_model.train.validation import evaluate, mutual_nearest, pair_counts, validation_pairs
+from dalf_model.train.validation import evaluate, mutual_nearest, paired_change, pair_counts, validation_pairs
 
 from conftest import SHARED, require
 
@@ -75,5 +76,15 @@ def test_validate_command(weights_path, tmp_path):
     assert result.exit_code == 0, result.output
     figures = json.loads(result.output)
     assert figures["pairs"] == 2 and 0 < figures["mean_matching_accuracy"] <= 1 and 0 <= figures["matching_score"] <= 1
+    same = runner.invoke(app, ["validate", str(tmp_path / "photos"), "--pairs", "2", "--size", "96", "--against", "released"])
+    assert same.exit_code == 0, same.output  # the released weights against themselves: no change at all
+    assert "against released: MS " in same.output and "(+0.000 +- 0.000 over the pairs)" in same.output
     empty = runner.invoke(app, ["validate", str(tmp_path / "nothing")])
     assert empty.exit_code == 1 and "nothing: not a folder of training images" in empty.output
+
+
+def test_paired_change_is_the_mean_change_with_its_standard_error():
+    change, error = paired_change([0.5, 0.6, 0.7, 0.4], [0.6, 0.6, 0.9, 0.5])
+    assert change == pytest.approx(0.1) and error == pytest.approx(np.std([0.1, 0.0, 0.2, 0.1], ddof=1) / 2)
+    with pytest.raises(ValueError, match="same pairs"):
+        paired_change([0.5], [0.5, 0.6])

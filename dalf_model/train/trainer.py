@@ -311,8 +311,6 @@ class Trainer:
 
     def _record_validation(self, on_validation: Callable[[int, MatchingFigures], None] | None) -> None:
         figures = self.validate()
-        self.state.history.append({"step": self.state.step, "matching_score": figures.matching_score,
-                                   "mean_matching_accuracy": figures.mean_matching_accuracy, "matches": figures.matches,
-                                   "scores": list(figures.scores), "accuracies": list(figures.accuracies)})
+        self.state.history.append({"step": self.state.step, **figures.as_dict()})
         if on_validation is not None:
             on_validation(self.state.step, figures)

@@ -40,6 +40,11 @@ class MatchingFigures:
     def __str__(self) -> str:
         return f"MS {self.matching_score:.3f}  MMA@{THRESHOLD:g}px {self.mean_matching_accuracy:.3f}"
 
+    def as_dict(self) -> dict:
+        """Plain values (for JSON and checkpoints); the per-pair lists as ``scores`` and ``accuracies``."""
+        return {"matching_score": self.matching_score, "mean_matching_accuracy": self.mean_matching_accuracy,
+                "pairs": self.pairs, "matches": self.matches, "scores": list(self.scores), "accuracies": list(self.accuracies)}
+
 
 def paired_change(before: list[float], after: list[float]) -> tuple[float, float]:
     """Mean change of a per-pair figure between two checkpoints on the same pairs, and its
