@@ -160,3 +160,13 @@ def test_fine_tuning_keeps_the_released_detector_working(photos, tmp_path, weigh
     Trainer.start(photos, out, TrainingConfig(steps=4, **TINY), weights=weights_path, device="cpu").run()
     image = np.asarray(cv2.imread(str(photos / "china.png")))[:, :, ::-1]
     assert len(load_dalf(out).extract(image)) > 0.8 * len(load_dalf(weights_path).extract(image))
+
+
+def test_pair_workers_feed_the_same_steps(photos, tmp_path):
+    """Pairs made in worker processes are those of the same steps made in the loop, so the
+    weights come out the same."""
+    config = TrainingConfig(steps=3, stages="1", init="scratch", learning_rate=1e-3, **TINY)
+    for workers in (0, 2):
+        Trainer.start(photos, tmp_path / f"w{workers}.pth", config, device="cpu", workers=workers).run()
+    in_loop, from_workers = (load_checkpoint(tmp_path / f"w{n}.pth")[0] for n in (0, 2))
+    assert all(torch.allclose(in_loop[name].float(), from_workers[name].float(), atol=1e-6) for name in in_loop)
