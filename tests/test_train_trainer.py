@@ -151,6 +151,8 @@ def test_clear_errors(photos, tmp_path, weights_path):
         Trainer.resume(photos, tmp_path / "absent.pth")
     with pytest.raises(WeightsError, match="not a training checkpoint"):
         load_checkpoint(weights_path)
+    with pytest.raises(TrainingError, match="cannot write a checkpoint there"):
+        Trainer.start(photos, tmp_path, TrainingConfig(init="scratch", **TINY), device="cpu")  # a folder, not a file
 
 
 def test_fine_tuning_keeps_the_released_detector_working(photos, tmp_path, weights_path):

@@ -31,7 +31,6 @@ class TrainingState:
     optimizer: dict | None = None  # the optimizer's state dict, for the stage it belongs to
     optimizer_stage: int | None = None
     history: list[dict] = field(default_factory=list)  # validation figures by step
-    seconds: float = 0.0  # training time so far, validation excluded
 
 
 def save_checkpoint(path: Path, model: torch.nn.Module, state: TrainingState) -> None:
@@ -44,7 +43,6 @@ def save_checkpoint(path: Path, model: torch.nn.Module, state: TrainingState) ->
         "optimizer": state.optimizer,
         "optimizer_stage": state.optimizer_stage,
         "history": state.history,
-        "seconds": state.seconds,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -75,6 +73,5 @@ def load_checkpoint(path: Path) -> tuple[dict, TrainingState]:
         optimizer=contents["optimizer"],
         optimizer_stage=contents["optimizer_stage"],
         history=contents["history"],
-        seconds=contents["seconds"],
     )
     return contents["model"], state

@@ -189,6 +189,7 @@ class Trainer:
     ) -> None:
         self.out, self.config, self.state, self.workers = Path(out), config, state, workers
         self.device = resolve_device(device)
+        self._check_writable()
         self.pairs = SyntheticPairs(images, config.steps, (config.size, config.size), config.batch, config.seed)
         self.validation = validation_pairs(validation_images or images, config.validation_pairs, (config.size, config.size))
         self.model = model.to(self.device)
@@ -222,6 +223,15 @@ class Trainer:
         model.load_state_dict(weights)
         return cls(images, out, TrainingConfig(**state.config), model, state, **options)
 
+    def _check_writable(self) -> None:
+        """Fail now, not at the first checkpoint a hundred steps in, if ``out`` cannot be written."""
+        try:
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise TrainingError(f"{self.out}: cannot create its folder ({err.strerror or err})") from None
+        if self.out.is_dir() or not os.access(self.out.parent, os.W_OK):
+            raise TrainingError(f"{self.out}: cannot write a checkpoint there")
+
     @property
     def done(self) -> bool:
         return self.state.step >= self.config.steps
@@ -250,7 +260,7 @@ class Trainer:
             losses = self._train_step(batch, step, stage)
             elapsed = time.perf_counter() - started
             seconds.setdefault(stage, []).append(elapsed)
-            self.state.step, self.state.seconds = step + 1, self.state.seconds + elapsed
+            self.state.step = step + 1
             if on_step is not None:
                 on_step(StepReport(step + 1, config.steps, stage, losses, elapsed))
             if self.done:
