@@ -215,7 +215,7 @@ def train(
     def show_step(report) -> None:
         terms = report.losses
         bar.update(task, completed=report.step, stage=report.stage,
-                   losses=f"L_k {terms.keypoint:+.4f}  L_p {terms.penalty:+.5f}  L_d {terms.descriptor:.3f}  reward {terms.reward:.2f}  {report.seconds:.1f} s/step")
+                   losses=f"L_k {terms.keypoint:+.4f}  L_p {terms.penalty:+.5f}  L_d {terms.descriptor:.3f}  reward {terms.reward:.2f}  {terms.keypoints:.0f} kp/image  {report.seconds:.1f} s/step")
 
     def show_validation(step: int, figures) -> None:
         bar.console.print(f"step {step}: {figures} ({figures.matches} matches on {figures.pairs} validation pairs)", highlight=False, soft_wrap=True)

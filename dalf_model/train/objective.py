@@ -72,7 +72,6 @@ class BatchLosses:
     descriptor: float  # L_d
     reward: float  # mean reward of the accepted keypoints
     keypoints: float  # accepted keypoints per image
-    correspondences: int  # descriptor pairs over the batch
 
 
 def describe(model: DALF, images: torch.Tensor, dense, keypoints: list[torch.Tensor], stage: int) -> Descriptors:
@@ -145,8 +144,7 @@ def batch_losses(
         anchors.append(xy[chosen])
         targets.append(warped[chosen])
     counts = [len(k) for k in anchors]
-    total_pairs = sum(counts)
-    if total_pairs >= 2:  # the warper's BatchNorm needs two rows
+    if sum(counts) >= 2:  # the warper's BatchNorm needs two rows
         described = describe(model, images, dense, anchors + targets, stage).split(counts + counts)
     else:
         described = []
@@ -182,5 +180,4 @@ def batch_losses(
         descriptor=float(descriptor.detach()),
         reward=float(torch.stack(rewards).mean()),
         keypoints=accepted,
-        correspondences=total_pairs,
     )
