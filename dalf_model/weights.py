@@ -52,13 +52,14 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def verify(path: Path, sha256: str | None) -> Path:
-    """Return ``path`` if it exists and has the expected checksum, else raise WeightsError."""
+def verify(path: Path, sha256: str | None, trained_ok: bool = True) -> Path:
+    """Return ``path`` if it exists and has the expected checksum (or, with ``trained_ok``,
+    is a training checkpoint), else raise WeightsError."""
     if not path.is_file():
         raise WeightsError(f"{path}: weights file not found")
     if sha256 is not None:
         actual = file_sha256(path)
-        if actual != sha256 and not is_training_checkpoint(path):
+        if actual != sha256 and not (trained_ok and is_training_checkpoint(path)):
             raise WeightsError(
                 f"{path}: sha256 {actual[:12]}... does not match the DALF weights ({sha256[:12]}...); "
                 "refusing to load it"
@@ -76,7 +77,7 @@ def download(url: str, target: Path, sha256: str | None) -> Path:
         with os.fdopen(handle, "wb") as out, urllib.request.urlopen(url, timeout=DOWNLOAD_TIMEOUT_S) as response:
             for chunk in iter(lambda: response.read(1 << 20), b""):
                 out.write(chunk)
-        verify(tmp, sha256)
+        verify(tmp, sha256, trained_ok=False)  # a download must be the released file itself
         os.replace(tmp, target)
     except WeightsError as err:
         raise WeightsError(f"{url}: downloaded file refused: {err}") from None

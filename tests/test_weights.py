@@ -102,6 +102,22 @@ def test_bad_download_is_refused_and_not_kept(fake_weights, serve, no_env):
     assert downloaded_files() == []
 
 
+def test_a_training_checkpoint_loads_from_a_path_but_is_no_download(serve, no_env, tmp_path):
+    import torch
+
+    from dalf_model import DALF
+    from dalf_model.weights import TRAINING_CHECKPOINT_KEY
+
+    trained = tmp_path / "trained.pth"
+    torch.save({TRAINING_CHECKPOINT_KEY: 1, "model": DALF().state_dict()}, trained)
+    assert resolve_weights(trained) == trained and load_dalf(trained).weights_sha256 == file_sha256(trained)
+    root, url = serve
+    (root / "w.pth").write_bytes(trained.read_bytes())
+    with pytest.raises(WeightsError, match="downloaded file refused"):  # the official URL serves the released file only
+        resolve_weights(url=url("w.pth"))
+    assert downloaded_files() == []
+
+
 def test_offline_error_says_where_to_put_the_file(no_env):
     with pytest.raises(WeightsError) as caught:
         resolve_weights(url="http://127.0.0.1:9/unreachable.pth")
