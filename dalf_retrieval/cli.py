@@ -240,7 +240,8 @@ def _figures_change(before: dict, after: dict) -> str:
     parts = []
     for name, key, per_pair in (("MS", "matching_score", "scores"), ("MMA@3px", "mean_matching_accuracy", "accuracies")):
         change, error = paired_change(before[per_pair], after[per_pair])
-        parts.append(f"{name} {before[key]:.3f} -> {after[key]:.3f} ({change:+.3f} +- {error:.3f} over the pairs)")
+        spread = f" +- {error:.3f} over the pairs" if np.isfinite(error) else ", one pair: no error estimate"
+        parts.append(f"{name} {before[key]:.3f} -> {after[key]:.3f} ({change:+.3f}{spread})")
     return ", ".join(parts)
 
 
