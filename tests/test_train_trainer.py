@@ -5,6 +5,7 @@ Tiny crops; each run takes seconds on a CPU."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -137,6 +138,9 @@ def test_a_failed_save_keeps_the_previous_checkpoint(photos, tmp_path, monkeypat
         trainer.run()
     assert load_checkpoint(out)[1].step == 2  # the last good one, whole
     assert [p.name for p in tmp_path.iterdir()] == ["run.pth"]  # no temporary file left
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # readable as any file the user writes
 
 
 def test_clear_errors(photos, tmp_path, weights_path):

@@ -52,9 +52,16 @@ def save_checkpoint(path: Path, model: torch.nn.Module, state: TrainingState) ->
             torch.save(contents, out)
             out.flush()
             os.fsync(out.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would, not mkstemp's 0600
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def load_checkpoint(path: Path) -> tuple[dict, TrainingState]:
