@@ -85,8 +85,8 @@ def geometric_matches(
 def keypoint_rewards(
     keypoints_a: torch.Tensor,
     keypoints_b: torch.Tensor,
-    descriptors_a: torch.Tensor,
-    descriptors_b: torch.Tensor,
+    descriptors_a: torch.Tensor | None,
+    descriptors_b: torch.Tensor | None,
     flow: torch.Tensor,
     valid: torch.Tensor,
     progress: float,
@@ -101,7 +101,8 @@ def keypoint_rewards(
 
     Args:
         keypoints_a, keypoints_b: Na x 2 and Nb x 2 pixel (x, y) detections.
-        descriptors_a, descriptors_b: Na x D and Nb x D descriptors of those detections.
+        descriptors_a, descriptors_b: Na x D and Nb x D descriptors of those detections;
+            only read once the gate is open, so None before.
         flow, valid: the pair's A -> B flow (H x W x 2) and its validity (H x W).
         progress: fraction of training done, in [0, 1].
         tau: the repeatability radius in pixels.
@@ -114,19 +115,21 @@ def keypoint_rewards(
         reward_a = close.any(dim=1)
         reward_b = close.any(dim=0)
         if progress >= MATCH_GATE_START and close.numel() > 0:
+            if descriptors_a is None or descriptors_b is None:
+                raise ValueError("the matching gate is open: the detections' descriptors are needed")
             similarity = F.normalize(descriptors_a, dim=1) @ F.normalize(descriptors_b, dim=1).t()
             rows = torch.arange(close.shape[0], device=close.device)
             cols = torch.arange(close.shape[1], device=close.device)
             reward_a &= close[rows, similarity.argmax(dim=1)]
             reward_b &= close[similarity.argmax(dim=0), cols]
-    return reward_a.to(descriptors_a.dtype), reward_b.to(descriptors_b.dtype)
+    return reward_a.to(keypoints_a.dtype), reward_b.to(keypoints_b.dtype)
 
 
 def detector_loss(
     sample_a: KeypointSample,
     sample_b: KeypointSample,
-    descriptors_a: torch.Tensor,
-    descriptors_b: torch.Tensor,
+    descriptors_a: torch.Tensor | None,
+    descriptors_b: torch.Tensor | None,
     flow: torch.Tensor,
     valid: torch.Tensor,
     progress: float,
@@ -136,7 +139,8 @@ def detector_loss(
     """REINFORCE terms ``L_k`` and ``L_p`` of one pair from both images' samples.
 
     ``descriptors_a`` / ``descriptors_b`` describe ``sample_a.keypoints`` /
-    ``sample_b.keypoints`` (same order); they only gate the reward and get no gradient.
+    ``sample_b.keypoints`` (same order); they only gate the reward, get no gradient, and
+    may be None before the gate opens.
     """
     reward_a, reward_b = keypoint_rewards(
         sample_a.keypoints, sample_b.keypoints, descriptors_a, descriptors_b, flow, valid, progress, tau

@@ -158,10 +158,7 @@ def batch_losses(
     keypoint_terms, penalty_terms, descriptor_terms, rewards = [], [], [], []
     for i in range(count):
         a, b = samples[i], samples[count + i]
-        if gated:
-            gate_a, gate_b = gate[i].matching, gate[count + i].matching
-        else:  # only used for the dtype before the gate opens
-            gate_a, gate_b = a.keypoints.new_zeros((len(a.keypoints), 1)), b.keypoints.new_zeros((len(b.keypoints), 1))
+        gate_a, gate_b = (gate[i].matching, gate[count + i].matching) if gated else (None, None)
         detector = detector_loss(a, b, gate_a, gate_b, batch.flow[i], batch.valid[i], progress)
         keypoint_terms.append(detector.keypoint)
         penalty_terms.append(detector.penalty)
