@@ -9,13 +9,12 @@ checkpoint whole.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
+from ..atomic import write_atomically
 from ..errors import WeightsError
 from ..weights import TRAINING_CHECKPOINT_KEY, is_training_checkpoint, read_checkpoint
 
@@ -34,7 +33,7 @@ class TrainingState:
 
 
 def save_checkpoint(path: Path, model: torch.nn.Module, state: TrainingState) -> None:
-    """Write the checkpoint atomically (temporary file, fsync, rename)."""
+    """Write the checkpoint atomically (temporary file, fsync, rename; the usual file mode)."""
     contents = {
         TRAINING_CHECKPOINT_KEY: CHECKPOINT_FORMAT,
         "model": {name: tensor.detach().cpu() for name, tensor in model.state_dict().items()},
@@ -44,24 +43,12 @@ def save_checkpoint(path: Path, model: torch.nn.Module, state: TrainingState) ->
         "optimizer_stage": state.optimizer_stage,
         "history": state.history,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    tmp = Path(name)
-    try:
-        with os.fdopen(handle, "wb") as out:
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as out:
             torch.save(contents, out)
-            out.flush()
-            os.fsync(out.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would, not mkstemp's 0600
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    write_atomically(path, write)
 
 
 def load_checkpoint(path: Path) -> tuple[dict, TrainingState]:
