@@ -26,7 +26,7 @@ from ..network import DALF
 from ..sampling import sample_at_keypoints
 from .losses import LAMBDA, MATCH_GATE_START, combined_descriptor_loss, detector_loss, warp_keypoints
 from .pairs import PairBatch
-from .sampler import BORDER, CELL, sample_keypoints
+from .sampler import CELL, sample_keypoints, within_border
 
 STAGES = (1, 2)
 CORRESPONDENCES = 128  # per pair at most, drawn at random from A's detections, for L_d
@@ -106,12 +106,6 @@ def evaluation_mode(model: nn.Module):
             module.train(training)
 
 
-def inside(xy: torch.Tensor, size: tuple[int, int], border: int = BORDER) -> torch.Tensor:
-    """N bool: the point lies at least ``border`` px inside an image of ``size`` (H, W)."""
-    height, width = size
-    return (xy[:, 0] >= border) & (xy[:, 0] <= width - 1 - border) & (xy[:, 1] >= border) & (xy[:, 1] <= height - 1 - border)
-
-
 def batch_losses(
     model: DALF,
     batch: PairBatch,
@@ -137,7 +131,7 @@ def batch_losses(
     for i in range(count):
         xy = samples[i].keypoints
         warped, valid = warp_keypoints(xy, batch.flow[i], batch.valid[i])
-        chosen = torch.nonzero(valid & inside(warped, size))[:, 0]
+        chosen = torch.nonzero(valid & within_border(warped, size))[:, 0]
         if len(chosen) > correspondences:
             order = torch.randperm(len(chosen), generator=generator, device=chosen.device)
             chosen = chosen[order[:correspondences]]

@@ -83,6 +83,13 @@ def sample_keypoints(
     cell_index = torch.arange(cells.shape[0], device=logits.device)
     x = (cell_index % cols) * CELL + choice[:, 0] % CELL
     y = (cell_index // cols) * CELL + choice[:, 0] // CELL
-    inside = (x >= border) & (x < width - border) & (y >= border) & (y < height - border)
     xy = torch.stack([x, y], dim=1).to(logits.dtype)
+    inside = within_border(xy, (height, width), border)
     return KeypointSample(xy[inside], accepted[inside], log_prob[inside])
+
+
+def within_border(xy: torch.Tensor, size: tuple[int, int], border: int = BORDER) -> torch.Tensor:
+    """N bool: the (x, y) point, pixel or sub-pixel, lies at least ``border`` px inside an
+    image of ``size`` (H, W)."""
+    height, width = size
+    return (xy[:, 0] >= border) & (xy[:, 0] <= width - 1 - border) & (xy[:, 1] >= border) & (xy[:, 1] <= height - 1 - border)
