@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 
 import cv2
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from conftest import SHARED
 from dalf_retrieval.benchmark.dataset import DatasetError, load_dataset
+from dalf_retrieval.benchmark.hard import VIEWS_FILE, render_hard_view
 from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset, render_view
 
 
@@ -118,3 +120,44 @@ def test_queries_file_errors(tmp_path, listing, message):
     (tmp_path / "queries.txt").write_text(listing)
     with pytest.raises(DatasetError, match=message):
         load_dataset(tmp_path)
+
+
+def test_hard_preset_draws_small_tilted_folded_occluded_views(tmp_path):
+    spec = DatasetSpec(objects=4, views=6, distractors=1, size=(320, 240), seed=5, preset="hard")
+    counts = make_dataset(tmp_path / "a", spec)
+    make_dataset(tmp_path / "b", spec)
+    assert counts == {"objects": 4, "distractors": 1, "images": 25, "real_objects": 0}
+    assert digest(tmp_path / "a") == digest(tmp_path / "b")
+    drawn = json.loads((tmp_path / "a" / VIEWS_FILE).read_text())
+    assert len(drawn) == 25
+    for key, view in drawn.items():
+        mask = cv2.imread(str(tmp_path / "a" / key.replace(".png", ".mask.png")), cv2.IMREAD_GRAYSCALE) > 0
+        assert view["coverage"] == pytest.approx(mask.mean())
+        assert view["coverage"] <= 0.3 and 0 <= view["tilt_degrees"] <= 60
+    coverages = [v["coverage"] for v in drawn.values()]
+    assert max(coverages) / min(coverages) > 2  # scale changes of 2x and more between views
+    assert any(v["folded"] for v in drawn.values()) and any(v["occluded"] > 0 for v in drawn.values())
+    assert any(v["dim"] for v in drawn.values()) and any(v["motion_blur"] > 0 for v in drawn.values())
+    assert max(v["tilt_degrees"] for v in drawn.values()) > 40
+
+
+def test_hard_preset_shows_the_back_face_of_a_fold():
+    """A red print folded over: where the mask says sheet but the pixels are not red, the
+    pale back face shows."""
+    texture = np.zeros((160, 160, 3), np.uint8)
+    texture[..., 0] = 230
+    scene = np.full((300, 400, 3), 40, np.uint8)
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        image, mask, view = render_hard_view(texture, scene, [scene[:50, :50]], rng, (320, 240))
+        if view.folded and not view.dim and view.occluded == 0:
+            sheet = image[mask].astype(int)
+            pale = (sheet[:, 1] > 120) & (sheet[:, 2] > 120)
+            assert 0.02 < pale.mean() < 0.9
+            return
+    pytest.fail("no folded view in 40 draws")
+
+
+def test_unknown_preset():
+    with pytest.raises(ValueError, match="unknown preset"):
+        make_dataset(None, DatasetSpec(preset="easy"))

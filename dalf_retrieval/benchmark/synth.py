@@ -12,9 +12,10 @@ draws from a generator seeded by (seed, object, view).
 from __future__ import annotations
 
 import importlib.resources
+import json
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -46,6 +47,11 @@ class DatasetSpec:
     distractors: int = 20
     size: tuple[int, int] = (400, 300)  # width, height
     seed: int = 0
+    preset: str = "default"  # "default" or "hard" (``hard``: small sheets in cluttered real scenes)
+
+
+PRESETS = ("default", "hard")
+HARD_SIZE = (640, 480)  # the hard preset's default frame: small objects need the pixels
 
 
 def read_packaged_photo(package: str, name: str) -> np.ndarray:
@@ -60,11 +66,11 @@ def read_packaged_photo(package: str, name: str) -> np.ndarray:
         return np.asarray(image.convert("RGB"))
 
 
-def photo_tiles(photo: np.ndarray) -> list[np.ndarray]:
-    """Non-overlapping tiles of at least ``TILE_MIN_SIDE`` pixels, at most 4 x 4 per photo."""
+def photo_tiles(photo: np.ndarray, min_side: int = TILE_MIN_SIDE, most: int = 4) -> list[np.ndarray]:
+    """Non-overlapping tiles of at least ``min_side`` pixels, at most ``most`` x ``most`` per photo."""
     height, width = photo.shape[:2]
-    rows = max(1, min(4, height // TILE_MIN_SIDE))
-    cols = max(1, min(4, width // TILE_MIN_SIDE))
+    rows = max(1, min(most, height // min_side))
+    cols = max(1, min(most, width // min_side))
     th, tw = height // rows, width // cols
     return [photo[r * th : (r + 1) * th, c * tw : (c + 1) * tw] for r in range(rows) for c in range(cols)]
 
@@ -75,8 +81,10 @@ def texture_score(tile: np.ndarray) -> float:
     return float(np.abs(cv2.Laplacian(gray, cv2.CV_32F)).mean())
 
 
-def object_textures(count: int, seed: int) -> list[tuple[str, np.ndarray]]:
-    """``count`` distinct textured tiles (name, RGB), spread over as many photos as possible.
+def object_textures(
+    count: int, seed: int, photos: tuple[tuple[str, str], ...] = OBJECT_PHOTOS, min_side: int = TILE_MIN_SIDE, most: int = 4,
+) -> list[tuple[str, np.ndarray]]:
+    """``count`` distinct textured tiles (name, RGB), spread over as many ``photos`` as possible.
 
     Tiles of one photo share its texture statistics (16 star-field tiles of the Hubble deep
     field look alike), so objects are dealt round-robin over the photos in a seeded order;
@@ -84,10 +92,10 @@ def object_textures(count: int, seed: int) -> list[tuple[str, np.ndarray]]:
     """
     rng = np.random.default_rng(seed)
     per_photo = []
-    for package, name in OBJECT_PHOTOS:
+    for package, name in photos:
         tiles = [
             (f"{Path(name).stem}_{i}", tile)
-            for i, tile in enumerate(photo_tiles(read_packaged_photo(package, name)))
+            for i, tile in enumerate(photo_tiles(read_packaged_photo(package, name), min_side, most))
             if texture_score(tile) >= MIN_TEXTURE
         ]
         per_photo.append([tiles[i] for i in rng.permutation(len(tiles))])
@@ -221,24 +229,41 @@ def make_dataset(
     real_folder: Path | None = None,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> dict[str, int]:
-    """Write the dataset under ``out``; returns counts (objects, distractors, images, real)."""
+    """Write the dataset under ``out``; returns counts (objects, distractors, images, real).
+    The ``hard`` preset also writes ``views.json``: what each rendered view drew."""
+    from . import hard
+
     if spec.views < 2:
         raise ValueError("every object needs at least 2 views")
-    textures = object_textures(spec.objects + spec.distractors, spec.seed)
-    backgrounds = background_images(spec.size)
+    if spec.preset not in PRESETS:
+        raise ValueError(f"unknown preset {spec.preset!r}; choose one of {', '.join(PRESETS)}")
+    is_hard = spec.preset == "hard"
+    if is_hard:
+        scene_names = set(hard.SCENE_PHOTOS)
+        sources = tuple(p for p in OBJECT_PHOTOS if p not in scene_names)
+        textures = object_textures(spec.objects + spec.distractors, spec.seed, sources, hard.TILE_MIN_SIDE, hard.TILES_PER_SIDE)
+        scenes = [read_packaged_photo(*p) for p in hard.SCENE_PHOTOS]
+        clutter = [tile for photo in scenes for tile in photo_tiles(photo, hard.TILE_MIN_SIDE, hard.TILES_PER_SIDE)]
+    else:
+        textures = object_textures(spec.objects + spec.distractors, spec.seed)
+        backgrounds = background_images(spec.size)
     real = real_objects(real_folder, spec.views, spec.size) if real_folder is not None else {}
     jobs = [(name, tex, spec.views) for name, tex in textures[: spec.objects]]
     jobs += [(f"distractor_{name}", tex, 1) for name, tex in textures[spec.objects :]]
     total = sum(v for _, _, v in jobs) + sum(len(f) for f in real.values())
-    done = 0
+    done, drawn = 0, {}
     for obj, (name, texture, views) in enumerate(jobs):
         folder = out / name
         folder.mkdir(parents=True, exist_ok=True)
         for view in range(views):
             rng = np.random.default_rng([spec.seed, obj, view])
-            difficulty = view / (views - 1) if views > 1 else rng.uniform(0.2, 1.0)
-            background = backgrounds[rng.integers(len(backgrounds))]
-            image, mask = render_view(texture, background, difficulty, rng, spec.size)
+            if is_hard:
+                image, mask, what = hard.render_hard_view(texture, scenes[rng.integers(len(scenes))], clutter, rng, spec.size)
+                drawn[f"{name}/view{view:02d}.png"] = asdict(what)
+            else:
+                difficulty = view / (views - 1) if views > 1 else rng.uniform(0.2, 1.0)
+                background = backgrounds[rng.integers(len(backgrounds))]
+                image, mask = render_view(texture, background, difficulty, rng, spec.size)
             write_png(folder / f"view{view:02d}.png", image)
             write_png(folder / f"view{view:02d}.mask.png", mask)
             done += 1
@@ -252,4 +277,6 @@ def make_dataset(
             done += 1
             if progress:
                 progress(done, total, f"{name}/view{view:02d}.png")
+    if drawn:
+        (out / hard.VIEWS_FILE).write_text(json.dumps(drawn, indent=1))
     return {"objects": spec.objects + len(real), "distractors": spec.distractors, "images": total, "real_objects": len(real)}
