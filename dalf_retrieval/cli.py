@@ -27,7 +27,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from dalf_model import DALFError, ImageError, MaskError, load_dalf
 from dalf_model.bench import MODES
 from dalf_retrieval.errors import NoFeaturesError
-from dalf_retrieval.methods.bounded import DEFAULT_MAX_SIDE
+from dalf_retrieval.methods.bounded import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE
 from dalf_retrieval.rerank import DEFAULT_SHORTLIST
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-object retrieval with DALF features.")
@@ -371,6 +371,7 @@ def index(
     precision: Optional[str] = typer.Option(None, metavar="NAME", help="DALF precision: float32, bfloat16 (fast) or auto (new index: auto = whichever measured faster on this CPU)."),
     mask_margin: Optional[int] = typer.Option(None, metavar="PX", help="Keep keypoints this many pixels inside their mask (new index: 0)."),
     max_side: Optional[int] = typer.Option(None, metavar="PX", help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
+    border_margin: Optional[int] = typer.Option(None, metavar="PX", help="Drop keypoints this many pixels from the image border, before the top-k cut (new index: 16; 0: keep them)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
     exclude: Optional[list[str]] = typer.Option(
@@ -398,7 +399,7 @@ def index(
         import_ray()  # without the extra, fail before an index is created
     start = time.perf_counter()
     given = {"method": method, "vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
-             "precision": precision, "mask_margin": mask_margin, "max_side": max_side}
+             "precision": precision, "mask_margin": mask_margin, "max_side": max_side, "border_margin": border_margin}
     scope = {"prune": prune, "exclude": exclude or (), "include_removed": include_removed}
     with RetrievalEngine.open_or_create(index_dir, weights=weights, **{k: v for k, v in given.items() if v is not None}) as engine:
         bar, update = _progress_bar("indexing", quiet)
@@ -436,6 +437,7 @@ def _queries(arguments: list[Path]) -> list[tuple[Path, str | None]]:
 
 def _hit_json(hit) -> dict:
     return {"rank": hit.rank, "id": hit.id, "score": round(hit.score, 6), "verified": hit.verified,
+            "significance": hit.significance, "confident": hit.confident,
             "path": hit.path, "absolute_path": hit.absolute_path, "label": hit.label}
 
 
@@ -450,6 +452,8 @@ def query(
     expand: bool = typer.Option(False, "--expand", help="Query expansion from verified results: a second search with the best verified hits added to the query (slower, finds more views)."),
     exclude_self: bool = typer.Option(False, "--exclude-self", help="Leave each query's own image out of its results: the same file, or a byte-identical copy, indexed; still K results."),
     explain: Optional[Path] = typer.Option(None, metavar="DIR", help="Write a picture of the verified matches with each hit into this folder (a subfolder per query when there are several)."),
+    refine: bool = typer.Option(True, "--refine/--no-refine", help="Query a photo without a mask a second time, on the region its confident best hit's matches cover (finds more views of a small object)."),
+    confident_only: bool = typer.Option(False, "--confident-only", help="Show only confident hits: verified matches beyond what unrelated images reach."),
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "hits": [...]}, or {"query": IMAGE, "error": why}.'),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown on stderr for several queries)."),
@@ -465,6 +469,8 @@ def query(
         raise DALFError(f"--rerank must be >= 0, got {rerank}")
     if expand and rerank == 0:
         raise DALFError("--expand needs re-ranking; drop --rerank 0")
+    if confident_only and rerank == 0:
+        raise DALFError("--confident-only needs re-ranking, which finds the verified matches; drop --rerank 0")
     queries = _queries(images)
     several = len(queries) > 1 or any(image.is_dir() for image in images)
     if mask is not None and several:
@@ -477,7 +483,9 @@ def query(
             try:
                 if message is None:
                     exclude = engine.identical(image) if exclude_self else ()
-                    hits = engine.query(image, k=k, mask=mask, rerank=rerank, expand=expand, exclude=exclude)
+                    hits = engine.query(image, k=k, mask=mask, rerank=rerank, expand=expand, exclude=exclude, refine=refine)
+                    if confident_only:
+                        hits = [h for h in hits if h.confident]
             except (ImageError, MaskError, NoFeaturesError) as err:  # this query's own: the others go on
                 message = str(err)
             if message is not None:
@@ -508,8 +516,14 @@ def _print_hits(engine, image: Path, mask: Optional[Path], hits: list, explain: 
         return
     if several:
         typer.echo(("" if first else "\n") + f"==> {image} <==")
+    reranked = any(h.verified is not None for h in hits)
+    if reranked and not any(h.confident for h in hits):
+        typer.echo("no confident match: nothing indexed shares more verified matches with this image than unrelated images do"
+                   + ("; the closest:" if hits else ""))
     for h in hits:
-        verified = "" if h.verified is None else f"  {h.verified:>4} matches"
+        verified = "" if h.verified is None else (
+            f"  {h.verified:>4} verified  {h.significance:>6.1f} sig  {'confident' if h.confident else 'weak':<9}"
+        )
         typer.echo(f"{h.rank:>3}  {h.score:>9.4f}{verified}  {h.path}  [{h.label}]")
 
 
@@ -522,6 +536,7 @@ def match(
     method: str = typer.Option("dalf", metavar="NAME", help="Local features: dalf, dalf-fast, sift, orb or akaze."),
     mask_a: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the first image (default: <stem>.mask.png beside it)."),
     mask_b: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the second image (default: <stem>.mask.png beside it)."),
+    border_margin: int = typer.Option(DEFAULT_BORDER_MARGIN, metavar="PX", help="Drop keypoints this many pixels from the image border, as new indexes do (0: keep them)."),
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
@@ -530,7 +545,7 @@ def match(
     from dalf_retrieval.rerank.draw import draw_matches
     from dalf_retrieval.rerank.pair import match_pair
 
-    result = match_pair(make_method(method, weights=weights), image_a, image_b, mask_a, mask_b)
+    result = match_pair(make_method(method, weights=weights), image_a, image_b, mask_a, mask_b, border_margin)
     if out is not None:
         draw_matches(result.image_a, result.image_b, *result.points, out)
     summary = {"a": str(image_a), "b": str(image_b), "keypoints_a": len(result.features_a),
@@ -661,6 +676,26 @@ def bench_retrieval(
 DEFAULT_REAL = Path("../shared/data/real")
 
 
+@app.command("bench-defaults")
+@cli_errors
+def bench_defaults(
+    dataset: Path = typer.Argument(..., metavar="DATASET", help="Dataset folder (e.g. from 'make-dataset --preset hard')."),
+    images: int = typer.Option(100, metavar="N", help="Database images to index: the timed queries' other views first."),
+    queries: int = typer.Option(12, metavar="N", help="Whole query photos to time."),
+    weights: Optional[Path] = WEIGHTS,
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Indexing time and warm query latency of today's defaults against the previous ones, side by side in one run."""
+    from dalf_retrieval.benchmark.defaults import bench_defaults as measure, format_report
+
+    if images < 2 or queries < 1:
+        raise DALFError("--images must be at least 2 and --queries at least 1")
+    bar, update = _progress_bar("measuring", quiet)
+    with bar:
+        sides = measure(dataset, images, queries, weights, update)
+    typer.echo(format_report(sides))
+
+
 def _real_folder(real: Optional[Path], use_real: bool) -> Optional[Path]:
     """The folder of real sequences: the option, else ../shared/data/real when present."""
     if not use_real:
@@ -680,18 +715,22 @@ def make_dataset(
     views: int = typer.Option(8, metavar="N", help="Views per object, from mild to strong deformation."),
     distractors: int = typer.Option(20, metavar="N", help="Single-image distractor folders."),
     seed: int = typer.Option(0, metavar="N", help="Random seed: the same seed gives the same dataset."),
-    width: int = typer.Option(400, metavar="PX", help="Image width."),
-    height: int = typer.Option(300, metavar="PX", help="Image height."),
+    width: Optional[int] = typer.Option(None, metavar="PX", help="Image width (default: 400, 640 for the hard preset)."),
+    height: Optional[int] = typer.Option(None, metavar="PX", help="Image height (default: 300, 480 for the hard preset)."),
+    preset: str = typer.Option("default", metavar="NAME", help="default (one sheet filling the frame, deformation from mild to strong) or hard (small sheets in cluttered real scenes, strong tilt and scale, folds, occlusion, blur, dim light)."),
     real: Optional[Path] = typer.Option(None, metavar="DIR", help="Folder with deform_bag.mp4 / kanagawa_*.png (default: ../shared/data/real if present)."),
     use_real: bool = typer.Option(True, "--real-objects/--no-real-objects", help="Add the real sequences as extra objects."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Write a deformable-object dataset rendered from bundled photographs."""
-    from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset as generate
+    from dalf_retrieval.benchmark.synth import HARD_SIZE, PRESETS, DatasetSpec, make_dataset as generate
 
+    if preset not in PRESETS:
+        raise DALFError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     if out.exists() and any(out.iterdir()):
         raise DALFError(f"{out}: exists and is not empty; choose a new folder")
-    spec = DatasetSpec(objects, views, distractors, (width, height), seed)
+    default_size = HARD_SIZE if preset == "hard" else DatasetSpec.size
+    spec = DatasetSpec(objects, views, distractors, (width or default_size[0], height or default_size[1]), seed, preset)
     bar, update = _progress_bar("rendering", quiet)
     with bar:
         try:
@@ -747,10 +786,13 @@ def benchmark(
     cache: bool = typer.Option(True, help="Reuse features extracted by an earlier run on the same files."),
     mask_margin: int = typer.Option(0, metavar="PX", help="Keep keypoints this many pixels inside the masks (0: the paper's protocol)."),
     max_side: int = typer.Option(DEFAULT_MAX_SIDE, metavar="PX", help="Extract from images downscaled to this longer side, as indexes do (0: full size)."),
+    border_margin: int = typer.Option(DEFAULT_BORDER_MARGIN, metavar="PX", help="Drop keypoints this many pixels from the image border, as indexes do (0: keep them)."),
     rerank: int = typer.Option(DEFAULT_SHORTLIST, metavar="N", help="Re-score this many first-stage candidates per query, as 'query' does."),
     protocol: str = typer.Option("engine", metavar="NAME", help="engine (the engine's query path with its defaults) or paper (300 words, 10,000 samples, no re-ranking)."),
     query_masks: str = typer.Option("use", metavar="use|none", help="use: queries inside their masks; none: whole query photos against the masked database."),
     expand: bool = typer.Option(False, "--expand", help="Query with expansion from verified results, as 'query --expand' does."),
+    refine: bool = typer.Option(True, "--refine/--no-refine", help="Second pass of whole-photo queries on the region their confident hit's matches cover, as 'query' does."),
+    encodings: str = typer.Option("paper,tfidf,sqrt-tfidf", metavar="NAME,...", help="Histogram encodings to report, a row each per method (the engine's is sqrt-tfidf)."),
     weights: Optional[Path] = WEIGHTS,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
@@ -770,7 +812,8 @@ def benchmark(
     with _method_bars(quiet) as progress_for:
         results, paths = run_benchmark(
             dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin, rerank,
-            query_masks == "use", expand, max_side, weights,
+            query_masks == "use", expand, max_side, weights, border_margin,
+            tuple(e.strip() for e in encodings.split(",") if e.strip()), refine,
         )
     typer.echo(paths["results.md"].read_text())
     for r in results:

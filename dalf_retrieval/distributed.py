@@ -51,10 +51,11 @@ class Extractor:
     as the engine does (``load_image`` then ``bounded_features``)."""
 
     def __init__(
-        self, method: str, top_k: int, precision: str, mask_margin: int, max_side: int, threads: int, weights: str | None = None,
+        self, method: str, top_k: int, precision: str, mask_margin: int, max_side: int, border_margin: int, threads: int,
+        weights: str | None = None,
     ) -> None:
         torch.set_num_threads(threads)
-        self.mask_margin, self.max_side = mask_margin, max_side
+        self.mask_margin, self.max_side, self.border_margin = mask_margin, max_side, border_margin
         self.method, self.failure = None, None
         try:
             self.method = make_method(method, top_k, precision, weights)
@@ -72,7 +73,9 @@ class Extractor:
         results: list[Features | str] = []
         for path, mask in jobs:
             try:
-                results.append(bounded_features(self.method, load_image(path), mask, self.mask_margin, self.max_side))
+                results.append(bounded_features(
+                    self.method, load_image(path), mask, self.mask_margin, self.max_side, self.border_margin,
+                ))
             except EXTRACTION_ERRORS as err:
                 results.append(skip_reason(err, path))
         return results
@@ -181,7 +184,7 @@ def _workers(ray, engine: RetrievalEngine, count: int, threads: int) -> Iterator
         num_cpus=threads, max_restarts=MAX_RESTARTS, max_task_retries=-1, runtime_env={"env_vars": env}
     )
     weights = None if engine.weights is None else os.path.abspath(os.path.expanduser(engine.weights))
-    args = (config.method, config.top_k, config.precision, config.mask_margin, config.max_side, threads, weights)
+    args = (config.method, config.top_k, config.precision, config.mask_margin, config.max_side, config.border_margin, threads, weights)
     pool = [actor.remote(*args)]
     try:
         # the first one alone: on a new machine it measures the CPU tuning the others then read

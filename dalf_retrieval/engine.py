@@ -37,10 +37,11 @@ from .bovw import ENCODINGS, encode
 from .directory import CREATING_FILE, DB_FILE, index_exists, index_state, refuse_unusable, writer_lock
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
-from .rerank import DEFAULT_SHORTLIST
+from .rerank import DEFAULT_SHORTLIST, Evidence, Scored
 from .rerank import expansion
+from .rerank import region as object_region
 from .rerank import rerank as shortlist_rerank
-from .methods import DEFAULT_MAX_SIDE, ENGINE_METHODS, DALFMethod, FeatureMethod, bounded_features, make_method
+from .methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE, ENGINE_METHODS, DALFMethod, FeatureMethod, bounded_features, make_method
 from .scan import ImageEntry, check_patterns, entry_for, mask_for, matches_pattern, row_file, row_label, scan_images
 from .store import FORMAT_VERSION, READABLE_FORMATS, Store, decode_words, encode_words, now
 from .vector_index import SEARCH_KINDS
@@ -67,6 +68,7 @@ class IndexConfig:
     precision: str = "auto"  # DALF: "float32", "bfloat16" (fast) or "auto" (whichever measured faster)
     mask_margin: int = 0  # keep keypoints this many pixels inside their mask (0: the paper's protocol)
     max_side: int = DEFAULT_MAX_SIDE  # extract from images downscaled to this longer side (0: full size)
+    border_margin: int = DEFAULT_BORDER_MARGIN  # drop keypoints this many pixels from the image border (0: keep them)
 
 
 @dataclass
@@ -124,6 +126,18 @@ class Hit:
     rank: int = 0
     verified: int | None = None  # verified local matches with the query (None: not re-ranked)
     absolute_path: str = ""  # the indexed file: its collection root joined with ``path``
+    significance: float | None = None  # -log10 of the verified count's chance level (``rerank.confidence``)
+    confident: bool | None = None  # beyond what unrelated images reach (None: not re-ranked)
+
+
+@dataclass(frozen=True)
+class _Ranking:
+    """A query's ranking before it becomes hits: (id, score) best first, what re-ranking
+    found per candidate, and the rows read."""
+
+    found: list[tuple[int, float]]
+    evidence: dict[int, Evidence]
+    rows: dict[int, dict]
 
 
 @dataclass(frozen=True)
@@ -224,6 +238,8 @@ def validate(config: IndexConfig) -> None:
     resolve_precision(config.precision)  # raises on an unknown name
     if config.mask_margin < 0:
         raise RetrievalError(f"mask_margin must be >= 0, got {config.mask_margin}")
+    if config.border_margin < 0:
+        raise RetrievalError(f"border_margin must be >= 0, got {config.border_margin}")
     if config.top_k < 1:
         raise RetrievalError(f"top_k must be positive, got {config.top_k}")
 
@@ -354,8 +370,8 @@ class RetrievalEngine:
         except BaseException:
             _release(store, lock)
             raise
-        # settings an older index did not record: it was DALF, at full size
-        defaults = replace(IndexConfig(), max_side=0)
+        # settings an older index did not record: it was DALF, at full size, border keypoints kept
+        defaults = replace(IndexConfig(), max_side=0, border_margin=0)
         config = IndexConfig(**{
             f.name: type(getattr(defaults, f.name))(info.get(f.name, getattr(defaults, f.name))) for f in fields(IndexConfig)
         })
@@ -714,8 +730,10 @@ class RetrievalEngine:
         return [p.entry.key for p in images]
 
     def _extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None) -> Features:
-        """The index's features: inside the mask shrunk by ``mask_margin``, at most ``max_side``."""
-        return bounded_features(self.method, pixels, mask, self.config.mask_margin, self.config.max_side)
+        """The index's features: inside the mask shrunk by ``mask_margin``, none within
+        ``border_margin`` of the border, at most ``max_side``."""
+        config = self.config
+        return bounded_features(self.method, pixels, mask, config.mask_margin, config.max_side, config.border_margin)
 
     # vectors -------------------------------------------------------------------------------
     def _refresh(self) -> None:
@@ -783,7 +801,7 @@ class RetrievalEngine:
     # querying --------------------------------------------------------------------------------
     def query(
         self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None,
-        rerank: int = DEFAULT_SHORTLIST, expand: bool = False, exclude: Collection[int] = (),
+        rerank: int = DEFAULT_SHORTLIST, expand: bool = False, exclude: Collection[int] = (), refine: bool = True,
     ) -> list[Hit]:
         """The ``k`` most similar indexed images (fewer if the index holds fewer), leaving
         out the ids in ``exclude`` (e.g. ``identical(image)``: the query's own file).
@@ -791,12 +809,45 @@ class RetrievalEngine:
         Like indexing, a query file's ``<stem>.mask.png`` beside it is its mask unless
         ``mask`` is given. The first ``rerank`` candidates are re-scored by verified local
         matches, and with ``expand`` the query is expanded by its verified results
-        (``query_features``).
+        (``query_features``). A query without a mask whose best hit is confident gets a
+        second pass with ``refine``: the region its verified matches cover, extracted
+        enlarged and queried on its own (``rerank.region``).
         """
         self._ready_to_query(k, rerank, expand)
-        features = self.query_image_features(image, mask)
+        if mask is None and isinstance(image, (str, os.PathLike)):
+            mask = mask_for(Path(image))
+        pixels = load_image(image)
+        features = self._extract(pixels, mask)
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
-        return self._search(features, k, name, rerank, expand, frozenset(exclude))
+        refine_from = pixels if refine and mask is None else None
+        return self.query_features(features, k, name, rerank, expand, exclude, refine_from)
+
+    def _refined(
+        self, pixels: np.ndarray, features: Features, first: _Ranking, k: int, rerank: int, expand: bool,
+        exclude: frozenset[int],
+    ) -> _Ranking:
+        """The second pass of a whole-photo query, merged with the first: each image keeps
+        its better score and the evidence with more verified matches."""
+        best = first.evidence.get(first.found[0][0]) if first.found else None
+        if best is None or not best.confident:
+            return first
+        region = object_region.verified_region(features.keypoints[best.pairs[:, 0]], features.image_size)
+        if region is None:
+            return first
+        crop, factor = object_region.region_pixels(pixels, region, self.config.max_side)
+        inside = self._extract(crop, None)
+        if len(inside) == 0:
+            return first
+        second = self._ranked(object_region.to_image(inside, region, factor, features.image_size), k, "", rerank, expand, exclude)
+        scores = dict(first.found)
+        for image_id, score in second.found:
+            scores[image_id] = max(score, scores.get(image_id, score))
+        evidence = dict(first.evidence)
+        for image_id, seen in second.evidence.items():
+            if image_id not in evidence or seen.verified > evidence[image_id].verified:
+                evidence[image_id] = seen
+        found = sorted(scores.items(), key=lambda f: -f[1])
+        return _Ranking(found, evidence, {**first.rows, **second.rows})
 
     def identical(self, image: str | os.PathLike | bytes) -> set[int]:
         """The ids of the indexed images that are ``image`` itself: the same file (its
@@ -836,28 +887,38 @@ class RetrievalEngine:
 
     def query_features(
         self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST, expand: bool = False,
-        exclude: Collection[int] = (),
+        exclude: Collection[int] = (), refine_from: np.ndarray | None = None,
     ) -> list[Hit]:
-        """The query path after extraction: ``query`` ends here, and the benchmark queries
-        its cached features through it. The first ``rerank`` candidates of the first stage
-        are re-scored by verified local matches (0: the first stage alone); ``expand``
-        adds query expansion from verified results (``rerank.expansion``). ``name``
-        prefixes the no-features error; the ids in ``exclude`` are left out, ``k`` hits
-        still returned where the index holds enough others."""
+        """The query path after extraction: ``query`` ends here. The first ``rerank``
+        candidates of the first stage are re-scored by verified local matches (0: the first
+        stage alone); ``expand`` adds query expansion from verified results
+        (``rerank.expansion``); ``refine_from``, the pixels of a whole-photo query, adds its
+        second pass on the region of the confident best hit's matches (``rerank.region``).
+        ``name`` prefixes the no-features error; the ids in ``exclude`` are left out, ``k``
+        hits still returned where the index holds enough others."""
         self._ready_to_query(k, rerank, expand)
-        return self._search(features, k, name, rerank, expand, frozenset(exclude))
+        exclude = frozenset(exclude)
+        ranking = self._ranked(features, k, name, rerank, expand, exclude)
+        if refine_from is not None and rerank:
+            ranking = self._refined(refine_from, features, ranking, k, rerank, expand, exclude)
+        return self._hits(ranking, k)
 
     def _search(
         self, features: Features, k: int, name: str, rerank: int, expand: bool = False, exclude: frozenset[int] = frozenset(),
     ) -> list[Hit]:
         """First stage, then re-ranking (and expansion), without the ids in ``exclude``;
         the caller has checked ``_ready_to_query``."""
+        return self._hits(self._ranked(features, k, name, rerank, expand, exclude), k)
+
+    def _ranked(
+        self, features: Features, k: int, name: str, rerank: int, expand: bool = False, exclude: frozenset[int] = frozenset(),
+    ) -> _Ranking:
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.config.method.upper()} keypoints found (inside the mask); cannot query")
         vector = encode(self.quantiser.counts(features.descriptors)[None], self.config.encoding, self._encoded().idf)
         rows: dict[int, dict] = {}
         found = self._first_stage(vector, max(k, rerank), rows, exclude)
-        verified: dict[int, int] = {}
+        evidence: dict[int, Evidence] = {}
         if rerank:
             def load(image_id: int) -> Features:
                 try:
@@ -866,30 +927,38 @@ class RetrievalEngine:
                     return Features.empty((rows[image_id]["height"], rows[image_id]["width"]))
 
             head = shortlist_rerank(features, found[:rerank], load)
-            verified = {image_id: count for image_id, _, count in head}
+            evidence = {s.id: s.evidence for s in head}
             anchors = expansion.trusted(head) if expand else []
             if anchors:
-                head = self._expanded(features, vector, anchors, head, verified, rows, rerank, load, exclude)
-            found = [(image_id, score) for image_id, score, _ in head] + [f for f in found[rerank:] if f[0] not in verified]
-        return [
-            Hit(i, rows[i]["path"], row_label(rows[i]), score, rank, verified.get(i), row_file(rows[i]))
-            for rank, (i, score) in enumerate(found[:k], 1)
-        ]
+                head = self._expanded(features, vector, anchors, head, evidence, rows, rerank, load, exclude)
+            found = [(s.id, s.score) for s in head] + [f for f in found[rerank:] if f[0] not in evidence]
+        return _Ranking(found, evidence, rows)
+
+    def _hits(self, ranking: _Ranking, k: int) -> list[Hit]:
+        rows, evidence = ranking.rows, ranking.evidence
+        hits = []
+        for rank, (i, score) in enumerate(ranking.found[:k], 1):
+            seen = evidence.get(i)
+            hits.append(Hit(
+                i, rows[i]["path"], row_label(rows[i]), score, rank, None if seen is None else seen.verified, row_file(rows[i]),
+                None if seen is None else round(seen.significance, 3), None if seen is None else seen.confident,
+            ))
+        return hits
 
     def _expanded(
-        self, features: Features, vector: np.ndarray, anchors: list[int], head: list[tuple[int, float, int]],
-        verified: dict[int, int], rows: dict[int, dict], rerank: int, load: Callable[[int], Features],
+        self, features: Features, vector: np.ndarray, anchors: list[int], head: list[Scored],
+        evidence: dict[int, Evidence], rows: dict[int, dict], rerank: int, load: Callable[[int], Features],
         exclude: frozenset[int] = frozenset(),
-    ) -> list[tuple[int, float, int]]:
+    ) -> list[Scored]:
         """Query expansion (``rerank.expansion``): search again with the trusted ``anchors``
         added to the query ``vector``, shortlist up to ``rerank`` new candidates, and re-score
-        them with the first shortlist ``head``. ``verified`` and ``rows`` gain the new ones."""
+        them with the first shortlist ``head``. ``evidence`` and ``rows`` gain the new ones."""
         expanded = expansion.expanded_vector(vector, self._exact_vectors(anchors, rows))
-        shortlisted = [image_id for image_id, _, _ in head]
-        new = [f for f in self._first_stage(expanded, rerank + len(shortlisted), rows, exclude) if f[0] not in verified][:rerank]
+        shortlisted = [s.id for s in head]
+        new = [f for f in self._first_stage(expanded, rerank + len(shortlisted), rows, exclude) if f[0] not in evidence][:rerank]
         candidates = dict(zip(shortlisted, (float(s) for s in self._exact_vectors(shortlisted, rows) @ expanded[0])))
         candidates.update(new)
-        return expansion.rescore(features, list(candidates.items()), verified, anchors[0], load)
+        return expansion.rescore(features, list(candidates.items()), evidence, anchors[0], load)
 
     def _first_stage(
         self, vector: np.ndarray, count: int, rows: dict[int, dict], exclude: frozenset[int] = frozenset(),

@@ -100,3 +100,47 @@ def test_an_index_records_its_maximum_side(tmp_path):
     engine.close()
     with pytest.raises(Exception, match="max_side must be 0"):
         RetrievalEngine.create(tmp_path / "other", IndexConfig(method="sift", max_side=10))
+
+
+class MaskRecording(Recording):
+    """Remembers the mask it was given."""
+
+    def extract(self, image, mask):
+        self.mask = mask
+        return super().extract(image, mask)
+
+
+def test_border_margin_is_a_mask_at_the_extracted_size():
+    method, image = MaskRecording(), np.zeros((1200, 1600, 3), np.uint8)
+    bounded_features(method, image, None, max_side=800, border_margin=16)
+    assert method.mask.shape == (600, 800)
+    assert not method.mask[:16].any() and not method.mask[:, -16:].any() and method.mask[16:-16, 16:-16].all()
+    object_mask = np.zeros((1200, 1600), bool)
+    object_mask[:, :800] = True
+    bounded_features(method, image, object_mask, max_side=800, border_margin=16)
+    assert method.mask[100, 100] and not method.mask[100, 500] and not method.mask[100, 5]
+    bounded_features(method, image, None, max_side=0, border_margin=0)
+    assert method.mask is None  # no margin, no mask: the method's own output
+
+
+def test_an_index_holds_no_keypoint_within_the_border_margin(tmp_path, extractor):
+    """DALF fires along the border (a flat gray picture: every keypoint on rows 1 and 238);
+    a new index drops those, an index built with border_margin=0 keeps them."""
+    gray = np.full((240, 320, 3), 128, np.uint8)
+    assert len(extractor.extract(gray)) > 100
+    photos = make_sample_collection(tmp_path / "photos", objects_per_photo=1, views=2)
+    with RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=20, sample=1500), extractor) as engine:
+        engine.add(photos, root=tmp_path / "photos")
+        assert engine.config.border_margin == 16
+        for image in engine.images():
+            keypoints = engine.stored(image.id)[1].keypoints
+            assert len(keypoints) > 50
+            inner = (keypoints >= 16 - 0.5).all(1) & (keypoints <= np.array([image.width, image.height]) - 16 - 0.5).all(1)
+            assert inner.all(), image.path
+    with RetrievalEngine.create(tmp_path / "old", IndexConfig(vocab_size=20, sample=1500, border_margin=0), extractor) as engine:
+        engine.add(photos, root=tmp_path / "photos")
+        near = [engine.stored(i.id)[1].keypoints.min() < 16 for i in engine.images()]
+        assert any(near)
+    reopened = RetrievalEngine.open(tmp_path / "old")
+    assert reopened.config.border_margin == 0
+    reopened.close()

@@ -161,3 +161,22 @@ def test_hard_preset_shows_the_back_face_of_a_fold():
 def test_unknown_preset():
     with pytest.raises(ValueError, match="unknown preset"):
         make_dataset(None, DatasetSpec(preset="easy"))
+
+
+def test_missed_views_are_counted_by_property(tmp_path):
+    from dalf_retrieval.benchmark.properties import PROPERTIES, markdown, missed_by_property
+
+    make_dataset(tmp_path, DatasetSpec(objects=2, views=3, distractors=0, size=(160, 120), seed=1, preset="hard"))
+    dataset = load_dataset(tmp_path)
+    perfect = {q: dataset.relevant(q) for q in dataset.queries}
+    rows = missed_by_property(dataset, perfect)
+    assert [name for name, _, _ in rows] == [name for name, _ in PROPERTIES]
+    assert all(missed == 0 for _, missed, _ in rows)
+    coverage_rows = rows[:3]  # the coverage buckets split the relevant views between them
+    assert sum(total for _, _, total in coverage_rows) == sum(len(v) for v in perfect.values()) == 4
+    nothing = missed_by_property(dataset, {q: [] for q in dataset.queries})
+    assert [(m, t) for _, m, t in nothing] == [(t, t) for _, _, t in rows]
+    assert "| covers under 10% of the frame |" in markdown({"dalf": nothing}, "sqrt-tfidf")
+    assert missed_by_property(load_dataset(tmp_path), perfect) is not None
+    (tmp_path / VIEWS_FILE).unlink()
+    assert missed_by_property(load_dataset(tmp_path), perfect) is None

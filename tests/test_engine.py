@@ -269,7 +269,7 @@ def test_query_uses_the_mask_beside_the_file(engine, collection, tmp_path):
     cv2.imwrite(str(tmp_path / "q.png"), image)
     full = engine.query(tmp_path / "q.png", k=1)[0]
     mask = np.zeros(image.shape[:2], np.uint8)
-    mask[:40, :40] = 255  # a corner: few keypoints, a different histogram
+    mask[40:150, 190:240] = 255  # a part: fewer keypoints, a different histogram
     cv2.imwrite(str(tmp_path / "q.mask.png"), mask)
     beside = engine.query(tmp_path / "q.png", k=1)[0]
     explicit = engine.query(tmp_path / "q.png", k=1, mask=mask)[0]
@@ -288,7 +288,7 @@ def test_unreadable_files_are_skipped_and_recorded(engine, tmp_path):
 
 
 def test_vocabulary_grows_with_the_collection(extractor, collection, tmp_path):
-    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=300, sample=3000), extractor)
+    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=200, sample=2000), extractor)
     with pytest.raises(VocabularyError, match="no vocabulary yet"):
         engine.query(collection / "china_0" / "view0.png")
     engine.add([collection / "china_0" / "view0.png"], root=collection)
@@ -298,9 +298,9 @@ def test_vocabulary_grows_with_the_collection(extractor, collection, tmp_path):
         before = engine.quantiser.size
         engine.add([path], root=collection)
         supported = engine.vocabulary_size()  # retrained once twice as large or full: O(log) retrains
-        grown = supported >= VOCABULARY_GROWTH * before or supported == 300
+        grown = supported >= VOCABULARY_GROWTH * before or supported == 200
         assert engine.quantiser.size == (supported if grown else before)
-    assert engine.quantiser.size == 300  # the collection supports the full size
+    assert engine.quantiser.size == 200  # the collection supports the full size
     assert engine.query(collection / "china_0" / "view0.png", k=1)[0].path == "china_0/view0.png"
 
 
@@ -504,7 +504,7 @@ def test_precomputed_features_give_the_same_index(built, extractor, collection, 
     report = engine.add_features(entries, features, collection)
     assert len(report.added) == len(entries) == reference.summary()["images"]
     query = entries[3]
-    expected = [(h.path, round(h.score, 5)) for h in reference.query(query.path, k=5)]
+    expected = [(h.path, round(h.score, 5)) for h in reference.query(query.path, k=5, refine=False)]
     assert [(h.path, round(h.score, 5)) for h in engine.query_features(features[query.key], k=5)] == expected
     with pytest.raises(NoFeaturesError, match="q.png: no DALF keypoints"):
         engine.query_features(features[query.key].empty(features[query.key].image_size), k=5, name="q.png: ")

@@ -11,7 +11,7 @@ from dalf_model import Features
 from dalf_model.image_io import load_image, load_mask
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import RetrievalError
-from dalf_retrieval.rerank import verified_matches
+from dalf_retrieval.rerank import Evidence, Scored, verified_matches
 from dalf_retrieval.rerank.expansion import MIN_VERIFIED, expanded_vector, trusted
 from dalf_retrieval.rerank.matching import mutual_matches
 from dalf_retrieval.rerank.verify import consistent_matches
@@ -117,7 +117,8 @@ def test_rerank_argument_and_a_vanished_candidate(views, extractor, tiny_dataset
 
 
 def test_expansion_trusts_only_verified_results():
-    ranked = [(1, 30.5, 30), (2, 10.2, 10), (3, 25.1, MIN_VERIFIED), (4, 90.0, 90)]
+    ranked = [Scored(i, score, Evidence(np.zeros((count, 2), np.int64), count))
+              for i, score, count in [(1, 30.5, 30), (2, 10.2, 10), (3, 25.1, MIN_VERIFIED), (4, 90.0, 90)]]
     assert trusted(ranked) == [1, 3]  # the first EXPANSION_IMAGES, verified enough
     vector = np.array([[1.0, 0.0, 0.0]], np.float32)
     grown = expanded_vector(vector, np.array([[0.0, 1.0, 0.0]], np.float32))

@@ -27,14 +27,33 @@ def indexed(tmp_path_factory, weights_path):
     return db, index_dir
 
 
+def test_query_says_when_nothing_is_confident(indexed, tmp_path):
+    db, index_dir = indexed
+    noise = np.random.default_rng(0).integers(0, 256, (192, 256, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "noise.png"), cv2.GaussianBlur(noise, (0, 0), 1.5))
+    result = runner.invoke(app, ["query", str(tmp_path / "noise.png"), "-k", "3", "--index-dir", str(index_dir)])
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("no confident match") and len(lines) == 4 and all(" weak " in line for line in lines[1:])
+    only = runner.invoke(app, ["query", str(tmp_path / "noise.png"), "--confident-only", "--json", "--index-dir", str(index_dir)])
+    assert json.loads(only.stdout)["hits"] == []
+    found = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--confident-only", "--json", "--index-dir", str(index_dir)])
+    hits = json.loads(found.stdout)["hits"]
+    assert hits and all(h["confident"] for h in hits) and hits[0]["path"] == "flower_1/view0.png"
+    refused = runner.invoke(app, ["query", str(tmp_path / "noise.png"), "--confident-only", "--rerank", "0", "--index-dir", str(index_dir)])
+    assert refused.exit_code != 0 and "--confident-only needs re-ranking" in refused.output
+
+
 def test_query_text_and_json(indexed):
     db, index_dir = indexed
     result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "-k", "20", "--index-dir", str(index_dir)])
     assert result.exit_code == 0, result.output
     lines = result.stdout.strip().splitlines()
-    rank, score, verified, word, path, label = lines[0].split()
-    assert len(lines) == 8 and (rank, word, path, label) == ("1", "matches", "flower_1/view0.png", "[flower_1]")
+    rank, score, verified, word, significance, sig, confident, path, label = lines[0].split()
+    assert len(lines) == 8 and (rank, word, sig, path, label) == ("1", "verified", "sig", "flower_1/view0.png", "[flower_1]")
     assert float(score) == pytest.approx(int(verified) + 1.0, abs=1e-4)
+    assert confident == "confident" and float(significance) > 8
+    assert all(line.split()[6] in ("confident", "weak") for line in lines)
     plain = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--rerank", "0", "--index-dir", str(index_dir)])
     assert plain.stdout.splitlines()[0].split() == ["1", "1.0000", "flower_1/view0.png", "[flower_1]"]
     result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "-k", "2", "--json", "--index-dir", str(index_dir)])
@@ -43,7 +62,8 @@ def test_query_text_and_json(indexed):
     hits = answer["hits"]
     assert answer["query"] == str(db / "flower_1" / "view0.png")
     assert [h["rank"] for h in hits] == [1, 2] and hits[0]["verified"] > hits[1]["verified"]
-    assert set(hits[0]) == {"rank", "id", "score", "verified", "path", "absolute_path", "label"}
+    assert set(hits[0]) == {"rank", "id", "score", "verified", "significance", "confident", "path", "absolute_path", "label"}
+    assert hits[0]["confident"] is True and hits[0]["significance"] > 8
     assert hits[0]["path"] == "flower_1/view0.png" and hits[0]["label"] == "flower_1"
     assert hits[0]["absolute_path"] == str(db.resolve() / "flower_1" / "view0.png")
     expanded = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--expand", "--json", "--index-dir", str(index_dir)])
@@ -174,8 +194,9 @@ def test_batch_queries_give_one_json_line_each_and_go_on_after_a_failure(orb_ind
     assert lines[0]["hits"][0]["path"] == "china_1/view0.png" and len(lines[0]["hits"]) == 2
     assert lines[2] == {"query": str(tmp_path / "bad.png"), "error": "not a readable image"}
     assert lines[3] == {"query": str(tmp_path / "missing.png"), "error": "no such file"}
-    assert lines[4]["hits"][0] | {"score": 0, "id": 0, "verified": 0} == {
-        "rank": 1, "id": 0, "score": 0, "verified": 0, "path": "loose.png", "absolute_path": str(db.resolve() / "loose.png"), "label": "loose.png"}
+    assert lines[4]["hits"][0] | {"score": 0, "id": 0, "verified": 0, "significance": 0} == {
+        "rank": 1, "id": 0, "score": 0, "verified": 0, "significance": 0, "confident": True, "path": "loose.png",
+        "absolute_path": str(db.resolve() / "loose.png"), "label": "loose.png"}
     assert "bad.png: not a readable image" in result.stderr and "2 of 5 queries failed" in result.stderr
     text = runner.invoke(app, ["query", str(db / "china_1"), "-k", "1", "--index-dir", str(index_dir), "-q"])
     assert text.exit_code == 0 and text.stderr == ""

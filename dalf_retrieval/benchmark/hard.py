@@ -2,11 +2,12 @@
 
 Each view shows its printed sheet small in a cluttered scene: a crop of a real photograph with
 other printed items lying on it, the sheet covering 5-25% of the frame (so up to 2.2x linear
-scale change between views), tilted in 3-D by up to 60 degrees under a pinhole camera, bent
-(thin-plate spline and creases), sometimes with a corner folded over to show its back face,
-partly hidden by another item, and shot with motion blur or in dim light with sensor noise.
-The mask is the sheet's visible part (both faces). The scene photographs are never object
-sources, so no object's print appears in another's background.
+scale change between views), tilted in 3-D under a pinhole camera (mostly mildly, up to 60
+degrees), bent (thin-plate spline and creases), in some views with a part folded over to
+show its back face, partly hidden by another item, shot with motion blur or in dim light
+with sensor noise (the rates are the constants below). The mask is the sheet's visible part
+(both faces). The scene photographs are never object sources, so no object's print appears
+in another's background.
 """
 
 from __future__ import annotations

@@ -29,10 +29,12 @@ from ..atomic import save_npz, write_atomically
 from ..bovw import ENCODINGS
 from ..engine import IndexConfig, RetrievalEngine
 from ..errors import NoFeaturesError, RetrievalError
-from ..methods import DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
+from ..methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
 from ..rerank import DEFAULT_SHORTLIST
 from ..vocabulary import SAMPLES_PER_WORD
+from . import properties
 from .dataset import Dataset
+from .properties import missed_by_property
 from .metrics import K_MAX, accuracy_at_k, auc, mean_average_precision
 
 logger = logging.getLogger(__name__)
@@ -46,8 +48,9 @@ class EncodingResult:
     auc: float  # percent
     rankings: dict[str, list[str]]  # query -> top K_MAX database keys
     map_at_k: float = 0.0  # mAP@K_MAX, percent
-    query_ms: list[float] = field(default_factory=list)  # engine time per query (after extraction)
+    query_ms: list[float] = field(default_factory=list)  # engine time per query, extraction included
     vocabulary: int = 0  # visual words the engine trained
+    confident: dict[str, int] = field(default_factory=dict)  # counts of confident hits (``confidence_counts``)
 
 
 @dataclass
@@ -86,21 +89,23 @@ def extract_all(
     keys: list[str] | None = None,
     use_masks: bool = True,
     max_side: int = DEFAULT_MAX_SIDE,
+    border_margin: int = 0,
 ) -> tuple[dict[str, Features], float, bool]:
     """Features of the images ``keys`` (default: all) as an index keeps them
     (``bounded_features``): inside their masks shrunk by ``mask_margin`` unless
-    ``use_masks`` is off, at most ``max_side``; seconds per image, and whether they came
-    from the cache."""
+    ``use_masks`` is off, none within ``border_margin`` of the border, at most ``max_side``;
+    seconds per image, and whether they came from the cache."""
     masks = f"m{mask_margin}" if use_masks else "unmasked"
-    name = f"{method.name}-{method.config}-{masks}-s{max_side}-features.npz"
+    name = f"{method.name}-{method.config}-{masks}-s{max_side}-b{border_margin}-features.npz"
     cache_file = None if cache is None else cache / dataset_fingerprint(dataset) / name
     keys = sorted(dataset.entries) if keys is None else sorted(keys)
     if cache_file is not None and cache_file.is_file():
         with np.load(cache_file) as stored:
-            if list(stored["keys"]) == keys:
+            position = {k: i for i, k in enumerate(stored["keys"])}
+            if all(k in position for k in keys):  # the cache may hold more (an earlier run's queries)
                 features = {
                     k: Features(stored[f"k{i}"], stored[f"s{i}"], stored[f"d{i}"], tuple(int(v) for v in stored["sizes"][i]))
-                    for i, k in enumerate(keys)
+                    for k, i in ((k, position[k]) for k in keys)
                 }
                 return features, float(stored["seconds_per_image"]), True
     features, seconds = {}, 0.0
@@ -108,7 +113,7 @@ def extract_all(
         entry = dataset.entries[key]
         rgb = load_image(entry.path)
         start = time.perf_counter()
-        features[key] = bounded_features(method, rgb, entry.mask if use_masks else None, mask_margin, max_side)
+        features[key] = bounded_features(method, rgb, entry.mask if use_masks else None, mask_margin, max_side, border_margin)
         seconds += time.perf_counter() - start
         if progress:
             progress(done, len(keys), key)
@@ -125,12 +130,14 @@ def extract_all(
 def evaluate(
     dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig,
     rerank: int = DEFAULT_SHORTLIST, exact_vocabulary: bool = False, expand: bool = False,
+    query_masks: bool = True, refine: bool = True,
 ) -> EncodingResult:
     """Index the database images' features in a real engine index built with ``config``,
-    query it with every query's features through the engine's query path (re-ranking the
-    first ``rerank`` candidates, as ``query`` does by default), and score it. With
-    ``exact_vocabulary`` a database too small for ``config.vocab_size`` words is an error;
-    otherwise the vocabulary is as large as the engine makes it for this database."""
+    query it with every query image through the engine's query path, as ``query`` does
+    (extraction inside the mask unless ``query_masks`` is off, re-ranking the first
+    ``rerank`` candidates, the second pass of whole-photo queries with ``refine``), and score
+    it. With ``exact_vocabulary`` a database too small for ``config.vocab_size`` words is an
+    error; otherwise the vocabulary is as large as the engine makes it for this database."""
     with tempfile.TemporaryDirectory(prefix="dalf-benchmark-") as workdir:
         engine = RetrievalEngine.create(Path(workdir) / "index", config, method)
         try:
@@ -142,14 +149,19 @@ def evaluate(
                     f"{dataset.root}: too few descriptors for a vocabulary of {config.vocab_size} words"
                     f" ({SAMPLES_PER_WORD} per word; the database images have {available})"
                 )
-            rankings, query_ms = {}, []
+            rankings, query_ms, confident = {}, [], {}
             for query in dataset.queries:
+                entry = dataset.entries[query]
+                pixels = load_image(entry.path)  # decoding is not timed: the file may come from anywhere
+                mask = entry.mask if query_masks else None
                 start = time.perf_counter()
                 try:
-                    rankings[query] = [hit.path for hit in engine.query_features(features[query], K_MAX, rerank=rerank, expand=expand)]
+                    hits = engine.query(pixels, K_MAX, mask=mask, rerank=rerank, expand=expand, refine=refine)
                 except NoFeaturesError:
-                    rankings[query] = []  # no features: no ranking
+                    hits = []  # no features: no ranking
                 query_ms.append(1000 * (time.perf_counter() - start))
+                rankings[query] = [hit.path for hit in hits]
+                confident[query] = [bool(hit.confident) for hit in hits]
         finally:
             engine.close()
     hits = [[dataset.labels[k] == dataset.labels[q] for k in rankings[q]] + [False] * (K_MAX - len(rankings[q])) for q in dataset.queries]
@@ -158,14 +170,32 @@ def evaluate(
     accuracies = accuracy_at_k(hits, relevant)
     return EncodingResult(
         [round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings,
-        round(mean_average_precision(hits, relevant), 4), query_ms, words,
+        round(mean_average_precision(hits, relevant), 4), query_ms, words, confidence_counts(dataset, rankings, confident),
     )
 
 
-def latency(result: MethodResult, encoding: EncodingResult) -> dict[str, float]:
-    """Warm query latency in ms, extraction included: the method's mean extraction time per
-    image plus the engine's time for each query (first stage, re-ranking), median and p95."""
-    per_query = np.asarray(encoding.query_ms or [0.0]) + 1000 * result.seconds_per_image
+def confidence_counts(dataset: Dataset, rankings: dict[str, list[str]], confident: dict[str, list[bool]]) -> dict[str, int]:
+    """How the hits' ``confident`` flags agree with the truth over every query's top K_MAX:
+    unrelated hits (and how many of them were confident), relevant ones, and the queries
+    whose first hit is confident (right or wrong)."""
+    counts = dict.fromkeys(("unrelated", "unrelated_confident", "relevant", "relevant_confident",
+                            "first_confident_right", "first_confident_wrong", "queries"), 0)
+    for query, ranking in rankings.items():
+        counts["queries"] += 1
+        for rank, (key, sure) in enumerate(zip(ranking, confident[query])):
+            right = dataset.labels[key] == dataset.labels[query]
+            kind = "relevant" if right else "unrelated"
+            counts[kind] += 1
+            counts[f"{kind}_confident"] += sure
+            if rank == 0 and sure:
+                counts["first_confident_right" if right else "first_confident_wrong"] += 1
+    return counts
+
+
+def latency(encoding: EncodingResult) -> dict[str, float]:
+    """Warm query latency in ms, extraction included (as ``query`` runs: extraction, first
+    stage, re-ranking, the second pass), median and p95."""
+    per_query = np.asarray(encoding.query_ms or [0.0])
     return {"median": round(float(np.median(per_query)), 2), "p95": round(float(np.percentile(per_query, 95)), 2)}
 
 
@@ -176,7 +206,8 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
         "methods": {
             r.name: {
                 **{e: {"auc": v.auc, "map": v.map_at_k, "accuracy_at_k": v.accuracy_at_k,
-                       "query_ms": latency(r, v), "vocabulary": v.vocabulary} for e, v in r.encodings.items()},
+                       "query_ms": latency(v), "vocabulary": v.vocabulary, "confident": v.confident}
+                   for e, v in r.encodings.items()},
                 "seconds_per_image": round(r.seconds_per_image, 4),
                 "features_from_cache": r.cached,
             }
@@ -202,11 +233,24 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
     for r in results:
         for encoding, v in r.encodings.items():
             accs = " | ".join(f"{v.accuracy_at_k[k - 1]:.2f}" for k in REPORTED_K)
-            ms = latency(r, v)
+            ms = latency(v)
             lines.append(
                 f"| {r.name} | {encoding} | {v.vocabulary} | {accs} | **{v.auc:.2f}** | {v.map_at_k:.2f} | "
                 f"{ms['median']:.0f} / {ms['p95']:.0f} | {r.seconds_per_image:.3f} |"
             )
+    if settings["rerank"]:
+        lines += ["", f"Confident hits among each query's top {K_MAX}:", "",
+                  "| method | encoding | unrelated hits confident | relevant hits confident | first hit confident: right / wrong |",
+                  "|---|---|---:|---:|---:|"]
+        for r in results:
+            for encoding, v in r.encodings.items():
+                c = v.confident
+                lines.append(
+                    f"| {r.name} | {encoding} | {c['unrelated_confident']} / {c['unrelated']} "
+                    f"({100 * c['unrelated_confident'] / max(c['unrelated'], 1):.2f}%) | "
+                    f"{c['relevant_confident']} / {c['relevant']} | {c['first_confident_right']} / {c['first_confident_wrong']}"
+                    f" of {c['queries']} |"
+                )
     return "\n".join(lines) + "\n"
 
 
@@ -216,13 +260,21 @@ def write_outputs(out: Path, dataset: Dataset, results: list[MethodResult], sett
 
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / name for name in ("results.json", "results.md", "accuracy_at_k.png", "retrievals.png")}
-    payload = json.dumps(results_json(dataset, results, settings), indent=2)
+    shown_encoding = settings["encoding_shown"]
+    by_property = {r.name: missed_by_property(dataset, r.encodings[shown_encoding].rankings) for r in results}
+    by_property = {name: rows for name, rows in by_property.items() if rows is not None}
+    summary = results_json(dataset, results, settings)
+    if by_property:
+        summary["missed_by_property"] = {name: {p: [missed, total] for p, missed, total in rows} for name, rows in by_property.items()}
+    payload = json.dumps(summary, indent=2)
     write_atomically(paths["results.json"], lambda tmp: tmp.write_text(payload))
     table = results_markdown(dataset, results, settings)
+    if by_property:
+        table += "\n" + properties.markdown(by_property, shown_encoding)
     write_atomically(paths["results.md"], lambda tmp: tmp.write_text(table))
     plot_accuracy_curves(results, paths["accuracy_at_k.png"])
     shown = next((r for r in results if r.name == "dalf"), results[0])
-    plot_retrievals(dataset, shown, settings["encoding_shown"], paths["retrievals.png"])
+    plot_retrievals(dataset, shown, shown_encoding, paths["retrievals.png"])
     return paths
 
 
@@ -242,6 +294,9 @@ def run_benchmark(
     expand: bool = False,
     max_side: int = DEFAULT_MAX_SIDE,
     weights: str | Path | None = None,
+    border_margin: int = DEFAULT_BORDER_MARGIN,
+    encodings: tuple[str, ...] = ENCODINGS,
+    refine: bool = True,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
     """Extract (or load cached) features per method, evaluate, write the outputs.
     ``vocab_size`` and ``sample`` default to the engine's; ``rerank=0`` with
@@ -249,7 +304,9 @@ def run_benchmark(
     the DALF paper's protocol. Without
     ``query_masks`` the queries are whole photos, as users take them, against the masked
     database. ``expand`` queries with expansion from verified results. ``weights``: the DALF
-    checkpoint (default: resolved as ``load_dalf`` does)."""
+    checkpoint (default: resolved as ``load_dalf`` does). ``encodings``: the rows per method
+    (default: every encoding). ``refine``: the second pass of whole-photo queries, as
+    ``query`` makes it."""
     from .dataset import load_dataset
     from ..methods import make_method
 
@@ -259,26 +316,30 @@ def run_benchmark(
     sample = IndexConfig.sample if sample is None else sample
     if not method_names:
         raise RetrievalError("no methods given")
+    unknown = [e for e in encodings if e not in ENCODINGS]
+    if unknown or not encodings:
+        raise RetrievalError(f"unknown encoding {unknown[0] if unknown else ''!r}; choose from {', '.join(ENCODINGS)}")
     methods = [make_method(name, top_k, weights=weights) for name in method_names]  # fail early on a bad name
     results = []
     for method in methods:
         progress = progress_for(method.name) if progress_for else None
         cache = features_cache_dir() if use_cache else None
-        features, per_image, cached = extract_all(dataset, method, cache, progress, mask_margin, max_side=max_side)
-        if not query_masks:
-            unmasked, _, _ = extract_all(dataset, method, cache, progress, keys=dataset.queries, use_masks=False, max_side=max_side)
-            features = {**features, **unmasked}
-        encodings = {}
-        for encoding in ENCODINGS:
+        features, per_image, cached = extract_all(
+            dataset, method, cache, progress, mask_margin, dataset.database, max_side=max_side, border_margin=border_margin,
+        )
+        rows = {}
+        for encoding in encodings:
             config = IndexConfig(
                 method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
                 encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin, max_side=max_side,
+                border_margin=border_margin,
             )
-            encodings[encoding] = evaluate(dataset, method, features, config, rerank, exact_vocabulary, expand)
-        results.append(MethodResult(method.name, per_image, cached, encodings))
+            rows[encoding] = evaluate(dataset, method, features, config, rerank, exact_vocabulary, expand, query_masks, refine)
+        results.append(MethodResult(method.name, per_image, cached, rows))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
-        "mask_margin": mask_margin, "max_side": max_side, "rerank": rerank, "expand": expand, "query_masks": "use" if query_masks else "none",
-        "k_max": K_MAX, "encoding_shown": IndexConfig.encoding,
+        "mask_margin": mask_margin, "max_side": max_side, "border_margin": border_margin, "rerank": rerank, "expand": expand, "refine": refine,
+        "query_masks": "use" if query_masks else "none",
+        "k_max": K_MAX, "encoding_shown": IndexConfig.encoding if IndexConfig.encoding in encodings else encodings[0],
     }
     return results, write_outputs(Path(out), dataset, results, settings)

@@ -14,7 +14,7 @@ import os
 
 from ..errors import RetrievalError
 from .base import FeatureMethod
-from .bounded import DEFAULT_MAX_SIDE, bounded_features
+from .bounded import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE, bounded_features
 from .dalf import DALFMethod
 from .opencv import OPENCV_METHODS, OpenCVMethod
 
@@ -36,5 +36,5 @@ def make_method(name: str, top_k: int = 1024, precision: str = "float32", weight
 
 __all__ = [
     "DEFAULT_MAX_SIDE", "ENGINE_METHODS", "METHODS", "DALFMethod", "FeatureMethod", "OpenCVMethod",
-    "bounded_features", "make_method",
+    "bounded_features", "make_method", "DEFAULT_BORDER_MARGIN",
 ]

@@ -1,8 +1,12 @@
 """The features an index keeps for an image, with the work per image bounded.
 
 Every method sees the image downscaled so that its longer side is at most ``max_side``
-(0: no limit), and the mask shrunk by ``mask_margin``; keypoints come back in the original
-image's pixels and ``image_size`` is the original's. A 8000 x 6000 photo then costs what a
+(0: no limit), the mask shrunk by ``mask_margin``, and keypoints within ``border_margin``
+pixels of the image's border (in the pixels the method sees) dropped before its ``top_k``:
+DALF's detector fires along the border, where its training never looked (the reference
+training drops keypoints within 16 pixels of it), and such keypoints look alike in every image,
+so they match across unrelated ones. Keypoints come back in the original image's pixels and
+``image_size`` is the original's. A 8000 x 6000 photo then costs what a
 1600 x 1200 one does instead of gigabytes. The engine (indexing and queries) and the
 benchmark both extract through here, so they see the same features.
 """
@@ -20,6 +24,21 @@ from dalf_model.image_io import load_mask, shrink_mask
 from .base import FeatureMethod
 
 DEFAULT_MAX_SIDE = 1600  # pixels; DALF takes about 2 s and under 1 GB at 1600 x 1200
+DEFAULT_BORDER_MARGIN = 16  # pixels; DALF's training border, measured best of 0 / 8 / 16 / 32 (README)
+
+
+def inside_border(mask: np.ndarray | None, size: tuple[int, int], margin: int) -> np.ndarray | None:
+    """``mask`` (H x W bool, or None: everything) less the pixels within ``margin`` of the
+    border of an image of ``size`` (width, height)."""
+    if margin <= 0:
+        return mask
+    width, height = size
+    keep = np.zeros((height, width), bool) if mask is None else mask.copy()
+    if mask is None:
+        keep[margin : height - margin, margin : width - margin] = True
+    else:
+        keep[:margin], keep[height - margin :], keep[:, :margin], keep[:, width - margin :] = False, False, False, False
+    return keep
 
 
 def bounded_features(
@@ -28,20 +47,22 @@ def bounded_features(
     mask: str | os.PathLike | np.ndarray | None = None,
     mask_margin: int = 0,
     max_side: int = DEFAULT_MAX_SIDE,
+    border_margin: int = 0,
 ) -> Features:
     """``method``'s features of ``pixels`` inside ``mask`` (a path or array, non-zero =
-    object) shrunk by ``mask_margin``, extracted at most ``max_side`` pixels on a side."""
+    object) shrunk by ``mask_margin``, none within ``border_margin`` of the border, extracted
+    at most ``max_side`` pixels on a side."""
     height, width = pixels.shape[:2]
     keep = None if mask is None else shrink_mask(load_mask(mask, (height, width)), mask_margin)
     longer = max(height, width)
     if not max_side or longer <= max_side:
-        return method.extract(pixels, keep)
+        return method.extract(pixels, inside_border(keep, (width, height), border_margin))
     factor = longer / max_side
     size = (max(1, round(width / factor)), max(1, round(height / factor)))
     small = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
     if keep is not None:
         keep = cv2.resize(keep.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-    features = method.extract(small, keep)
+    features = method.extract(small, inside_border(keep, size, border_margin))
     scale = np.array([width / size[0], height / size[1]], np.float32)
     keypoints = ((features.keypoints + 0.5) * scale - 0.5).astype(np.float32)
     return Features(keypoints, features.scores, features.descriptors, (height, width))

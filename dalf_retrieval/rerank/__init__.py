@@ -4,40 +4,79 @@ The first stage (one BoVW vector per image) shortlists candidates; each is then 
 matching the query's stored-resolution local features against the candidate's: mutual
 nearest neighbours with a ratio test (``matching``), kept only where their neighbourhoods
 agree in both images (``verify``). The fused score is the number of verified matches plus
-the first-stage cosine, which only breaks ties.
+the first-stage cosine, which only breaks ties; the count's significance against its chance
+level for the pair says whether the hit is confident (``confidence``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from dalf_model import Features
 
+from .confidence import away_from_border, is_confident, significance
 from .matching import mutual_matches
 from .verify import consistent_matches
 
 DEFAULT_SHORTLIST = 100  # candidates re-scored per query (0: the plain first stage)
 
 
+@dataclass(frozen=True)
+class Evidence:
+    """What matching one candidate against the query found."""
+
+    pairs: np.ndarray  # K x 2 (query row, candidate row) verified correspondences
+    matches: int  # the mutual matches the verifier looked at
+    interior: int = 0  # verified pairs whose two keypoints lie away from their image's border (``confidence``)
+
+    @property
+    def verified(self) -> int:
+        return len(self.pairs)
+
+    @property
+    def significance(self) -> float:
+        return significance(self.interior, self.matches)
+
+    @property
+    def confident(self) -> bool:
+        return is_confident(self.interior, self.matches)
+
+
+@dataclass(frozen=True)
+class Scored:
+    """A re-ranked candidate: its fused score (verified matches + first-stage cosine)."""
+
+    id: int
+    score: float
+    evidence: Evidence
+
+
+def match_evidence(query: Features, candidate: Features) -> Evidence:
+    """The verified correspondences between two images' features, and how many mutual
+    matches they were drawn from."""
+    pairs = mutual_matches(query.descriptors, candidate.descriptors)
+    in_query, in_candidate = query.keypoints[pairs[:, 0]], candidate.keypoints[pairs[:, 1]]
+    keep = consistent_matches(in_query, in_candidate)
+    interior = away_from_border(in_query[keep], query.image_size) & away_from_border(in_candidate[keep], candidate.image_size)
+    return Evidence(pairs[keep], len(pairs), int(interior.sum()))
+
+
 def verified_matches(query: Features, candidate: Features) -> np.ndarray:
     """K x 2 (query row, candidate row) correspondences that survive verification."""
-    pairs = mutual_matches(query.descriptors, candidate.descriptors)
-    keep = consistent_matches(query.keypoints[pairs[:, 0]], candidate.keypoints[pairs[:, 1]])
-    return pairs[keep]
+    return match_evidence(query, candidate).pairs
 
 
-def rerank(
-    query: Features, shortlist: Sequence[tuple[int, float]], load: Callable[[int], Features]
-) -> list[tuple[int, float, int]]:
-    """(id, fused score, verified matches) for a shortlist of (id, first-stage score), best
-    first; ``load`` gives a candidate's stored features."""
+def rerank(query: Features, shortlist: Sequence[tuple[int, float]], load: Callable[[int], Features]) -> list[Scored]:
+    """The shortlist of (id, first-stage score) re-scored, best first; ``load`` gives a
+    candidate's stored features."""
     scored = []
     for image_id, score in shortlist:
-        verified = len(verified_matches(query, load(image_id)))
-        scored.append((image_id, verified + score, verified))
-    return sorted(scored, key=lambda item: -item[1])
+        evidence = match_evidence(query, load(image_id))
+        scored.append(Scored(image_id, evidence.verified + score, evidence))
+    return sorted(scored, key=lambda item: -item.score)
 
 
-__all__ = ["DEFAULT_SHORTLIST", "rerank", "verified_matches"]
+__all__ = ["DEFAULT_SHORTLIST", "Evidence", "Scored", "match_evidence", "rerank", "verified_matches"]

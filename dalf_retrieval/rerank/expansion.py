@@ -20,16 +20,16 @@ import numpy as np
 from dalf_model import Features
 
 from ..bovw import l2_normalise
-from . import verified_matches
+from . import Evidence, Scored, match_evidence, verified_matches
 
 MIN_VERIFIED = 20  # verified matches that make a result trusted
 EXPANSION_IMAGES = 3  # trusted results (at most) added to the query vector
 TRANSITIVE_WEIGHT = 0.5
 
 
-def trusted(ranked: Sequence[tuple[int, float, int]]) -> list[int]:
-    """Ids of the re-ranked (id, fused score, verified) results trusted to expand the query."""
-    return [image_id for image_id, _, verified in ranked[:EXPANSION_IMAGES] if verified >= MIN_VERIFIED]
+def trusted(ranked: Sequence[Scored]) -> list[int]:
+    """Ids of the re-ranked results trusted to expand the query."""
+    return [s.id for s in ranked[:EXPANSION_IMAGES] if s.evidence.verified >= MIN_VERIFIED]
 
 
 def expanded_vector(vector: np.ndarray, trusted_vectors: np.ndarray) -> np.ndarray:
@@ -40,21 +40,21 @@ def expanded_vector(vector: np.ndarray, trusted_vectors: np.ndarray) -> np.ndarr
 def rescore(
     query: Features,
     candidates: Sequence[tuple[int, float]],
-    direct: dict[int, int],
+    direct: dict[int, Evidence],
     anchor: int,
     load: Callable[[int], Features],
-) -> list[tuple[int, float, int]]:
-    """(id, fused score, verified matches with the query) for the (id, expanded-query
-    score) ``candidates``, best first. ``direct`` holds the verified counts already known
-    (and gains the rest); ``anchor`` is the best trusted result."""
+) -> list[Scored]:
+    """The (id, expanded-query score) ``candidates`` scored by their evidence, best first.
+    ``direct`` holds what matching with the query found already (and gains the rest);
+    ``anchor`` is the best trusted result."""
     anchor_features = load(anchor)
     scored = []
     for image_id, score in candidates:
         if image_id not in direct:
-            direct[image_id] = len(verified_matches(query, load(image_id)))
-        evidence = float(direct[image_id])
+            direct[image_id] = match_evidence(query, load(image_id))
+        weight = float(direct[image_id].verified)
         if image_id != anchor:
-            through = min(direct[anchor], len(verified_matches(anchor_features, load(image_id))))
-            evidence = max(evidence, TRANSITIVE_WEIGHT * through)
-        scored.append((image_id, evidence + score, direct[image_id]))
-    return sorted(scored, key=lambda item: -item[1])
+            through = min(direct[anchor].verified, len(verified_matches(anchor_features, load(image_id))))
+            weight = max(weight, TRANSITIVE_WEIGHT * through)
+        scored.append(Scored(image_id, weight + score, direct[image_id]))
+    return sorted(scored, key=lambda item: -item.score)

@@ -134,6 +134,8 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
         rerank: int = Query(DEFAULT_SHORTLIST, ge=0, le=MAX_RERANK, description="First-stage candidates re-scored by verified matches (0: none)."),
         expand: bool = Query(False, description="Query expansion from verified hits (needs rerank > 0)."),
         exclude_self: bool = Query(False, description="Leave out indexed images byte-identical to the uploaded file."),
+        refine: bool = Query(True, description="Without a mask: a second pass on the region the confident best hit's matches cover."),
+        confident_only: bool = Query(False, description="Only confident hits (needs rerank > 0)."),
     ) -> dict:
         name, data = await read_upload(image, "image")
         pixels = await run_in_threadpool(decode_image, data, name, settings.max_pixels)
@@ -143,15 +145,20 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
             keep = await run_in_threadpool(decode_mask, mask_data, mask_name, settings.max_pixels)
         if expand and rerank == 0:
             raise ServiceError(400, "query expansion uses verified hits: it needs rerank > 0")
-        result = await service.query(pixels, keep, k, rerank, expand, data if exclude_self else None)
+        if confident_only and rerank == 0:
+            raise ServiceError(400, "confident hits are verified ones: confident_only needs rerank > 0")
+        result = await service.query(pixels, keep, k, rerank, expand, data if exclude_self else None, refine)
+        hits = [h for h in result.hits if h.confident] if confident_only else result.hits
         height, width = result.image_size
         return {
             "query_id": result.query_id, "keypoints": result.keypoints, "width": width, "height": height,
             "seconds": {"extract": round(result.extract_seconds, 4), "search": round(result.search_seconds, 4),
                         "total": round(result.extract_seconds + result.search_seconds, 4)},
-            "hits": [{"rank": h.rank, "id": h.id, "score": round(h.score, 6), "verified": h.verified, "path": h.path,
+            "confident": any(h.confident for h in result.hits),
+            "hits": [{"rank": h.rank, "id": h.id, "score": round(h.score, 6), "verified": h.verified,
+                      "significance": h.significance, "confident": h.confident, "path": h.path,
                       "absolute_path": h.absolute_path, "label": h.label, "thumbnail": f"/api/images/{h.id}/thumbnail"}
-                     for h in result.hits],
+                     for h in hits],
         }
 
     @app.get("/api/match", response_model=schemas.MatchOut, responses=ERRORS,

@@ -20,6 +20,8 @@ class HitOut(BaseModel):
     id: int = Field(description="The image's id in the index (stable; never reused).")
     score: float = Field(description="First-stage cosine; when re-ranked, plus the verified matches.")
     verified: int | None = Field(description="Verified local matches with the query (null: not re-ranked).")
+    significance: float | None = Field(description="-log10 of the chance that unrelated images leave this many verified matches (null: not re-ranked).")
+    confident: bool | None = Field(description="The verified matches are beyond what unrelated images reach (null: not re-ranked).")
     path: str = Field(description="The file relative to its collection folder.")
     absolute_path: str
     label: str = Field(description="The folder the file is in, relative to the collection.")
@@ -28,6 +30,7 @@ class HitOut(BaseModel):
 
 class QueryOut(BaseModel):
     query_id: str = Field(description="Names the query's features for /api/match while they are kept (the last few queries).")
+    confident: bool = Field(description="Whether any hit is confident: false means the object is probably not in the collection.")
     hits: list[HitOut]
     keypoints: int = Field(description="Keypoints found in the query (inside its mask).")
     width: int

@@ -195,28 +195,31 @@ class RetrievalService:
     # reading -------------------------------------------------------------------------------
     async def query(
         self, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool, itself: bytes | None = None,
+        refine: bool = True,
     ) -> QueryResult:
         """The ``k`` best hits for an image (RGB array) and optional mask (bool array);
-        ``itself``: the uploaded file, whose byte-identical indexed copies are left out."""
+        ``itself``: the uploaded file, whose byte-identical indexed copies are left out;
+        ``refine``: the second pass of a query without a mask."""
         with self._pending_lock:
             if self._pending >= self.settings.max_pending:
                 raise ServiceError(503, f"busy: {self._pending} queries are waiting; try again shortly")
             self._pending += 1
         try:
-            return await self._search.run(lambda engine: self._query(engine, pixels, mask, k, rerank, expand, itself))
+            return await self._search.run(lambda engine: self._query(engine, pixels, mask, k, rerank, expand, itself, refine))
         finally:
             with self._pending_lock:
                 self._pending -= 1
 
     def _query(
         self, engine: RetrievalEngine, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool,
-        itself: bytes | None,
+        itself: bytes | None, refine: bool,
     ) -> QueryResult:
         start = time.perf_counter()
         features = engine.query_image_features(pixels, mask)
         extracted = time.perf_counter()
         exclude = engine.identical(itself) if itself is not None else ()
-        hits = engine.query_features(features, k, rerank=rerank, expand=expand, exclude=exclude)
+        whole_photo = pixels if mask is None and refine else None
+        hits = engine.query_features(features, k, rerank=rerank, expand=expand, exclude=exclude, refine_from=whole_photo)
         searched = time.perf_counter()
         return QueryResult(self._queries.put(features), hits, len(features), features.image_size,
                            extracted - start, searched - extracted)

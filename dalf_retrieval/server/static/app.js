@@ -236,14 +236,23 @@ function showHits(hits) {
   const grid = $("results");
   grid.replaceChildren();
   if (!hits.length) { grid.append(el("p", { class: "hint", text: "No hits." })); return; }
+  const reranked = hits.some((hit) => hit.confident !== null);
+  if (reranked && !hits.some((hit) => hit.confident)) {
+    grid.append(el("p", { class: "notice", text: "No confident match: nothing indexed shares more verified matches with this photo " +
+      "than unrelated images do. The object is probably not in the collection; the closest images follow." }));
+  }
   for (const hit of hits) {
     const verified = hit.verified === null ? el("span", { class: "verified none", text: "not re-ranked" })
-      : el("span", { class: "verified", text: `${hit.verified} verified` });
+      : el("span", { class: hit.confident ? "verified confident" : "verified weak",
+                     title: `significance ${hit.significance.toFixed(1)}: the chance that unrelated images match this well is 1 in 10^${hit.significance.toFixed(0)}`,
+                     text: hit.confident ? `✓ ${hit.verified} verified` : `${hit.verified} verified, not confident` });
     const caption = el("figcaption", {},
       el("div", { class: "head" }, el("span", { class: "rank", text: `#${hit.rank}` }), el("span", { class: "score", text: hit.score.toFixed(3) })),
       el("div", { class: "head" }, el("span", { class: "label", text: hit.label || "(top folder)" }), verified),
       el("div", { class: "path", title: hit.absolute_path, text: hit.path }));
-    grid.append(card(hit, caption, openMatch));
+    const shown = card(hit, caption, openMatch);
+    if (hit.confident === false) shown.classList.add("unconfident");
+    grid.append(shown);
   }
 }
 

@@ -1,0 +1,102 @@
+"""What today's defaults cost against the previous ones, measured side by side in one run:
+indexing time per image and warm query latency (``dalf-retrieve bench-defaults``).
+
+The previous default kept border keypoints and queried whole photos in one pass; today's drops
+keypoints within ``DEFAULT_BORDER_MARGIN`` of the border and gives a whole-photo query with a
+confident hit its second pass. Both indexes are built from the same images with one loaded
+model, alternating image by image, and every query runs through both, alternating, so that
+load on the machine falls on both alike.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dalf_model.image_io import load_image
+
+from ..engine import IndexConfig, RetrievalEngine
+from ..methods import DEFAULT_BORDER_MARGIN, make_method
+from .dataset import load_dataset
+
+Progress = Callable[[int, int, str], None]
+
+
+@dataclass(frozen=True)
+class Side:
+    name: str
+    index_seconds: list[float]  # per image, extraction included
+    query_ms: list[float]  # per query, warm, extraction included
+    confident_first: int  # queries whose first hit is confident
+
+
+def _summary(values: list[float]) -> tuple[float, float]:
+    return float(np.median(values)), float(np.percentile(values, 95))
+
+
+def bench_defaults(
+    root: str | Path, images: int = 100, queries: int = 12, weights: str | Path | None = None,
+    progress: Progress | None = None,
+) -> list[Side]:
+    """Index ``images`` database images of the dataset at ``root`` twice (previous and
+    today's defaults), the other views of the first ``queries`` queries first, and query
+    both with those whole query photos."""
+    dataset = load_dataset(root)
+    asked = dataset.queries[:queries]
+    relevant = [key for query in asked for key in dataset.relevant(query)]  # so that the second pass has work
+    database = (relevant + [key for key in dataset.database if key not in set(relevant)])[:images]
+    method = make_method("dalf", IndexConfig.top_k, "float32", weights)
+    configs = {"previous": IndexConfig(precision="float32", border_margin=0),
+               "today": IndexConfig(precision="float32", border_margin=DEFAULT_BORDER_MARGIN)}
+    refine = {"previous": False, "today": True}
+    index_seconds = {name: [] for name in configs}
+    query_ms = {name: [] for name in configs}
+    confident = dict.fromkeys(configs, 0)
+    total, done = 2 * (len(database) + len(asked)), 0
+    with tempfile.TemporaryDirectory(prefix="dalf-bench-defaults-") as work:
+        engines = {name: RetrievalEngine.create(Path(work) / name, config, method) for name, config in configs.items()}
+        try:
+            for key in database:
+                for name, engine in engines.items():
+                    start = time.perf_counter()
+                    engine.add([dataset.entries[key].path], root=dataset.root)
+                    index_seconds[name].append(time.perf_counter() - start)
+                    done += 1
+                    if progress:
+                        progress(done, total, f"{name}: {key}")
+            for name, engine in engines.items():
+                engine.rebuild_vocabulary()  # both at the size their images support, as after a full run
+            for key in asked:
+                pixels = load_image(dataset.entries[key].path)
+                for name, engine in engines.items():
+                    start = time.perf_counter()
+                    hits = engine.query(pixels, 20, refine=refine[name])
+                    query_ms[name].append(1000 * (time.perf_counter() - start))
+                    confident[name] += bool(hits and hits[0].confident)
+                    done += 1
+                    if progress:
+                        progress(done, total, f"{name}: {key}")
+        finally:
+            for engine in engines.values():
+                engine.close()
+    return [Side(name, index_seconds[name], query_ms[name], confident[name]) for name in configs]
+
+
+def format_report(sides: list[Side]) -> str:
+    previous, today = sides
+    lines = [f"{'':<10} {'index s/image (median / p95)':>30} {'query ms (median / p95)':>26} {'confident first hits':>22}"]
+    for side in sides:
+        index = _summary(side.index_seconds)
+        query = _summary(side.query_ms)
+        lines.append(f"{side.name:<10} {index[0]:>15.3f} / {index[1]:<12.3f} {query[0]:>11.0f} / {query[1]:<12.0f} "
+                     f"{side.confident_first:>10} of {len(side.query_ms)}")
+    lines.append(
+        f"ratio today / previous: indexing {_summary(today.index_seconds)[0] / _summary(previous.index_seconds)[0]:.2f}x, "
+        f"query {_summary(today.query_ms)[0] / _summary(previous.query_ms)[0]:.2f}x (medians)"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,68 @@
+"""How much a verified match count says: its chance level for the pair, and the line between
+confident hits and the rest.
+
+A raw count does not compare across pairs: two photos with many keypoints each get more
+mutual matches, and so more that pass the verifier by chance, than two with few. The
+verifier keeps a match when its ``k`` nearest matches in the two images share at least
+``min_shared + k^2 / (M - 1)``; were the M matches at random positions, the shared count of
+one match would be hypergeometric (``k`` of the ``M - 1`` others drawn twice), so each
+passes with a probability ``p`` that depends on M alone, and the verified count V of a pair
+would be binomial (M, p). The significance of a pair is ``-log10 P(V' >= V)`` under that
+model: how unlikely its count is for a chance pair of its size, in powers of ten,
+comparable across queries, collections and shards. Real unrelated pairs are not random
+(repeated textures and print regions cluster their matches), so the line for ``confident``
+is set on measured unrelated pairs: ``CONFIDENT_SIGNIFICANCE`` keeps at most 1% of them
+confident on the hard benchmark (README, Calibrated verification).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+from scipy.stats import binom, hypergeom
+
+from .verify import MIN_SHARED, NEIGHBOURS
+
+CONFIDENT_SIGNIFICANCE = 20.0  # at most 1% of unrelated shortlisted pairs on the hard benchmark reach it (README)
+MIN_CONFIDENT_VERIFIED = 10  # and never fewer verified matches than this, whatever their count's odds
+MAX_SIGNIFICANCE = 300.0  # a pair beyond float precision
+BORDER = 12  # pixels: verified matches this close to an image's border are not counted as evidence
+
+
+@lru_cache(maxsize=4096)
+def chance_pass_probability(matches: int, neighbours: int = NEIGHBOURS, min_shared: int = MIN_SHARED) -> float:
+    """Probability that one of ``matches`` matches at random positions passes the verifier."""
+    if matches <= neighbours:
+        return 0.0
+    needed = math.ceil(min_shared + neighbours * neighbours / (matches - 1) - 1e-9)
+    return float(hypergeom.sf(needed - 1, matches - 1, neighbours, neighbours))
+
+
+def significance(verified: int, matches: int) -> float:
+    """``-log10`` of the chance that ``matches`` random matches leave ``verified`` or more
+    verified (0 for none verified)."""
+    if verified <= 0 or matches <= 0:
+        return 0.0
+    p = chance_pass_probability(int(matches))
+    if p <= 0.0:
+        return MAX_SIGNIFICANCE
+    log_tail = binom.logsf(verified - 1, matches, p)
+    return float(min(MAX_SIGNIFICANCE, max(0.0, -log_tail / math.log(10))))
+
+
+def away_from_border(points: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """Bool mask of the points (N x 2, pixels) at least ``BORDER`` pixels inside an image of
+    ``image_size`` (height, width). DALF's border responses look alike in every image and
+    line up along the edges, where neighbourhoods agree whatever the images show, so matches
+    there are no evidence (an index built with ``border_margin=0`` keeps such keypoints)."""
+    height, width = image_size
+    x, y = points[:, 0], points[:, 1]
+    return (x >= BORDER) & (y >= BORDER) & (x <= width - 1 - BORDER) & (y <= height - 1 - BORDER)
+
+
+def is_confident(verified: int, matches: int) -> bool:
+    """Whether a pair's verified matches (away from the border) are beyond what unrelated
+    images reach: enough of them, and unlikely by chance."""
+    return verified >= MIN_CONFIDENT_VERIFIED and significance(verified, matches) >= CONFIDENT_SIGNIFICANCE
