@@ -98,3 +98,30 @@ def test_unmasked_queries_against_the_masked_database(tiny_dataset, tmp_path, we
     assert json.loads((tmp_path / "o" / "results.json").read_text())["settings"]["query_masks"] == "none"
     bad = runner.invoke(app, ["benchmark", str(tiny_dataset), "--query-masks", "maybe"])
     assert bad.exit_code == 1 and "unknown --query-masks 'maybe'" in bad.output
+
+
+def test_confident_hits_are_counted_against_the_truth(tmp_path):
+    from pathlib import Path
+
+    from dalf_retrieval.benchmark.dataset import Dataset
+    from dalf_retrieval.benchmark.runner import confidence_counts
+
+    labels = {"a/0.png": "a", "a/1.png": "a", "a/2.png": "a", "b/0.png": "b", "b/1.png": "b", "c.png": "c.png"}
+    dataset = Dataset(Path(tmp_path), {}, ["a/0.png", "b/0.png"], ["a/1.png", "a/2.png", "b/1.png", "c.png"], labels)
+    rankings = {"a/0.png": ["a/1.png", "c.png", "a/2.png"], "b/0.png": ["c.png", "b/1.png"]}
+    confident = {"a/0.png": [True, False, True], "b/0.png": [True, False]}
+    assert confidence_counts(dataset, rankings, confident) == {
+        "unrelated": 2, "unrelated_confident": 1, "relevant": 3, "relevant_confident": 2,
+        "first_confident_right": 1, "first_confident_wrong": 1, "queries": 2,
+    }
+
+
+def test_end_to_end_reports_confidence_and_takes_encodings(tiny_dataset, tmp_path, weights_path):
+    results, paths = run_benchmark(tiny_dataset, ["sift"], tmp_path / "out", vocab_size=20, sample=1500, encodings=("tfidf",))
+    data = json.loads(paths["results.json"].read_text())
+    assert set(data["methods"]["sift"]) == {"tfidf", "seconds_per_image", "features_from_cache"}
+    counts = data["methods"]["sift"]["tfidf"]["confident"]
+    assert counts["queries"] == 3 and counts["relevant"] + counts["unrelated"] > 0
+    assert "Confident hits among each query's top 20" in paths["results.md"].read_text()
+    with pytest.raises(Exception, match="unknown encoding"):
+        run_benchmark(tiny_dataset, ["sift"], tmp_path / "out", encodings=("bm25",))
