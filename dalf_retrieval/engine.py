@@ -814,13 +814,11 @@ class RetrievalEngine:
         enlarged and queried on its own (``rerank.region``).
         """
         self._ready_to_query(k, rerank, expand)
-        if mask is None and isinstance(image, (str, os.PathLike)):
-            mask = mask_for(Path(image))
-        pixels = load_image(image)
+        pixels, mask = self._query_input(image, mask)
         features = self._extract(pixels, mask)
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
         refine_from = pixels if refine and mask is None else None
-        return self.query_features(features, k, name, rerank, expand, exclude, refine_from)
+        return self._answer(features, k, name, rerank, expand, frozenset(exclude), refine_from)
 
     def _refined(
         self, pixels: np.ndarray, features: Features, first: _Ranking, k: int, rerank: int, expand: bool,
@@ -871,9 +869,16 @@ class RetrievalEngine:
     ) -> Features:
         """The features ``query`` extracts from a query image (the mask beside a query file
         unless ``mask`` is given)."""
+        return self._extract(*self._query_input(image, mask))
+
+    @staticmethod
+    def _query_input(
+        image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None,
+    ) -> tuple[np.ndarray, str | os.PathLike | np.ndarray | None]:
+        """A query's pixels and mask: the one given, else the ``<stem>.mask.png`` beside a query file."""
         if mask is None and isinstance(image, (str, os.PathLike)):
             mask = mask_for(Path(image))
-        return self._extract(load_image(image), mask)
+        return load_image(image), mask
 
     def stored(self, image_id: int) -> tuple[Path, Features]:
         """An indexed image's file and the features stored for it."""
@@ -897,18 +902,18 @@ class RetrievalEngine:
         ``name`` prefixes the no-features error; the ids in ``exclude`` are left out, ``k``
         hits still returned where the index holds enough others."""
         self._ready_to_query(k, rerank, expand)
-        exclude = frozenset(exclude)
+        return self._answer(features, k, name, rerank, expand, frozenset(exclude), refine_from)
+
+    def _answer(
+        self, features: Features, k: int, name: str, rerank: int, expand: bool, exclude: frozenset[int],
+        refine_from: np.ndarray | None,
+    ) -> list[Hit]:
+        """First stage, re-ranking (and expansion), the second pass; the caller has checked
+        ``_ready_to_query``."""
         ranking = self._ranked(features, k, name, rerank, expand, exclude)
         if refine_from is not None and rerank:
             ranking = self._refined(refine_from, features, ranking, k, rerank, expand, exclude)
         return self._hits(ranking, k)
-
-    def _search(
-        self, features: Features, k: int, name: str, rerank: int, expand: bool = False, exclude: frozenset[int] = frozenset(),
-    ) -> list[Hit]:
-        """First stage, then re-ranking (and expansion), without the ids in ``exclude``;
-        the caller has checked ``_ready_to_query``."""
-        return self._hits(self._ranked(features, k, name, rerank, expand, exclude), k)
 
     def _ranked(
         self, features: Features, k: int, name: str, rerank: int, expand: bool = False, exclude: frozenset[int] = frozenset(),

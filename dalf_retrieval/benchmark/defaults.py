@@ -49,7 +49,9 @@ def bench_defaults(
     dataset = load_dataset(root)
     asked = dataset.queries[:queries]
     relevant = [key for query in asked for key in dataset.relevant(query)]  # so that the second pass has work
-    database = (relevant + [key for key in dataset.database if key not in set(relevant)])[:images]
+    chosen = set(relevant)
+    others = [key for key in dataset.database if key not in chosen]
+    database = (relevant + others)[:images]
     method = make_method("dalf", IndexConfig.top_k, "float32", weights)
     configs = {"previous": IndexConfig(precision="float32", border_margin=0),
                "today": IndexConfig(precision="float32", border_margin=DEFAULT_BORDER_MARGIN)}
