@@ -3,12 +3,13 @@
 One finding per check: the databases' integrity (SQLite's own check of ``index.sqlite`` and
 ``features.sqlite``), every row's stored features (present, readable, as many as recorded),
 the vocabulary (present, readable, of the descriptors' size), the histograms (one per row
-once a vocabulary exists), the vectors file (current, one vector per histogram) and orphans
+once a vocabulary exists), the vectors file (current, one vector per histogram), the links
+between views (made for every image) and orphans
 (stored features no row uses, in the database or as files of an older index, old
 vocabularies, temporary files of writes cut short).
 
 Repair rebuilds derived data only: histograms and vectors from the stored features, the
-vocabulary from them when it is lost, and deletes orphans. A row whose features are lost is
+vocabulary from them when it is lost, the links not made yet, and deletes orphans. A row whose features are lost is
 re-extracted from its file when the file is unchanged (same sha256); otherwise the row is
 removed, and the finding names it. SQLite damage is reported, never "repaired".
 """
@@ -172,6 +173,8 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
         finding.repaired.append("rebuilt from the histograms")
     findings.append(finding)
 
+    findings.append(_links(engine, len(rows), repair and quantiser is not None))
+
     unused, files = _orphans(engine, engine.store.images())
     names = [f"{FEATURES_DB} row {sha}" for sha in unused] + [p.relative_to(engine.directory).as_posix() for p in files]
     finding = Finding("orphans", not names, "none" if not names else
@@ -184,6 +187,19 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
         finding.repaired.append(f"deleted {len(unused)} feature rows and {len(files)} files")
     findings.append(finding)
     return findings
+
+
+def _links(engine: RetrievalEngine, images: int, repair: bool) -> Finding:
+    """The links between views (``rerank.links``): made for every image, unless the index has none."""
+    if not engine.config.links:
+        return Finding("links", True, "none (the index was built without links)")
+    pending = len(engine.store.unlinked_ids())
+    finding = Finding("links", not pending, f"{engine.store.link_count()} between views" if not pending else
+                      f"{pending} of {images} images not linked yet (an update was cut short)")
+    if repair and pending:
+        engine.link_pending()
+        finding.repaired.append(f"linked {pending} images to their views")
+    return finding
 
 
 def _vectors_problem(engine: RetrievalEngine) -> str | None:

@@ -29,6 +29,7 @@ from dalf_model.bench import MODES
 from dalf_retrieval.errors import NoFeaturesError
 from dalf_retrieval.methods.bounded import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE
 from dalf_retrieval.rerank import DEFAULT_SHORTLIST
+from dalf_retrieval.rerank.links import DEFAULT_LINK_CANDIDATES
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-object retrieval with DALF features.")
 console = Console(stderr=True)
@@ -372,6 +373,7 @@ def index(
     mask_margin: Optional[int] = typer.Option(None, metavar="PX", help="Keep keypoints this many pixels inside their mask (new index: 0)."),
     max_side: Optional[int] = typer.Option(None, metavar="PX", help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
     border_margin: Optional[int] = typer.Option(None, metavar="PX", help="Drop keypoints this many pixels from the image border, before the top-k cut (new index: 16; 0: keep them)."),
+    links: Optional[int] = typer.Option(None, metavar="N", help="Verify each new image against this many candidates and link it to the views it matches confidently; queries follow the links (new index: 20; 0: no links)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
     exclude: Optional[list[str]] = typer.Option(
@@ -399,7 +401,8 @@ def index(
         import_ray()  # without the extra, fail before an index is created
     start = time.perf_counter()
     given = {"method": method, "vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
-             "precision": precision, "mask_margin": mask_margin, "max_side": max_side, "border_margin": border_margin}
+             "precision": precision, "mask_margin": mask_margin, "max_side": max_side, "border_margin": border_margin,
+             "links": links}
     scope = {"prune": prune, "exclude": exclude or (), "include_removed": include_removed}
     with RetrievalEngine.open_or_create(index_dir, weights=weights, **{k: v for k, v in given.items() if v is not None}) as engine:
         bar, update = _progress_bar("indexing", quiet)
@@ -793,6 +796,8 @@ def benchmark(
     expand: bool = typer.Option(False, "--expand", help="Query with expansion from verified results, as 'query --expand' does."),
     refine: bool = typer.Option(True, "--refine/--no-refine", help="Second pass of whole-photo queries on the region their confident hit's matches cover, as 'query' does."),
     encodings: str = typer.Option("paper,tfidf,sqrt-tfidf", metavar="NAME,...", help="Histogram encodings to report, a row each per method (the engine's is sqrt-tfidf)."),
+    query_keypoints: Optional[int] = typer.Option(None, metavar="N", help="Keypoints extracted per query (default: --top-k, as 'query' does)."),
+    links: int = typer.Option(DEFAULT_LINK_CANDIDATES, metavar="N", help="Candidates verified per database image to link it to its views, as new indexes do (0: no links)."),
     weights: Optional[Path] = WEIGHTS,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
@@ -813,7 +818,7 @@ def benchmark(
         results, paths = run_benchmark(
             dataset, names, out, vocab_size, sample, top_k, seed, cache, progress_for, mask_margin, rerank,
             query_masks == "use", expand, max_side, weights, border_margin,
-            tuple(e.strip() for e in encodings.split(",") if e.strip()), refine,
+            tuple(e.strip() for e in encodings.split(",") if e.strip()), refine, query_keypoints, links,
         )
     typer.echo(paths["results.md"].read_text())
     for r in results:

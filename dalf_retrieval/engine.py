@@ -37,8 +37,10 @@ from .bovw import ENCODINGS, encode
 from .directory import CREATING_FILE, DB_FILE, index_exists, index_state, refuse_unusable, writer_lock
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
-from .rerank import DEFAULT_SHORTLIST, Evidence, Scored
+from .rerank import DEFAULT_SHORTLIST, Evidence, Scored, match_evidence
 from .rerank import expansion
+from .rerank import links as view_links
+from .rerank.links import DEFAULT_LINK_CANDIDATES
 from .rerank import region as object_region
 from .rerank import rerank as shortlist_rerank
 from .methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE, ENGINE_METHODS, DALFMethod, FeatureMethod, bounded_features, make_method
@@ -69,6 +71,7 @@ class IndexConfig:
     mask_margin: int = 0  # keep keypoints this many pixels inside their mask (0: the paper's protocol)
     max_side: int = DEFAULT_MAX_SIDE  # extract from images downscaled to this longer side (0: full size)
     border_margin: int = DEFAULT_BORDER_MARGIN  # drop keypoints this many pixels from the image border (0: keep them)
+    links: int = DEFAULT_LINK_CANDIDATES  # candidates verified per new image to link it to its views (0: no links)
 
 
 @dataclass
@@ -240,6 +243,8 @@ def validate(config: IndexConfig) -> None:
         raise RetrievalError(f"mask_margin must be >= 0, got {config.mask_margin}")
     if config.border_margin < 0:
         raise RetrievalError(f"border_margin must be >= 0, got {config.border_margin}")
+    if config.links < 0:
+        raise RetrievalError(f"links must be >= 0, got {config.links}")
     if config.top_k < 1:
         raise RetrievalError(f"top_k must be positive, got {config.top_k}")
 
@@ -370,8 +375,8 @@ class RetrievalEngine:
         except BaseException:
             _release(store, lock)
             raise
-        # settings an older index did not record: it was DALF, at full size, border keypoints kept
-        defaults = replace(IndexConfig(), max_side=0, border_margin=0)
+        # settings an older index did not record: it was DALF, at full size, border keypoints kept, no links
+        defaults = replace(IndexConfig(), max_side=0, border_margin=0, links=0)
         config = IndexConfig(**{
             f.name: type(getattr(defaults, f.name))(info.get(f.name, getattr(defaults, f.name))) for f in fields(IndexConfig)
         })
@@ -668,6 +673,8 @@ class RetrievalEngine:
                 self.rebuild_vocabulary()
             elif finish:  # new images, or an earlier run was cut short
                 self._update_vectors()
+            if finish:
+                self.link_pending(progress)
         except (OSError, sqlite3.OperationalError) as err:
             if not _disk_full(err):
                 raise
@@ -729,11 +736,21 @@ class RetrievalEngine:
         ])
         return [p.entry.key for p in images]
 
-    def _extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None) -> Features:
+    def _extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None, top_k: int | None = None) -> Features:
         """The index's features: inside the mask shrunk by ``mask_margin``, none within
-        ``border_margin`` of the border, at most ``max_side``."""
+        ``border_margin`` of the border, at most ``max_side``; ``top_k`` keypoints (default:
+        the index's)."""
         config = self.config
-        return bounded_features(self.method, pixels, mask, config.mask_margin, config.max_side, config.border_margin)
+        method = self.method if top_k is None else self.method.with_top_k(top_k)
+        return bounded_features(method, pixels, mask, config.mask_margin, config.max_side, config.border_margin)
+
+    def query_keypoints(self, keypoints: int | None = None) -> int:
+        """Keypoints extracted from a query: ``keypoints``, else the index's ``top_k`` (twice
+        as many measured no better on whole photos, and made chance matches confident: README)."""
+        count = self.config.top_k if keypoints is None else keypoints
+        if count < 1:
+            raise RetrievalError(f"a query needs at least one keypoint, got {count}")
+        return count
 
     # vectors -------------------------------------------------------------------------------
     def _refresh(self) -> None:
@@ -798,10 +815,46 @@ class RetrievalEngine:
         if self.read_only:
             raise RetrievalError(f"{self.directory}: opened read-only")
 
+    # links ---------------------------------------------------------------------------------
+    def link_pending(self, progress: Progress | None = None) -> int:
+        """Make the links (``rerank.links``) of the images that have none yet: each is
+        verified against its ``config.links`` best first-stage candidates, and committed
+        batch by batch, so a run cut short goes on where it stopped. Returns the images linked."""
+        self._writable()
+        pending = self.store.unlinked_ids() if self.config.links and self.quantiser is not None else []
+        for start in range(0, len(pending), COMMIT_IMAGES):
+            found, rows = {}, self.store.images_by_id(pending[start : start + COMMIT_IMAGES])
+            for image_id, path in [(i, row["path"]) for i, row in rows.items()]:  # rows gains the candidates' rows
+                found[image_id] = self._links_of(image_id, rows)
+                if progress:
+                    progress(start + len(found), len(pending), f"linking {path}")
+            self.store.add_links(found)
+        return len(pending)
+
+    def _links_of(self, image_id: int, rows: dict[int, dict]) -> list[view_links.Link]:
+        """An indexed image's confident links among its first-stage candidates."""
+        try:
+            features = self._stored_features(rows[image_id])
+        except OSError:  # lost features: no links ('check' reports the image)
+            return []
+        if len(features) == 0:
+            return []
+        vector = self._exact_vectors([image_id], rows)
+        candidates = [i for i, _ in self._first_stage(vector, self.config.links, rows, frozenset({image_id}))]
+        return view_links.confident_links(features, candidates, lambda i: self._features_or_none(rows[i]))
+
+    def _features_or_none(self, row: dict) -> Features:
+        """An indexed image's stored features, or none when they are gone (removed by a writer since)."""
+        try:
+            return self._stored_features(row)
+        except OSError:
+            return Features.empty((row["height"], row["width"]))
+
     # querying --------------------------------------------------------------------------------
     def query(
         self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None,
         rerank: int = DEFAULT_SHORTLIST, expand: bool = False, exclude: Collection[int] = (), refine: bool = True,
+        keypoints: int | None = None,
     ) -> list[Hit]:
         """The ``k`` most similar indexed images (fewer if the index holds fewer), leaving
         out the ids in ``exclude`` (e.g. ``identical(image)``: the query's own file).
@@ -811,21 +864,23 @@ class RetrievalEngine:
         matches, and with ``expand`` the query is expanded by its verified results
         (``query_features``). A query without a mask whose best hit is confident gets a
         second pass with ``refine``: the region its verified matches cover, extracted
-        enlarged and queried on its own (``rerank.region``).
+        enlarged and queried on its own (``rerank.region``). ``keypoints``: see ``query_keypoints``.
         """
         self._ready_to_query(k, rerank, expand)
+        top_k = self.query_keypoints(keypoints)
         pixels, mask = self._query_input(image, mask)
-        features = self._extract(pixels, mask)
+        features = self._extract(pixels, mask, top_k)
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
         refine_from = pixels if refine and mask is None else None
-        return self._answer(features, k, name, rerank, expand, frozenset(exclude), refine_from)
+        return self._answer(features, k, name, rerank, expand, frozenset(exclude), refine_from, top_k)
 
     def _refined(
         self, pixels: np.ndarray, features: Features, first: _Ranking, k: int, rerank: int, expand: bool,
-        exclude: frozenset[int],
+        exclude: frozenset[int], top_k: int,
     ) -> _Ranking:
         """The second pass of a whole-photo query, merged with the first: each image keeps
-        its better score and the evidence with more verified matches."""
+        its better score and the evidence with more verified matches. The region gets
+        ``top_k`` keypoints, as the whole photo did."""
         best = first.evidence.get(first.found[0][0]) if first.found else None
         if best is None or not best.confident:
             return first
@@ -833,7 +888,7 @@ class RetrievalEngine:
         if region is None:
             return first
         crop, factor = object_region.region_pixels(pixels, region, self.config.max_side)
-        inside = self._extract(crop, None)
+        inside = self._extract(crop, None, top_k)
         if len(inside) == 0:
             return first
         second = self._ranked(object_region.to_image(inside, region, factor, features.image_size), k, "", rerank, expand, exclude)
@@ -865,11 +920,12 @@ class RetrievalEngine:
         return set() if twin is None else {twin["id"]}
 
     def query_image_features(
-        self, image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None = None
+        self, image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None = None,
+        keypoints: int | None = None,
     ) -> Features:
         """The features ``query`` extracts from a query image (the mask beside a query file
-        unless ``mask`` is given)."""
-        return self._extract(*self._query_input(image, mask))
+        unless ``mask`` is given; ``keypoints`` as ``query_keypoints``)."""
+        return self._extract(*self._query_input(image, mask), self.query_keypoints(keypoints))
 
     @staticmethod
     def _query_input(
@@ -892,27 +948,28 @@ class RetrievalEngine:
 
     def query_features(
         self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST, expand: bool = False,
-        exclude: Collection[int] = (), refine_from: np.ndarray | None = None,
+        exclude: Collection[int] = (), refine_from: np.ndarray | None = None, keypoints: int | None = None,
     ) -> list[Hit]:
         """The query path after extraction: ``query`` ends here. The first ``rerank``
         candidates of the first stage are re-scored by verified local matches (0: the first
         stage alone); ``expand`` adds query expansion from verified results
         (``rerank.expansion``); ``refine_from``, the pixels of a whole-photo query, adds its
-        second pass on the region of the confident best hit's matches (``rerank.region``).
+        second pass on the region of the confident best hit's matches (``rerank.region``),
+        extracted with ``keypoints`` (as ``query_keypoints``).
         ``name`` prefixes the no-features error; the ids in ``exclude`` are left out, ``k``
         hits still returned where the index holds enough others."""
         self._ready_to_query(k, rerank, expand)
-        return self._answer(features, k, name, rerank, expand, frozenset(exclude), refine_from)
+        return self._answer(features, k, name, rerank, expand, frozenset(exclude), refine_from, self.query_keypoints(keypoints))
 
     def _answer(
         self, features: Features, k: int, name: str, rerank: int, expand: bool, exclude: frozenset[int],
-        refine_from: np.ndarray | None,
+        refine_from: np.ndarray | None, top_k: int,
     ) -> list[Hit]:
         """First stage, re-ranking (and expansion), the second pass; the caller has checked
         ``_ready_to_query``."""
         ranking = self._ranked(features, k, name, rerank, expand, exclude)
         if refine_from is not None and rerank:
-            ranking = self._refined(refine_from, features, ranking, k, rerank, expand, exclude)
+            ranking = self._refined(refine_from, features, ranking, k, rerank, expand, exclude, top_k)
         return self._hits(ranking, k)
 
     def _ranked(
@@ -926,16 +983,15 @@ class RetrievalEngine:
         evidence: dict[int, Evidence] = {}
         if rerank:
             def load(image_id: int) -> Features:
-                try:
-                    return self._stored_features(rows[image_id])
-                except OSError:  # removed by a writer since the search: nothing to verify
-                    return Features.empty((rows[image_id]["height"], rows[image_id]["width"]))
+                return self._features_or_none(rows[image_id])
 
             head = shortlist_rerank(features, found[:rerank], load)
             evidence = {s.id: s.evidence for s in head}
             anchors = expansion.trusted(head) if expand else []
             if anchors:
                 head = self._expanded(features, vector, anchors, head, evidence, rows, rerank, load, exclude)
+            if self.config.links:
+                head = self._linked(features, vector, head, evidence, rows, load, exclude)
             found = [(s.id, s.score) for s in head] + [f for f in found[rerank:] if f[0] not in evidence]
         return _Ranking(found, evidence, rows)
 
@@ -964,6 +1020,27 @@ class RetrievalEngine:
         candidates = dict(zip(shortlisted, (float(s) for s in self._exact_vectors(shortlisted, rows) @ expanded[0])))
         candidates.update(new)
         return expansion.rescore(features, list(candidates.items()), evidence, anchors[0], load)
+
+    def _linked(
+        self, features: Features, vector: np.ndarray, head: list[Scored], evidence: dict[int, Evidence],
+        rows: dict[int, dict], load: Callable[[int], Features], exclude: frozenset[int] = frozenset(),
+    ) -> list[Scored]:
+        """``head`` re-scored with the views linked to its confident first hits
+        (``rerank.links``): each scores the better of its own verified matches and those it
+        shares through an anchor; linked views the shortlist missed are matched with the
+        query and join. ``evidence`` and ``rows`` gain them."""
+        anchored = view_links.anchors(head)
+        if not anchored:
+            return head
+        through = view_links.through_scores(anchored, self.store.links_of(s.id for s in anchored))
+        new = [i for i in through if i not in evidence and i not in exclude]
+        rows.update(self.store.images_by_id([i for i in new if i not in rows]))
+        new = [i for i in new if i in rows]  # removed meanwhile: left out
+        scored = [Scored(s.id, max(s.score, through.get(s.id, 0.0)), s.evidence) for s in head]
+        for image_id, cosine in zip(new, self._exact_vectors(new, rows) @ vector[0]):
+            evidence[image_id] = match_evidence(features, load(image_id))
+            scored.append(Scored(image_id, max(float(evidence[image_id].verified), through[image_id]) + float(cosine), evidence[image_id]))
+        return sorted(scored, key=lambda item: -item.score)
 
     def _first_stage(
         self, vector: np.ndarray, count: int, rows: dict[int, dict], exclude: frozenset[int] = frozenset(),
@@ -1010,6 +1087,7 @@ class RetrievalEngine:
             "removed": len(self.store.exclusions()),
             "skipped": len(self.store.skipped()),
             "vocabulary": self.quantiser.size if self.quantiser else None,
+            "link_pairs": self.store.link_count(),
             "disk_bytes": size,
             **{k: int(v) if k in NUMERIC_INFO else v for k, v in info.items() if k not in ("generation", "vectors_generation")},
         }

@@ -13,6 +13,9 @@ Tables:
   leaves out until they are added again by name. Added without a format change: older
   versions ignore it, the first write of this version creates it in an older index, and a
   read-only opener of an index without it reads no exclusions.
+- ``links``: verified links between indexed images (``rerank.links``), one row each way
+  (image, other, verified matches); ``images.linked`` is set once an image's links are made.
+  Added without a format change, as ``excluded`` was; an index without them has no links.
 
 Image ids are never reused (``last_image_id``), so a change log entry names one image.
 Commits use ``synchronous=NORMAL``: in WAL mode a process crash or kill loses nothing that
@@ -108,8 +111,14 @@ class Store:
             )
         if "excluded" not in self.db.table_names():
             self.db["excluded"].create({"root": str, "path": str, "at": str}, pk=("root", "path"))
+        if "links" not in self.db.table_names():
+            self.db.execute(
+                "create table links (image_id integer not null, other_id integer not null, verified integer not null,"
+                " primary key (image_id, other_id)) without rowid"
+            )
         columns = self.db["images"].columns_dict
-        for name in ("file_size", "file_mtime_ns"):  # a quick check before hashing (older indexes lack them)
+        # a quick check before hashing, and whether the links are made (older indexes lack them)
+        for name in ("file_size", "file_mtime_ns", "linked"):
             if name not in columns:
                 self.db.execute(f"alter table images add column {name} integer")
         self.db.execute("create index if not exists images_path on images(path)")
@@ -244,12 +253,51 @@ class Store:
         at = now()
         with self.db.conn as conn:
             conn.executemany("delete from images where id = ?", [(i,) for i in ids])
+            if "links" in self.db.table_names():  # both ways: its own rows, then its neighbours' rows to it
+                for i in ids:
+                    others = [row[0] for row in conn.execute("select other_id from links where image_id = ?", [i])]
+                    conn.executemany("delete from links where image_id = ? and other_id = ?", [(o, i) for o in others])
+                conn.executemany("delete from links where image_id = ?", [(i,) for i in ids])
             conn.executemany(
                 "insert into excluded (root, path, at) values (?, ?, ?) on conflict(root, path) do update set at = excluded.at",
                 [(root, path, at) for root, path in exclude],
             )
             conn.executemany("insert into vector_changes (image_id, change) values (?, ?)", [(i, REMOVED) for i in ids])
             self._bump(conn)
+
+    def unlinked_ids(self) -> list[int]:
+        """The images whose links are not made yet, oldest first."""
+        return [row[0] for row in self.db.execute("select id from images where linked is null order by id")]
+
+    def add_links(self, found: dict[int, list[tuple[int, int]]]) -> None:
+        """Store each image's (other id, verified) links both ways and mark the images
+        linked, in one transaction; links to images removed meanwhile are dropped."""
+        others = sorted({other for links in found.values() for other, _ in links})
+        with self.db.conn as conn:
+            present = {row[0] for row in conn.execute(f"select id from images where id in ({', '.join('?' * len(others))})", others)}
+            rows = [(i, other, verified) for i, links in found.items() for other, verified in links if other in present]
+            conn.executemany("insert or replace into links (image_id, other_id, verified) values (?, ?, ?)", rows)
+            conn.executemany("insert or replace into links (image_id, other_id, verified) values (?, ?, ?)", [(o, i, v) for i, o, v in rows])
+            conn.executemany("update images set linked = 1 where id = ?", [(i,) for i in found])
+
+    def links_of(self, ids: Iterable[int]) -> dict[int, list[tuple[int, int]]]:
+        """Image id -> its (other id, verified) links, for the given ids."""
+        wanted = list(ids)
+        if not wanted or "links" not in self.db.table_names():
+            return {}
+        links: dict[int, list[tuple[int, int]]] = {}
+        rows = self.db.execute(
+            f"select image_id, other_id, verified from links where image_id in ({', '.join('?' * len(wanted))})", wanted,
+        )
+        for image_id, other, verified in rows:
+            links.setdefault(image_id, []).append((other, verified))
+        return links
+
+    def link_count(self) -> int:
+        """Links stored, each counted once."""
+        if "links" not in self.db.table_names():
+            return 0
+        return self.db.execute("select count(*) from links").fetchone()[0] // 2
 
     def set_words(self, words: dict[int, np.ndarray], **info: object) -> None:
         """Store new histograms and the ``index_info`` entries that go with them, atomically."""

@@ -112,7 +112,7 @@ def test_confident_hits_are_counted_against_the_truth(tmp_path):
     confident = {"a/0.png": [True, False, True], "b/0.png": [True, False]}
     assert confidence_counts(dataset, rankings, confident) == {
         "unrelated": 2, "unrelated_confident": 1, "relevant": 3, "relevant_confident": 2,
-        "first_confident_right": 1, "first_confident_wrong": 1, "queries": 2,
+        "first_confident_right": 1, "first_confident_wrong": 1, "queries": 2, "unrelated_pairs": 2 + 3,
     }
 
 
@@ -125,3 +125,13 @@ def test_end_to_end_reports_confidence_and_takes_encodings(tiny_dataset, tmp_pat
     assert "Confident hits among each query's top 20" in paths["results.md"].read_text()
     with pytest.raises(Exception, match="unknown encoding"):
         run_benchmark(tiny_dataset, ["sift"], tmp_path / "out", encodings=("bm25",))
+
+
+def test_bench_defaults_times_both_sides_and_reports_the_ratio(tiny_dataset, weights_path):
+    result = runner.invoke(app, ["bench-defaults", str(tiny_dataset), "--images", "5", "--queries", "2", "-q"])
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.strip().splitlines()
+    assert lines[1].startswith("previous") and lines[2].startswith("today") and "of 2" in lines[2]
+    assert lines[3].startswith("ratio today / previous: indexing ") and "query " in lines[3]
+    bad = runner.invoke(app, ["bench-defaults", str(tiny_dataset), "--images", "1"])
+    assert bad.exit_code == 1 and "--images must be at least 2" in bad.output

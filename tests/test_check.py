@@ -49,9 +49,25 @@ def test_a_healthy_index_passes(built):
     _, directory = built
     code, findings = status(directory)
     assert code == 0 and all(f["ok"] for f in findings.values())
-    assert list(findings) == ["database", "features", "vocabulary", "histograms", "vectors", "orphans"]
+    assert list(findings) == ["database", "features", "vocabulary", "histograms", "vectors", "links", "orphans"]
     text = runner.invoke(app, ["check", "--index-dir", str(directory)])
     assert text.exit_code == 0 and text.stdout.splitlines()[0].split()[:2] == ["database", "ok"]
+
+
+def test_links_cut_short_are_found_and_made(built):
+    _, directory = built
+    db = sqlite3.connect(directory / "index.sqlite")
+    made = db.execute("select count(*) from links").fetchone()[0]
+    db.execute("delete from links")
+    db.execute("update images set linked = null where id in (select id from images order by id limit 3)")
+    db.commit()
+    db.close()
+    code, findings = status(directory)
+    assert code == 1 and findings["links"]["detail"] == "3 of 8 images not linked yet (an update was cut short)"
+    code, findings = status(directory, "--repair")
+    assert code == 0 and findings["links"]["repaired"] == ["linked 3 images to their views"]
+    code, findings = status(directory)
+    assert code == 0 and findings["links"]["ok"] and made > 0
 
 
 def test_damage_is_found_and_repaired(built):

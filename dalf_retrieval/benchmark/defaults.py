@@ -1,9 +1,11 @@
 """What today's defaults cost against the previous ones, measured side by side in one run:
 indexing time per image and warm query latency (``dalf-retrieve bench-defaults``).
 
-The previous default kept border keypoints and queried whole photos in one pass; today's drops
-keypoints within ``DEFAULT_BORDER_MARGIN`` of the border and gives a whole-photo query with a
-confident hit its second pass. Both indexes are built from the same images with one loaded
+The previous default kept border keypoints, made no links between indexed views and queried
+whole photos in one pass; today's drops keypoints within ``DEFAULT_BORDER_MARGIN`` of the
+border, links each new image to the views it matches confidently (``rerank.links``: the
+verification runs at indexing) and gives a whole-photo query with a confident hit its second
+pass. Both indexes are built from the same images with one loaded
 model, alternating image by image, and every query runs through both, alternating, so that
 load on the machine falls on both alike.
 """
@@ -21,7 +23,7 @@ import numpy as np
 from dalf_model.image_io import load_image
 
 from ..engine import IndexConfig, RetrievalEngine
-from ..methods import DEFAULT_BORDER_MARGIN, make_method
+from ..methods import make_method
 from .dataset import load_dataset
 
 Progress = Callable[[int, int, str], None]
@@ -53,8 +55,8 @@ def bench_defaults(
     others = [key for key in dataset.database if key not in chosen]
     database = (relevant + others)[:images]
     method = make_method("dalf", IndexConfig.top_k, "float32", weights)
-    configs = {"previous": IndexConfig(precision="float32", border_margin=0),
-               "today": IndexConfig(precision="float32", border_margin=DEFAULT_BORDER_MARGIN)}
+    configs = {"previous": IndexConfig(precision="float32", border_margin=0, links=0),
+               "today": IndexConfig(precision="float32")}
     refine = {"previous": False, "today": True}
     index_seconds = {name: [] for name in configs}
     query_ms = {name: [] for name in configs}

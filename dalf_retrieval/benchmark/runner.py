@@ -31,6 +31,7 @@ from ..engine import IndexConfig, RetrievalEngine
 from ..errors import NoFeaturesError, RetrievalError
 from ..methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
 from ..rerank import DEFAULT_SHORTLIST
+from ..rerank.links import DEFAULT_LINK_CANDIDATES
 from ..vocabulary import SAMPLES_PER_WORD
 from . import properties
 from .dataset import Dataset
@@ -130,12 +131,13 @@ def extract_all(
 def evaluate(
     dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig,
     rerank: int = DEFAULT_SHORTLIST, exact_vocabulary: bool = False, expand: bool = False,
-    query_masks: bool = True, refine: bool = True,
+    query_masks: bool = True, refine: bool = True, query_keypoints: int | None = None,
 ) -> EncodingResult:
     """Index the database images' features in a real engine index built with ``config``,
     query it with every query image through the engine's query path, as ``query`` does
     (extraction inside the mask unless ``query_masks`` is off, re-ranking the first
-    ``rerank`` candidates, the second pass of whole-photo queries with ``refine``), and score
+    ``rerank`` candidates, the second pass of whole-photo queries with ``refine``, the engine's
+    ``query_keypoints`` unless given), and score
     it. With ``exact_vocabulary`` a database too small for ``config.vocab_size`` words is an
     error; otherwise the vocabulary is as large as the engine makes it for this database."""
     with tempfile.TemporaryDirectory(prefix="dalf-benchmark-") as workdir:
@@ -156,7 +158,7 @@ def evaluate(
                 mask = entry.mask if query_masks else None
                 start = time.perf_counter()
                 try:
-                    hits = engine.query(pixels, K_MAX, mask=mask, rerank=rerank, expand=expand, refine=refine)
+                    hits = engine.query(pixels, K_MAX, mask, rerank, expand, refine=refine, keypoints=query_keypoints)
                 except NoFeaturesError:
                     hits = []  # no features: no ranking
                 query_ms.append(1000 * (time.perf_counter() - start))
@@ -177,11 +179,13 @@ def evaluate(
 def confidence_counts(dataset: Dataset, rankings: dict[str, list[str]], confident: dict[str, list[bool]]) -> dict[str, int]:
     """How the hits' ``confident`` flags agree with the truth over every query's top K_MAX:
     unrelated hits (and how many of them were confident), relevant ones, and the queries
-    whose first hit is confident (right or wrong)."""
+    whose first hit is confident (right or wrong); ``unrelated_pairs`` counts every (query,
+    unrelated database image) pair, the hits beyond the top K_MAX never shown as confident."""
     counts = dict.fromkeys(("unrelated", "unrelated_confident", "relevant", "relevant_confident",
-                            "first_confident_right", "first_confident_wrong", "queries"), 0)
+                            "first_confident_right", "first_confident_wrong", "queries", "unrelated_pairs"), 0)
     for query, ranking in rankings.items():
         counts["queries"] += 1
+        counts["unrelated_pairs"] += len(dataset.database) - len(dataset.relevant(query))
         for rank, (key, sure) in enumerate(zip(ranking, confident[query])):
             right = dataset.labels[key] == dataset.labels[query]
             kind = "relevant" if right else "unrelated"
@@ -240,14 +244,15 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
             )
     if settings["rerank"]:
         lines += ["", f"Confident hits among each query's top {K_MAX}:", "",
-                  "| method | encoding | unrelated hits confident | relevant hits confident | first hit confident: right / wrong |",
-                  "|---|---|---:|---:|---:|"]
+                  "| method | encoding | unrelated hits confident | of all unrelated pairs | relevant hits confident | first hit confident: right / wrong |",
+                  "|---|---|---:|---:|---:|---:|"]
         for r in results:
             for encoding, v in r.encodings.items():
                 c = v.confident
                 lines.append(
                     f"| {r.name} | {encoding} | {c['unrelated_confident']} / {c['unrelated']} "
                     f"({100 * c['unrelated_confident'] / max(c['unrelated'], 1):.2f}%) | "
+                    f"{100 * c['unrelated_confident'] / max(c['unrelated_pairs'], 1):.2f}% of {c['unrelated_pairs']} | "
                     f"{c['relevant_confident']} / {c['relevant']} | {c['first_confident_right']} / {c['first_confident_wrong']}"
                     f" of {c['queries']} |"
                 )
@@ -297,6 +302,8 @@ def run_benchmark(
     border_margin: int = DEFAULT_BORDER_MARGIN,
     encodings: tuple[str, ...] = ENCODINGS,
     refine: bool = True,
+    query_keypoints: int | None = None,
+    links: int = DEFAULT_LINK_CANDIDATES,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
     """Extract (or load cached) features per method, evaluate, write the outputs.
     ``vocab_size`` and ``sample`` default to the engine's; ``rerank=0`` with
@@ -306,7 +313,8 @@ def run_benchmark(
     database. ``expand`` queries with expansion from verified results. ``weights``: the DALF
     checkpoint (default: resolved as ``load_dalf`` does). ``encodings``: the rows per method
     (default: every encoding). ``refine``: the second pass of whole-photo queries, as
-    ``query`` makes it."""
+    ``query`` makes it; ``query_keypoints``: keypoints per query (default: the engine's);
+    ``links``: candidates verified per database image to link it to its views, as indexes do."""
     from .dataset import load_dataset
     from ..methods import make_method
 
@@ -332,13 +340,16 @@ def run_benchmark(
             config = IndexConfig(
                 method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
                 encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin, max_side=max_side,
-                border_margin=border_margin,
+                border_margin=border_margin, links=links,
             )
-            rows[encoding] = evaluate(dataset, method, features, config, rerank, exact_vocabulary, expand, query_masks, refine)
+            rows[encoding] = evaluate(
+                dataset, method, features, config, rerank, exact_vocabulary, expand, query_masks, refine, query_keypoints,
+            )
         results.append(MethodResult(method.name, per_image, cached, rows))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
         "mask_margin": mask_margin, "max_side": max_side, "border_margin": border_margin, "rerank": rerank, "expand": expand, "refine": refine,
+        "query_keypoints": query_keypoints or top_k, "links": links,
         "query_masks": "use" if query_masks else "none",
         "k_max": K_MAX, "encoding_shown": IndexConfig.encoding if IndexConfig.encoding in encodings else encodings[0],
     }

@@ -21,6 +21,10 @@ class FeatureMethod(Protocol):
         """At most ``top_k`` features by descending score, inside ``mask`` when given."""
         ...
 
+    def with_top_k(self, top_k: int) -> FeatureMethod:
+        """The same method keeping ``top_k`` keypoints (sharing any loaded model)."""
+        ...
+
     @property
     def config(self) -> str:
         """Everything that changes the features, as one string (benchmark cache key)."""

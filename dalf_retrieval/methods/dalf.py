@@ -31,5 +31,8 @@ class DALFMethod:
     def config(self) -> str:
         return f"k{self.top_k}-{self.precision}-{self.identity[:12]}"
 
+    def with_top_k(self, top_k: int) -> DALFMethod:
+        return self if top_k == self.top_k else DALFMethod(self.extractor, top_k)
+
     def extract(self, image: np.ndarray, mask: np.ndarray | None) -> Features:
         return self.extractor.extract(image, mask=mask, top_k=self.top_k)

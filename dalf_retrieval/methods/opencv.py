@@ -41,6 +41,9 @@ class OpenCVMethod:
     def config(self) -> str:
         return f"k{self.top_k}-{self.identity}"
 
+    def with_top_k(self, top_k: int) -> OpenCVMethod:
+        return self if top_k == self.top_k else OpenCVMethod(self.name, top_k)
+
     def extract(self, image: np.ndarray, mask: np.ndarray | None) -> Features:
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
         if gray.dtype != np.uint8:
