@@ -35,6 +35,7 @@ class Side:
     index_seconds: list[float]  # per image, extraction included
     query_ms: list[float]  # per query, warm, extraction included
     confident_first: int  # queries whose first hit is confident
+    links: int  # links between the indexed views
 
 
 def _summary(values: list[float]) -> tuple[float, float]:
@@ -60,7 +61,7 @@ def bench_defaults(
     refine = {"previous": False, "today": True}
     index_seconds = {name: [] for name in configs}
     query_ms = {name: [] for name in configs}
-    confident = dict.fromkeys(configs, 0)
+    confident, links = dict.fromkeys(configs, 0), dict.fromkeys(configs, 0)
     total, done = 2 * (len(database) + len(asked)), 0
     with tempfile.TemporaryDirectory(prefix="dalf-bench-defaults-") as work:
         engines = {name: RetrievalEngine.create(Path(work) / name, config, method) for name, config in configs.items()}
@@ -85,20 +86,21 @@ def bench_defaults(
                     done += 1
                     if progress:
                         progress(done, total, f"{name}: {key}")
+            links = {name: engine.store.link_count() for name, engine in engines.items()}
         finally:
             for engine in engines.values():
                 engine.close()
-    return [Side(name, index_seconds[name], query_ms[name], confident[name]) for name in configs]
+    return [Side(name, index_seconds[name], query_ms[name], confident[name], links[name]) for name in configs]
 
 
 def format_report(sides: list[Side]) -> str:
     previous, today = sides
-    lines = [f"{'':<10} {'index s/image (median / p95)':>30} {'query ms (median / p95)':>26} {'confident first hits':>22}"]
+    lines = [f"{'':<10} {'index s/image (median / p95)':>30} {'query ms (median / p95)':>26} {'confident first hits':>22} {'links':>7}"]
     for side in sides:
         index = _summary(side.index_seconds)
         query = _summary(side.query_ms)
         lines.append(f"{side.name:<10} {index[0]:>15.3f} / {index[1]:<12.3f} {query[0]:>11.0f} / {query[1]:<12.0f} "
-                     f"{side.confident_first:>10} of {len(side.query_ms)}")
+                     f"{side.confident_first:>10} of {len(side.query_ms):<8} {side.links:>7}")
     lines.append(
         f"ratio today / previous: indexing {_summary(today.index_seconds)[0] / _summary(previous.index_seconds)[0]:.2f}x, "
         f"query {_summary(today.query_ms)[0] / _summary(previous.query_ms)[0]:.2f}x (medians)"

@@ -340,7 +340,7 @@ def run_benchmark(
             config = IndexConfig(
                 method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
                 encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin, max_side=max_side,
-                border_margin=border_margin, links=links,
+                border_margin=border_margin, links=links if rerank else 0,  # only re-ranking follows links
             )
             rows[encoding] = evaluate(
                 dataset, method, features, config, rerank, exact_vocabulary, expand, query_masks, refine, query_keypoints,
@@ -349,7 +349,7 @@ def run_benchmark(
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
         "mask_margin": mask_margin, "max_side": max_side, "border_margin": border_margin, "rerank": rerank, "expand": expand, "refine": refine,
-        "query_keypoints": query_keypoints or top_k, "links": links,
+        "query_keypoints": query_keypoints or top_k, "links": links if rerank else 0,
         "query_masks": "use" if query_masks else "none",
         "k_max": K_MAX, "encoding_shown": IndexConfig.encoding if IndexConfig.encoding in encodings else encodings[0],
     }
