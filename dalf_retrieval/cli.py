@@ -490,7 +490,7 @@ def query(
                     if confident_only:
                         hits = [h for h in hits if h.confident]
             except (ImageError, MaskError, NoFeaturesError) as err:  # this query's own: the others go on
-                message = str(err)
+                message = str(err) if str(err).startswith(f"{image}: ") else f"{image}: {err}"
             if message is not None:
                 failed += 1
                 console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
@@ -513,7 +513,7 @@ def _print_hits(engine, image: Path, mask: Optional[Path], hits: list, explain: 
 
         folder = explain / image.with_suffix("").as_posix().strip("/").replace("/", "_") if several else explain
         written = explain_hits(engine, image, mask, hits, folder)
-        console.print(f"{len(written)} match pictures -> {folder}", highlight=False)
+        console.print(f"{len(written)} match picture{'' if len(written) == 1 else 's'} -> {folder}", highlight=False)
     if as_json:
         typer.echo(json.dumps({"query": str(image), "hits": [_hit_json(h) for h in hits]}))
         return
@@ -523,11 +523,13 @@ def _print_hits(engine, image: Path, mask: Optional[Path], hits: list, explain: 
     if reranked and not any(h.confident for h in hits):
         typer.echo("no confident match: nothing indexed shares more verified matches with this image than unrelated images do"
                    + ("; the closest:" if hits else ""))
+    if hits:
+        typer.echo(f"{'rank':>4}  {'score':>9}" + (f"  {'verified':>8}  {'sig':>6}  {'hit':<9}" if reranked else "") + "  path  [label]")
     for h in hits:
         verified = "" if h.verified is None else (
-            f"  {h.verified:>4} verified  {h.significance:>6.1f} sig  {'confident' if h.confident else 'weak':<9}"
+            f"  {h.verified:>8}  {h.significance:>6.1f}  {'confident' if h.confident else 'weak':<9}"
         )
-        typer.echo(f"{h.rank:>3}  {h.score:>9.4f}{verified}  {h.path}  [{h.label}]")
+        typer.echo(f"{h.rank:>4}  {h.score:>9.4f}{verified}  {h.path}  [{h.label}]")
 
 
 @app.command()

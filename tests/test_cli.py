@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import cv2
 import numpy as np
@@ -36,6 +37,23 @@ def test_every_argument_and_option_has_a_placeholder_and_help():
         for param in command.params:
             assert param.help, f"{name} {param.opts[0]}: no help"
             assert getattr(param, "is_flag", False) or param.metavar, f"{name} {param.opts[0]}: no placeholder"
+
+
+def test_help_pages_show_placeholders_not_python_types():
+    """Flags take no value and show none; arguments show their placeholder (#20, item 7)."""
+    pages = [["--help"]] + [[name, "--help"] for name in get_command_names()]
+    for page in pages:
+        result = runner.invoke(app, page, env={"COLUMNS": "200"})
+        assert result.exit_code == 0, page
+        for form in ("<bool>", "list[", "<path>", "<int>", "<str>"):
+            assert form not in result.output, f"{' '.join(page)}: {form!r} in\n{result.output}"
+        assert not re.search(r"\{[A-Z_]+\}", result.output), f"{' '.join(page)}: {{ARG}} in\n{result.output}"
+
+
+def get_command_names() -> list[str]:
+    from typer.main import get_command
+
+    return sorted(get_command(app).commands)
 
 
 def test_extract_writes_npz_and_json(weights_path, photo_file, tmp_path):

@@ -34,7 +34,8 @@ def test_query_says_when_nothing_is_confident(indexed, tmp_path):
     result = runner.invoke(app, ["query", str(tmp_path / "noise.png"), "-k", "3", "--index-dir", str(index_dir)])
     assert result.exit_code == 0, result.output
     lines = result.stdout.splitlines()
-    assert lines[0].startswith("no confident match") and len(lines) == 4 and all(" weak " in line for line in lines[1:])
+    assert lines[0].startswith("no confident match") and len(lines) == 5 and all(" weak " in line for line in lines[2:])
+    assert lines[1].split() == ["rank", "score", "verified", "sig", "hit", "path", "[label]"]
     only = runner.invoke(app, ["query", str(tmp_path / "noise.png"), "--confident-only", "--json", "--index-dir", str(index_dir)])
     assert json.loads(only.stdout)["hits"] == []
     found = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--confident-only", "--json", "--index-dir", str(index_dir)])
@@ -44,18 +45,30 @@ def test_query_says_when_nothing_is_confident(indexed, tmp_path):
     assert refused.exit_code != 0 and "--confident-only needs re-ranking" in refused.output
 
 
+def test_a_too_small_query_in_a_batch_is_named(indexed, tmp_path):
+    db, index_dir = indexed
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.full((18, 24, 3), 128, np.uint8))
+    result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), str(tiny), "-q", "--index-dir", str(index_dir)])
+    assert result.exit_code == 1
+    assert f"{tiny}: image of 24 x 18 pixels is too small for DALF (at least 32 per side)" in result.stderr
+    assert "1 of 2 queries failed" in result.stderr
+
+
 def test_query_text_and_json(indexed):
     db, index_dir = indexed
     result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "-k", "20", "--index-dir", str(index_dir)])
     assert result.exit_code == 0, result.output
     lines = result.stdout.strip().splitlines()
-    rank, score, verified, word, significance, sig, confident, path, label = lines[0].split()
-    assert len(lines) == 8 and (rank, word, sig, path, label) == ("1", "verified", "sig", "flower_1/view0.png", "[flower_1]")
+    assert lines[0].split() == ["rank", "score", "verified", "sig", "hit", "path", "[label]"]  # a header, then a line per hit
+    rank, score, verified, significance, confident, path, label = lines[1].split()
+    assert len(lines) == 9 and (rank, path, label) == ("1", "flower_1/view0.png", "[flower_1]")
     assert float(score) == pytest.approx(int(verified) + 1.0, abs=1e-4)
     assert confident == "confident" and float(significance) > 8
-    assert all(line.split()[6] in ("confident", "weak") for line in lines)
+    assert all(line.split()[4] in ("confident", "weak") for line in lines[1:])
     plain = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "--rerank", "0", "--index-dir", str(index_dir)])
-    assert plain.stdout.splitlines()[0].split() == ["1", "1.0000", "flower_1/view0.png", "[flower_1]"]
+    assert [line.split() for line in plain.stdout.splitlines()[:2]] == [
+        ["rank", "score", "path", "[label]"], ["1", "1.0000", "flower_1/view0.png", "[flower_1]"]]
     result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "-k", "2", "--json", "--index-dir", str(index_dir)])
     (line,) = result.stdout.splitlines()  # JSON Lines: one object per query
     answer = json.loads(line)
@@ -200,9 +213,9 @@ def test_batch_queries_give_one_json_line_each_and_go_on_after_a_failure(orb_ind
     assert "bad.png: not a readable image" in result.stderr and "2 of 5 queries failed" in result.stderr
     text = runner.invoke(app, ["query", str(db / "china_1"), "-k", "1", "--index-dir", str(index_dir), "-q"])
     assert text.exit_code == 0 and text.stderr == ""
-    assert text.stdout.splitlines() == [
-        f"==> {db / 'china_1' / 'view0.png'} <==", text.stdout.splitlines()[1], "", f"==> {db / 'china_1' / 'view1.png'} <==", text.stdout.splitlines()[4]]
-    assert text.stdout.splitlines()[1].split()[-2:] == ["china_1/view0.png", "[china_1]"]
+    out = text.stdout.splitlines()
+    assert out == [f"==> {db / 'china_1' / 'view0.png'} <==", out[1], out[2], "", f"==> {db / 'china_1' / 'view1.png'} <==", out[1], out[6]]
+    assert out[1].split()[0] == "rank" and out[2].split()[-2:] == ["china_1/view0.png", "[china_1]"]
     empty = tmp_path / "empty"
     empty.mkdir()
     nothing = runner.invoke(app, ["query", str(empty), "--index-dir", str(index_dir)])

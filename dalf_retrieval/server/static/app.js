@@ -271,7 +271,7 @@ async function openMatch(hit) {
     const [match, image] = await Promise.all([api(`/api/match?${params}`), loadImage(thumbnailUrl(hit.id, 1024))]);
     state.match = { image, match };
     redrawMatch();
-    $("match-info").textContent = `${match.verified} verified matches · ${match.query_keypoints} keypoints in the query, ` +
+    $("match-info").textContent = `${match.verified} verified match${match.verified === 1 ? "" : "es"} · ${match.query_keypoints} keypoints in the query, ` +
       `${match.image_keypoints} in ${match.path} (${match.image_size[0]} × ${match.image_size[1]})`;
   } catch (error) {
     $("match-info").textContent = error.status === 404 ? `${error.message}` : `could not match: ${error.message}`;
