@@ -117,10 +117,10 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
     """The findings, in the order of the module docstring; with ``repair`` (``engine`` open
     for writing) each also says what was rebuilt."""
     findings = []
-    integrity = {DB_FILE: [r[0] for r in engine.store.db.execute("pragma integrity_check").fetchall()],
-                 FEATURES_DB: engine.features.integrity()}
+    integrity = {DB_FILE: engine.store.integrity(), FEATURES_DB: engine.features.integrity()}
     damaged = {name: lines for name, lines in integrity.items() if lines != ["ok"]}
-    findings.append(Finding("database", not damaged, "; ".join(f"{name}: {'; '.join(lines[:SHOWN])}" for name, lines in damaged.items()) or "ok"))
+    findings.append(Finding("database", not damaged, "; ".join(f"{name}: {'; '.join(lines[:SHOWN])}" for name, lines in damaged.items())
+                            or f"{DB_FILE} and {FEATURES_DB} intact"))
     if damaged:
         return findings  # nothing else can be trusted; SQLite damage is not ours to rewrite
     rows = engine.store.images()
@@ -158,15 +158,22 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
     if finding.repaired:
         problem = _vocabulary_problem(engine, rows)
     quantiser = engine.quantiser if problem is None else None
+    unusable = problem is not None and bool(rows)  # histograms and vectors cannot be checked against it
     bad = _bad_histograms(engine, rows, quantiser.size) if quantiser else []
-    finding = Finding("histograms", not bad, f"{len(rows) - len(bad)} of {len(rows)} current" if quantiser else "no vocabulary")
+    finding = Finding("histograms", not bad and not unusable, f"{len(rows) - len(bad)} of {len(rows)} current" if quantiser else
+                      "not checked: the vocabulary is unusable (repair retrains it, then recomputes them)" if unusable else "none (no images)")
     if repair and bad:
         engine.store.set_words({r["id"]: quantiser.counts(engine.features.descriptors(r["sha256"])) for r in bad})
         finding.repaired.append(f"recomputed {len(bad)} from the stored features")
     findings.append(finding)
 
-    vectors = _vectors_problem(engine) if quantiser is not None else None  # else: rebuilt with the vocabulary
-    finding = Finding("vectors", vectors is None, vectors or "current")
+    if quantiser is not None:
+        vectors = _vectors_problem(engine)
+    elif unusable:  # only the files can be looked at; repair rebuilds them with the vocabulary
+        vectors = _checkpoint_files_problem(engine) or "not checked: the vocabulary is unusable (repair rebuilds them with it)"
+    else:
+        vectors = None
+    finding = Finding("vectors", vectors is None, vectors or ("current" if rows else "none (no images)"))
     derived_changed = any(f.repaired for f in findings)
     if repair and (vectors or derived_changed) and quantiser is not None:
         engine.rebuild_vectors()
@@ -200,6 +207,15 @@ def _links(engine: RetrievalEngine, images: int, repair: bool) -> Finding:
         engine.link_pending()
         finding.repaired.append(f"linked {pending} images to their views")
     return finding
+
+
+def _checkpoint_files_problem(engine: RetrievalEngine) -> str | None:
+    """Whether the recorded vector checkpoint's files are there (their contents unchecked)."""
+    info = engine.store.info()
+    if "vectors_checkpoint" not in info:
+        return "no vector checkpoint (an update was cut short)" if engine.store.histogrammed() else None
+    missing = [p.name for p in first_stage.files(engine.directory, int(info["vectors_checkpoint"])) if not p.is_file()]
+    return f"the vector checkpoint {info['vectors_checkpoint']} is missing ({', '.join(missing)})" if missing else None
 
 
 def _vectors_problem(engine: RetrievalEngine) -> str | None:

@@ -33,6 +33,7 @@ from dalf_model import Features
 from .atomic import write_atomically
 from .directory import FEATURES_DB, FEATURES_DIR
 from .errors import DamagedIndexError, RetrievalError
+from . import guarded_sqlite
 from .store import connect_read_only
 
 MAGIC, LAYOUT = b"DRFT", 1
@@ -114,7 +115,7 @@ class FeatureStore:
                 except sqlite3.DatabaseError as err:  # a full disk, as below
                     raise self._open_error(err) from None
             try:
-                db = connect_read_only(self.database) if self.read_only else sqlite3.connect(self.database)
+                db = connect_read_only(self.database) if self.read_only else guarded_sqlite.connect(self.database)
                 if not self.read_only:
                     db.execute("pragma synchronous = full")  # why: the module's docstring
                     db.execute(f"pragma journal_size_limit = {WAL_LIMIT}")
@@ -201,7 +202,10 @@ class FeatureStore:
             db = self._connection()
         except (OSError, RetrievalError) as err:
             return [str(err)]
-        return [line for (line,) in db.execute("pragma integrity_check")] if db else ["ok"]
+        try:
+            return [line for (line,) in db.execute("pragma integrity_check")] if db else ["ok"]
+        except guarded_sqlite.DamagedDatabaseError as err:
+            return [err.reason]
 
     def close(self) -> None:
         if self._db is not None:

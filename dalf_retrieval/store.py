@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import sqlite_utils
 
+from . import guarded_sqlite
 from .errors import RetrievalError
 
 FORMAT_VERSION = 3  # 3: change log, vector checkpoints, feature database; 2: sparse histograms
@@ -46,7 +47,7 @@ def connect_read_only(path: Path) -> sqlite3.Connection:
     create the WAL's shared-memory file (``-shm``) beside it; there the file is opened as
     immutable instead, which is safe because nothing can change it on such a medium."""
     uri = Path(path).absolute().as_uri()
-    connection = sqlite3.connect(uri + "?mode=ro", uri=True)
+    connection = guarded_sqlite.connect(uri + "?mode=ro", uri=True, name=path)
     try:
         connection.execute("select 1 from sqlite_master limit 1")
         return connection
@@ -54,7 +55,7 @@ def connect_read_only(path: Path) -> sqlite3.Connection:
         connection.close()
         if os.access(Path(path).parent, os.W_OK):
             raise
-    return sqlite3.connect(uri + "?immutable=1", uri=True)
+    return guarded_sqlite.connect(uri + "?immutable=1", uri=True, name=path)
 
 
 def now() -> str:
@@ -70,7 +71,7 @@ class Store:
             if read_only:
                 connection = connect_read_only(path)
             else:
-                connection = sqlite3.connect(path)
+                connection = guarded_sqlite.connect(path)
             connection.execute("select 1 from sqlite_master limit 1")
         except sqlite3.Error as err:
             raise RetrievalError(f"{path}: cannot open the index database ({err})") from None
@@ -79,6 +80,14 @@ class Store:
             self.db.enable_wal()
             self.db.execute("pragma synchronous = normal")
             self._create_tables()
+
+    def integrity(self) -> list[str]:
+        """SQLite's integrity check of the database: ["ok"] when sound, else what is damaged
+        (a page too damaged for the check to go on: SQLite's error)."""
+        try:
+            return [line for (line,) in self.db.execute("pragma integrity_check").fetchall()]
+        except guarded_sqlite.DamagedDatabaseError as err:
+            return [err.reason]
 
     def _create_tables(self) -> None:
         if "images" not in self.db.table_names():

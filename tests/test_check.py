@@ -51,7 +51,7 @@ def test_a_healthy_index_passes(built):
     assert code == 0 and all(f["ok"] for f in findings.values())
     assert list(findings) == ["database", "features", "vocabulary", "histograms", "vectors", "links", "orphans"]
     text = runner.invoke(app, ["check", "--index-dir", str(directory)])
-    assert text.exit_code == 0 and text.stdout.splitlines()[0].split()[:2] == ["database", "ok"]
+    assert text.exit_code == 0 and text.stdout.splitlines()[0].split() == ["database", "ok", "index.sqlite", "and", "features.sqlite", "intact"]
 
 
 def test_links_cut_short_are_found_and_made(built):
@@ -126,6 +126,20 @@ def test_a_vocabulary_deleted_behind_the_index_is_retrained(built):
     engine = RetrievalEngine.open(directory)
     assert all(f.ok for f in check_index(engine))
     engine.close()
+
+
+def test_a_damaged_vocabulary_does_not_hide_a_missing_vector_checkpoint(built):
+    _, directory = built
+    for vocabulary in directory.glob("vocabulary-*.npy"):
+        vocabulary.write_bytes(b"garbage")
+    for checkpoint in directory.glob("vectors-*.faiss"):
+        checkpoint.unlink()
+    code, findings = status(directory)
+    assert code == 1 and "is unreadable" in findings["vocabulary"]["detail"]
+    assert not findings["histograms"]["ok"] and "not checked: the vocabulary is unusable" in findings["histograms"]["detail"]
+    assert not findings["vectors"]["ok"] and "is missing (vectors-" in findings["vectors"]["detail"]
+    code, findings = status(directory, "--repair")
+    assert code == 0 and findings["vectors"]["repaired"] == ["rebuilt from the histograms"]
 
 
 def test_a_deleted_feature_file_and_stale_vectors_are_both_named(built):

@@ -17,6 +17,8 @@ from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import DamagedIndexError, IndexNotFoundError, RetrievalError
 from dalf_retrieval.samples import make_sample_collection
 
+from damage import damage_a_data_page
+
 runner = CliRunner()
 CONFIG = IndexConfig(method="sift", vocab_size=10, sample=1000)
 
@@ -203,3 +205,17 @@ def test_a_full_tmpfs_gives_one_line(collection, read_only_storage):
     assert len(result.output.strip().splitlines()) == 1
     engine = RetrievalEngine.open(directory)
     engine.close()
+
+
+def test_a_damaged_data_page_is_a_clear_refusal_and_a_check_problem(built, collection):
+    damage_a_data_page(built)
+    before = (built / "index.sqlite").read_bytes()
+    for command in (["info", "--index-dir", built], ["query", collection / "flower_0" / "view0.png", "--index-dir", built]):
+        result = cli(*command)
+        assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1, result.output
+        assert f"{built / 'index.sqlite'} is damaged (database disk image is malformed)" in result.output
+        assert "unexpected" not in result.output
+    checked = cli("check", "--index-dir", built)
+    assert checked.exit_code == 1
+    assert checked.output.splitlines() == ["database    PROBLEM   index.sqlite: database disk image is malformed"]
+    assert (built / "index.sqlite").read_bytes() == before  # readers never rewrite it

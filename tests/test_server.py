@@ -27,6 +27,8 @@ from dalf_retrieval.samples import make_sample_collection
 from dalf_retrieval.server import RetrievalService, ServerSettings, create_app
 from dalf_retrieval.server.thumbnails import ThumbnailCache
 
+from damage import damage_a_data_page
+
 CONFIG = IndexConfig(vocab_size=30, sample=1500)
 LOCAL = "http://127.0.0.1"
 TOKEN = "s3cret-token-for-tests"
@@ -277,6 +279,17 @@ def test_missing_index(tmp_path, serve):
     refused(client.get("/api/images"), 503, "no index here")
     refused(client.delete("/api/images/1"), 503, "no index here yet")
     refused(client.post("/api/images", files={"files": ("a.png", image, "image/png")}), 503, "no index here yet")
+
+
+def test_a_damaged_data_page_is_503_and_health_says_so(fresh_index, serve):
+    photos, index_dir = fresh_index
+    damage_a_data_page(index_dir)
+    client = serve(index_dir)
+    assert client.get("/healthz").json()["index"] == "ready"  # SQLite finds the damage only where a statement reads
+    refused(client.get("/api/info"), 503, "index.sqlite is damaged (database disk image is malformed)")
+    assert "database disk image is malformed" in client.get("/healthz").json()["index"]
+    response = client.post("/api/query", files={"image": ("q.png", (photos / "flower_0" / "view0.png").read_bytes(), "image/png")})
+    refused(response, 503, "is damaged")
 
 
 def test_uploads_create_a_missing_index(tmp_path, serve):

@@ -22,7 +22,6 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from dalf_model import DALFError, ImageError, MaskError
 
 from .. import __version__
-from ..directory import index_state
 from ..errors import (DamagedIndexError, IncompatibleIndexError, IndexLockedError, IndexNotFoundError, NoFeaturesError,
                       VocabularyError)
 from ..rerank import DEFAULT_SHORTLIST
@@ -56,6 +55,8 @@ def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(DALFError)
     async def library(request: Request, err: DALFError) -> JSONResponse:
         status = next((code for kind, code in STATUSES if isinstance(err, kind)), 400)
+        if isinstance(err, DamagedIndexError):
+            request.app.state.service.note_damage(str(err))
         return _error(status, str(err))
 
     @app.exception_handler(StarletteHTTPException)
@@ -113,7 +114,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
 
     @app.get("/healthz", response_model=schemas.Health, summary="Liveness, and whether the index is there")
     async def healthz() -> dict:
-        return {"status": "ok", "index": index_state(settings.index_dir), "version": __version__}
+        return {"status": "ok", "index": service.index_state(), "version": __version__}
 
     @app.get("/api/info", summary="The index's summary and the server's limits")
     async def info() -> dict:

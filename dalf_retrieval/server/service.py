@@ -104,6 +104,15 @@ def _identity(directory: Path) -> tuple[int, int] | None:
     return stat.st_dev, stat.st_ino
 
 
+def _version(directory: Path) -> tuple | None:
+    """The index database file's identity and modification time: a restored copy differs."""
+    try:
+        stat = (directory / DB_FILE).stat()
+    except OSError:
+        return None
+    return stat.st_dev, stat.st_ino, stat.st_mtime_ns, stat.st_size
+
+
 class _EnginePool:
     """Worker threads that each keep a read-only engine on the index."""
 
@@ -150,12 +159,26 @@ class RetrievalService:
         self._queries = QueryCache(settings.query_cache)
         self._pending = 0
         self._summary: tuple[tuple, dict] | None = None
+        self._damage: tuple[tuple, str] | None = None  # the database file as it was when a request found it damaged, and why
         self.thumbnails = ThumbnailCache(settings.thumbnail_dir or cache_dir() / "thumbnails", settings.thumbnail_cache_bytes)
         self._search = _EnginePool("dalf-query", settings.workers, self._open_for_queries, self.directory)
         self._io = _EnginePool("dalf-io", settings.io_workers, lambda: RetrievalEngine.open(self.directory), self.directory)
         self._writer = ThreadPoolExecutor(1, thread_name_prefix="dalf-write")
         if index_exists(self.directory):  # load the model now: the first query is not slow, bad weights fail at start
             self.method_for(self.index_config())
+
+    # health --------------------------------------------------------------------------------
+    def note_damage(self, reason: str) -> None:
+        """A request found the index database damaged: health says so while that file stays."""
+        self._damage = (_version(self.directory), reason)
+
+    def index_state(self) -> str:
+        """``directory.index_state``, or the damage a request found in the same database file
+        (SQLite finds a damaged page only when a statement reads it)."""
+        damage = self._damage
+        if damage is not None and damage[0] == _version(self.directory):
+            return damage[1]
+        return index_state(self.directory)
 
     # methods and engines -------------------------------------------------------------------
     def index_config(self) -> IndexConfig:
