@@ -419,7 +419,7 @@ def index(
     excluded = f", {len(report.excluded)} excluded" if report.excluded else ""
     typer.echo(
         f"{len(report.added)} indexed, {len(report.unchanged)} unchanged, {len(report.skipped)} skipped, "
-        f"{len(report.removed)} removed{excluded} in {seconds:.1f} s -> {index_dir}"
+        f"{len(report.removed)} gone from disk{excluded} in {seconds:.1f} s -> {index_dir}"
     )
 
 
@@ -576,7 +576,7 @@ def info(index_dir: Path = INDEX_DIR, as_json: bool = typer.Option(False, "--jso
         typer.echo(json.dumps(summary))
         return
     for key, value in summary.items():
-        typer.echo(f"{key:<26} {value}")
+        typer.echo(f"{key:<26} {'none yet' if value is None else value}")
 
 
 @app.command()

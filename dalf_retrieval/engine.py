@@ -538,7 +538,9 @@ class RetrievalEngine:
                 missing.append(str(p))
             chosen.update((r["id"], r) for r in found)
         if missing:
-            raise RetrievalError(f"not in the index: {', '.join(missing)}")
+            earlier = [p for p in missing if self._named(p, lambda root, key: self.store.exclusions(root, key), lambda key: self.store.exclusions(path=key))]
+            told = [f"{p} (removed earlier; restore brings it back)" if p in earlier else p for p in missing]
+            raise RetrievalError(f"not in the index: {', '.join(told)}")
         return self._remove_rows(list(chosen.values()), keep_out=keep_out)
 
     def restore(self, paths: Iterable[str | os.PathLike], progress: Progress | None = None) -> AddReport:

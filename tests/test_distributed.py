@@ -319,9 +319,9 @@ def test_cli_index_on_a_local_ray_instance(corpus, in_shared_cache, tmp_path):
                "--vocab-size", "20", "--sample", "200", "--precision", "float32", "--quiet"]
     first = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
-    assert first.stdout.splitlines()[-1].startswith("3 indexed, 0 unchanged, 5 skipped, 0 removed in ")
+    assert first.stdout.splitlines()[-1].startswith("3 indexed, 0 unchanged, 5 skipped, 0 gone from disk in ")
     again = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0 and again.stdout.splitlines()[-1].startswith("0 indexed, 3 unchanged, 5 skipped, 0 removed in ")
+    assert again.returncode == 0 and again.stdout.splitlines()[-1].startswith("0 indexed, 3 unchanged, 5 skipped, 0 gone from disk in ")
 
 
 def test_without_ray_one_line_says_how_to_install_it(corpus, monkeypatch, tmp_path):

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from dalf_retrieval.samples import make_sample_collection as make_collection
 from dalf_retrieval.cli import app
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 
 runner = CliRunner()
 
@@ -23,7 +24,7 @@ def indexed(tmp_path_factory, weights_path):
     index_dir = tmp_path_factory.mktemp("idx") / "index"
     result = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--vocab-size", "30", "--sample", "1500", "-q"])
     assert result.exit_code == 0, result.output
-    assert "8 indexed, 0 unchanged, 0 skipped, 0 removed" in result.stdout
+    assert "8 indexed, 0 unchanged, 0 skipped, 0 gone from disk" in result.stdout
     return db, index_dir
 
 
@@ -252,8 +253,10 @@ def test_remove_sticks_until_restored(orb_indexed):
     db, index_dir = orb_indexed
     removed = runner.invoke(app, ["remove", str(db / "loose.png"), "china_1/view0.png", "--index-dir", str(index_dir)])
     assert removed.exit_code == 0 and removed.stdout.startswith("2 removed")
+    twice = runner.invoke(app, ["remove", str(db / "loose.png"), "--index-dir", str(index_dir)])
+    assert twice.exit_code == 1 and f"not in the index: {db / 'loose.png'} (removed earlier; restore brings it back)" in twice.output
     again = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "-q"])
-    assert again.exit_code == 0 and again.stdout.startswith("0 indexed, 7 unchanged, 0 skipped, 0 removed, 2 excluded in ")
+    assert again.exit_code == 0 and again.stdout.startswith("0 indexed, 7 unchanged, 0 skipped, 0 gone from disk, 2 excluded in ")
     listed = runner.invoke(app, ["list", "--removed", "--index-dir", str(index_dir)]).stdout.splitlines()
     assert [line.split()[-1] for line in listed] == [str(db.resolve() / "china_1" / "view0.png"), str(db.resolve() / "loose.png")]
     info = json.loads(runner.invoke(app, ["info", "--json", "--index-dir", str(index_dir)]).stdout)
@@ -264,7 +267,7 @@ def test_remove_sticks_until_restored(orb_indexed):
     assert unknown.exit_code == 1 and unknown.output.strip() == "error: not removed from the index: nope.png"
     patterns = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--include-removed", "--exclude", "flower_*", "--exclude", "*.tif", "-q"])
     assert patterns.exit_code == 0, patterns.output
-    assert patterns.stdout.startswith("1 indexed, 4 unchanged, 0 skipped, 0 removed, 4 excluded in ")
+    assert patterns.stdout.startswith("1 indexed, 4 unchanged, 0 skipped, 0 gone from disk, 4 excluded in ")
     assert runner.invoke(app, ["list", "--removed", "--json", "--index-dir", str(index_dir)]).stdout == ""
     bad = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--exclude", "/"])
     assert bad.exit_code == 1 and bad.output.strip() == "error: exclusion pattern '/' matches no name; give a glob such as '*.tif' or 'thumbs'"
@@ -284,3 +287,11 @@ def test_weights_option_loads_that_checkpoint(indexed, weights_path, tmp_path, m
         assert "--weights" in runner.invoke(app, [*command, "--help"]).stdout, command
     matched = runner.invoke(app, ["match", str(query), str(query), "--weights", str(tmp_path / "no.pth")])
     assert matched.exit_code == 1 and "no.pth: weights file not found" in matched.output
+
+
+def test_info_before_the_first_build_says_none_yet(tmp_path):
+    RetrievalEngine.create(tmp_path / "index", IndexConfig(method="orb")).close()
+    result = runner.invoke(app, ["info", "--index-dir", str(tmp_path / "index")])
+    assert result.exit_code == 0
+    assert [line.split() for line in result.stdout.splitlines() if line.startswith("vocabulary ")] == [["vocabulary", "none", "yet"]]
+    assert "None" not in result.stdout
