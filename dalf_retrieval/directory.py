@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import errno
 import sqlite3
+import time
 from pathlib import Path
 
 from .errors import DamagedIndexError, IndexLockedError, RetrievalError
@@ -17,6 +18,7 @@ from .store import connect_read_only
 DB_FILE, VECTORS_FILE, FEATURES_DB, LOCK_FILE = "index.sqlite", "vectors.faiss", "features.sqlite", "index.lock"
 FEATURES_DIR = "features"  # the per-image .npz files of indexes of format 1 and 2 (features_store)
 # VECTORS_FILE: the vectors of formats 1 and 2, replaced by checkpoints (``vectors``)
+LOCK_ATTEMPTS, LOCK_RETRY_SECONDS = 5, 0.02  # a writer's tries for the lock before it is refused
 CREATING_FILE = "index.creating"  # present from before the database exists until its description is written
 
 
@@ -70,9 +72,32 @@ def writer_lock(directory: Path):
     except OSError as err:
         reason = "it is read-only" if err.errno in (errno.EROFS, errno.EACCES, errno.EPERM) else err.strerror
         raise RetrievalError(f"{directory}: cannot write to this index: {reason}") from None
+    for attempt in range(LOCK_ATTEMPTS):  # a few: ``writer_active`` holds a shared lock for an instant
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return handle
+        except OSError:
+            if attempt + 1 < LOCK_ATTEMPTS:
+                time.sleep(LOCK_RETRY_SECONDS)
+    handle.close()
+    raise IndexLockedError(f"{directory}: another process is writing to this index; wait for it to finish")
+
+
+def writer_active(directory: Path) -> bool:
+    """Whether a writer holds the index's lock now (this process's own included): a shared
+    lock tried and released at once; the lock file is never created here."""
     try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        import fcntl
+    except ImportError:
+        return False
+    try:
+        handle = open(directory / LOCK_FILE, "rb")
     except OSError:
-        handle.close()
-        raise IndexLockedError(f"{directory}: another process is writing to this index; wait for it to finish") from None
-    return handle
+        return False
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        fcntl.flock(handle, fcntl.LOCK_UN)
+    return False

@@ -34,7 +34,7 @@ from . import __version__
 from .atomic import save_npy
 from . import vectors as first_stage
 from .bovw import ENCODINGS, encode
-from .directory import CREATING_FILE, DB_FILE, index_exists, index_state, refuse_unusable, writer_lock
+from .directory import CREATING_FILE, DB_FILE, index_exists, index_state, refuse_unusable, writer_active, writer_lock
 from .errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError, VocabularyError
 from .features_store import FeatureStore
 from .rerank import DEFAULT_SHORTLIST, Evidence, Scored, match_evidence
@@ -360,6 +360,8 @@ class RetrievalEngine:
         state = index_state(directory)
         if state == "absent":
             raise IndexNotFoundError(f"{directory}: no index here; build one with 'dalf-retrieve index DB_DIR'")
+        if state == "creating" and writer_active(directory):
+            raise IndexNotFoundError(f"{directory}: the index is being built by another process; try again when it has its first images")
         if state == "creating":
             raise IndexNotFoundError(f"{directory}: the index's creation was cut short; run 'dalf-retrieve index DB_DIR' to create it")
         refuse_unusable(directory, state)
@@ -1075,6 +1077,8 @@ class RetrievalEngine:
         if expand and rerank == 0:
             raise RetrievalError("query expansion uses verified results: it needs re-ranking (rerank > 0)")
         self._refresh()
+        if self.quantiser is None and writer_active(self.directory):
+            raise VocabularyError(f"{self.directory}: the index is being built (its first images are being indexed); try again when that has finished")
         if self.quantiser is None:
             raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")
 

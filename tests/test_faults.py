@@ -103,6 +103,30 @@ def test_a_creation_cut_short_is_detected_and_redone(tmp_path, collection):
     engine.close()
 
 
+def test_an_index_being_built_says_so(tmp_path, collection):
+    """While the first build runs, readers are told it is being built, not that it was cut short."""
+    directory = tmp_path / "idx"
+    directory.mkdir()
+    held = writer_lock(directory)  # the first build, creating the index
+    try:
+        (directory / CREATING_FILE).touch()
+        with pytest.raises(IndexNotFoundError, match="is being built by another process"):
+            RetrievalEngine.open(directory)
+        (directory / CREATING_FILE).unlink()
+    finally:
+        held.close()
+    RetrievalEngine.create(directory, CONFIG).close()  # made, no images yet: no vocabulary
+    held = writer_lock(directory)  # its first images being indexed
+    try:
+        with RetrievalEngine.open(directory) as reader:
+            with pytest.raises(RetrievalError, match="the index is being built"):
+                reader.query(collection / "flower_0" / "view0.png")
+    finally:
+        held.close()
+    with RetrievalEngine.open(directory) as reader, pytest.raises(RetrievalError, match="no vocabulary yet"):
+        reader.query(collection / "flower_0" / "view0.png")
+
+
 def test_the_writer_lock_comes_before_any_file(tmp_path):
     directory = tmp_path / "idx"
     directory.mkdir()

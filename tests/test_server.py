@@ -325,6 +325,12 @@ def test_exposure_rules(tmp_path):
     ServerSettings(tmp_path, host="::", read_only=True).validate()
     with pytest.raises(Exception, match="at least 8 characters"):
         ServerSettings(tmp_path, token="short").validate()
+    with pytest.raises(Exception, match="the write token is blank"):
+        ServerSettings(tmp_path, token=" " * 8).validate()
+    with pytest.raises(Exception, match="must not begin or end with spaces"):
+        ServerSettings(tmp_path, token=f" {TOKEN} ").validate()
+    blank = CliRunner().invoke(cli, ["serve", "--index-dir", str(tmp_path), "--token", " " * 8])
+    assert blank.exit_code == 1 and "the write token is blank" in blank.output and "Traceback" not in blank.output
     result = CliRunner().invoke(cli, ["serve", "--index-dir", str(tmp_path), "--host", "0.0.0.0"], env={"DALF_SERVE_TOKEN": ""})
     assert result.exit_code == 1 and "give a write token" in result.output and "Traceback" not in result.output
 

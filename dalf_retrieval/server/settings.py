@@ -53,6 +53,10 @@ class ServerSettings:
         for name in ("workers", "io_workers", "max_upload_bytes", "max_pixels", "max_pending", "query_cache"):
             if getattr(self, name) < 1:
                 raise RetrievalError(f"{name.replace('_', ' ')} must be at least 1, got {getattr(self, name)}")
+        if self.token is not None and not self.token.strip():
+            raise RetrievalError("the write token is blank")
+        if self.token is not None and self.token != self.token.strip():
+            raise RetrievalError("the write token must not begin or end with spaces (a client's header never carries them)")
         if self.token is not None and len(self.token) < 8:
             raise RetrievalError("the write token must be at least 8 characters")
         if not is_loopback(self.host) and not self.token and not self.read_only:
