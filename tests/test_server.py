@@ -143,7 +143,7 @@ def test_query_hits_thumbnails_and_match_view(shared_index, serve):
     assert max(cv2.imdecode(np.frombuffer(thumb.content, np.uint8), cv2.IMREAD_COLOR).shape[:2]) == 256
     small = client.get(top["thumbnail"], params={"size": 128})
     assert max(cv2.imdecode(np.frombuffer(small.content, np.uint8), cv2.IMREAD_COLOR).shape[:2]) == 128
-    refused(client.get(top["thumbnail"], params={"size": 300}), 422, "one of 128")
+    refused(client.get(top["thumbnail"], params={"size": 300}), 422, "size: one of 128")
     refused(client.get("/api/images/999/thumbnail"), 404, "no indexed image with id 999")
 
     match = client.get("/api/match", params={"query_id": result["query_id"], "image_id": top["id"]}).json()
@@ -203,7 +203,7 @@ def test_listing_pages(shared_index, serve):
     refused(client.get("/api/images", params={"limit": 0}), 422, "limit")
     refused(client.get("/api/images", params={"limit": 100_000}), 422, "limit")
     refused(client.get("/api/images/12345"), 404, "no indexed image with id 12345")
-    refused(client.get("/api/images/abc"), 422, "image_id")
+    refused(client.get("/api/images/abc"), 404, "Not Found")  # not an id: no such resource
 
 
 # bad input ---------------------------------------------------------------------------------
@@ -237,6 +237,23 @@ def test_bad_queries_get_one_line_errors(shared_index, serve):
     Image.new("RGB", (64, 64)).save(gif, "GIF")
     refused(post(gif.getvalue(), "application/octet-stream"), 415, "GIF images are not accepted")
     assert query(client, photos / "china_0" / "view0.png")["hits"]  # still serving
+
+
+def test_the_schema_states_what_the_server_enforces(shared_index, serve):
+    _, index_dir = shared_index
+    client = serve(index_dir)
+    refused(client.get("/api/images", params={"after": 9659097686526090280960}), 422, "after: Input should be less than or equal to")
+    refused(client.get(f"/api/images/{2**64}"), 422, "image_id")
+    refused(client.get("/api/match", params={"query_id": "0" * 32, "image_id": 2**70}), 422, "image_id")
+    spec = client.get("/openapi.json").json()
+    thumbnail = next(p for p in spec["paths"]["/api/images/{image_id}/thumbnail"]["get"]["parameters"] if p["name"] == "size")
+    assert thumbnail["schema"]["enum"] == [128, 256, 512, 1024]
+    bodies = spec["components"]["schemas"]
+    assert bodies["Body_upload_api_images_post"]["required"] == ["files"]
+    assert bodies["Body_query_api_query_post"]["properties"]["mask"]["format"] == "binary"  # a file, never a plain string
+    wrong = client.put("/api/info")
+    refused(wrong, 405, "Method Not Allowed")
+    assert wrong.headers["allow"] == "GET"
 
 
 def _png_header(width: int, height: int) -> bytes:

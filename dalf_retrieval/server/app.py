@@ -36,6 +36,7 @@ from .thumbnails import SIZES
 logger = logging.getLogger(__name__)
 STATIC = Path(__file__).parent / "static"
 MAX_K, MAX_RERANK = 1000, 1000
+MAX_ID = 2**63 - 1  # SQLite's largest integer: any id or page mark above it is refused by the schema
 ERRORS = {status: {"model": schemas.Error} for status in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
 # library errors -> HTTP status (the first match in order wins; anything else of DALFError's: 400)
 STATUSES = [(IndexLockedError, 409), (IncompatibleIndexError, 409), (IndexNotFoundError, 503), (DamagedIndexError, 503),
@@ -45,6 +46,17 @@ STATUSES = [(IndexLockedError, 409), (IncompatibleIndexError, 409), (IndexNotFou
 def _error(status: int, message: str) -> JSONResponse:
     line = " ".join(str(message).split()) or "error"
     return JSONResponse({"error": line}, status_code=status)
+
+
+def _allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """The methods the schema documents for ``path`` (Starlette's 405 names only the first
+    route that matched): those of its literal route when it has one (``/api/images/paths``
+    before ``/api/images/{image_id}``), else of the first pattern that matches."""
+    routes = [r for r in app.routes if getattr(r, "methods", None) and r.path_regex.match(path)]
+    if not routes:
+        return []
+    chosen = min((r.path_format for r in routes), key=lambda form: form.count("{"))
+    return sorted({m for r in routes if r.path_format == chosen for m in r.methods} - {"HEAD"})
 
 
 def _install_error_handlers(app: FastAPI) -> None:
@@ -61,7 +73,11 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def http(request: Request, err: StarletteHTTPException) -> JSONResponse:
-        return _error(err.status_code, str(err.detail))
+        response = _error(err.status_code, str(err.detail))
+        response.headers.update(err.headers or {})
+        if err.status_code == 405:
+            response.headers["Allow"] = ", ".join(_allowed_methods(request.app, request.url.path))
+        return response
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, err: RequestValidationError) -> JSONResponse:
@@ -130,7 +146,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
     @app.post("/api/query", response_model=schemas.QueryOut, responses=ERRORS, summary="Search by photo")
     async def query(
         image: UploadFile = File(..., description="The query photo (PNG, JPEG, WebP, BMP or TIFF)."),
-        mask: UploadFile | None = File(None, description="Optional mask of the query's object, same size; non-zero = object."),
+        mask: UploadFile = File(None, description="Optional mask of the query's object, same size; non-zero = object."),
         k: int = Query(20, ge=1, le=MAX_K, description="How many hits."),
         rerank: int = Query(DEFAULT_SHORTLIST, ge=0, le=MAX_RERANK, description="First-stage candidates re-scored by verified matches (0: none)."),
         expand: bool = Query(False, description="Query expansion from verified hits (needs rerank > 0)."),
@@ -165,27 +181,27 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
     @app.get("/api/match", response_model=schemas.MatchOut, responses=ERRORS,
              summary="The verified correspondences between a recent query and an indexed image")
     async def match(query_id: str = Query(..., min_length=32, max_length=32, pattern="^[0-9a-f]+$"),
-                    image_id: int = Query(..., ge=1)) -> dict:
+                    image_id: int = Query(..., ge=1, le=MAX_ID)) -> dict:
         return await service.matches(query_id, image_id)
 
     @app.get("/api/images", response_model=schemas.ImagesPage, responses=ERRORS, summary="Indexed images, a page at a time")
     async def images(
-        after: int = Query(0, ge=0, description="The `next` of the previous page (0: the first page)."),
+        after: int = Query(0, ge=0, le=MAX_ID, description="The `next` of the previous page (0: the first page)."),
         limit: int = Query(50, ge=1, le=MAX_PAGE),
         label: str | None = Query(None, max_length=1000, description="Only this label."),
         search: str | None = Query(None, max_length=200, description="Only paths containing this text."),
     ) -> dict:
         return await service.images(after, limit, label, search)
 
-    @app.get("/api/images/{image_id}", response_model=schemas.ImageOut, responses=ERRORS, summary="One indexed image")
-    async def image(image_id: int = PathParam(..., ge=1)) -> dict:
+    @app.get("/api/images/{image_id:int}", response_model=schemas.ImageOut, responses=ERRORS, summary="One indexed image")
+    async def image(image_id: int = PathParam(..., ge=1, le=MAX_ID)) -> dict:
         return await service.image(image_id)
 
-    @app.get("/api/images/{image_id}/thumbnail", responses={**ERRORS, 200: {"content": {"image/jpeg": {}}}},
+    @app.get("/api/images/{image_id:int}/thumbnail", responses={**ERRORS, 200: {"content": {"image/jpeg": {}}}},
              response_class=Response, summary="A JPEG of an indexed image (cached)")
-    async def thumbnail(image_id: int = PathParam(..., ge=1),
-                        size: int = Query(256, description=f"Longer side: one of {', '.join(map(str, SIZES))}.")) -> Response:
-        if size not in SIZES:
+    async def thumbnail(image_id: int = PathParam(..., ge=1, le=MAX_ID),
+                        size: int = Query(256, description="Longer side in pixels.", json_schema_extra={"enum": list(SIZES)})) -> Response:
+        if size not in SIZES:  # the schema lists them; a query string's "128" is checked here
             raise ServiceError(422, f"size: one of {', '.join(map(str, SIZES))}, not {size}")
         data = await service.thumbnail(image_id, size)
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=300"})
@@ -210,9 +226,9 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
     async def add_paths(body: schemas.PathsIn) -> dict:
         return await service.add_paths(body.paths)
 
-    @app.delete("/api/images/{image_id}", response_model=schemas.RemoveOut, responses=ERRORS, dependencies=[Depends(writer)],
+    @app.delete("/api/images/{image_id:int}", response_model=schemas.RemoveOut, responses=ERRORS, dependencies=[Depends(writer)],
                 summary="Forget an indexed image (its file is left alone)")
-    async def remove(image_id: int = PathParam(..., ge=1)) -> dict:
+    async def remove(image_id: int = PathParam(..., ge=1, le=MAX_ID)) -> dict:
         return await service.remove(image_id)
 
     return app

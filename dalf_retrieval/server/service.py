@@ -397,9 +397,12 @@ class RetrievalService:
 
         def job(engine: RetrievalEngine) -> dict:
             root = self.collection(engine)
-            real_root, files = root.resolve(), []
+            real_root, files, seen = root.resolve(), [], set()
             for text in requested:
                 path = inside(root, text)
+                if path.resolve() in seen:  # a path given twice (or a folder and its own path) is scanned once
+                    continue
+                seen.add(path.resolve())
                 if path.is_dir():
                     files += [e.path for e in scan_images(path) if e.path.resolve().is_relative_to(real_root)]
                 elif path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES and not is_mask(path):
@@ -408,7 +411,7 @@ class RetrievalService:
                     raise ServiceError(415, f"{text}: not an image file")
                 else:
                     raise ServiceError(404, f"{text}: no such file or folder in the collection")
-            return _add_summary(engine, root, engine.add(files, root=root))
+            return _add_summary(engine, root, engine.add(list(dict.fromkeys(files)), root=root))
 
         return await self._write(job, create=self.settings.collection is not None)
 
