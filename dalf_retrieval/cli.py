@@ -29,6 +29,7 @@ from dalf_model.bench import MODES
 from dalf_retrieval.errors import NoFeaturesError
 from dalf_retrieval.methods.bounded import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE
 from dalf_retrieval.rerank import DEFAULT_SHORTLIST
+from dalf_retrieval.rerank.draw import MAX_LINES
 from dalf_retrieval.rerank.links import DEFAULT_LINK_CANDIDATES
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-object retrieval with DALF features.")
@@ -542,6 +543,7 @@ def match(
     mask_a: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the first image (default: <stem>.mask.png beside it)."),
     mask_b: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the second image (default: <stem>.mask.png beside it)."),
     border_margin: int = typer.Option(DEFAULT_BORDER_MARGIN, metavar="PX", help="Drop keypoints this many pixels from the image border, as new indexes do (0: keep them)."),
+    lines: int = typer.Option(MAX_LINES, metavar="N", help="With --out: lines drawn, evenly spread over the matches (0: all; every match is marked)."),
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
@@ -550,9 +552,11 @@ def match(
     from dalf_retrieval.rerank.draw import draw_matches
     from dalf_retrieval.rerank.pair import match_pair
 
+    if lines < 0:
+        raise DALFError(f"--lines must be >= 0, got {lines}")
     result = match_pair(make_method(method, weights=weights), image_a, image_b, mask_a, mask_b, border_margin)
     if out is not None:
-        draw_matches(result.image_a, result.image_b, *result.points, out)
+        draw_matches(result.image_a, result.image_b, *result.points, out, (image_a.name, image_b.name), lines)
     summary = {"a": str(image_a), "b": str(image_b), "keypoints_a": len(result.features_a),
                "keypoints_b": len(result.features_b), "verified": len(result.pairs)}
     if out is not None:

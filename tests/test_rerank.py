@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -147,3 +148,21 @@ def test_query_expansion_in_the_engine(views, extractor, tiny_dataset, tmp_path)
     assert engine.query_features(unrelated, k=5, rerank=5, expand=True) == unexpanded
     with pytest.raises(RetrievalError, match="needs re-ranking"):
         engine.query_features(query, rerank=0, expand=True)
+
+
+def test_match_pictures_have_names_a_divider_and_a_bounded_number_of_lines(tmp_path):
+    from dalf_retrieval.rerank.draw import CAPTION, DIVIDER, draw_matches
+
+    a, b = np.full((400, 640, 3), 255, np.uint8), np.full((480, 560, 3), 255, np.uint8)  # white: the divider must show
+    rng = np.random.default_rng(0)
+    xy_a, xy_b = rng.uniform(10, 390, (300, 2)), rng.uniform(10, 470, (300, 2))
+    counts = {}
+    for lines in (120, 0):
+        draw_matches(a, b, xy_a, xy_b, tmp_path / f"{lines}.png", ("a.png", "b.png"), max_lines=lines)
+        picture = cv2.imread(str(tmp_path / f"{lines}.png"))
+        assert picture.shape == (CAPTION + 480 + CAPTION, 640 + DIVIDER + 560, 3)
+        assert (picture[:CAPTION, 640 + DIVIDER // 2] == 128).all()  # the gray rule runs through the captions
+        assert (picture[:CAPTION, :630] < 128).any() and (picture[:CAPTION, 650:] < 128).any()  # a name above each image
+        coloured = picture[CAPTION:-CAPTION].astype(int)
+        counts[lines] = int(((coloured.max(axis=2) - coloured.min(axis=2)) > 80).sum())
+    assert counts[120] < 0.7 * counts[0]  # 120 of the 300 lines drawn

@@ -78,10 +78,12 @@ def plot_retrievals(dataset, result, encoding: str, path: Path) -> None:
                 same = dataset.labels[key] == dataset.labels[query]
                 tiles.append(_thumbnail(dataset.entries[key].path, GREEN if same else RED))
         rows.append(np.hstack(tiles))
-    header = np.full((28, rows[0].shape[1], 3), 255, np.uint8)
-    cv2.putText(header, f"{result.name} ({encoding}): query | top results (green: same object, red: other)",
-                (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, BLACK, 1, cv2.LINE_AA)
-    spacer = np.full((6, rows[0].shape[1], 3), 255, np.uint8)
+    title = f"{result.name} ({encoding}): query | top results (green: same object, red: other)"
+    width = max(rows[0].shape[1], cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)[0][0] + 12)  # the title never cut
+    rows = [np.pad(row, ((0, 0), (0, width - row.shape[1]), (0, 0)), constant_values=255) for row in rows]
+    header = np.full((28, width, 3), 255, np.uint8)
+    cv2.putText(header, title, (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, BLACK, 1, cv2.LINE_AA)
+    spacer = np.full((6, width, 3), 255, np.uint8)
     grid = np.vstack([header] + [part for row in rows for part in (row, spacer)])
 
     def write(tmp: Path) -> None:

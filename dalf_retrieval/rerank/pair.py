@@ -65,6 +65,8 @@ def explain_hits(engine: RetrievalEngine, image: str | os.PathLike, mask: str | 
         path, stored = engine.stored(hit.id)
         pairs = verified_matches(query, stored)
         target = Path(folder) / f"{hit.rank:02d}_{Path(hit.path).with_suffix('').as_posix().replace('/', '_')}.png"
-        draw_matches(query_pixels, load_image(path), query.keypoints[pairs[:, 0]], stored.keypoints[pairs[:, 1]], target)
+        query_name = Path(image).name if isinstance(image, (str, os.PathLike)) else "query"
+        draw_matches(query_pixels, load_image(path), query.keypoints[pairs[:, 0]], stored.keypoints[pairs[:, 1]], target,
+                     (query_name, f"#{hit.rank} {hit.path}"))
         written.append(target)
     return written
