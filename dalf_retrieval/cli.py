@@ -833,6 +833,9 @@ def benchmark(
     typer.echo(f"total {time.perf_counter() - start:.1f} s; pictures: {paths['accuracy_at_k.png']}, {paths['retrievals.png']}")
 
 
+DEMO_SIZE = (512, 384)  # the demo's frames: the hard preset's small objects, at a size that indexes quickly
+
+
 @app.command()
 @cli_errors
 def demo(
@@ -842,20 +845,22 @@ def demo(
     real: Optional[Path] = typer.Option(None, metavar="DIR", help="Folder with the real sequences (default: ../shared/data/real if present)."),
     weights: Optional[Path] = WEIGHTS,
 ) -> None:
-    """Make a small dataset, index it, run a few queries and the DALF vs SIFT benchmark."""
+    """Make a small dataset of hard views (small deformed sheets in cluttered scenes, as users' photos are), index it, run a few queries and the DALF vs SIFT benchmark."""
     import shutil
 
+    from dalf_model.weights import resolve_weights
     from dalf_retrieval.benchmark import run_benchmark
     from dalf_retrieval.benchmark.dataset import load_dataset
     from dalf_retrieval.engine import IndexConfig, RetrievalEngine
     from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset as generate
 
     start = time.perf_counter()
+    weights = resolve_weights(weights)  # before any work: missing weights are the first thing to know
     data, index_dir, results_dir = folder / "dataset", folder / "index", folder / "benchmark"
     for old in (data, index_dir):
         shutil.rmtree(old, ignore_errors=True)
-    typer.echo(f"1/4 rendering a dataset of {objects} deformable objects x {views} views -> {data}")
-    generate(data, DatasetSpec(objects, views, max(2, objects // 2), (320, 240), 0), _real_folder(real, True))
+    typer.echo(f"1/4 rendering a dataset of {objects} deformable objects x {views} hard views (cluttered scenes) -> {data}")
+    generate(data, DatasetSpec(objects, views, max(2, objects // 2), DEMO_SIZE, 0, preset="hard"), _real_folder(real, True))
     parsed = load_dataset(data)
     typer.echo(f"2/4 indexing the {len(parsed.database)} database images (queries left out) -> {index_dir}")
     engine = RetrievalEngine.create(index_dir, IndexConfig(), weights=weights)

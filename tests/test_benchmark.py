@@ -64,6 +64,13 @@ def test_demo(tmp_path, weights_path):
     for name in ("results.json", "accuracy_at_k.png", "retrievals.png"):
         assert (tmp_path / "demo" / "benchmark" / name).is_file()
     assert (tmp_path / "demo" / "index" / "index.sqlite").is_file()
+    assert (tmp_path / "demo" / "dataset" / "views.json").is_file()  # the hard preset: users' kind of photo
+
+
+def test_demo_checks_the_weights_before_any_work(tmp_path):
+    result = runner.invoke(app, ["demo", "--dir", str(tmp_path / "demo"), "--weights", str(tmp_path / "none.pth")])
+    assert result.exit_code == 1 and f"{tmp_path / 'none.pth'}: weights file not found" in result.output
+    assert not (tmp_path / "demo").exists()
 
 
 def test_protocols_paper_and_engine(tiny_dataset, tmp_path, weights_path):

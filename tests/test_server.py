@@ -400,7 +400,16 @@ def test_upload_adds_and_finds(fresh_index, serve):
     assert [h["id"] for h in hits] == [added[1]["id"], added[0]["id"]]
     assert client.get("/api/info").json()["images"] == 6
 
-    refused(client.post("/api/images", files=[files[0]], data={"folder": "flower_2"}), 409, "flower_2/view0.png: a file of that name")
+    other = ("files", ("view0.png", (new / "china_2" / "view1.png").read_bytes(), "image/png"))
+    refused(client.post("/api/images", files=[other], data={"folder": "flower_2"}), 409, "flower_2/view0.png: a file of that name")
+    again = client.post("/api/images", files=[files[0]], data={"folder": "flower_2"}).json()  # a retry: the same bytes
+    assert again["added"] == [] and again["unchanged"] == ["flower_2/view0.png"]
+    (photos / "china_2").mkdir()
+    (photos / "china_2" / "cut.png").write_bytes((new / "china_1" / "view1.png").read_bytes())  # an upload cut short: written, not indexed
+    retried = client.post("/api/images", files=[("files", ("cut.png", (new / "china_1" / "view1.png").read_bytes(), "image/png"))],
+                          data={"folder": "china_2"})
+    assert retried.status_code == 200 and [a["path"] for a in retried.json()["added"]] == ["china_2/cut.png"]
+    assert not [p for p in photos.rglob("*.uploading")]  # no temporary file left behind
     twin = client.post("/api/images", files=[("files", ("twin.png", view, "image/png"))]).json()
     assert twin["added"] == [] and "duplicate of flower_2/view0.png" in twin["skipped"]["twin.png"]
     assert not (photos / "twin.png").exists()  # a skipped upload is not left behind
@@ -417,6 +426,7 @@ def test_upload_adds_and_finds(fresh_index, serve):
     assert not list(outside.iterdir())
     upload_only = client.post("/api/images", files=[("files", ("basename.png", (new / "china_2" / "view0.png").read_bytes(), "image/png"))])
     assert upload_only.json()["added"][0]["path"] == "basename.png"  # directly under the collection
+    assert client.get("/api/info").json()["images"] == 8
 
 
 def test_add_server_paths(fresh_index, serve, tmp_path):

@@ -104,6 +104,29 @@ def _identity(directory: Path) -> tuple[int, int] | None:
     return stat.st_dev, stat.st_ino
 
 
+def _holds(path: Path, data: bytes) -> bool:
+    """Whether ``path`` is a regular file with exactly ``data`` in it."""
+    try:
+        return path.is_file() and not path.is_symlink() and path.stat().st_size == len(data) and path.read_bytes() == data
+    except OSError:
+        return False
+
+
+def _write_new(path: Path, data: bytes) -> None:
+    """Write ``path``, which must not exist, so that it is never seen half-written: the bytes
+    go to a hidden temporary name beside it (not an image name: no scan picks it up), then are
+    linked into place, which fails if the name was taken meanwhile."""
+    partial = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.uploading")
+    try:
+        with open(partial, "xb") as out:
+            out.write(data)
+            out.flush()
+            os.fsync(out.fileno())
+        os.link(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
 def _version(directory: Path) -> tuple | None:
     """The index database file's identity and modification time: a restored copy differs."""
     try:
@@ -351,7 +374,8 @@ class RetrievalService:
 
     async def add_uploads(self, uploads: list[Upload], folder: str) -> dict:
         """Write uploaded images (and ``<stem>.mask.png`` masks) into ``folder`` of the
-        collection and index them; a name that exists there already is refused (409), and
+        collection and index them; a name that exists there already is refused (409) unless
+        it holds these very bytes (a try cut short before it was indexed: indexed now), and
         an upload the engine skips (a duplicate, no keypoints) is deleted again."""
         names = [u.name for u in uploads]
         if len(set(names)) != len(names):
@@ -367,16 +391,17 @@ class RetrievalService:
             root = self.collection(engine)
             target = safe_folder(root, folder)
             paths = [target / name for name in names]
-            clash = next((p for p in paths if os.path.lexists(p)), None)
+            there = {p for p, u in zip(paths, uploads) if _holds(p, u.data)}  # an earlier try of this upload, cut short
+            clash = next((p for p in paths if os.path.lexists(p) and p not in there), None)
             if clash is not None:
                 raise ServiceError(409, f"{clash.relative_to(root).as_posix()}: a file of that name is in the collection already")
             target.mkdir(parents=True, exist_ok=True)
             written = []
             try:
                 for path, upload in zip(paths, uploads):
-                    with open(path, "xb") as out:
-                        out.write(upload.data)
-                    written.append(path)
+                    if path not in there:
+                        _write_new(path, upload.data)
+                        written.append(path)
             except OSError as err:
                 for path in written:
                     path.unlink(missing_ok=True)
