@@ -557,3 +557,40 @@ def test_bench_serve_runs_the_real_server(shared_index):
     assert not report.errors and len(report.latencies) == 6 and report.sent == 6 and report.images == 8
     text = serve_load.format_report(report, 5, 100)
     assert "6 sent by 2 clients, 6 answered, errors: none" in text and "p95" in text and "queries/s" in text
+
+
+def test_a_waiting_query_holds_only_its_upload_and_a_full_queue_is_503(shared_index, serve, method, tmp_path):
+    import asyncio
+
+    from dalf_model.image_io import load_image
+    from dalf_retrieval.server.errors import ServiceError
+
+    photos, index_dir = shared_index
+    settings = ServerSettings(index_dir, workers=1, max_queued_bytes=1000, thumbnail_dir=tmp_path / "thumbnails")
+    service = RetrievalService(settings, method)
+    pixels, release, decoded = load_image(photos / "china_0" / "view0.png"), threading.Event(), []
+
+    def held_in_decoding():
+        release.wait(60)
+        decoded.append("first")
+        return pixels, None
+
+    async def scenario():
+        first = asyncio.ensure_future(service.query(held_in_decoding, 3, 10, False, held_bytes=800))
+        await asyncio.sleep(0.5)
+        with pytest.raises(ServiceError) as full:
+            await service.query(lambda: decoded.append("second") or (pixels, None), 3, 10, False, held_bytes=800)
+        assert full.value.status == 503 and full.value.retry_after == 2 and "800 bytes of uploads" in str(full.value)
+        release.set()
+        return await first
+
+    try:
+        assert asyncio.run(scenario()).hits and decoded == ["first"]  # the refused query was never decoded
+    finally:
+        service.close()
+    client = serve(index_dir, max_pending=1)
+    client.app.state.service._pending = 1  # as if one query were running
+    busy = client.post("/api/query", files={"image": ("q.png", (photos / "china_0" / "view0.png").read_bytes(), "image/png")})
+    refused(busy, 503, "busy")
+    assert busy.headers["retry-after"] == "2"
+    client.app.state.service._pending = 0

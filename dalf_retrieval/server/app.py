@@ -27,7 +27,7 @@ from ..errors import (DamagedIndexError, IncompatibleIndexError, IndexLockedErro
 from ..rerank import DEFAULT_SHORTLIST
 from . import schemas
 from .errors import ServiceError
-from .limits import BodyLimit, check_declared_type, decode_image, decode_mask
+from .limits import BodyLimit, check_declared_type, decode_image, decode_mask, image_header
 from .security import HostGuard, safe_filename, write_refusal
 from .service import MAX_PAGE, RetrievalService, Upload
 from .settings import ServerSettings
@@ -62,7 +62,10 @@ def _allowed_methods(app: FastAPI, path: str) -> list[str]:
 def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def refused(request: Request, err: ServiceError) -> JSONResponse:
-        return _error(err.status, str(err))
+        response = _error(err.status, str(err))
+        if err.retry_after is not None:
+            response.headers["Retry-After"] = str(err.retry_after)
+        return response
 
     @app.exception_handler(DALFError)
     async def library(request: Request, err: DALFError) -> JSONResponse:
@@ -154,17 +157,22 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
         refine: bool = Query(True, description="Without a mask: a second pass on the region the confident best hit's matches cover."),
         confident_only: bool = Query(False, description="Only confident hits (needs rerank > 0)."),
     ) -> dict:
-        name, data = await read_upload(image, "image")
-        pixels = await run_in_threadpool(decode_image, data, name, settings.max_pixels)
-        keep = None
-        if mask is not None:
-            mask_name, mask_data = await read_upload(mask, "mask")
-            keep = await run_in_threadpool(decode_mask, mask_data, mask_name, settings.max_pixels)
         if expand and rerank == 0:
             raise ServiceError(400, "query expansion uses verified hits: it needs rerank > 0")
         if confident_only and rerank == 0:
             raise ServiceError(400, "confident hits are verified ones: confident_only needs rerank > 0")
-        result = await service.query(pixels, keep, k, rerank, expand, data if exclude_self else None, refine)
+        name, data = await read_upload(image, "image")
+        image_header(data, name, settings.max_pixels)  # refused now, from the header; decoded when a worker takes it
+        mask_name, mask_data = (None, b"")
+        if mask is not None:
+            mask_name, mask_data = await read_upload(mask, "mask")
+            image_header(mask_data, mask_name, settings.max_pixels)
+
+        def decode() -> tuple:
+            pixels = decode_image(data, name, settings.max_pixels)
+            return pixels, (decode_mask(mask_data, mask_name, settings.max_pixels) if mask_name else None)
+
+        result = await service.query(decode, k, rerank, expand, data if exclude_self else None, refine, len(data) + len(mask_data))
         hits = [h for h in result.hits if h.confident] if confident_only else result.hits
         height, width = result.image_size
         return {

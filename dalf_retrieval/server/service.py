@@ -47,6 +47,7 @@ from .thumbnails import ThumbnailCache
 
 T = TypeVar("T")
 MAX_PAGE = 200  # images per listing page
+RETRY_AFTER = 2  # seconds a client refused for a full queue is told to wait
 
 
 @dataclass(frozen=True)
@@ -180,7 +181,7 @@ class RetrievalService:
         if method is not None and method.engine_name == "dalf":
             self._dalf[(method.precision, method.top_k)] = method
         self._queries = QueryCache(settings.query_cache)
-        self._pending = 0
+        self._pending, self._held = 0, 0  # queries queued or running, and the bytes of their uploads
         self._summary: tuple[tuple, dict] | None = None
         self._damage: tuple[tuple, str] | None = None  # the database file as it was when a request found it damaged, and why
         self.thumbnails = ThumbnailCache(settings.thumbnail_dir or cache_dir() / "thumbnails", settings.thumbnail_cache_bytes)
@@ -240,21 +241,33 @@ class RetrievalService:
 
     # reading -------------------------------------------------------------------------------
     async def query(
-        self, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool, itself: bytes | None = None,
-        refine: bool = True,
+        self, decode: Callable[[], tuple[np.ndarray, np.ndarray | None]], k: int, rerank: int, expand: bool,
+        itself: bytes | None = None, refine: bool = True, held_bytes: int = 0,
     ) -> QueryResult:
-        """The ``k`` best hits for an image (RGB array) and optional mask (bool array);
-        ``itself``: the uploaded file, whose byte-identical indexed copies are left out;
-        ``refine``: the second pass of a query without a mask."""
+        """The ``k`` best hits for the image (RGB array) and optional mask (bool array) that
+        ``decode`` gives; it runs when a worker takes the query, so that a waiting query holds
+        only its ``held_bytes`` of upload, and a full queue (``max_pending`` queries, or
+        ``max_queued_bytes`` of uploads) is refused with 503 and Retry-After. ``itself``: the
+        uploaded file, whose byte-identical indexed copies are left out; ``refine``: the second
+        pass of a query without a mask."""
         with self._pending_lock:
             if self._pending >= self.settings.max_pending:
-                raise ServiceError(503, f"busy: {self._pending} queries are waiting; try again shortly")
+                raise ServiceError(503, f"busy: {self._pending} queries are waiting; try again shortly", retry_after=RETRY_AFTER)
+            if self._pending and self._held + held_bytes > self.settings.max_queued_bytes:
+                raise ServiceError(503, f"busy: the waiting queries hold {self._held:,} bytes of uploads; try again shortly",
+                                   retry_after=RETRY_AFTER)
             self._pending += 1
+            self._held += held_bytes
         try:
-            return await self._search.run(lambda engine: self._query(engine, pixels, mask, k, rerank, expand, itself, refine))
+            def job(engine: RetrievalEngine) -> QueryResult:
+                pixels, mask = decode()
+                return self._query(engine, pixels, mask, k, rerank, expand, itself, refine)
+
+            return await self._search.run(job)
         finally:
             with self._pending_lock:
                 self._pending -= 1
+                self._held -= held_bytes
 
     def _query(
         self, engine: RetrievalEngine, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool,

@@ -41,6 +41,7 @@ class ServerSettings:
     max_upload_bytes: int = 32 << 20  # one request's body
     max_pixels: int = 40_000_000  # an uploaded image's width x height, checked from its header
     max_pending: int = 64  # queries queued or running before new ones get 503
+    max_queued_bytes: int = 256 << 20  # the uploads of those queries together (each is decoded only when a worker takes it)
     query_cache: int = 64  # recent queries whose features are kept for the match view
     thumbnail_dir: Path | None = None  # default: the user cache's thumbnails folder
     thumbnail_cache_bytes: int = 512 << 20
@@ -50,7 +51,7 @@ class ServerSettings:
         """Raise ``RetrievalError`` for settings that cannot or must not be served."""
         if not 0 <= self.port <= 65535:
             raise RetrievalError(f"port must be 0..65535, got {self.port}")
-        for name in ("workers", "io_workers", "max_upload_bytes", "max_pixels", "max_pending", "query_cache"):
+        for name in ("workers", "io_workers", "max_upload_bytes", "max_pixels", "max_pending", "max_queued_bytes", "query_cache"):
             if getattr(self, name) < 1:
                 raise RetrievalError(f"{name.replace('_', ' ')} must be at least 1, got {getattr(self, name)}")
         if self.token is not None and not self.token.strip():
