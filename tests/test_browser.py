@@ -123,3 +123,53 @@ def test_index_tab(browser, site):
     browser.find_element(By.CSS_SELECTOR, "nav button[data-tab=api]").click()
     wait.until(lambda d: "POST /api/query" in d.find_element(By.ID, "endpoints").text)
     assert severe_console_errors(browser) == []
+
+
+@pytest.fixture
+def writable_site(tmp_path, extractor):
+    """A server of its own, on 4 photos, for a test that writes."""
+    make_sample_collection(tmp_path / "photos", objects_per_photo=2, views=1)
+    method = DALFMethod(extractor)
+    with RetrievalEngine.create(tmp_path / "index", IndexConfig(vocab_size=30, sample=1500), method) as engine:
+        engine.index_folder(tmp_path / "photos")
+    settings = ServerSettings(tmp_path / "index", host="127.0.0.1", port=0, thumbnail_dir=tmp_path / "thumbnails")
+    with ServerThread(settings, RetrievalService(settings, method)) as server:
+        yield server, tmp_path
+
+
+def test_removal_updates_every_count_and_forms_empty_after_a_send(browser, writable_site):
+    server, root = writable_site
+    browser.get(server.url + "/")
+    wait = WebDriverWait(browser, 60)
+    browser.find_element(By.CSS_SELECTOR, "nav button[data-tab=index]").click()
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#gallery .card")) == 4)
+    browser.find_element(By.CSS_SELECTOR, "#gallery .card button.remove").click()
+    browser.switch_to.alert.accept()
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#gallery .card")) == 3 and "3 images" in d.find_element(By.ID, "index-badge").text)
+    wait.until(lambda d: "images 3" in d.find_element(By.ID, "summary").text)
+    assert "(3)" in browser.find_element(By.ID, "gallery-total").text  # no count left stale
+    browser.find_element(By.ID, "upload-files").send_keys(str(root / "photos" / "china_0" / "view0.png"))
+    browser.find_element(By.ID, "upload-folder").send_keys("again")
+    browser.find_element(By.CSS_SELECTOR, "#upload-form button[type=submit]").click()
+    wait.until(lambda d: "1 added" in d.find_element(By.ID, "message").text or "skipped" in d.find_element(By.ID, "message").text)
+    assert browser.find_element(By.ID, "upload-folder").get_attribute("value") == ""
+    assert browser.find_element(By.ID, "upload-files").get_attribute("value") == ""
+    assert severe_console_errors(browser) == []
+
+
+def test_a_refused_photo_disables_search_until_another_is_chosen(browser, site, tmp_path):
+    import cv2
+    import numpy as np
+
+    server, photos = site
+    flat = tmp_path / "flat.png"
+    cv2.imwrite(str(flat), np.full((120, 160, 3), 128, np.uint8))  # no keypoints: 422
+    browser.get(server.url + "/")
+    wait = WebDriverWait(browser, 60)
+    browser.find_element(By.ID, "image-input").send_keys(str(flat))
+    wait.until(lambda d: "Choose another photo" in d.find_element(By.ID, "message").text)
+    assert not browser.find_element(By.ID, "search-button").is_enabled()
+    browser.find_element(By.ID, "new-photo").click()
+    browser.find_element(By.ID, "image-input").send_keys(str(photos / "china_0" / "view0.png"))
+    wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#results .card"))
+    assert browser.find_element(By.ID, "search-button").is_enabled()

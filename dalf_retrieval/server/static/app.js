@@ -215,11 +215,13 @@ async function search(event) {
     $("query-summary").textContent =
       `${result.hits.length} hits · ${result.keypoints} keypoints in the query · ${result.seconds.total.toFixed(2)} s`;
     showHits(result.hits);
+    $("search-button").disabled = false;
   } catch (error) {
     $("query-summary").textContent = "";
-    say(error.message);
-  } finally {
-    $("search-button").disabled = false;
+    // the photo itself was refused (unreadable, too large, no keypoints): searching it again cannot help
+    const photoRefused = [400, 413, 415, 422].includes(error.status);
+    say(photoRefused ? `${error.message} Choose another photo.` : error.message);
+    $("search-button").disabled = photoRefused;
   }
 }
 
@@ -242,16 +244,17 @@ function showHits(hits) {
       "than unrelated images do. The object is probably not in the collection; the closest images follow." }));
   }
   for (const hit of hits) {
+    const confident = hit.confident && hit.verified > 0;  // green only for evidence there is
     const verified = hit.verified === null ? el("span", { class: "verified none", text: "not re-ranked" })
-      : el("span", { class: hit.confident ? "verified confident" : "verified weak",
+      : el("span", { class: confident ? "verified confident" : "verified weak",
                      title: `significance ${hit.significance.toFixed(1)}: the chance that unrelated images match this well is 1 in 10^${hit.significance.toFixed(0)}`,
-                     text: hit.confident ? `✓ ${hit.verified} verified` : `${hit.verified} verified, not confident` });
+                     text: confident ? `✓ ${hit.verified} verified` : hit.verified === 0 ? "no verified match" : `${hit.verified} verified, not confident` });
     const caption = el("figcaption", {},
       el("div", { class: "head" }, el("span", { class: "rank", text: `#${hit.rank}` }), el("span", { class: "score", text: hit.score.toFixed(3) })),
       el("div", { class: "head" }, el("span", { class: "label", text: hit.label || "(top folder)" }), verified),
       el("div", { class: "path", title: hit.absolute_path, text: hit.path }));
     const shown = card(hit, caption, openMatch);
-    if (hit.confident === false) shown.classList.add("unconfident");
+    if (hit.confident !== null && !confident) shown.classList.add("unconfident");
     grid.append(shown);
   }
 }
@@ -342,15 +345,19 @@ function rowsOf(pairs) {
 }
 
 async function refreshIndexTab() {
+  if (await showFacts()) loadGallery(true);
+}
+
+async function showFacts() {
   const info = await loadInfo();
-  if (!info) return;
+  if (!info) return null;
   const facts = KEY_FACTS.filter((key) => key in info).map((key) => [key, key === "disk_bytes" ? `${(info[key] / 1048576).toFixed(1)} MiB` : info[key]]);
   facts.push(["server writes", info.server.writes], ["upload limit", `${(info.server.max_upload_bytes / 1048576).toFixed(0)} MiB, ${info.server.max_pixels.toLocaleString()} pixels`]);
   $("summary").replaceChildren(...rowsOf(facts));
   const rest = Object.entries(info).filter(([key]) => key !== "server" && !KEY_FACTS.includes(key));
   rest.push(...Object.entries(info.server).map(([key, value]) => [`server ${key}`, value]));
   $("settings").replaceChildren(...rowsOf(rest));
-  loadGallery(true);
+  return info;
 }
 
 async function loadGallery(restart = false) {
@@ -362,6 +369,7 @@ async function loadGallery(restart = false) {
   if ($("browse-label").value) params.set("label", $("browse-label").value);
   try {
     const page = await api(`/api/images?${params}`);
+    state.galleryTotal = page.total;
     $("gallery-total").textContent = `(${page.total.toLocaleString()})`;
     const writable = state.info && state.info.server.writes !== "off";
     for (const image of page.images) {
@@ -386,7 +394,9 @@ async function removeImage(image) {
     await api(`/api/images/${image.id}`, { method: "DELETE", headers: writeHeaders() });
     say(`removed ${image.path}`, "info");
     document.querySelector(`#gallery [data-id="${image.id}"]`)?.remove();
-    loadInfo();
+    state.galleryTotal = Math.max(0, (state.galleryTotal || 1) - 1);
+    $("gallery-total").textContent = `(${state.galleryTotal.toLocaleString()})`;
+    await showFacts();  // the header and the table: every count on the tab agrees
   } catch (error) { say(error.message); }
 }
 
@@ -406,7 +416,7 @@ function setupWrites() {
     form.append("folder", $("upload-folder").value.trim());
     try {
       reportAdded(await api("/api/images", { method: "POST", body: form, headers: writeHeaders() }));
-      $("upload-files").value = "";
+      $("upload-form").reset();  // a sent form is emptied, so nothing is sent twice by mistake
     } catch (error) { say(error.message); }
   });
   $("paths-form").addEventListener("submit", async (event) => {
@@ -416,6 +426,7 @@ function setupWrites() {
       reportAdded(await api("/api/images/paths", {
         method: "POST", body: JSON.stringify({ paths }), headers: { "Content-Type": "application/json", ...writeHeaders() },
       }));
+      $("paths").value = "";
     } catch (error) { say(error.message); }
   });
   $("browse-form").addEventListener("submit", (event) => { event.preventDefault(); loadGallery(true); });
