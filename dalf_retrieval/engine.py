@@ -866,9 +866,10 @@ class RetrievalEngine:
         Like indexing, a query file's ``<stem>.mask.png`` beside it is its mask unless
         ``mask`` is given. The first ``rerank`` candidates are re-scored by verified local
         matches, and with ``expand`` the query is expanded by its verified results
-        (``query_features``). A query without a mask whose best hit is confident gets a
-        second pass with ``refine``: the region its verified matches cover, extracted
-        enlarged and queried on its own (``rerank.region``). ``keypoints``: see ``query_keypoints``.
+        (``query_features``). A query without a mask gets a second pass with ``refine``:
+        the region its confident best hit's verified matches cover, or without a confident
+        best hit the whole photo, extracted enlarged and queried on its own
+        (``rerank.region``). ``keypoints``: see ``query_keypoints``.
         """
         self._ready_to_query(k, rerank, expand)
         top_k = self.query_keypoints(keypoints)
@@ -882,16 +883,21 @@ class RetrievalEngine:
         self, pixels: np.ndarray, features: Features, first: _Ranking, k: int, rerank: int, expand: bool,
         exclude: frozenset[int], top_k: int,
     ) -> _Ranking:
-        """The second pass of a whole-photo query, merged with the first: each image keeps
-        its better score and the evidence with more verified matches. The region gets
-        ``top_k`` keypoints, as the whole photo did."""
+        """The second pass of a whole-photo query (``rerank.region``), merged with the first:
+        each image keeps its better score and the evidence with more verified matches. It
+        extracts, with ``top_k`` keypoints as the photo had, the region of the confident best
+        hit's matches, or with no confident best hit the whole photo enlarged (nothing when
+        it cannot be enlarged: it is at ``max_side`` already)."""
         best = first.evidence.get(first.found[0][0]) if first.found else None
-        if best is None or not best.confident:
-            return first
-        region = object_region.verified_region(features.keypoints[best.pairs[:, 0]], features.image_size)
+        if best is not None and best.confident:
+            region = object_region.verified_region(features.keypoints[best.pairs[:, 0]], features.image_size)
+        else:
+            region = object_region.whole_photo(features.image_size)
         if region is None:
             return first
         crop, factor = object_region.region_pixels(pixels, region, self.config.max_side)
+        if factor == 1.0 and region == object_region.whole_photo(features.image_size):
+            return first  # the first pass again
         inside = self._extract(crop, None, top_k)
         if len(inside) == 0:
             return first
@@ -958,8 +964,8 @@ class RetrievalEngine:
         candidates of the first stage are re-scored by verified local matches (0: the first
         stage alone); ``expand`` adds query expansion from verified results
         (``rerank.expansion``); ``refine_from``, the pixels of a whole-photo query, adds its
-        second pass on the region of the confident best hit's matches (``rerank.region``),
-        extracted with ``keypoints`` (as ``query_keypoints``).
+        second pass (the region of the confident best hit's matches, else the photo
+        enlarged: ``rerank.region``), extracted with ``keypoints`` (as ``query_keypoints``).
         ``name`` prefixes the no-features error; the ids in ``exclude`` are left out, ``k``
         hits still returned where the index holds enough others."""
         self._ready_to_query(k, rerank, expand)

@@ -109,3 +109,25 @@ def test_a_photo_of_something_not_indexed_gets_no_confident_hit(collection, smal
     for lonely in sorted(small_dataset.glob("distractor_*/view00.png")):  # a distractor left out of the index
         hits = collection.query(lonely, k=5)
         assert not any(h.confident for h in hits), hits
+
+
+def test_the_second_pass_enlarges_the_photo_when_nothing_is_confident(collection, small_dataset, monkeypatch):
+    """A whole photo without a confident best hit is extracted again enlarged twice (DALF is
+    not scale invariant and the object may be small); with one, the region of its matches is."""
+    shapes = []
+    extract = RetrievalEngine._extract
+    monkeypatch.setattr(RetrievalEngine, "_extract", lambda self, pixels, mask, top_k=None: shapes.append(pixels.shape[:2]) or extract(self, pixels, mask, top_k))
+    lonely = load_image(sorted(small_dataset.glob("distractor_*/view00.png"))[0])  # pixels: no mask file beside them
+    hits = collection.query(lonely, k=5)
+    assert shapes == [(240, 320), (480, 640)] and not any(h.confident for h in hits)
+    shapes.clear()
+    collection.query(lonely, k=5, refine=False)
+    assert shapes == [(240, 320)]
+    shapes.clear()
+    view = next(q for q in sorted(small_dataset.glob("*/view00.png")) if (q.parent / "view01.png").exists())
+    hits = collection.query(view, k=3, mask=np.ones((240, 320), bool))  # a mask: one pass
+    assert len(shapes) == 1
+    shapes.clear()
+    big = cv2.resize(lonely, (1700, 1275))
+    collection.query(big, k=5)  # past max_side already: enlarging it would not reach the detector
+    assert shapes == [(1275, 1700)]

@@ -5,7 +5,10 @@ keypoints describe the background, which fills the first stage's histogram and t
 from the object. When the first pass finds a confident hit, its verified matches show where
 the object is in the query. The region around them (padded) is extracted again, enlarged so
 that the object gets the detector's full attention, and queried on its own, as if the user
-had masked it.
+had masked it. When the first pass finds nothing confident, the object may be too small in
+the photo for DALF, which is not scale invariant: the whole photo is extracted enlarged
+(``whole_photo``) and queried again. Either way the second pass is one more extraction and
+re-ranking, and the enlargement never takes the longer side past the index's ``max_side``.
 """
 
 from __future__ import annotations
@@ -52,6 +55,11 @@ def verified_region(points: np.ndarray, image_size: tuple[int, int]) -> Region |
     if region.area > MAX_REGION_FRACTION * width * height:
         return None
     return region
+
+
+def whole_photo(image_size: tuple[int, int]) -> Region:
+    """The whole image as a region (``image_size``: height, width)."""
+    return Region(0, 0, image_size[1], image_size[0])
 
 
 def region_pixels(pixels: np.ndarray, region: Region, max_side: int) -> tuple[np.ndarray, float]:
