@@ -4,8 +4,8 @@ indexing time per image and warm query latency (``dalf-retrieve bench-defaults``
 The previous default kept border keypoints, made no links between indexed views and queried
 whole photos in one pass; today's drops keypoints within ``DEFAULT_BORDER_MARGIN`` of the
 border, links each new image to the views it matches confidently (``rerank.links``: the
-verification runs at indexing) and gives a whole-photo query with a confident hit its second
-pass. Both indexes are built from the same images with one loaded
+verification runs at indexing) and gives a whole-photo query its second pass (the region of a
+confident best hit, else the photo enlarged: ``rerank.region``). Both indexes are built from the same images with one loaded
 model, alternating image by image, and every query runs through both, alternating, so that
 load on the machine falls on both alike.
 """
@@ -101,8 +101,9 @@ def format_report(sides: list[Side]) -> str:
         query = _summary(side.query_ms)
         lines.append(f"{side.name:<10} {index[0]:>15.3f} / {index[1]:<12.3f} {query[0]:>11.0f} / {query[1]:<12.0f} "
                      f"{side.confident_first:>10} of {len(side.query_ms):<8} {side.links:>7}")
+    index, query = (_summary(today.index_seconds), _summary(previous.index_seconds)), (_summary(today.query_ms), _summary(previous.query_ms))
     lines.append(
-        f"ratio today / previous: indexing {_summary(today.index_seconds)[0] / _summary(previous.index_seconds)[0]:.2f}x, "
-        f"query {_summary(today.query_ms)[0] / _summary(previous.query_ms)[0]:.2f}x (medians)"
+        f"ratio today / previous: indexing {index[0][0] / index[1][0]:.2f}x, query {query[0][0] / query[1][0]:.2f}x (medians); "
+        f"p95: indexing {index[0][1] / index[1][1]:.2f}x, query {query[0][1] / query[1][1]:.2f}x"
     )
     return "\n".join(lines)
