@@ -1083,7 +1083,7 @@ class RetrievalEngine:
         if expand and rerank == 0:
             raise RetrievalError("query expansion uses verified results: it needs re-ranking (rerank > 0)")
         self._refresh()
-        if self.quantiser is None and writer_active(self.directory):
+        if self.quantiser is None and self._lock is None and writer_active(self.directory):  # another engine is writing
             raise VocabularyError(f"{self.directory}: the index is being built (its first images are being indexed); try again when that has finished")
         if self.quantiser is None:
             raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; run 'dalf-retrieve index' to finish it")
