@@ -98,7 +98,9 @@ def test_match_command_writes_a_picture(tiny_dataset, tmp_path, weights_path):
     summary = json.loads(result.stdout)
     assert summary["verified"] > 0 and summary["out"] == str(out)
     picture = cv2.imread(str(out))
-    assert picture is not None and picture.shape[1] == 2 * 200
+    from dalf_retrieval.rerank.draw import CAPTION, DIVIDER
+
+    assert picture is not None and picture.shape[:2] == (CAPTION + 150 + CAPTION, 200 + DIVIDER + 200)  # names, divider, count
     missing = runner.invoke(app, ["match", str(tmp_path / "nope.png"), str(first)])
     assert missing.exit_code == 1 and "nope.png" in missing.output and "Traceback" not in missing.output
 
