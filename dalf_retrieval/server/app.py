@@ -154,7 +154,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
         rerank: int = Query(DEFAULT_SHORTLIST, ge=0, le=MAX_RERANK, description="First-stage candidates re-scored by verified matches (0: none)."),
         expand: bool = Query(False, description="Query expansion from verified hits (needs rerank > 0)."),
         exclude_self: bool = Query(False, description="Leave out indexed images byte-identical to the uploaded file."),
-        refine: bool = Query(True, description="Without a mask: a second pass on the region the confident best hit's matches cover."),
+        refine: bool = Query(True, description="Without a mask: a second pass on the region the confident best hit's matches cover, else on the photo enlarged."),
         confident_only: bool = Query(False, description="Only confident hits (needs rerank > 0)."),
     ) -> dict:
         if expand and rerank == 0:
