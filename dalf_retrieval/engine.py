@@ -540,10 +540,14 @@ class RetrievalEngine:
                 missing.append(str(p))
             chosen.update((r["id"], r) for r in found)
         if missing:
-            earlier = [p for p in missing if self._named(p, lambda root, key: self.store.exclusions(root, key), lambda key: self.store.exclusions(path=key))]
+            earlier = [p for p in missing if self._removed_named(p)]
             told = [f"{p} (removed earlier; restore brings it back)" if p in earlier else p for p in missing]
             raise RetrievalError(f"not in the index: {', '.join(told)}")
         return self._remove_rows(list(chosen.values()), keep_out=keep_out)
+
+    def _removed_named(self, path: str | os.PathLike) -> list[dict]:
+        """The recorded removals that ``path`` (a file path or a key) names."""
+        return self._named(path, lambda root, key: self.store.exclusions(root, key), lambda key: self.store.exclusions(path=key))
 
     def restore(self, paths: Iterable[str | os.PathLike], progress: Progress | None = None) -> AddReport:
         """Undo ``remove`` for files given as paths or keys: forget their recorded removal
@@ -552,7 +556,7 @@ class RetrievalEngine:
         chosen: dict[tuple[str, str], None] = {}
         missing = []
         for p in paths:
-            found = self._named(p, lambda root, key: self.store.exclusions(root, key), lambda key: self.store.exclusions(path=key))
+            found = self._removed_named(p)
             if not found:
                 missing.append(str(p))
             chosen.update(((r["root"], r["path"]), None) for r in found)
@@ -889,14 +893,15 @@ class RetrievalEngine:
         hit's matches, or with no confident best hit the whole photo enlarged (nothing when
         it cannot be enlarged: it is at ``max_side`` already)."""
         best = first.evidence.get(first.found[0][0]) if first.found else None
+        whole = object_region.whole_photo(features.image_size)
         if best is not None and best.confident:
             region = object_region.verified_region(features.keypoints[best.pairs[:, 0]], features.image_size)
         else:
-            region = object_region.whole_photo(features.image_size)
+            region = whole
         if region is None:
             return first
         crop, factor = object_region.region_pixels(pixels, region, self.config.max_side)
-        if factor == 1.0 and region == object_region.whole_photo(features.image_size):
+        if factor == 1.0 and region == whole:
             return first  # the first pass again
         inside = self._extract(crop, None, top_k)
         if len(inside) == 0:

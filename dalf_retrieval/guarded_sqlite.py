@@ -35,18 +35,19 @@ def is_damage(err: BaseException) -> bool:
     return isinstance(err, sqlite3.DatabaseError) and ("malformed" in str(err) or "not a database" in str(err))
 
 
-def _translated(err: sqlite3.Error, path: Path) -> Exception:
-    if isinstance(err, DamagedDatabaseError) or not is_damage(err):
-        return err
-    return DamagedDatabaseError(path, str(err))
+def _guarded(path: Path, call, *args):
+    """``call(*args)``, with damage that SQLite reports raised as ``DamagedDatabaseError`` for ``path``."""
+    try:
+        return call(*args)
+    except sqlite3.Error as err:
+        if isinstance(err, DamagedDatabaseError) or not is_damage(err):
+            raise
+        raise DamagedDatabaseError(path, str(err)) from None
 
 
 class _Cursor(sqlite3.Cursor):
     def _guard(self, call, *args):
-        try:
-            return call(*args)
-        except sqlite3.Error as err:
-            raise _translated(err, self.connection.path) from None
+        return _guarded(self.connection.path, call, *args)
 
     def execute(self, *args):
         return self._guard(super().execute, *args)
@@ -76,10 +77,7 @@ class GuardedConnection(sqlite3.Connection):
         return super().cursor(factory)
 
     def _guard(self, call, *args):
-        try:
-            return call(*args)
-        except sqlite3.Error as err:
-            raise _translated(err, self.path) from None
+        return _guarded(self.path, call, *args)
 
     def execute(self, *args):
         return self._guard(self.cursor().execute, *args)

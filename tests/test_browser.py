@@ -47,17 +47,21 @@ def browser(tmp_path_factory):
     driver.quit()
 
 
+def serve_sample_photos(root: Path, extractor, views: int):
+    """The real server (uvicorn on a free port of 127.0.0.1) on an index of sample photos under ``root``."""
+    make_sample_collection(root / "photos", objects_per_photo=2, views=views)
+    method = DALFMethod(extractor)
+    with RetrievalEngine.create(root / "index", IndexConfig(vocab_size=30, sample=1500), method) as engine:
+        engine.index_folder(root / "photos")
+    settings = ServerSettings(root / "index", host="127.0.0.1", port=0, thumbnail_dir=root / "thumbnails")
+    return ServerThread(settings, RetrievalService(settings, method))
+
+
 @pytest.fixture(scope="module")
 def site(tmp_path_factory, extractor):
-    """The real server (uvicorn on a free port of 127.0.0.1) on an index of 8 photos."""
+    """The server on an index of 8 photos, which tests only read."""
     root = tmp_path_factory.mktemp("site")
-    make_sample_collection(root / "photos", objects_per_photo=2, views=2)
-    method = DALFMethod(extractor)
-    engine = RetrievalEngine.create(root / "index", IndexConfig(vocab_size=30, sample=1500), method)
-    engine.index_folder(root / "photos")
-    engine.close()
-    settings = ServerSettings(root / "index", host="127.0.0.1", port=0, thumbnail_dir=root / "thumbnails")
-    with ServerThread(settings, RetrievalService(settings, method)) as server:
+    with serve_sample_photos(root, extractor, views=2) as server:
         yield server, root / "photos"
 
 
@@ -128,12 +132,7 @@ def test_index_tab(browser, site):
 @pytest.fixture
 def writable_site(tmp_path, extractor):
     """A server of its own, on 4 photos, for a test that writes."""
-    make_sample_collection(tmp_path / "photos", objects_per_photo=2, views=1)
-    method = DALFMethod(extractor)
-    with RetrievalEngine.create(tmp_path / "index", IndexConfig(vocab_size=30, sample=1500), method) as engine:
-        engine.index_folder(tmp_path / "photos")
-    settings = ServerSettings(tmp_path / "index", host="127.0.0.1", port=0, thumbnail_dir=tmp_path / "thumbnails")
-    with ServerThread(settings, RetrievalService(settings, method)) as server:
+    with serve_sample_photos(tmp_path, extractor, views=1) as server:
         yield server, tmp_path
 
 

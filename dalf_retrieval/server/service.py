@@ -98,11 +98,8 @@ class QueryCache:
 
 def _identity(directory: Path) -> tuple[int, int] | None:
     """The index database file's (device, inode): it changes when the index is rebuilt anew."""
-    try:
-        stat = (directory / DB_FILE).stat()
-    except OSError:
-        return None
-    return stat.st_dev, stat.st_ino
+    version = _version(directory)
+    return None if version is None else version[:2]
 
 
 def _holds(path: Path, data: bytes) -> bool:
