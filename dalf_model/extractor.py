@@ -18,7 +18,7 @@ import torch
 
 from .descriptor import DESCRIPTOR_DIM
 from .errors import DALFError, ImageError
-from .image_io import MIN_SIDE, ImageSource, load_image, load_mask, to_gray_tensor
+from .image_io import MIN_SIDE, ImageSource, fit_to_side, load_image, load_mask, to_gray_tensor, to_original
 from .inference import fold_batchnorm
 from .network import DALF, DETECTION_THRESHOLD, detect
 from .tuning import bfloat16_supported, machine_tuning
@@ -151,11 +151,8 @@ class DALFExtractor:
         if len(keypoints) == 0:
             return Features.empty(size)
         sparse = self.inference_network.describe(gray, dense, keypoints, patch_batch=self.patch_batch)
-        xy = keypoints.cpu().numpy()
-        if scale is not None:
-            xy = (xy + 0.5) * scale - 0.5
         return Features(
-            xy.astype(np.float32),
+            to_original(keypoints.cpu().numpy(), scale),
             scores.float().cpu().numpy(),
             sparse.descriptors.cpu().numpy().astype(np.float32),
             size,
@@ -193,22 +190,17 @@ class DALFExtractor:
     def _fit(
         self, gray: torch.Tensor, mask: np.ndarray | None
     ) -> tuple[torch.Tensor, np.ndarray | None, np.ndarray | None]:
-        """Downscale to ``max_side`` if needed; returns the image, the mask and the per-axis
-        factors (x, y) mapping new pixel coordinates back to the original (None: unchanged)."""
+        """Downscale to ``max_side`` if needed (``fit_to_side``); returns the image, the mask
+        and the per-axis factors (x, y) back to the original (None: unchanged)."""
         height, width = gray.shape[-2:]
-        factor = self._downscale_factor(height, width)
-        if factor == 1.0:
+        small, mask, scale = fit_to_side(gray[0, 0].numpy(), mask, self.max_side)
+        if scale is None:
             return gray, mask, None
-        new_size = (round(width / factor), round(height / factor))
-        if min(new_size) < MIN_SIDE:
+        if min(small.shape) < MIN_SIDE:
             raise ImageError(
-                f"image of {width} x {height} pixels would be {new_size[0]} x {new_size[1]} at "
+                f"image of {width} x {height} pixels would be {small.shape[1]} x {small.shape[0]} at "
                 f"max_side={self.max_side}, too small for DALF"
             )
-        small = cv2.resize(gray[0, 0].numpy(), new_size, interpolation=cv2.INTER_AREA)
-        if mask is not None:
-            mask = cv2.resize(mask.astype(np.uint8), new_size, interpolation=cv2.INTER_NEAREST) > 0
-        scale = np.array([width / new_size[0], height / new_size[1]], np.float32)
         return torch.from_numpy(small)[None, None], mask, scale
 
 

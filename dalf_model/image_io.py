@@ -126,3 +126,29 @@ def load_mask(mask: str | os.PathLike | np.ndarray, image_shape: tuple[int, int]
             f"but the image is {image_shape[1]} x {image_shape[0]}"
         )
     return array != 0
+
+
+def fit_to_side(
+    pixels: np.ndarray, mask: np.ndarray | None, max_side: int | None,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The one resizer of both packages: ``pixels`` (any dtype, H x W or H x W x C) and the
+    boolean ``mask`` downscaled so that the longer side is at most ``max_side`` (None or 0:
+    no limit), and the per-axis (x, y) factors that ``to_original`` maps keypoints back with
+    (None when nothing was resized)."""
+    height, width = pixels.shape[:2]
+    longer = max(height, width)
+    if not max_side or longer <= max_side:
+        return pixels, mask, None
+    factor = longer / max_side
+    size = (max(1, round(width / factor)), max(1, round(height / factor)))
+    small = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
+    if mask is not None:
+        mask = cv2.resize(mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    return small, mask, np.array([width / size[0], height / size[1]], np.float32)
+
+
+def to_original(keypoints: np.ndarray, scale: np.ndarray | None) -> np.ndarray:
+    """N x 2 pixel (x, y) found in an image ``fit_to_side`` resized, in the original's pixels."""
+    if scale is None:
+        return keypoints.astype(np.float32)
+    return ((keypoints + 0.5) * scale - 0.5).astype(np.float32)

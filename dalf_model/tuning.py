@@ -148,3 +148,14 @@ def machine_tuning() -> Tuning:
         _save(path, tuning)
     _memo[fingerprint] = tuning
     return tuning
+
+
+def keep_in_cache() -> Path:
+    """Write this machine's tuning (remembered, read or measured) into the current user
+    cache and return its path, so that processes started with that cache read it instead of
+    measuring it again."""
+    tuning = machine_tuning()
+    path = _cache_path(tuning.fingerprint)
+    if not path.is_file():
+        _save(path, tuning)
+    return path

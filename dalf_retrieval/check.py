@@ -24,10 +24,11 @@ import numpy as np
 from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
-from .directory import DB_FILE, FEATURES_DB, VECTORS_FILE
 from .engine import RetrievalEngine
-from .store import decode_words
-from . import vectors as first_stage
+from .index import vectors
+from .index.directory import DB_FILE, FEATURES_DB, VECTORS_FILE
+from .index.rows import ImageRow
+from .index.store import decode_words
 
 SHOWN = 3  # names quoted per finding
 
@@ -45,7 +46,7 @@ def _names(items: list[str]) -> str:
     return ", ".join(items[:SHOWN]) + more
 
 
-def _broken_features(engine: RetrievalEngine, rows: list[dict]) -> dict[int, str]:
+def _broken_features(engine: RetrievalEngine, rows: list[ImageRow]) -> dict[int, str]:
     """Row id -> what is wrong with its stored features."""
     broken = {}
     for row in rows:
@@ -61,7 +62,7 @@ def _broken_features(engine: RetrievalEngine, rows: list[dict]) -> dict[int, str
     return broken
 
 
-def _vocabulary_problem(engine: RetrievalEngine, rows: list[dict]) -> str | None:
+def _vocabulary_problem(engine: RetrievalEngine, rows: list[ImageRow]) -> str | None:
     """What is wrong with the recorded vocabulary file, or None."""
     name = engine.store.info().get("vocabulary_file")
     if not name:
@@ -87,9 +88,9 @@ def _vocabulary_problem(engine: RetrievalEngine, rows: list[dict]) -> str | None
     return None
 
 
-def _bad_histograms(engine: RetrievalEngine, rows: list[dict], words: int) -> list[dict]:
+def _bad_histograms(engine: RetrievalEngine, rows: list[ImageRow], words: int) -> list[ImageRow]:
     """Rows without a histogram, or with one that does not fit the vocabulary."""
-    raw = dict(engine.store.db.execute("select id, words from images").fetchall())
+    raw = engine.store.encoded_words()
     bad = []
     for row in rows:
         blob = raw.get(row["id"])
@@ -101,14 +102,14 @@ def _bad_histograms(engine: RetrievalEngine, rows: list[dict], words: int) -> li
     return bad
 
 
-def _orphans(engine: RetrievalEngine, rows: list[dict]) -> tuple[list[str], list[Path]]:
+def _orphans(engine: RetrievalEngine, rows: list[ImageRow]) -> tuple[list[str], list[Path]]:
     """The sha256s of stored features no row uses, and the files nothing uses."""
     unused, files = engine.features.unused({r["sha256"] for r in rows})
     current = engine.store.info().get("vocabulary_file")
     files += [p for p in engine.directory.glob("vocabulary-*.npy") if p.name != current]
     files += [p for p in engine.directory.glob(".*.tmp*") if p.is_file()]
     info = engine.store.info()
-    checkpoint = first_stage.files(engine.directory, int(info["vectors_checkpoint"])) if "vectors_checkpoint" in info else ()
+    checkpoint = vectors.files(engine.directory, int(info["vectors_checkpoint"])) if "vectors_checkpoint" in info else ()
     files += [p for p in [*engine.directory.glob("vectors-*"), engine.directory / VECTORS_FILE] if p.is_file() and p not in checkpoint]
     return unused, sorted(files)
 
@@ -138,11 +139,11 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
                 unchanged = False
             if unchanged:
                 mask = Path(row["root"], row["mask_path"]) if row["mask_path"] else None
-                engine.features.save(row["sha256"], engine._extract(load_image(path), mask))
+                engine.features.save(row["sha256"], engine.extract(load_image(path), mask))
                 finding.repaired.append(f"re-extracted {row['path']}")
             else:
                 lost.append(row)
-        for name in engine._remove_rows(lost, save=False):
+        for name in engine.forget(lost):
             finding.repaired.append(f"removed {name}: its features were lost and its file is gone or changed")
         rows = engine.store.images()
     findings.append(finding)
@@ -150,7 +151,6 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
     problem = _vocabulary_problem(engine, rows)
     finding = Finding("vocabulary", problem is None, problem or (f"{engine.quantiser.size} words" if engine.quantiser else "none (no images)"))
     if repair and problem and rows:
-        engine._quantiser = None
         engine.rebuild_vocabulary()
         finding.repaired.append(f"retrained from the stored features: {engine.quantiser.size} words")
     findings.append(finding)
@@ -168,15 +168,15 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
     findings.append(finding)
 
     if quantiser is not None:
-        vectors = _vectors_problem(engine)
+        vectors_problem = _vectors_problem(engine)
     elif unusable:  # only the files can be looked at; repair rebuilds them with the vocabulary
-        vectors = _checkpoint_files_problem(engine) or "not checked: the vocabulary is unusable (repair rebuilds them with it)"
+        vectors_problem = _checkpoint_files_problem(engine) or "not checked: the vocabulary is unusable (repair rebuilds them with it)"
     else:
-        vectors = None
-    finding = Finding("vectors", vectors is None, vectors or ("current" if rows else "none (no images)"))
+        vectors_problem = None
+    finding = Finding("vectors", vectors_problem is None, vectors_problem or ("current" if rows else "none (no images)"))
     derived_changed = any(f.repaired for f in findings)
-    if repair and (vectors or derived_changed) and quantiser is not None:
-        engine.rebuild_vectors()
+    if repair and (vectors_problem or derived_changed) and quantiser is not None:
+        engine.first_stage.rebuild()
         finding.repaired.append("rebuilt from the histograms")
     findings.append(finding)
 
@@ -204,7 +204,7 @@ def _links(engine: RetrievalEngine, images: int, repair: bool) -> Finding:
     finding = Finding("links", not pending, f"{engine.store.link_count()} between views" if not pending else
                       f"{pending} of {images} images not linked yet (an update was cut short)")
     if repair and pending:
-        engine.link_pending()
+        engine.linker.link_pending()
         finding.repaired.append(f"linked {pending} images to their views")
     return finding
 
@@ -214,22 +214,22 @@ def _checkpoint_files_problem(engine: RetrievalEngine) -> str | None:
     info = engine.store.info()
     if "vectors_checkpoint" not in info:
         return "no vector checkpoint (an update was cut short)" if engine.store.histogrammed() else None
-    missing = [p.name for p in first_stage.files(engine.directory, int(info["vectors_checkpoint"])) if not p.is_file()]
+    missing = [p.name for p in vectors.files(engine.directory, int(info["vectors_checkpoint"])) if not p.is_file()]
     return f"the vector checkpoint {info['vectors_checkpoint']} is missing ({', '.join(missing)})" if missing else None
 
 
 def _vectors_problem(engine: RetrievalEngine) -> str | None:
     with_words = engine.store.histogrammed()
-    if not engine.vectors_current():
+    if not engine.first_stage.checkpoint_current():
         return "no vector checkpoint for the current vocabulary (an update was cut short)" if with_words else None
     info = engine.store.info()
     try:
-        vectors = first_stage.load(engine.directory, engine.store, engine.quantiser.size, engine.config.encoding, info["vocabulary_file"])
+        loaded = vectors.load(engine.directory, engine.store, engine.quantiser.size, engine.config.encoding, info["vocabulary_file"])
     except (OSError, ValueError, KeyError, RuntimeError) as err:  # FAISS reports an unreadable file as RuntimeError
         return f"the vector checkpoint {info['vectors_checkpoint']} is unreadable ({str(err).splitlines()[0][:80]})"
-    if vectors is None:
+    if loaded is None:
         return f"the vector checkpoint {info['vectors_checkpoint']} is missing or cannot be caught up"
-    stored = len(vectors.index)
+    stored = len(loaded.index)
     return None if stored == with_words else f"the vectors hold {stored} images for {with_words} histograms"
 
 

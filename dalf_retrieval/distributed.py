@@ -25,9 +25,12 @@ import torch
 from dalf_model import DALFError, Features
 from dalf_model.image_io import load_image
 
-from .engine import EXTRACTION_ERRORS, AddReport, Progress, RetrievalEngine, skip_reason
+from .engine import RetrievalEngine
 from .errors import IncompatibleIndexError, RetrievalError
+from .ingest import EXTRACTION_ERRORS, Skipped, skip_reason
 from .methods import bounded_features, make_method
+from .opening import built_with
+from .results import AddReport, Progress
 from .scan import ImageEntry
 
 BATCH_SIZE = 4  # images per call to a worker: few round trips, little redone when one dies
@@ -68,16 +71,16 @@ class Extractor:
 
         return ray.util.get_node_ip_address(), None if self.method is None else self.method.identity, self.failure
 
-    def extract(self, jobs: list[tuple[str, str | None]]) -> list[Features | str]:
-        """For each (image path, mask path): its features, or the reason it is skipped."""
-        results: list[Features | str] = []
+    def extract(self, jobs: list[tuple[str, str | None]]) -> list[Features | Skipped]:
+        """For each (image path, mask path): its features, or why it is skipped."""
+        results: list[Features | Skipped] = []
         for path, mask in jobs:
             try:
                 results.append(bounded_features(
                     self.method, load_image(path), mask, self.mask_margin, self.max_side, self.border_margin,
                 ))
             except EXTRACTION_ERRORS as err:
-                results.append(skip_reason(err, path))
+                results.append(Skipped(skip_reason(err, path)))
         return results
 
 
@@ -126,7 +129,7 @@ def index_folder_on_ray(
                 _commit_all(engine, root, _extracted(ray, pool, batches), report, progress, len(entries))
     # the vocabulary and vectors once, after the last image, as the plain path's one call does
     # (a run cut short leaves them to the next run, as the plain path does)
-    engine.add_features([], {}, root)
+    engine.finish()  # its own progress is the batches above, as it was
     return report
 
 
@@ -191,8 +194,7 @@ def _workers(ray, engine: RetrievalEngine, count: int, threads: int) -> Iterator
         described = [ray.get(pool[0].describe.remote())]
         pool += [actor.remote(*args) for _ in range(count - 1)]
         described += ray.get([worker.describe.remote() for worker in pool[1:]])
-        info = engine.store.info()
-        expected = str(info.get("method_identity") or info["weights_sha256"])
+        expected = built_with(engine.store)
         for node, identity, failure in described:
             if failure is not None:
                 raise RetrievalError(f"Ray worker on {node}: {failure}")
@@ -207,14 +209,14 @@ def _workers(ray, engine: RetrievalEngine, count: int, threads: int) -> Iterator
             ray.kill(worker)
 
 
-def _extracted(ray, pool: list, batches: list[list[ImageEntry]]) -> Iterator[tuple[list[ImageEntry], list[Features | str]]]:
+def _extracted(ray, pool: list, batches: list[list[ImageEntry]]) -> Iterator[tuple[list[ImageEntry], list[Features | Skipped]]]:
     """Each batch with its results, in the order of ``batches``, while every worker keeps up
     to ``QUEUED_PER_WORKER`` batches queued; batches that finish early wait for the earlier
     ones, at most a few per worker, so that commits follow the scan order."""
     window = 2 * QUEUED_PER_WORKER * len(pool)
     load = [0] * len(pool)
     running: dict = {}  # object ref -> (batch number, worker number)
-    finished: dict[int, list[Features | str]] = {}
+    finished: dict[int, list[Features | Skipped]] = {}
     submitted = delivered = 0
     while delivered < len(batches):
         while submitted < len(batches) and submitted - delivered < window:
@@ -243,7 +245,7 @@ def _extracted(ray, pool: list, batches: list[list[ImageEntry]]) -> Iterator[tup
 
 
 def _commit_all(
-    engine: RetrievalEngine, root: Path, extracted: Iterator[tuple[list[ImageEntry], list[Features | str]]],
+    engine: RetrievalEngine, root: Path, extracted: Iterator[tuple[list[ImageEntry], list[Features | Skipped]]],
     report: AddReport, progress: Progress | None, total: int,
 ) -> None:
     """Commit batches as they come, each image on its own as the plain path does, leaving
@@ -251,12 +253,10 @@ def _commit_all(
     done = len(report.unchanged)
     for batch, results in extracted:
         features = {e.key: r for e, r in zip(batch, results) if isinstance(r, Features)}
-        skipped = {e.key: r for e, r in zip(batch, results) if isinstance(r, str)}
+        skipped = {e.key: r.reason for e, r in zip(batch, results) if isinstance(r, Skipped)}
         part = engine.add_features([e for e in batch if e.key in features], features, root, finish=False)
         engine.record_skipped(skipped, root)
-        report.added += part.added
-        report.unchanged += part.unchanged
-        report.skipped.update(part.skipped)
+        report.extend(part)
         report.skipped.update(skipped)
         done += len(batch)
         if progress:

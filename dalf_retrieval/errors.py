@@ -4,7 +4,13 @@ from dalf_model.errors import DALFError
 
 
 class RetrievalError(DALFError):
-    """Base class of the engine's errors."""
+    """Base class of the engine's errors. ``remedy`` names the operation that fixes it, for a
+    front end to name its own way (the CLI: its command): "repair" (``check_index`` with
+    ``repair``) or "index" (indexing the collection's folder)."""
+
+    def __init__(self, message: str, remedy: str | None = None):
+        super().__init__(message)
+        self.remedy = remedy
 
 
 class IndexNotFoundError(RetrievalError):

@@ -10,6 +10,7 @@ from fnmatch import fnmatchcase
 from pathlib import Path
 
 from .errors import RetrievalError
+from .index.rows import ImageRow
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 MASK_SUFFIX = ".mask.png"
@@ -43,12 +44,12 @@ def label_for(key: str) -> str:
     return folder or name
 
 
-def row_label(row: dict) -> str:
+def row_label(row: ImageRow) -> str:
     """An indexed row's label: rows of images at the root of older indexes recorded ""."""
     return row["label"] or label_for(row["path"])
 
 
-def row_file(row: dict) -> str:
+def row_file(row: ImageRow) -> str:
     """An indexed (or removed) row's file: its collection root joined with its key."""
     return os.path.join(row["root"], row["path"])
 

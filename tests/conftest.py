@@ -1,4 +1,7 @@
-"""Shared fixtures: where ../shared lives, the released weights, and a private cache dir."""
+"""Shared fixtures: where ../shared lives, the released weights, and a private cache dir.
+
+The tests mirror the packages (``tests/model`` for ``dalf_model``, ``tests/index`` for
+``dalf_retrieval.index``, ...); helpers they share are in ``tests/helpers``."""
 
 from __future__ import annotations
 
@@ -28,23 +31,27 @@ def require(path: Path) -> Path:
 
 @pytest.fixture(scope="session")
 def tuning_file(tmp_path_factory) -> Path:
-    """This machine's HardNet tuning, measured once per test session in a private cache."""
+    """This machine's HardNet tuning, measured once per test session, in a private cache."""
     from dalf_model import tuning
 
     cache = tmp_path_factory.mktemp("tuning")
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("DALF_CACHE_DIR", str(cache))
-        tuning.machine_tuning()
-    (path,) = cache.glob("tuning-*.json")
-    return path
+        return tuning.keep_in_cache()
+
+
+MODEL_FIXTURES = {"weights_path", "extractor", "fast_extractor", "tuning_file"}  # the tests that run the network
 
 
 @pytest.fixture(autouse=True)
-def private_cache(tmp_path_factory, monkeypatch, tuning_file):
-    """Never touch the user's real cache directory; each starts with the session's tuning
-    so that subprocesses need not measure it again."""
+def private_cache(request, tmp_path_factory, monkeypatch):
+    """Never touch the user's real cache directory. A test that runs the network starts
+    with the session's HardNet tuning (measured once, a few seconds), so that neither it nor
+    its subprocesses measure it again; the others never pay for it."""
     cache = tmp_path_factory.mktemp("cache")
-    shutil.copy(tuning_file, cache / tuning_file.name)
+    if MODEL_FIXTURES & set(request.fixturenames):
+        tuning_file = request.getfixturevalue("tuning_file")
+        shutil.copy(tuning_file, cache / tuning_file.name)
     monkeypatch.setenv("DALF_CACHE_DIR", str(cache))
 
 

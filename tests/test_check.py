@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from dalf_retrieval.check import check_index
 from dalf_retrieval.cli import app
-from dalf_retrieval.directory import FEATURES_DB
+from dalf_retrieval.index.directory import FEATURES_DB
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.samples import make_sample_collection
 
@@ -120,7 +120,7 @@ def test_a_vocabulary_deleted_behind_the_index_is_retrained(built):
     code, findings = status(directory)
     assert code == 1 and "is missing" in findings["vocabulary"]["detail"]
     query = runner.invoke(app, ["query", str(root / "flower_0" / "view0.png"), "--index-dir", str(directory)])
-    assert query.exit_code == 1 and "is missing; 'dalf-retrieve check --repair' retrains it" in query.output
+    assert query.exit_code == 1 and "is missing; repairing the index retrains it (dalf-retrieve check --repair)" in query.output
     code, findings = status(directory, "--repair")
     assert code == 0 and findings["vocabulary"]["repaired"][0].startswith("retrained from the stored features")
     engine = RetrievalEngine.open(directory)

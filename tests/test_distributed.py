@@ -30,7 +30,9 @@ from dalf_retrieval.cli import app
 from dalf_retrieval.distributed import BATCH_SIZE, INSTALL_HINT, index_folder_on_ray
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import RetrievalError
-from dalf_retrieval.vocabulary import Quantiser
+from dalf_retrieval.index.vocabulary import Quantiser
+
+pytestmark = pytest.mark.slow  # Ray: a local instance, worker processes killed
 
 # float32 everywhere ("auto" may pick another precision at another thread count); a
 # vocabulary the 200 small images support in full

@@ -9,13 +9,15 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
+import sqlite_utils
 
 from dalf_retrieval.samples import make_sample_collection as make_collection
-from dalf_retrieval.bovw import inverse_document_frequency
-from dalf_retrieval.directory import CREATING_FILE
+from dalf_retrieval.index.bovw import inverse_document_frequency
+from dalf_retrieval.index.directory import CREATING_FILE
+from dalf_retrieval import engine as engine_module
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
-from dalf_retrieval.store import decode_words, encode_words
-from dalf_retrieval.vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH
+from dalf_retrieval.index.store import decode_words, encode_words
+from dalf_retrieval.index.vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH
 from dalf_retrieval.errors import (
     DamagedIndexError,
     IncompatibleIndexError,
@@ -71,9 +73,9 @@ def test_lost_vector_checkpoint_is_rebuilt(engine, collection):
         checkpoint.unlink()
     reader = RetrievalEngine.open(engine.directory, feature_method=engine.method)
     assert len(reader.query(collection / "china_0" / "view1.png", k=100)) == 18
-    engine._vectors = None
+    engine.first_stage.forget_vectors()
     engine.index_folder(collection)
-    assert engine.vectors_current() and len(list(engine.directory.glob("vectors-*"))) == 2
+    assert engine.first_stage.checkpoint_current() and len(list(engine.directory.glob("vectors-*"))) == 2
 
 
 def test_public_names():
@@ -133,8 +135,8 @@ def test_sqlite_contents(engine, collection):
 
 
 def test_images_are_committed_in_batches(engine, collection, tmp_path, monkeypatch):
-    from dalf_retrieval import engine as engine_module
-    from dalf_retrieval.features_store import FeatureStore
+    from dalf_retrieval import ingest
+    from dalf_retrieval.index.features_store import FeatureStore
 
     extra = tmp_path / "extra" / "shifted"
     extra.mkdir(parents=True)
@@ -148,7 +150,7 @@ def test_images_are_committed_in_batches(engine, collection, tmp_path, monkeypat
         batches.append([sha for sha, _ in items])
         return save_many(self, items)
 
-    monkeypatch.setattr(engine_module, "COMMIT_IMAGES", 2)
+    monkeypatch.setattr(ingest, "COMMIT_IMAGES", 2)
     monkeypatch.setattr(FeatureStore, "save_many", recorded)
     report = engine.add(sorted(extra.iterdir()), root=tmp_path / "extra")
     assert report.added == [f"shifted/{n}.png" for n in range(5)]
@@ -162,15 +164,15 @@ def test_images_are_committed_in_batches(engine, collection, tmp_path, monkeypat
 def test_a_touched_file_is_hashed_once(engine, collection, monkeypatch):
     import os
 
-    from dalf_retrieval import engine as engine_module
+    from dalf_retrieval import ingest
     from dalf_retrieval.scan import entry_for
 
     path = collection / "flower_0" / "view1.png"
     before = path.stat()
     os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns + 10**9))  # the same content, a newer time
     try:
-        real, hashed = engine_module.file_sha256, []
-        monkeypatch.setattr(engine_module, "file_sha256", lambda p: hashed.append(p) or real(p))
+        real, hashed = ingest.file_sha256, []
+        monkeypatch.setattr(ingest, "file_sha256", lambda p: hashed.append(p) or real(p))
         entry = entry_for(path, collection.resolve())
         assert engine.pending([entry], collection) == [] and len(hashed) == 1  # unchanged: hashed, stat recorded
         assert engine.pending([entry], collection) == [] and len(hashed) == 1  # then the stat alone tells
@@ -216,7 +218,7 @@ def test_remove_keeps_ids_and_idf(engine):
     assert sorted(removed) == ["china_0/view0.png", "flower_1/view2.png"]
     after = {r["path"]: r["id"] for r in engine.store.images()}
     assert after == {k: v for k, v in before.items() if k not in removed}
-    vectors = engine._encoded()
+    vectors = engine.first_stage.vectors()
     ids, counts = engine.store.histograms_of(list(after.values()), 40)
     np.testing.assert_allclose(vectors.idf, inverse_document_frequency(counts))  # 2 of 18: past the 10% refresh
     assert len(vectors.index) == 16 and set(ids.tolist()) == set(after.values())
@@ -232,13 +234,12 @@ def test_rebuild_vocabulary_needs_no_extraction(engine, collection):
         def extract(self, *args, **kwargs):
             raise AssertionError("rebuild_vocabulary must not re-extract")
 
-    real = engine.method
     old_file = engine.store.info()["vocabulary_file"]
     old = np.load(engine.directory / old_file)
-    engine._method = NoExtraction()
-    engine.config = replace(engine.config, seed=1)
-    engine.rebuild_vocabulary()
-    engine._method = real
+    engine.first_stage.config = replace(engine.first_stage.config, seed=1)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(engine_module, "bounded_features", NoExtraction().extract)  # the engine's one way to extract
+        engine.rebuild_vocabulary()
     new_file = engine.store.info()["vocabulary_file"]
     assert new_file != old_file and not (engine.directory / old_file).exists()
     assert not np.allclose(np.load(engine.directory / new_file), old)
@@ -256,7 +257,7 @@ def test_zero_keypoint_image_and_featureless_query(engine, tmp_path):
     row = engine.store.image(str((tmp_path / "flat").resolve()), "blank/gray.png")
     assert row["n_keypoints"] == 0 and row["mask_path"] == "blank/gray.mask.png"
     assert not decode_words(row["words"], engine.quantiser.size).any()
-    index = engine._encoded().index
+    index = engine.first_stage.vectors().index
     vectors = np.stack([index.index.reconstruct(r["id"]) for r in engine.store.images()])
     assert np.isfinite(vectors).all() and not index.index.reconstruct(row["id"]).any()
     with pytest.raises(NoFeaturesError, match="gray.png: no DALF keypoints"):
@@ -293,11 +294,11 @@ def test_vocabulary_grows_with_the_collection(extractor, collection, tmp_path):
         engine.query(collection / "china_0" / "view0.png")
     engine.add([collection / "china_0" / "view0.png"], root=collection)
     first = engine.quantiser.size
-    assert first == engine.vocabulary_size() == engine.store.images()[0]["n_keypoints"] // SAMPLES_PER_WORD
+    assert first == engine.first_stage.vocabulary_size() == engine.store.images()[0]["n_keypoints"] // SAMPLES_PER_WORD
     for path in sorted(collection.rglob("view*.png"))[1:]:
         before = engine.quantiser.size
         engine.add([path], root=collection)
-        supported = engine.vocabulary_size()  # retrained once twice as large or full: O(log) retrains
+        supported = engine.first_stage.vocabulary_size()  # retrained once twice as large or full: O(log) retrains
         grown = supported >= VOCABULARY_GROWTH * before or supported == 200
         assert engine.quantiser.size == (supported if grown else before)
     assert engine.quantiser.size == 200  # the collection supports the full size
@@ -442,7 +443,7 @@ def test_a_reader_sees_changes_made_by_a_writer(engine, extractor, collection):
 
 
 def test_interrupted_creation_is_not_an_index(extractor, tmp_path):
-    from dalf_retrieval.store import Store
+    from dalf_retrieval.index.store import Store
 
     (tmp_path / "idx").mkdir()
     Store(tmp_path / "idx" / "index.sqlite").close()  # tables made, the description never written
@@ -498,7 +499,7 @@ def test_precomputed_features_give_the_same_index(built, extractor, collection, 
     reference = RetrievalEngine.open(built, feature_method=extractor)
     engine = RetrievalEngine.create(tmp_path / "idx", CONFIG, extractor)
     entries = scan_images(collection)
-    features = {e.key: engine._extract(load_image(e.path), e.mask) for e in entries}
+    features = {e.key: engine.extract(load_image(e.path), e.mask) for e in entries}
     with pytest.raises(RetrievalError, match="no features given for"):
         engine.add_features(entries, {}, collection)
     report = engine.add_features(entries, features, collection)
@@ -629,13 +630,13 @@ def test_exclude_self_leaves_the_query_out_and_keeps_k(small, tmp_path):
 def test_listing_reads_page_by_page(small, monkeypatch):
     engine, root = small
     pages = []
-    rows_where = type(engine.store.db["images"]).rows_where
+    rows_where = sqlite_utils.db.Table.rows_where
 
     def counted(table, *args, **kwargs):
         pages.append(kwargs.get("limit"))
         return rows_where(table, *args, **kwargs)
 
-    monkeypatch.setattr(type(engine.store.db["images"]), "rows_where", counted)
+    monkeypatch.setattr(sqlite_utils.db.Table, "rows_where", counted)
     listed = list(engine.store.iter_images(chunk=4))
     assert [r["id"] for r in listed] == list(range(1, 10)) and pages == [4, 4, 4] and "words" not in listed[0]
     images = list(engine.images())
@@ -652,8 +653,9 @@ def test_images_at_the_root_are_labelled_by_name_in_new_and_older_indexes(small)
     engine, root = small
     assert engine.query(root / "loose.png", k=1)[0].label == "loose.png"
     assert engine.summary()["labels"] == 5
-    with engine.store.db.conn:  # an older index recorded "" for them
-        engine.store.db.execute("update images set label = '' where path = 'loose.png'")
+    with sqlite3.connect(engine.directory / "index.sqlite") as older:  # an older index recorded "" for them
+        older.execute("update images set label = '' where path = 'loose.png'")
+    older.close()
     assert engine.query(root / "loose.png", k=1)[0].label == "loose.png"
     assert engine.summary()["labels"] == 5 and {i.label for i in engine.images()} >= {"loose.png"}
 

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dalf_retrieval.cli import app
-from dalf_retrieval.directory import CREATING_FILE, index_state, writer_lock
+from dalf_retrieval.index.directory import CREATING_FILE, index_state, writer_lock
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import DamagedIndexError, IndexNotFoundError, RetrievalError
 from dalf_retrieval.samples import make_sample_collection
@@ -187,8 +187,8 @@ def test_an_unexpected_error_is_one_line_with_its_traceback_logged(monkeypatch, 
 
 
 def test_a_full_disk_mid_update_keeps_what_was_committed(built, collection, tmp_path, monkeypatch):
-    from dalf_retrieval import engine as engine_module
-    from dalf_retrieval.features_store import FeatureStore
+    from dalf_retrieval import ingest
+    from dalf_retrieval.index.features_store import FeatureStore
 
     more = tmp_path / "more"
     make_sample_collection(more, objects_per_photo=3, views=2, size=(320, 240))  # other pixels: no duplicates
@@ -202,7 +202,7 @@ def test_a_full_disk_mid_update_keeps_what_was_committed(built, collection, tmp_
 
     engine = RetrievalEngine.open(built, read_only=False)
     before = len(engine.store.images())
-    monkeypatch.setattr(engine_module, "COMMIT_IMAGES", 1)  # one commit an image: the count below is exact
+    monkeypatch.setattr(ingest, "COMMIT_IMAGES", 1)  # one commit an image: the count below is exact
     monkeypatch.setattr(FeatureStore, "save_many", fills_up)
     with pytest.raises(RetrievalError, match="the disk is full; the 2 images indexed before are kept"):
         engine.index_folder(more, prune=False)

@@ -19,7 +19,7 @@ import numpy as np
 
 from dalf_model import Features
 from dalf_retrieval.atomic import save_npz
-from dalf_retrieval.features_store import FeatureStore
+from dalf_retrieval.index.features_store import FeatureStore
 
 
 def evict(paths: list[Path]) -> None:

@@ -85,7 +85,7 @@ class TrainingConfig:
     def frozen_batchnorm(self) -> bool:
         """Whether BatchNorms normalise with their loaded running statistics, which then
         stay as they are. By default when fine-tuning: updating the released statistics
-        from a few hundred small batches costs more than the training gains (``README``)."""
+        from a few hundred small batches costs more than the training gains (docs/training.md)."""
         return self.freeze_batchnorm if self.freeze_batchnorm is not None else self.init == "released"
 
     def stage_at(self, step: int) -> int:

@@ -1,8 +1,11 @@
 """The retrieval benchmark, a client of the engine: the dataset convention (``dataset``),
-Accuracy@K and AUC (``metrics``), the runner that builds an engine index per method and
-queries it through the engine's query path (``runner``), plots, the deformable-object
-dataset generator (``synth``) and the engine's speed benchmark (``speed``)."""
+Accuracy@K and AUC (``metrics``), the named configurations (``config``: the engine's and the
+paper's protocol), the runner that builds an engine index per method and queries it through
+the engine's query path (``runner``), plots, the deformable-object dataset generator
+(``synth``, ``hard``), the demo (``demo``) and the engine's speed benchmarks (``speed``,
+``scale``, ``defaults``, ``serve_load``)."""
 
-from .runner import PAPER_SAMPLE, PAPER_VOCABULARY, run_benchmark
+from .config import BenchmarkConfig, protocol
+from .runner import run_benchmark
 
-__all__ = ["PAPER_SAMPLE", "PAPER_VOCABULARY", "run_benchmark"]
+__all__ = ["BenchmarkConfig", "protocol", "run_benchmark"]

@@ -1,4 +1,4 @@
-"""Reading a retrieval benchmark dataset laid out by the convention in the README:
+"""Reading a retrieval benchmark dataset laid out by the convention in docs/benchmark.md:
 one folder per object, masks as ``<view>.mask.png``, optional ``queries.txt``."""
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .synth import _fold_height, tps_field
+from .synth import fold_height, tps_field
 
 # photographs of scenes (indoor, street, people) used only as backgrounds and clutter
 SCENE_PHOTOS = (
@@ -165,7 +165,7 @@ def render_hard_view(
     offsets = rng.normal(0, 0.06 * bend * max(tw, th), size=controls.shape)
     warp = _smooth_field(controls, offsets, u, v)
     u, v = u + warp[..., 0], v + warp[..., 1]
-    creases = _fold_height(u, v, rng, bend, max(tw, th))
+    creases = fold_height(u, v, rng, bend, max(tw, th))
     gv, gu = np.gradient(creases)
     u, v = u + 0.15 * creases, v + 0.15 * creases
     inside = lambda a, b: (np.abs(a) <= tw / 2) & (np.abs(b) <= th / 2) & in_front.reshape(height, width)  # noqa: E731

@@ -26,17 +26,16 @@ from dalf_model.image_io import load_image
 from dalf_model.weights import cache_dir
 
 from ..atomic import save_npz, write_atomically
-from ..bovw import ENCODINGS
 from ..engine import IndexConfig, RetrievalEngine
 from ..errors import NoFeaturesError, RetrievalError
-from ..methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
+from ..index.vocabulary import SAMPLES_PER_WORD
+from ..methods import DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
 from ..rerank import DEFAULT_SHORTLIST
-from ..rerank.links import DEFAULT_LINK_CANDIDATES
-from ..vocabulary import SAMPLES_PER_WORD
 from . import properties
+from .config import BenchmarkConfig
 from .dataset import Dataset
-from .properties import missed_by_property
 from .metrics import K_MAX, accuracy_at_k, auc, mean_average_precision
+from .properties import missed_by_property
 
 logger = logging.getLogger(__name__)
 Progress = Callable[[int, int, str], None]
@@ -60,9 +59,6 @@ class MethodResult:
     seconds_per_image: float
     cached: bool
     encodings: dict[str, EncodingResult]
-
-
-PAPER_VOCABULARY, PAPER_SAMPLE = 300, 10_000  # the DALF paper's retrieval protocol
 
 
 def dataset_fingerprint(dataset: Dataset) -> str:
@@ -287,70 +283,52 @@ def run_benchmark(
     root: str | Path,
     method_names: list[str],
     out: str | Path,
-    vocab_size: int | None = None,
-    sample: int | None = None,
-    top_k: int = 1024,
-    seed: int = 0,
+    config: BenchmarkConfig = BenchmarkConfig(),
     use_cache: bool = True,
     progress_for: Callable[[str], Progress | None] | None = None,
-    mask_margin: int = 0,
-    rerank: int = DEFAULT_SHORTLIST,
-    query_masks: bool = True,
-    expand: bool = False,
-    max_side: int = DEFAULT_MAX_SIDE,
     weights: str | Path | None = None,
-    border_margin: int = DEFAULT_BORDER_MARGIN,
-    encodings: tuple[str, ...] = ENCODINGS,
-    refine: bool = True,
-    query_keypoints: int | None = None,
-    links: int = DEFAULT_LINK_CANDIDATES,
 ) -> tuple[list[MethodResult], dict[str, Path]]:
-    """Extract (or load cached) features per method, evaluate, write the outputs.
-    ``vocab_size`` and ``sample`` default to the engine's; ``rerank=0`` with
-    ``PAPER_VOCABULARY`` words and ``PAPER_SAMPLE`` samples (the ``paper`` encoding's row) is
-    the DALF paper's protocol. Without
-    ``query_masks`` the queries are whole photos, as users take them, against the masked
-    database. ``expand`` queries with expansion from verified results. ``weights``: the DALF
-    checkpoint (default: resolved as ``load_dalf`` does). ``encodings``: the rows per method
-    (default: every encoding). ``refine``: the second pass of whole-photo queries, as
-    ``query`` makes it; ``query_keypoints``: keypoints per query (default: the engine's);
-    ``links``: candidates verified per database image to link it to its views, as indexes do."""
+    """Extract (or load cached) features per method, evaluate each of ``config.encodings``
+    through the engine, write the outputs (``write_outputs``). ``weights``: the DALF
+    checkpoint (default: resolved as ``load_dalf`` does)."""
     from .dataset import load_dataset
     from ..methods import make_method
 
+    config = config.checked()
     dataset = load_dataset(root)
-    exact_vocabulary = vocab_size is not None
-    vocab_size = IndexConfig.vocab_size if vocab_size is None else vocab_size
-    sample = IndexConfig.sample if sample is None else sample
+    exact_vocabulary = config.vocab_size is not None
+    vocab_size = IndexConfig.vocab_size if config.vocab_size is None else config.vocab_size
+    sample = IndexConfig.sample if config.sample is None else config.sample
     if not method_names:
         raise RetrievalError("no methods given")
-    unknown = [e for e in encodings if e not in ENCODINGS]
-    if unknown or not encodings:
-        raise RetrievalError(f"unknown encoding {unknown[0] if unknown else ''!r}; choose from {', '.join(ENCODINGS)}")
-    methods = [make_method(name, top_k, weights=weights) for name in method_names]  # fail early on a bad name
+    methods = [make_method(name, config.top_k, weights=weights) for name in method_names]  # fail early on a bad name
+    links = config.links if config.rerank else 0  # only re-ranking follows links
     results = []
     for method in methods:
         progress = progress_for(method.name) if progress_for else None
         cache = features_cache_dir() if use_cache else None
         features, per_image, cached = extract_all(
-            dataset, method, cache, progress, mask_margin, dataset.database, max_side=max_side, border_margin=border_margin,
+            dataset, method, cache, progress, config.mask_margin, dataset.database, max_side=config.max_side,
+            border_margin=config.border_margin,
         )
         rows = {}
-        for encoding in encodings:
-            config = IndexConfig(
+        for encoding in config.encodings:
+            index_config = IndexConfig(
                 method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
-                encoding=encoding, top_k=top_k, seed=seed, search="exact", mask_margin=mask_margin, max_side=max_side,
-                border_margin=border_margin, links=links if rerank else 0,  # only re-ranking follows links
+                encoding=encoding, top_k=config.top_k, seed=config.seed, search="exact", mask_margin=config.mask_margin,
+                max_side=config.max_side, border_margin=config.border_margin, links=links,
             )
             rows[encoding] = evaluate(
-                dataset, method, features, config, rerank, exact_vocabulary, expand, query_masks, refine, query_keypoints,
+                dataset, method, features, index_config, config.rerank, exact_vocabulary, config.expand, config.query_masks,
+                config.refine, config.query_keypoints,
             )
         results.append(MethodResult(method.name, per_image, cached, rows))
     settings = {
-        "vocab_size": vocab_size, "sample": sample, "top_k": top_k, "seed": seed,
-        "mask_margin": mask_margin, "max_side": max_side, "border_margin": border_margin, "rerank": rerank, "expand": expand, "refine": refine,
-        "query_keypoints": query_keypoints or top_k, "links": links if rerank else 0,
-        "query_masks": "use" if query_masks else "none",
-        "k_max": K_MAX, "encoding_shown": IndexConfig.encoding if IndexConfig.encoding in encodings else encodings[0],
+        "vocab_size": vocab_size, "sample": sample, "top_k": config.top_k, "seed": config.seed,
+        "mask_margin": config.mask_margin, "max_side": config.max_side, "border_margin": config.border_margin,
+        "rerank": config.rerank, "expand": config.expand, "refine": config.refine,
+        "query_keypoints": config.query_keypoints or config.top_k, "links": links,
+        "query_masks": "use" if config.query_masks else "none",
+        "k_max": K_MAX, "encoding_shown": IndexConfig.encoding if IndexConfig.encoding in config.encodings else config.encodings[0],
     }
     return results, write_outputs(Path(out), dataset, results, settings)

@@ -27,10 +27,10 @@ import numpy as np
 
 from dalf_model import Features
 
-from ..bovw import encode
 from ..engine import IndexConfig, RetrievalEngine
+from ..index.bovw import encode
+from ..index.store import encode_words, now
 from ..scan import ImageEntry
-from ..store import encode_words, now
 
 VIEWS = 5
 KEYPOINTS = 1000
@@ -133,7 +133,7 @@ def _bulk_insert(engine: RetrievalEngine, collection: Collection, images: int, r
 
 def _exact_top(engine: RetrievalEngine, queries: np.ndarray, k: int) -> list[set[int]]:
     """The exact top-k ids of each encoded query, by brute force over every histogram."""
-    vectors = engine._encoded()
+    vectors = engine.first_stage.vectors()
     best_scores = np.full((len(queries), 0), -np.inf, np.float32)
     best_ids = np.zeros((len(queries), 0), np.int64)
     for ids, counts in engine.store.histograms(engine.quantiser.size, chunk=20_000):
@@ -187,21 +187,12 @@ def bench_scale(
         _bulk_insert(engine, collection, images, root, progress)
         progress("building the vectors")
         start = time.perf_counter()
-        engine.rebuild_vectors()
+        engine.first_stage.rebuild()
         build = time.perf_counter() - start
-        kind = engine._encoded().index.kind
+        kind = engine.first_stage.vectors().index.kind
 
         added = max(1, images // 100)
-        start, vector_seconds = time.perf_counter(), 0.0
-        update = engine._update_vectors
-
-        def timed_update() -> None:
-            nonlocal vector_seconds
-            began = time.perf_counter()
-            update()
-            vector_seconds += time.perf_counter() - began
-
-        engine._update_vectors = timed_update
+        start, updating_before = time.perf_counter(), engine.first_stage.update_seconds
         for first in range(images, images + added, ADD_BATCH):
             numbers = np.arange(first, min(first + ADD_BATCH, images + added))
             word_ids = collection.word_ids(numbers, seed=1)
@@ -210,7 +201,7 @@ def bench_scale(
             engine.add_features(entries, given, root)
             progress(f"added {numbers[-1] + 1 - images:,} of {added:,} images")
         add = time.perf_counter() - start
-        engine._update_vectors = update
+        vector_seconds = engine.first_stage.update_seconds - updating_before
 
         removed = [f"bulk/{n}.png" for n in rng.choice(images, min(100, images // 2), replace=False)]
         start = time.perf_counter()
@@ -226,11 +217,11 @@ def bench_scale(
             began = time.perf_counter()
             engine.query_features(features, k=RECALL_AT, rerank=0)
             whole.append(1000 * (time.perf_counter() - began))
-        idf = engine._encoded().idf
+        idf = engine.first_stage.vectors().idf
         encoded = np.concatenate([encode(engine.quantiser.counts(f.descriptors)[None], engine.config.encoding, idf) for f in query_features])
         for vector in encoded:  # the stage query_features runs once the query is quantised
             began = time.perf_counter()
-            hits = engine._first_stage(vector[None], RECALL_AT, {})
+            hits = engine.first_stage.search(vector[None], RECALL_AT, {})
             times.append(1000 * (time.perf_counter() - began))
             found.append({image_id for image_id, _ in hits})
         progress("exact search for recall")

@@ -21,6 +21,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import RetrievalError
+
 logger = logging.getLogger(__name__)
 
 # (package, file) of the photographs used as objects; textures serve as backgrounds.
@@ -127,7 +129,7 @@ def tps_field(controls: np.ndarray, offsets: np.ndarray, points: np.ndarray) -> 
     return kernel(points, controls) @ weights[:n] + affine @ weights[n:]
 
 
-def _fold_height(u: np.ndarray, v: np.ndarray, rng: np.random.Generator, strength: float, scale: float) -> np.ndarray:
+def fold_height(u: np.ndarray, v: np.ndarray, rng: np.random.Generator, strength: float, scale: float) -> np.ndarray:
     """A height field of a few soft creases across the sheet (sheet pixel units)."""
     height = np.zeros_like(u)
     for _ in range(rng.integers(1, 4)):
@@ -164,7 +166,7 @@ def render_view(texture: np.ndarray, background: np.ndarray, difficulty: float, 
     points = np.column_stack([u.ravel(), v.ravel()])
     warp = tps_field(controls, offsets, points).reshape(height, width, 2)
     u, v = u + warp[..., 0], v + warp[..., 1]
-    folds = _fold_height(u, v, rng, difficulty, side)
+    folds = fold_height(u, v, rng, difficulty, side)
     gv, gu = np.gradient(folds)
     u, v = u + 0.15 * folds, v + 0.15 * folds  # parallax of the raised folds
     map_x = (u + tw / 2).astype(np.float32)
@@ -191,6 +193,21 @@ def render_view(texture: np.ndarray, background: np.ndarray, difficulty: float, 
 
 def background_images(size: tuple[int, int]) -> list[np.ndarray]:
     return [read_packaged_photo(p, n) for p, n in BACKGROUND_PHOTOS]
+
+
+DEFAULT_REAL_FOLDER = Path("../shared/data/real")  # where a checkout of this project keeps the real sequences
+
+
+def real_folder(given: Path | None = None, use: bool = True) -> Path | None:
+    """The folder of real sequences to add: ``given`` (which must be a folder), else
+    ``DEFAULT_REAL_FOLDER`` where present; None when not ``use``d or not found."""
+    if not use:
+        return None
+    if given is not None:
+        if not given.is_dir():
+            raise RetrievalError(f"{given}: not a directory")
+        return given
+    return DEFAULT_REAL_FOLDER if DEFAULT_REAL_FOLDER.is_dir() else None
 
 
 def real_objects(folder: Path, views: int, size: tuple[int, int]) -> dict[str, list[np.ndarray]]:

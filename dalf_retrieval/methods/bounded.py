@@ -15,16 +15,15 @@ from __future__ import annotations
 
 import os
 
-import cv2
 import numpy as np
 
 from dalf_model import Features
-from dalf_model.image_io import load_mask, shrink_mask
+from dalf_model.image_io import fit_to_side, load_mask, shrink_mask, to_original
 
 from .base import FeatureMethod
 
 DEFAULT_MAX_SIDE = 1600  # pixels; DALF takes about 2 s and under 1 GB at 1600 x 1200
-DEFAULT_BORDER_MARGIN = 16  # pixels; DALF's training border, measured best of 0 / 8 / 16 / 32 (README)
+DEFAULT_BORDER_MARGIN = 16  # pixels; DALF's training border, measured best of 0 / 8 / 16 / 32 (docs/how-it-works.md)
 
 
 def inside_border(mask: np.ndarray | None, size: tuple[int, int], margin: int) -> np.ndarray | None:
@@ -54,15 +53,8 @@ def bounded_features(
     at most ``max_side`` pixels on a side."""
     height, width = pixels.shape[:2]
     keep = None if mask is None else shrink_mask(load_mask(mask, (height, width)), mask_margin)
-    longer = max(height, width)
-    if not max_side or longer <= max_side:
-        return method.extract(pixels, inside_border(keep, (width, height), border_margin))
-    factor = longer / max_side
-    size = (max(1, round(width / factor)), max(1, round(height / factor)))
-    small = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
-    if keep is not None:
-        keep = cv2.resize(keep.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-    features = method.extract(small, inside_border(keep, size, border_margin))
-    scale = np.array([width / size[0], height / size[1]], np.float32)
-    keypoints = ((features.keypoints + 0.5) * scale - 0.5).astype(np.float32)
-    return Features(keypoints, features.scores, features.descriptors, (height, width))
+    small, keep, scale = fit_to_side(pixels, keep, max_side)
+    features = method.extract(small, inside_border(keep, (small.shape[1], small.shape[0]), border_margin))
+    if scale is None:
+        return features
+    return Features(to_original(features.keypoints, scale), features.scores, features.descriptors, (height, width))

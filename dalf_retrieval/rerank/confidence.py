@@ -12,7 +12,7 @@ model: how unlikely its count is for a chance pair of its size, in powers of ten
 comparable across queries, collections and shards. Real unrelated pairs are not random
 (repeated textures and print regions cluster their matches), so the line for ``confident``
 is set on measured unrelated pairs: ``CONFIDENT_SIGNIFICANCE`` keeps at most 1% of them
-confident on the hard benchmark (README, Calibrated verification).
+confident on the hard benchmark (docs/how-it-works.md).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from scipy.stats import binom, hypergeom
 
 from .verify import MIN_SHARED, NEIGHBOURS
 
-CONFIDENT_SIGNIFICANCE = 20.0  # at most 1% of unrelated shortlisted pairs on the hard benchmark reach it (README)
+CONFIDENT_SIGNIFICANCE = 20.0  # at most 1% of unrelated shortlisted pairs on the hard benchmark reach it (docs/how-it-works.md)
 MIN_CONFIDENT_VERIFIED = 10  # and never fewer verified matches than this, whatever their count's odds
 MAX_SIGNIFICANCE = 300.0  # a pair beyond float precision
 BORDER = 12  # pixels: verified matches this close to an image's border are not counted as evidence

@@ -19,7 +19,7 @@ import numpy as np
 
 from dalf_model import Features
 
-from ..bovw import l2_normalise
+from ..index.bovw import l2_normalise
 from . import Evidence, Scored, match_evidence, verified_matches
 
 MIN_VERIFIED = 20  # verified matches that make a result trusted

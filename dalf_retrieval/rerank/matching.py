@@ -6,7 +6,7 @@ from __future__ import annotations
 import faiss
 import numpy as np
 
-RATIO = 0.95  # nearest / second-nearest distance; measured best of 0.85-1.0 with the verifier (README)
+RATIO = 0.95  # nearest / second-nearest distance; measured best of 0.85-1.0 with the verifier (docs/how-it-works.md)
 
 
 def mutual_matches(a: np.ndarray, b: np.ndarray, ratio: float = RATIO) -> np.ndarray:

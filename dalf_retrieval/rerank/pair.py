@@ -11,7 +11,6 @@ import numpy as np
 from dalf_model import Features
 from dalf_model.image_io import load_image
 
-from ..engine import Hit, RetrievalEngine
 from ..methods import DEFAULT_BORDER_MARGIN, FeatureMethod, bounded_features
 from ..scan import mask_for
 from . import verified_matches
@@ -50,23 +49,3 @@ def match_pair(
     image_a, features_a = _features(method, Path(a), mask_a, border_margin)
     image_b, features_b = _features(method, Path(b), mask_b, border_margin)
     return PairMatch(image_a, image_b, features_a, features_b, verified_matches(features_a, features_b))
-
-
-def explain_hits(engine: RetrievalEngine, image: str | os.PathLike, mask: str | os.PathLike | None,
-                 hits: list[Hit], folder: str | os.PathLike) -> list[Path]:
-    """For each hit, ``<rank>_<name>.png`` in ``folder``: the query beside the hit with the
-    correspondences re-ranking verified between them. Returns the files written."""
-    from .draw import draw_matches
-
-    query = engine.query_image_features(image, mask)
-    query_pixels = load_image(image)
-    written = []
-    for hit in hits:
-        path, stored = engine.stored(hit.id)
-        pairs = verified_matches(query, stored)
-        target = Path(folder) / f"{hit.rank:02d}_{Path(hit.path).with_suffix('').as_posix().replace('/', '_')}.png"
-        query_name = Path(image).name if isinstance(image, (str, os.PathLike)) else "query"
-        draw_matches(query_pixels, load_image(path), query.keypoints[pairs[:, 0]], stored.keypoints[pairs[:, 1]], target,
-                     (query_name, f"#{hit.rank} {hit.path}"))
-        written.append(target)
-    return written

@@ -35,8 +35,9 @@ from dalf_model import Features, load_dalf
 from dalf_model.extractor import resolve_precision
 from dalf_model.weights import cache_dir
 
-from ..directory import DB_FILE, index_exists, index_state
 from ..engine import Hit, IndexConfig, RetrievalEngine
+from ..index.directory import DB_FILE, index_exists, index_state
+from ..index.rows import ImageRow
 from ..methods import DALFMethod, FeatureMethod, make_method
 from ..rerank import verified_matches
 from ..scan import IMAGE_SUFFIXES, is_mask, row_file, row_label, scan_images
@@ -289,7 +290,7 @@ class RetrievalService:
             try:
                 _, stored = engine.stored(image_id)
             except OSError:
-                raise ServiceError(404, f"{row['path']}: no stored features ('dalf-retrieve check' tells why)") from None
+                raise ServiceError(404, f"{row['path']}: no stored features (checking the index tells why)") from None
             pairs = verified_matches(query, stored)
             points = np.concatenate([query.keypoints[pairs[:, 0]], stored.keypoints[pairs[:, 1]]], axis=1)
             return {
@@ -460,7 +461,7 @@ class RetrievalService:
         return await self._write(job)
 
 
-def _described(row: dict) -> dict:
+def _described(row: ImageRow) -> dict:
     """An image row as the API shows it."""
     return {
         "id": row["id"], "path": row["path"], "absolute_path": row_file(row), "label": row_label(row),

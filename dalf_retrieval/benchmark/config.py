@@ -1,0 +1,59 @@
+"""``BenchmarkConfig``: how the benchmark indexes and queries, and the named protocols it
+reports (``engine``: the engine's defaults and query path; ``paper``: the DALF paper's 300
+words and 10,000 samples without re-ranking)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from ..errors import RetrievalError
+from ..index.bovw import ENCODINGS
+from ..methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE
+from ..rerank import DEFAULT_SHORTLIST
+from ..rerank.links import DEFAULT_LINK_CANDIDATES
+
+PAPER_VOCABULARY, PAPER_SAMPLE = 300, 10_000  # the DALF paper's retrieval protocol
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    """The settings of one benchmark run; each is the index's or the query's of the same name."""
+
+    vocab_size: int | None = None  # None: the engine's, sized to the database as the engine sizes it; else exactly this
+    sample: int | None = None  # descriptors sampled to train the vocabulary (None: the engine's)
+    top_k: int = 1024  # keypoints per image
+    seed: int = 0  # sampling and K-Means seed
+    mask_margin: int = 0  # keypoints this many pixels inside the masks (0: the paper's protocol)
+    max_side: int = DEFAULT_MAX_SIDE
+    border_margin: int = DEFAULT_BORDER_MARGIN
+    rerank: int = DEFAULT_SHORTLIST  # first-stage candidates re-scored per query (0: none)
+    query_masks: bool = True  # False: whole query photos against the masked database
+    expand: bool = False  # query expansion from verified results
+    refine: bool = True  # the second pass of whole-photo queries
+    query_keypoints: int | None = None  # keypoints per query (None: top_k, as ``query``)
+    links: int = DEFAULT_LINK_CANDIDATES  # candidates verified per database image to link it to its views
+    encodings: tuple[str, ...] = ENCODINGS  # the rows reported per method
+
+    def checked(self) -> BenchmarkConfig:
+        """This configuration, refused when it cannot run."""
+        unknown = [e for e in self.encodings if e not in ENCODINGS]
+        if unknown or not self.encodings:
+            raise RetrievalError(f"unknown encoding {unknown[0] if unknown else ''!r}; choose from {', '.join(ENCODINGS)}")
+        if self.expand and not self.rerank:
+            raise RetrievalError("query expansion uses verified results: it needs re-ranking (rerank > 0)")
+        return self
+
+
+PROTOCOLS = {  # what each named protocol fixes, whatever else is asked
+    "engine": {},
+    "paper": {"vocab_size": PAPER_VOCABULARY, "sample": PAPER_SAMPLE, "rerank": 0},
+}
+
+
+def protocol(name: str, config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
+    """``config`` under the named protocol (``PROTOCOLS``)."""
+    if name not in PROTOCOLS:
+        raise RetrievalError(f"unknown protocol {name!r}; choose one of {', '.join(PROTOCOLS)}")
+    if name == "paper" and config.expand:
+        raise RetrievalError("query expansion needs re-ranking, which the paper's protocol does not have")
+    return replace(config, **PROTOCOLS[name]).checked()

@@ -1,0 +1,332 @@
+"""The index's commands: index, query, match, info, remove, restore, list, check."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.markup import escape
+
+from dalf_model import DALFError, ImageError, MaskError
+from dalf_retrieval.errors import NoFeaturesError
+from dalf_retrieval.methods.bounded import DEFAULT_BORDER_MARGIN
+from dalf_retrieval.rerank import DEFAULT_SHORTLIST
+from dalf_retrieval.rerank.draw import MAX_LINES
+
+from .app import INDEX_DIR, WEIGHTS, app, cli_errors, console, progress_bar
+
+
+@app.command()
+@cli_errors
+def index(
+    db_dir: Path = typer.Argument(..., metavar="DB_DIR", help="Folder of images to index (recursively)."),
+    index_dir: Path = INDEX_DIR,
+    method: Optional[str] = typer.Option(None, metavar="NAME", help="Local features: dalf, sift, orb or akaze (new index: dalf)."),
+    vocab_size: Optional[int] = typer.Option(None, metavar="N", help="Visual words in the vocabulary (new index: 2000, fewer while the collection is small)."),
+    sample: Optional[int] = typer.Option(None, metavar="N", help="Descriptors sampled evenly over the images to train it (new index: 100000)."),
+    encoding: Optional[str] = typer.Option(None, metavar="NAME", help="Histogram encoding: sqrt-tfidf, tfidf or paper (new index: sqrt-tfidf)."),
+    search: Optional[str] = typer.Option(None, metavar="KIND", help="exact, compressed (IVF-PQ, for millions of images) or auto (new index: auto = compressed from 50,000 images)."),
+    precision: Optional[str] = typer.Option(None, metavar="NAME", help="DALF precision: float32, bfloat16 (fast) or auto (new index: auto = whichever measured faster on this CPU)."),
+    mask_margin: Optional[int] = typer.Option(None, metavar="PX", help="Keep keypoints this many pixels inside their mask (new index: 0)."),
+    max_side: Optional[int] = typer.Option(None, metavar="PX", help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
+    border_margin: Optional[int] = typer.Option(None, metavar="PX", help="Drop keypoints this many pixels from the image border, before the top-k cut (new index: 16; 0: keep them)."),
+    links: Optional[int] = typer.Option(None, metavar="N", help="Verify each new image against this many candidates and link it to the views it matches confidently; queries follow the links (new index: 20; 0: no links)."),
+    rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
+    prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
+    exclude: Optional[list[str]] = typer.Option(
+        None, "--exclude", metavar="PATTERN",
+        help="Leave out images matching this glob, for this run (repeatable): without '/' it matches any file or folder name "
+             "('*.tif', 'thumbs'), with '/' the path from DB_DIR ('raw/2019-*'). Indexed ones stay; 'remove' them.",
+    ),
+    include_removed: bool = typer.Option(False, "--include-removed", help="Index again the files of DB_DIR removed earlier with 'remove', which are otherwise left out."),
+    weights: Optional[Path] = WEIGHTS,
+    use_ray: bool = typer.Option(False, "--ray", help='Decode and extract on a new local Ray instance, one worker per core (needs pip install "dalf-retrieval\\[ray]").'),  # the backslash: [ray] is not rich markup
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help="Decode and extract on the Ray cluster at ADDRESS (its head's host:port, or auto); implies --ray."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Index (or update the index of) every image under DB_DIR.
+
+    Files removed with 'remove' stay out (--include-removed or 'restore' brings them back), as do those matching an --exclude pattern; the summary counts both as excluded."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    if not db_dir.is_dir():
+        raise DALFError(f"{db_dir}: not a directory")
+    on_ray = use_ray or ray_address is not None
+    if on_ray:
+        from dalf_retrieval.distributed import import_ray, index_folder_on_ray
+
+        import_ray()  # without the extra, fail before an index is created
+    start = time.perf_counter()
+    given = {"method": method, "vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
+             "precision": precision, "mask_margin": mask_margin, "max_side": max_side, "border_margin": border_margin,
+             "links": links}
+    scope = {"prune": prune, "exclude": exclude or (), "include_removed": include_removed}
+    with RetrievalEngine.open_or_create(index_dir, weights=weights, **{k: v for k, v in given.items() if v is not None}) as engine:
+        bar, update = progress_bar("indexing", quiet)
+        with bar:
+            if on_ray:
+                report = index_folder_on_ray(engine, db_dir, ray_address, progress=update, **scope)
+            else:
+                report = engine.index_folder(db_dir, progress=update, **scope)
+        if rebuild_vocab:
+            engine.rebuild_vocabulary()
+    seconds = time.perf_counter() - start
+    for key, reason in report.skipped.items():
+        console.print(f"[yellow]skipped[/yellow] {escape(key)}: {escape(reason)}", highlight=False)
+    excluded = f", {len(report.excluded)} excluded" if report.excluded else ""
+    typer.echo(
+        f"{len(report.added)} indexed, {len(report.unchanged)} unchanged, {len(report.skipped)} skipped, "
+        f"{len(report.removed)} gone from disk{excluded} in {seconds:.1f} s -> {index_dir}"
+    )
+
+
+def _queries(arguments: list[Path]) -> list[tuple[Path, str | None]]:
+    """The query files the arguments name, each with why it cannot be queried (None: it
+    can): a file as given, a folder's images as indexing finds them (masks left out)."""
+    from dalf_retrieval.scan import scan_images
+
+    queries: list[tuple[Path, str | None]] = []
+    for argument in arguments:
+        if argument.is_dir():
+            found = [(argument / entry.key, None) for entry in scan_images(argument)]
+            queries += found or [(argument, "no images in this folder")]
+        else:
+            queries.append((argument, None if argument.is_file() else "no such file"))
+    return queries
+
+
+def _hit_json(hit) -> dict:
+    return {"rank": hit.rank, "id": hit.id, "score": round(hit.score, 6), "verified": hit.verified,
+            "significance": hit.significance, "confident": hit.confident,
+            "path": hit.path, "absolute_path": hit.absolute_path, "label": hit.label}
+
+
+@app.command()
+@cli_errors
+def query(
+    images: list[Path] = typer.Argument(..., metavar="IMAGE", help="Query images, or folders searched recursively for them (*.mask.png files are masks, not queries)."),
+    k: int = typer.Option(20, "-k", metavar="N", help="How many results per query."),
+    mask: Optional[Path] = typer.Option(None, metavar="PATH", help="Object mask of the query image (one query only; otherwise the <stem>.mask.png beside each is used)."),
+    index_dir: Path = INDEX_DIR,
+    rerank: int = typer.Option(DEFAULT_SHORTLIST, metavar="N", help="Re-score this many first-stage candidates by verified local matches (0: the paper's plain BoVW ranking)."),
+    expand: bool = typer.Option(False, "--expand", help="Query expansion from verified results: a second search with the best verified hits added to the query (slower, finds more views)."),
+    exclude_self: bool = typer.Option(False, "--exclude-self", help="Leave each query's own image out of its results: the same file, or a byte-identical copy, indexed; still K results."),
+    explain: Optional[Path] = typer.Option(None, metavar="DIR", help="Write a picture of the verified matches with each hit into this folder (a subfolder per query when there are several)."),
+    refine: bool = typer.Option(True, "--refine/--no-refine", help="Query a photo without a mask a second time: the region its confident best hit's matches cover, else the photo enlarged (finds more views of a small object)."),
+    confident_only: bool = typer.Option(False, "--confident-only", help="Show only confident hits: verified matches beyond what unrelated images reach."),
+    weights: Optional[Path] = WEIGHTS,
+    as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "hits": [...]}, or {"query": IMAGE, "error": why}.'),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown on stderr for several queries)."),
+) -> None:
+    """The K indexed images most similar to each IMAGE, the model loaded once.
+
+    A query that fails (unreadable, no keypoints) is reported, on stderr and as an error line with --json, and the others go on; the exit code is then 1."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    if k <= 0:
+        raise DALFError(f"-k must be positive, got {k}")
+    if rerank < 0:
+        raise DALFError(f"--rerank must be >= 0, got {rerank}")
+    if expand and rerank == 0:
+        raise DALFError("--expand needs re-ranking; drop --rerank 0")
+    if confident_only and rerank == 0:
+        raise DALFError("--confident-only needs re-ranking, which finds the verified matches; drop --rerank 0")
+    queries = _queries(images)
+    several = len(queries) > 1 or any(image.is_dir() for image in images)
+    if mask is not None and several:
+        raise DALFError("--mask goes with one query image; with several, each uses the <stem>.mask.png beside it")
+    failed = 0
+    bar, update = progress_bar("querying", quiet or len(queries) < 2)
+    with RetrievalEngine.open(index_dir, weights=weights) as engine, bar:
+        for done, (image, problem) in enumerate(queries, 1):
+            message = None if problem is None else f"{image}: {problem}"
+            try:
+                if message is None:
+                    exclude = engine.identical(image) if exclude_self else ()
+                    result = engine.search(image, k=k, mask=mask, rerank=rerank, expand=expand, exclude=exclude, refine=refine)
+                    hits = result.hits
+                    if confident_only:
+                        hits = [h for h in hits if h.confident]
+            except (ImageError, MaskError, NoFeaturesError) as err:  # this query's own: the others go on
+                message = str(err) if str(err).startswith(f"{image}: ") else f"{image}: {err}"
+            if message is not None:
+                failed += 1
+                console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
+                if as_json:
+                    typer.echo(json.dumps({"query": str(image), "error": message.removeprefix(f"{image}: ")}))
+            else:
+                _print_hits(engine, image, result, hits, explain, as_json, several, first=done == 1)
+            update(done, len(queries), str(image))
+    if failed:
+        if several:
+            console.print(f"{failed} of {len(queries)} queries failed", highlight=False)
+        raise typer.Exit(1)
+
+
+def _print_hits(engine, image: Path, result, hits: list, explain: Optional[Path], as_json: bool, several: bool, first: bool) -> None:
+    """One query's results: a JSON line, or a text line per hit (under a header when there
+    are several queries); with ``explain``, the match pictures of ``result`` (a subfolder per query)."""
+    if explain is not None:
+        from dalf_model.image_io import load_image
+        from dalf_retrieval.explain import explain_hits
+
+        folder = explain / image.with_suffix("").as_posix().strip("/").replace("/", "_") if several else explain
+        written = explain_hits(result, load_image(image), image.name, hits, engine.stored, folder)
+        console.print(f"{len(written)} match picture{'' if len(written) == 1 else 's'} -> {folder}", highlight=False)
+    if as_json:
+        typer.echo(json.dumps({"query": str(image), "hits": [_hit_json(h) for h in hits]}))
+        return
+    if several:
+        typer.echo(("" if first else "\n") + f"==> {image} <==")
+    reranked = any(h.verified is not None for h in hits)
+    if reranked and not any(h.confident for h in hits):
+        typer.echo("no confident match: nothing indexed shares more verified matches with this image than unrelated images do"
+                   + ("; the closest:" if hits else ""))
+    if hits:
+        typer.echo(f"{'rank':>4}  {'score':>9}" + (f"  {'verified':>8}  {'sig':>6}  {'hit':<9}" if reranked else "") + "  path  [label]")
+    for h in hits:
+        verified = "" if h.verified is None else (
+            f"  {h.verified:>8}  {h.significance:>6.1f}  {'confident' if h.confident else 'weak':<9}"
+        )
+        typer.echo(f"{h.rank:>4}  {h.score:>9.4f}{verified}  {h.path}  [{h.label}]")
+
+
+@app.command()
+@cli_errors
+def match(
+    image_a: Path = typer.Argument(..., metavar="IMAGE_A", help="First image."),
+    image_b: Path = typer.Argument(..., metavar="IMAGE_B", help="Second image."),
+    out: Optional[Path] = typer.Option(None, metavar="PATH", help="Write the two images side by side with the verified matches (PNG)."),
+    method: str = typer.Option("dalf", metavar="NAME", help="Local features: dalf, dalf-fast, sift, orb or akaze."),
+    mask_a: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the first image (default: <stem>.mask.png beside it)."),
+    mask_b: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the second image (default: <stem>.mask.png beside it)."),
+    border_margin: int = typer.Option(DEFAULT_BORDER_MARGIN, metavar="PX", help="Drop keypoints this many pixels from the image border, as new indexes do (0: keep them)."),
+    lines: int = typer.Option(MAX_LINES, metavar="N", help="With --out: lines drawn, evenly spread over the matches (0: all; every match is marked)."),
+    weights: Optional[Path] = WEIGHTS,
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+) -> None:
+    """The verified correspondences between two images, as re-ranking counts them."""
+    from dalf_retrieval.methods import make_method
+    from dalf_retrieval.rerank.draw import draw_matches
+    from dalf_retrieval.rerank.pair import match_pair
+
+    if lines < 0:
+        raise DALFError(f"--lines must be >= 0, got {lines}")
+    result = match_pair(make_method(method, weights=weights), image_a, image_b, mask_a, mask_b, border_margin)
+    if out is not None:
+        draw_matches(result.image_a, result.image_b, *result.points, out, (image_a.name, image_b.name), lines)
+    summary = {"a": str(image_a), "b": str(image_b), "keypoints_a": len(result.features_a),
+               "keypoints_b": len(result.features_b), "verified": len(result.pairs)}
+    if out is not None:
+        summary["out"] = str(out)
+    if as_json:
+        typer.echo(json.dumps(summary))
+    else:
+        typer.echo(f"{len(result.pairs)} verified matches ({len(result.features_a)} and {len(result.features_b)} keypoints)"
+                   + (f" -> {out}" if out else ""))
+
+
+@app.command()
+@cli_errors
+def info(index_dir: Path = INDEX_DIR, as_json: bool = typer.Option(False, "--json", help="Machine-readable output: numbers as numbers.")) -> None:
+    """What is in an index: images, labels, files removed, vocabulary, encoding, sizes."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    with RetrievalEngine.open(index_dir) as engine:
+        summary = engine.summary()
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    for key, value in summary.items():
+        typer.echo(f"{key:<26} {'none yet' if value is None else value}")
+
+
+@app.command()
+@cli_errors
+def remove(paths: list[str] = typer.Argument(..., metavar="IMAGE", help="Image files (or their indexed keys) to forget."), index_dir: Path = INDEX_DIR) -> None:
+    """Remove images from the index; other images keep their ids.
+
+    The removal sticks: it is recorded in the index, and 'index' of their folder leaves them out until 'restore IMAGE...' or 'index --include-removed' brings them back ('list --removed' shows them)."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    with RetrievalEngine.open(index_dir, read_only=False) as engine:
+        removed = engine.remove(paths)
+    typer.echo(f"{len(removed)} removed (kept out of later runs of 'index'; 'restore' brings them back)")
+
+
+@app.command()
+@cli_errors
+def restore(
+    paths: list[str] = typer.Argument(..., metavar="IMAGE", help="Files removed earlier (paths, or their indexed keys) to index again."),
+    index_dir: Path = INDEX_DIR,
+    weights: Optional[Path] = WEIGHTS,
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Undo 'remove': index the files again, and let 'index' of their folder keep them."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    bar, update = progress_bar("restoring", quiet)
+    with RetrievalEngine.open(index_dir, read_only=False, weights=weights) as engine, bar:
+        report = engine.restore(paths, progress=update)
+    for key, reason in report.skipped.items():
+        console.print(f"[yellow]skipped[/yellow] {escape(key)}: {escape(reason)}", highlight=False)
+    typer.echo(f"{len(report.added)} restored, {len(report.unchanged)} unchanged, {len(report.skipped)} skipped")
+
+
+@app.command("list")
+@cli_errors
+def list_images(
+    index_dir: Path = INDEX_DIR,
+    removed: bool = typer.Option(False, "--removed", help="List the files removed with 'remove' instead, which 'index' leaves out."),
+    as_json: bool = typer.Option(False, "--json", help="JSON Lines: one object per image."),
+) -> None:
+    """What is indexed: one line per image, by id.
+
+    Text: id, keypoints, when indexed (UTC), path in its collection and label. --json: one object per line with the absolute path and the size too. Rows are read page by page, so an index of any size lists in little memory."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    out = sys.stdout  # written to as is, buffered: millions of lines, one flush per buffer
+    with RetrievalEngine.open(index_dir) as engine:
+        if removed:
+            lines = ((json.dumps(vars(r)) if as_json else f"{r.removed_at}  {r.absolute_path}") for r in engine.removed())
+        else:
+            lines = (json.dumps(vars(i)) if as_json else f"{i.id:>7}  {i.keypoints:>5}  {i.indexed_at or '-':<25}  {i.path}  [{i.label}]"
+                     for i in engine.images())
+        for line in lines:
+            out.write(line + "\n")
+    out.flush()  # here, where a reader gone away (| head) is still a quiet exit
+
+
+
+@app.command()
+@cli_errors
+def check(
+    index_dir: Path = INDEX_DIR,
+    repair: bool = typer.Option(False, "--repair", help="Rebuild what is derived (features of unchanged files, vocabulary, histograms, vectors) and delete orphan files; a row whose file is gone is removed and named."),
+    weights: Optional[Path] = typer.Option(None, "--weights", metavar="PATH", help="DALF checkpoint to re-extract with under --repair (default: $DALF_WEIGHTS, the cache, a checked download)."),
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+) -> None:
+    """Verify an index: database integrity, stored features, vocabulary, histograms, vectors, orphan files."""
+    from dalf_retrieval.check import check_index
+    from dalf_retrieval.engine import RetrievalEngine
+
+    engine = RetrievalEngine.open(index_dir, read_only=not repair, weights=weights)
+    try:
+        findings = check_index(engine, repair=repair)
+        after = check_index(engine) if repair else findings
+    finally:
+        engine.close()
+    if as_json:
+        typer.echo(json.dumps([{"check": f.check, "ok": f.ok, "detail": f.detail, "repaired": f.repaired} for f in findings]))
+    else:
+        for f in findings:
+            status = "ok" if f.ok else ("repaired" if f.repaired else "PROBLEM")
+            typer.echo(f"{f.check:<11} {status:<9} {f.detail}")
+            for action in f.repaired:
+                typer.echo(f"{'':<21} {action}")
+    if not all(f.ok for f in after):
+        raise typer.Exit(1)

@@ -1,0 +1,25 @@
+"""What an index holds, as ``dalf-retrieve info`` and the service's ``/index`` show it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .config import NUMERIC_INFO
+from .index.store import Store
+from .index.vocabulary import Quantiser
+
+
+def summary(directory: Path, store: Store, quantiser: Quantiser | None) -> dict:
+    """Counts, sizes and the stored description, numbers as numbers (``NUMERIC_INFO``)."""
+    size = sum(f.stat().st_size for f in directory.rglob("*") if f.is_file())
+    info = store.info()
+    return {
+        "directory": str(directory),
+        **store.counts(),
+        "removed": len(store.exclusions()),
+        "skipped": len(store.skipped()),
+        "vocabulary": quantiser.size if quantiser else None,
+        "link_pairs": store.link_count(),
+        "disk_bytes": size,
+        **{k: int(v) if k in NUMERIC_INFO else v for k, v in info.items() if k not in ("generation", "vectors_generation")},
+    }

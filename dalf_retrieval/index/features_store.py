@@ -1,0 +1,225 @@
+"""Per-image local features, keyed by the image's content hash (identical files share one
+entry), in one SQLite database beside the index's: ``features.sqlite``, one row per sha256
+holding one blob (``encode_features``). Millions of images make one file, not millions, and
+a shortlist's features are as many indexed lookups.
+
+The database is WAL, so readers (queries, other processes) read while the one writer writes;
+each ``save_many`` is one transaction. ``synchronous = FULL``: a commit is fsynced before it
+returns. NORMAL would already survive a killed process (a commit is in the WAL the moment it
+returns) and keep the file consistent on power loss, but could then lose the last commits,
+while ``index.sqlite`` may have kept image rows committed after them: with FULL, the engine's
+order (features first, then the image rows) holds across both files whatever stops the
+machine. It costs one fsync per batch of images the engine commits together.
+``auto_vacuum = INCREMENTAL`` and an incremental vacuum after each removal hand freed pages
+back to the file system (the file shrinks at the next checkpoint), instead of leaving them
+on a free list.
+
+Indexes of format 1 and 2 stored ``features/<sha[:2]>/<sha256>.npz`` files (format 1 with
+float32 descriptors). They are read where no row exists and deleted with their row; nothing
+is migrated.
+"""
+
+from __future__ import annotations
+
+import errno
+import sqlite3
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from dalf_model import Features
+
+from ..atomic import write_atomically
+from ..errors import DamagedIndexError, RetrievalError
+from . import guarded_sqlite
+from .directory import FEATURES_DB, FEATURES_DIR
+from .rows import ImageRow
+from .store import connect_read_only
+
+MAGIC, LAYOUT = b"DRFT", 1
+HEADER = struct.Struct("<4sBcHI")  # magic, layout, descriptor tag, descriptor size, keypoints
+FLOAT16, BITS = b"e", b"?"  # half floats; 0/1 descriptors (ORB, AKAZE) as packed bits, exactly
+WAL_LIMIT = 64 << 20  # bytes a WAL grown while readers held checkpoints back is cut back to
+
+
+def encode_features(keypoints: np.ndarray, scores: np.ndarray, descriptors: np.ndarray) -> bytes:
+    """One image's blob: the header, then keypoints (N x 2 float32, little-endian), scores
+    (N float32), descriptors (N x D: float16, or bits when every value is 0 or 1)."""
+    count, size = descriptors.shape
+    if keypoints.shape != (count, 2) or scores.shape != (count,):
+        raise ValueError(f"keypoints {keypoints.shape}, scores {scores.shape} and descriptors {descriptors.shape} disagree")
+    binary = bool(np.isin(descriptors, (0, 1)).all())
+    packed = np.packbits(descriptors.astype(np.uint8), axis=1) if binary else descriptors.astype("<f2")
+    return b"".join([
+        HEADER.pack(MAGIC, LAYOUT, BITS if binary else FLOAT16, size, count),
+        keypoints.astype("<f4").tobytes(), scores.astype("<f4").tobytes(), packed.tobytes(),
+    ])
+
+
+def decode_features(blob: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(keypoints, scores, float32 descriptors) of a blob; ValueError for one that is not."""
+    if not isinstance(blob, bytes) or len(blob) < HEADER.size:
+        raise ValueError(f"a {type(blob).__name__} of length {len(blob)}, not a blob with its header")
+    magic, layout, tag, size, count = HEADER.unpack_from(blob)
+    if magic != MAGIC or layout != LAYOUT or tag not in (FLOAT16, BITS):
+        raise ValueError(f"not a features blob of layout {LAYOUT} (header {blob[:HEADER.size].hex()})")
+    row = (size + 7) // 8 if tag == BITS else 2 * size
+    if len(blob) != HEADER.size + count * (12 + row):
+        raise ValueError(f"{len(blob)} bytes, the header promises {HEADER.size + count * (12 + row)}")
+    keypoints = np.frombuffer(blob, "<f4", 2 * count, HEADER.size).reshape(count, 2).astype(np.float32)
+    scores = np.frombuffer(blob, "<f4", count, HEADER.size + 8 * count).astype(np.float32)
+    data = np.frombuffer(blob, np.uint8, count * row, HEADER.size + 12 * count).reshape(count, row)
+    if tag == BITS:
+        descriptors = np.unpackbits(data, axis=1, count=size).astype(np.float32)
+    else:
+        descriptors = data.view("<f2").astype(np.float32)
+    return keypoints, scores, descriptors
+
+
+def _create(path: Path) -> None:
+    """An empty features database at ``path`` (auto_vacuum can only be chosen before the first table)."""
+    db = sqlite3.connect(path)
+    try:
+        db.execute("pragma auto_vacuum = incremental")
+        db.execute("pragma journal_mode = wal")
+        db.execute("create table features (id integer primary key, sha256 text not null unique, data blob not null)")
+    finally:
+        db.close()
+
+
+class FeatureStore:
+    """The stored features of the index in ``directory``; ``read_only`` never writes."""
+
+    def __init__(self, directory: Path, read_only: bool = False) -> None:
+        self.database = directory / FEATURES_DB
+        self.legacy_folder = directory / FEATURES_DIR
+        self.read_only = read_only
+        self._db: sqlite3.Connection | None = None
+
+    def legacy_path(self, sha256: str) -> Path:
+        """Where an index of format 1 or 2 kept an image's features."""
+        return self.legacy_folder / sha256[:2] / f"{sha256}.npz"
+
+    def _connection(self, create: bool = False) -> sqlite3.Connection | None:
+        """The database, opened on first use; None while it does not exist (an older index
+        no writer has stored features in yet). ``create`` makes it, complete, under a
+        temporary name first, so that no reader ever sees a half-made one."""
+        if self._db is None:
+            if not self.database.exists():
+                if not create:
+                    return None
+                for stale in ("-wal", "-shm"):  # of a database deleted behind the index's back: never replayed onto this one
+                    self.database.with_name(self.database.name + stale).unlink(missing_ok=True)
+                try:
+                    write_atomically(self.database, _create)
+                except sqlite3.DatabaseError as err:  # a full disk, as below
+                    raise self._open_error(err) from None
+            try:
+                db = connect_read_only(self.database) if self.read_only else guarded_sqlite.connect(self.database)
+                if not self.read_only:
+                    db.execute("pragma synchronous = full")  # why: the module's docstring
+                    db.execute(f"pragma journal_size_limit = {WAL_LIMIT}")
+                db.execute("select 1 from features limit 1").fetchall()
+            except sqlite3.DatabaseError as err:
+                raise self._open_error(err) from None
+            self._db = db
+        return self._db
+
+    def _open_error(self, err: sqlite3.DatabaseError) -> Exception:
+        """Why the database did not open: no room, damage, or the file system's refusal. On a
+        full disk SQLite cannot size the WAL's shared-memory file and says "disk I/O error"."""
+        if getattr(err, "sqlite_errorname", None) == "SQLITE_IOERR_SHMSIZE":  # Python >= 3.11
+            return OSError(errno.ENOSPC, f"{self.database}: no room for its shared-memory file ({err})")
+        if isinstance(err, sqlite3.OperationalError) and "no such table" not in str(err):
+            return RetrievalError(f"{self.database}: cannot open the features database ({err})")
+        return DamagedIndexError(f"{self.database}: damaged or not a features database ({err})")
+
+    def save(self, sha256: str, features: Features) -> Features:
+        """``save_many`` of one image."""
+        return self.save_many([(sha256, features)])[0]
+
+    def save_many(self, items: list[tuple[str, Features]]) -> list[Features]:
+        """Store each (sha256, features), replacing any stored for that sha256, in one
+        transaction committed when it returns; returns the features as stored (descriptors
+        rounded to float16), so what the caller quantises is what later reads give back."""
+        blobs = [(sha256, encode_features(f.keypoints, f.scores, f.descriptors)) for sha256, f in items]
+        db = self._connection(create=True)
+        with db:
+            db.executemany(
+                "insert into features (sha256, data) values (?, ?) on conflict (sha256) do update set data = excluded.data",
+                blobs,
+            )
+        return [Features(*decode_features(blob), f.image_size) for (_, blob), (_, f) in zip(blobs, items)]
+
+    def _read(self, sha256: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keypoints, scores, float32 descriptors) of an image: its row, else its legacy
+        file; FileNotFoundError when neither exists (never stored, or removed meanwhile)."""
+        db = self._connection()
+        rows = db.execute("select data from features where sha256 = ?", (sha256,)).fetchall() if db else []
+        if rows:
+            try:
+                return decode_features(rows[0][0])
+            except ValueError as err:
+                raise ValueError(f"{self.database}: the features of {sha256} are damaged: {err}") from None
+        try:
+            with np.load(self.legacy_path(sha256)) as stored:
+                return stored["keypoints"], stored["scores"], stored["descriptors"].astype(np.float32)
+        except FileNotFoundError:
+            raise FileNotFoundError(errno.ENOENT, f"{self.database}: no features stored for {sha256}") from None
+
+    def load(self, sha256: str, image_size: tuple[int, int]) -> Features:
+        """The stored features of an image whose pixels were ``image_size`` (height, width)."""
+        return Features(*self._read(sha256), image_size)
+
+    def of_row(self, row: ImageRow) -> Features:
+        """The stored features of an indexed image's row (OSError: they are lost)."""
+        return self.load(row["sha256"], (row["height"], row["width"]))
+
+    def of_row_or_empty(self, row: ImageRow) -> Features:
+        """The same, or none when they are gone (removed by a writer since)."""
+        try:
+            return self.of_row(row)
+        except OSError:
+            return Features.empty((row["height"], row["width"]))
+
+    def descriptors(self, sha256: str) -> np.ndarray:
+        """An image's stored descriptors as float32."""
+        return self._read(sha256)[2]
+
+    def remove(self, sha256: str) -> None:
+        """Delete an image's features (row and legacy file) and give the space back."""
+        db = self._connection()
+        if db is not None:
+            with db:
+                db.execute("delete from features where sha256 = ?", (sha256,))
+                (free,) = db.execute("pragma freelist_count").fetchone()
+                for _ in range(free):  # Python's sqlite3 runs the pragma one page per call
+                    db.execute("pragma incremental_vacuum(1)")
+        self.legacy_path(sha256).unlink(missing_ok=True)
+
+    def unused(self, used: set[str]) -> tuple[list[str], list[Path]]:
+        """What no image in ``used`` (sha256s) needs: the sha256s of the other rows, and the
+        files under ``features/`` other than the legacy files of used images without a row
+        (other images', temporary files of writes cut short, files a row has replaced)."""
+        db = self._connection()
+        stored = {sha for (sha,) in db.execute("select sha256 from features")} if db else set()
+        needed = {self.legacy_path(sha) for sha in used - stored}
+        files = [p for p in self.legacy_folder.rglob("*") if p.is_file() and p not in needed] if self.legacy_folder.is_dir() else []
+        return sorted(stored - used), sorted(files)
+
+    def integrity(self) -> list[str]:
+        """SQLite's integrity check of the database: ["ok"] when sound (or not made yet)."""
+        try:
+            db = self._connection()
+        except (OSError, RetrievalError) as err:
+            return [str(err)]
+        try:
+            return [line for (line,) in db.execute("pragma integrity_check")] if db else ["ok"]
+        except guarded_sqlite.DamagedDatabaseError as err:
+            return [err.reason]
+
+    def close(self) -> None:
+        if self._db is not None:
+            self._db.close()
+            self._db = None

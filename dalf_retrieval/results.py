@@ -1,0 +1,80 @@
+"""What the engine's operations return: small frozen records, no behaviour."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .scan import ImageEntry
+
+Progress = Callable[[int, int, str], None]  # (done, total, what): long operations report through it
+
+
+@dataclass
+class AddReport:
+    """What one ``add`` / ``index_folder`` call did."""
+
+    added: list[str]
+    unchanged: list[str]
+    skipped: dict[str, str]  # key -> reason
+    removed: list[str]
+    excluded: list[str] = field(default_factory=list)  # left out: removed earlier (``remove``), or matching a pattern
+
+    @classmethod
+    def empty(cls) -> AddReport:
+        return cls([], [], {}, [])
+
+    def extend(self, other: AddReport) -> None:
+        """Add what another part of the same update did (added, unchanged, skipped)."""
+        self.added += other.added
+        self.unchanged += other.unchanged
+        self.skipped.update(other.skipped)
+
+
+@dataclass(frozen=True)
+class FolderScan:
+    """What an update of a folder looks at (``RetrievalEngine.scan_folder``)."""
+
+    root: Path  # absolute
+    entries: list[ImageEntry]  # the images to index
+    present: set[str]  # the keys of every image there, left out or not: pruning keeps their rows
+    excluded: list[str]  # the keys left out
+
+
+@dataclass(frozen=True)
+class IndexedImage:
+    """One indexed image, as ``dalf-retrieve list`` shows it."""
+
+    id: int
+    path: str  # the key: relative to its collection root
+    absolute_path: str
+    label: str
+    keypoints: int
+    width: int
+    height: int
+    indexed_at: str | None  # ISO 8601, UTC
+
+
+@dataclass(frozen=True)
+class RemovedImage:
+    """A file removed on purpose, which indexing its folder leaves out."""
+
+    path: str
+    absolute_path: str
+    removed_at: str
+
+
+@dataclass(frozen=True)
+class Hit:
+    """One query result."""
+
+    id: int
+    path: str
+    label: str
+    score: float  # first-stage cosine; when re-ranked, plus the verified matches
+    rank: int = 0
+    verified: int | None = None  # verified local matches with the query (None: not re-ranked)
+    absolute_path: str = ""  # the indexed file: its collection root joined with ``path``
+    significance: float | None = None  # -log10 of the verified count's chance level (``rerank.confidence``)
+    confident: bool | None = None  # beyond what unrelated images reach (None: not re-ranked)

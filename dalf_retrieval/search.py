@@ -1,0 +1,216 @@
+"""``Search``: the query path after extraction, as one function of the index's parts.
+
+first stage (``FirstStage.search``) -> shortlist re-ranked by verified matches (``rerank``)
+-> query expansion (``rerank.expansion``, optional) -> the views linked to confident hits
+(``rerank.links``) -> for a whole photo, a second pass on the region of the confident best
+hit or on the photo enlarged (``rerank.region``) -> a ``QueryResult``: the hits, and what
+matching found for each, which ``explain.explain_hits`` draws without matching again."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Collection
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dalf_model import Features
+from dalf_model.image_io import load_image
+
+from .errors import NoFeaturesError, RetrievalError
+from .index.first_stage import FirstStage
+from .index.rows import ImageRow
+from .index.store import Store
+from .rerank import Evidence, Scored, match_evidence
+from .rerank import expansion
+from .rerank import links as view_links
+from .rerank import region as object_region
+from .rerank import rerank as shortlist_rerank
+from .results import Hit
+from .scan import mask_for, row_file, row_label
+
+Extract = Callable[[np.ndarray, object, int], Features]  # (pixels, mask, top_k) -> the index's features of an image
+
+
+@dataclass(frozen=True)
+class QueryRequest:
+    """What a query asks for, checked by the engine before any work."""
+
+    k: int
+    rerank: int
+    expand: bool
+    exclude: frozenset[int]
+    top_k: int  # keypoints the query's extractions keep (the second pass's too)
+
+    @classmethod
+    def checked(cls, k: int, rerank: int, expand: bool, exclude: Collection[int], top_k: int) -> QueryRequest:
+        """A request, refused with the setting to change when it cannot be answered."""
+        if k <= 0:
+            raise RetrievalError(f"k must be positive, got {k}")
+        if rerank < 0:
+            raise RetrievalError(f"rerank must be >= 0, got {rerank}")
+        if expand and rerank == 0:
+            raise RetrievalError("query expansion uses verified results: it needs re-ranking (rerank > 0)")
+        if top_k < 1:
+            raise RetrievalError(f"a query needs at least one keypoint, got {top_k}")
+        return cls(k, rerank, expand, frozenset(exclude), top_k)
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """A query's ranking: (id, score) best first, what re-ranking found per candidate and
+    the query features it was found with (the second pass's differ), and the rows read."""
+
+    found: list[tuple[int, float]]
+    evidence: dict[int, Evidence]
+    query_side: dict[int, Features]
+    rows: dict[int, ImageRow]
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    """A query's hits and, per re-ranked hit, its verified correspondences: (query point,
+    stored keypoint row) pairs, as ``matches_of`` gives them."""
+
+    hits: list[Hit]
+    features: Features  # the query's first extraction
+    evidence: dict[int, Evidence]
+    query_side: dict[int, Features]
+
+    def matches_of(self, hit: Hit, stored: Features) -> tuple[np.ndarray, np.ndarray]:
+        """K x 2 pixel (x, y) of the verified matches in the query and in the hit (whose
+        stored features are ``stored``); verified now for a hit that was not re-ranked."""
+        seen, side = self.evidence.get(hit.id), self.query_side.get(hit.id, self.features)
+        pairs = (seen if seen is not None else match_evidence(self.features, stored)).pairs
+        return side.keypoints[pairs[:, 0]], stored.keypoints[pairs[:, 1]]
+
+
+def query_input(
+    image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None,
+) -> tuple[np.ndarray, str | os.PathLike | np.ndarray | None]:
+    """A query's pixels and mask: the one given, else the ``<stem>.mask.png`` beside a query file."""
+    if mask is None and isinstance(image, (str, os.PathLike)):
+        mask = mask_for(Path(image))
+    return load_image(image), mask
+
+
+class Search:
+    """Queries over one index's first stage, stored features and links."""
+
+    def __init__(
+        self, store: Store, first_stage: FirstStage, load: Callable[[ImageRow], Features], extract: Extract,
+        links: bool, max_side: int, method: str,
+    ):
+        self.store, self.first_stage, self.load, self.extract = store, first_stage, load, extract
+        self.links, self.max_side, self.method = links, max_side, method
+
+    def run(self, features: Features, request: QueryRequest, name: str = "", refine_from: np.ndarray | None = None) -> QueryResult:
+        """First stage, re-ranking (and expansion, links), the second pass of a whole photo
+        given as ``refine_from`` (its pixels); ``name`` prefixes the no-features error."""
+        ranking = self.ranked(features, request, name)
+        if refine_from is not None and request.rerank:
+            ranking = self.refined(refine_from, features, ranking, request)
+        return QueryResult(self.hits(ranking, request.k), features, ranking.evidence, ranking.query_side)
+
+    def ranked(self, features: Features, request: QueryRequest, name: str = "") -> Ranking:
+        """One pass: the first stage's candidates, the first ``rerank`` re-scored."""
+        if len(features) == 0:
+            raise NoFeaturesError(f"{name}no {self.method.upper()} keypoints found (inside the mask); cannot query")
+        vector = self.first_stage.encode_query(features.descriptors)
+        rows: dict[int, ImageRow] = {}
+        found = self.first_stage.search(vector, max(request.k, request.rerank), rows, request.exclude)
+        evidence: dict[int, Evidence] = {}
+        if request.rerank:
+            def load(image_id: int) -> Features:
+                return self.load(rows[image_id])
+
+            head = shortlist_rerank(features, found[: request.rerank], load)
+            evidence = {s.id: s.evidence for s in head}
+            anchors = expansion.trusted(head) if request.expand else []
+            if anchors:
+                head = self._expanded(features, vector, anchors, head, evidence, rows, request, load)
+            if self.links:
+                head = self._linked(features, vector, head, evidence, rows, load, request.exclude)
+            found = [(s.id, s.score) for s in head] + [f for f in found[request.rerank :] if f[0] not in evidence]
+        return Ranking(found, evidence, dict.fromkeys(evidence, features), rows)
+
+    def refined(self, pixels: np.ndarray, features: Features, first: Ranking, request: QueryRequest) -> Ranking:
+        """The second pass of a whole-photo query (``rerank.region``), merged with the first:
+        each image keeps its better score and the evidence with more verified matches. It
+        extracts the region of the confident best hit's matches, or with no confident best
+        hit the whole photo enlarged (nothing when it cannot be enlarged: it is at
+        ``max_side`` already)."""
+        best = first.evidence.get(first.found[0][0]) if first.found else None
+        whole = object_region.whole_photo(features.image_size)
+        if best is not None and best.confident:
+            region = object_region.verified_region(features.keypoints[best.pairs[:, 0]], features.image_size)
+        else:
+            region = whole
+        if region is None:
+            return first
+        crop, factor = object_region.region_pixels(pixels, region, self.max_side)
+        if factor == 1.0 and region == whole:
+            return first  # the first pass again
+        inside = self.extract(crop, None, request.top_k)
+        if len(inside) == 0:
+            return first
+        second = self.ranked(object_region.to_image(inside, region, factor, features.image_size), request)
+        scores = dict(first.found)
+        for image_id, score in second.found:
+            scores[image_id] = max(score, scores.get(image_id, score))
+        evidence, sides = dict(first.evidence), dict(first.query_side)
+        for image_id, seen in second.evidence.items():
+            if image_id not in evidence or seen.verified > evidence[image_id].verified:
+                evidence[image_id], sides[image_id] = seen, second.query_side[image_id]
+        found = sorted(scores.items(), key=lambda f: -f[1])
+        return Ranking(found, evidence, sides, {**first.rows, **second.rows})
+
+    @staticmethod
+    def hits(ranking: Ranking, k: int) -> list[Hit]:
+        """The first ``k`` of a ranking as hits."""
+        rows, evidence = ranking.rows, ranking.evidence
+        hits = []
+        for rank, (i, score) in enumerate(ranking.found[:k], 1):
+            seen = evidence.get(i)
+            hits.append(Hit(
+                i, rows[i]["path"], row_label(rows[i]), score, rank, None if seen is None else seen.verified, row_file(rows[i]),
+                None if seen is None else round(seen.significance, 3), None if seen is None else seen.confident,
+            ))
+        return hits
+
+    def _expanded(
+        self, features: Features, vector: np.ndarray, anchors: list[int], head: list[Scored], evidence: dict[int, Evidence],
+        rows: dict[int, ImageRow], request: QueryRequest, load: Callable[[int], Features],
+    ) -> list[Scored]:
+        """Query expansion (``rerank.expansion``): search again with the trusted ``anchors``
+        added to the query ``vector``, shortlist up to ``rerank`` new candidates, and re-score
+        them with the first shortlist ``head``. ``evidence`` and ``rows`` gain the new ones."""
+        expanded = expansion.expanded_vector(vector, self.first_stage.exact_vectors(anchors, rows))
+        shortlisted = [s.id for s in head]
+        more = self.first_stage.search(expanded, request.rerank + len(shortlisted), rows, request.exclude)
+        new = [f for f in more if f[0] not in evidence][: request.rerank]
+        candidates = dict(zip(shortlisted, (float(s) for s in self.first_stage.exact_vectors(shortlisted, rows) @ expanded[0])))
+        candidates.update(new)
+        return expansion.rescore(features, list(candidates.items()), evidence, anchors[0], load)
+
+    def _linked(
+        self, features: Features, vector: np.ndarray, head: list[Scored], evidence: dict[int, Evidence],
+        rows: dict[int, ImageRow], load: Callable[[int], Features], exclude: frozenset[int],
+    ) -> list[Scored]:
+        """``head`` re-scored with the views linked to its confident first hits
+        (``rerank.links``): each scores the better of its own verified matches and those it
+        shares through an anchor; linked views the shortlist missed are matched with the
+        query and join. ``evidence`` and ``rows`` gain them."""
+        anchored = view_links.anchors(head)
+        if not anchored:
+            return head
+        through = view_links.through_scores(anchored, self.store.links_of(s.id for s in anchored))
+        new = [i for i in through if i not in evidence and i not in exclude]
+        rows.update(self.store.images_by_id([i for i in new if i not in rows]))
+        new = [i for i in new if i in rows]  # removed meanwhile: left out
+        scored = [Scored(s.id, max(s.score, through.get(s.id, 0.0)), s.evidence) for s in head]
+        for image_id, cosine in zip(new, self.first_stage.exact_vectors(new, rows) @ vector[0]):
+            evidence[image_id] = match_evidence(features, load(image_id))
+            scored.append(Scored(image_id, max(float(evidence[image_id].verified), through[image_id]) + float(cosine), evidence[image_id]))
+        return sorted(scored, key=lambda item: -item.score)

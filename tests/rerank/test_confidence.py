@@ -1,0 +1,134 @@
+"""Calibrated verification: chance levels, confident hits, honest "not found", and the
+second pass of whole-photo queries."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import shutil
+from pathlib import Path
+
+import cv2
+from conftest import SHARED, require
+from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset
+from dalf_model.image_io import load_image
+from dalf_retrieval import engine as engine_module
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.errors import NoFeaturesError
+from dalf_retrieval.rerank.confidence import (
+    CONFIDENT_SIGNIFICANCE, MIN_CONFIDENT_VERIFIED, chance_pass_probability, is_confident, significance, away_from_border,
+)
+from dalf_retrieval.rerank.region import MAX_REGION_FRACTION, verified_region
+from dalf_retrieval.rerank.verify import consistent_matches
+from dalf_retrieval.scan import scan_images
+
+
+def test_chance_level_matches_a_simulation_of_random_matches():
+    rng = np.random.default_rng(0)
+    for matches in (30, 100, 400):
+        passed = [consistent_matches(rng.uniform(0, 500, (matches, 2)), rng.uniform(0, 500, (matches, 2))).mean()
+                  for _ in range(60)]
+        assert np.mean(passed) == pytest.approx(chance_pass_probability(matches), abs=0.01)
+    assert chance_pass_probability(8) == 0.0  # too few to verify
+
+
+def test_significance_grows_with_the_count_and_a_chance_count_is_not_significant():
+    assert significance(0, 100) == 0.0
+    assert significance(5, 100) < significance(20, 100) < significance(40, 100)
+    for matches in (30, 100, 200):  # about one verified by chance
+        typical = max(1, round(matches * chance_pass_probability(matches)))
+        assert significance(typical, matches) < 1.0
+    assert is_confident(100, 200) and not is_confident(MIN_CONFIDENT_VERIFIED - 1, 20)
+
+
+def test_points_near_the_border_are_no_evidence():
+    points = np.array([[1, 1], [100, 1], [50, 50], [318, 120], [300, 228], [20, 120]], np.float32)
+    assert away_from_border(points, (240, 320)).tolist() == [False, False, True, False, False, True]
+
+
+def test_region_of_verified_matches():
+    points = np.array([[100, 100], [140, 100], [100, 130], [140, 130]] * 3, np.float32)
+    region = verified_region(points, (480, 640))
+    assert region is not None and region.x0 < 100 < 140 < region.x1 and region.y0 < 100 < 130 < region.y1
+    assert verified_region(points[:3], (480, 640)) is None  # too few
+    spread = np.array([[0, 0], [639, 479], [0, 479], [639, 0]] * 3, np.float32)
+    assert verified_region(spread, (480, 640)) is None  # most of the photo: no second pass
+    assert MAX_REGION_FRACTION < 1
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory) -> Path:
+    """3 objects x 3 views and a distractor, 320 x 240."""
+    root = tmp_path_factory.mktemp("small")
+    make_dataset(root, DatasetSpec(objects=3, views=3, distractors=1, size=(320, 240), seed=1))
+    return root
+
+
+@pytest.fixture(scope="module")
+def collection(small_dataset, extractor, tmp_path_factory):
+    """Views 1 and 2 of each object, indexed with their masks, and the second kanagawa
+    print; views 0, the distractor and the first kanagawa print are not indexed."""
+    kanagawa = require(SHARED / "data" / "real" / "kanagawa_2.png")
+    shutil.copy(kanagawa, small_dataset / kanagawa.name)
+    entries = [e for e in scan_images(small_dataset) if not e.key.endswith("view00.png")]
+    engine = RetrievalEngine.create(tmp_path_factory.mktemp("idx") / "i", IndexConfig(vocab_size=40, sample=4000), extractor)
+    engine.add([e.path for e in entries], root=small_dataset)
+    yield engine
+    engine.close()
+
+
+def test_a_true_view_gets_a_confident_first_hit(collection, small_dataset):
+    for mask in (None, np.ones((240, 320), bool)):  # the mask beside the file, then the whole photo
+        hits = collection.query(require(SHARED / "data" / "real" / "kanagawa_1.png"), k=3)
+        assert hits[0].path == "kanagawa_2.png" and hits[0].confident, hits[0]
+        assert hits[0].significance >= CONFIDENT_SIGNIFICANCE
+        for query in sorted(q for q in small_dataset.glob("*/view00.png") if (q.parent / "view01.png").exists()):
+            hits = collection.query(query, k=3, mask=mask)
+            assert hits[0].label == query.parent.name or not hits[0].confident, (query, hits[0])  # never confidently wrong
+
+
+def test_a_flat_gray_image_gets_no_confident_hit(collection, small_dataset, extractor, tmp_path):
+    gray = np.full((240, 320, 3), 128, np.uint8)
+    with pytest.raises(NoFeaturesError):  # its keypoints are all on the border, which the index drops
+        collection.query(gray, k=3)
+    entries = [e for e in scan_images(small_dataset) if not e.key.endswith("view00.png")]
+    config = IndexConfig(vocab_size=40, sample=4000, border_margin=0)
+    with RetrievalEngine.create(tmp_path / "keeps-border", config, extractor) as keeps_border:
+        keeps_border.add([e.path for e in entries], root=small_dataset)
+        hits = keeps_border.query(gray, k=3)  # border keypoints alike in every image: still not confident
+        assert hits and not any(h.confident for h in hits), hits
+
+
+def test_a_photo_of_something_not_indexed_gets_no_confident_hit(collection, small_dataset):
+    video = cv2.VideoCapture(str(require(SHARED / "data" / "real" / "deform_bag.mp4")))
+    ok, frame = video.read()
+    video.release()
+    assert ok
+    hits = collection.query(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), k=5)  # a bag, in a collection of prints
+    assert hits and not any(h.confident for h in hits), hits
+    for lonely in sorted(small_dataset.glob("distractor_*/view00.png")):  # a distractor left out of the index
+        hits = collection.query(lonely, k=5)
+        assert not any(h.confident for h in hits), hits
+
+
+def test_the_second_pass_enlarges_the_photo_when_nothing_is_confident(collection, small_dataset, monkeypatch):
+    """A whole photo without a confident best hit is extracted again enlarged twice (DALF is
+    not scale invariant and the object may be small); with one, the region of its matches is."""
+    shapes = []
+    bounded = engine_module.bounded_features  # every extraction of the engine goes through it
+    monkeypatch.setattr(engine_module, "bounded_features", lambda method, pixels, *rest: shapes.append(pixels.shape[:2]) or bounded(method, pixels, *rest))
+    lonely = load_image(sorted(small_dataset.glob("distractor_*/view00.png"))[0])  # pixels: no mask file beside them
+    hits = collection.query(lonely, k=5)
+    assert shapes == [(240, 320), (480, 640)] and not any(h.confident for h in hits)
+    shapes.clear()
+    collection.query(lonely, k=5, refine=False)
+    assert shapes == [(240, 320)]
+    shapes.clear()
+    view = next(q for q in sorted(small_dataset.glob("*/view00.png")) if (q.parent / "view01.png").exists())
+    hits = collection.query(view, k=3, mask=np.ones((240, 320), bool))  # a mask: one pass
+    assert len(shapes) == 1
+    shapes.clear()
+    big = cv2.resize(lonely, (1700, 1275))
+    collection.query(big, k=5)  # past max_side already: enlarging it would not reach the detector
+    assert shapes == [(1275, 1700)]

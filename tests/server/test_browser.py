@@ -1,0 +1,176 @@
+"""The page in a real headless Chromium (Debian's chromium and chromium-driver, driven by
+selenium) against the real server on a free local port: search by photo, the grid's top
+hit, the match view, a drawn mask, the index tab. No browser is downloaded: without the
+Debian packages the tests skip and say so (``.ci/run`` installs them)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.methods import DALFMethod
+from dalf_retrieval.samples import make_sample_collection
+from dalf_retrieval.server import RetrievalService, ServerSettings
+from dalf_retrieval.server.run import ServerThread
+
+webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[test]')")
+from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
+from selenium.webdriver.common.by import By  # noqa: E402
+from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
+
+pytestmark = pytest.mark.slow  # live servers and a headless browser
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+DRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--window-size=1280,1000")
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    missing = [path for path in (CHROMIUM, DRIVER) if not Path(path).is_file()]
+    if missing:
+        pytest.skip(f"no headless browser: {' and '.join(missing)} not installed (apt-get install chromium chromium-driver)")
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    options = Options()
+    options.binary_location = CHROMIUM
+    for flag in FLAGS:
+        options.add_argument(flag)
+    options.add_argument(f"--user-data-dir={tmp_path_factory.mktemp('chromium-profile')}")
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=Service(DRIVER), options=options)
+    driver.set_page_load_timeout(60)
+    yield driver
+    driver.quit()
+
+
+def serve_sample_photos(root: Path, extractor, views: int):
+    """The real server (uvicorn on a free port of 127.0.0.1) on an index of sample photos under ``root``."""
+    make_sample_collection(root / "photos", objects_per_photo=2, views=views)
+    method = DALFMethod(extractor)
+    with RetrievalEngine.create(root / "index", IndexConfig(vocab_size=30, sample=1500), method) as engine:
+        engine.index_folder(root / "photos")
+    settings = ServerSettings(root / "index", host="127.0.0.1", port=0, thumbnail_dir=root / "thumbnails")
+    return ServerThread(settings, RetrievalService(settings, method))
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory, extractor):
+    """The server on an index of 8 photos, which tests only read."""
+    root = tmp_path_factory.mktemp("site")
+    with serve_sample_photos(root, extractor, views=2) as server:
+        yield server, root / "photos"
+
+
+def severe_console_errors(driver) -> list[str]:
+    """What the page logged as errors (a script failing, a resource the CSP blocked)."""
+    return [entry["message"] for entry in driver.get_log("browser") if entry["level"] == "SEVERE"]
+
+
+def test_search_by_photo_then_the_match_view(browser, site):
+    server, photos = site
+    browser.get(server.url + "/")
+    wait = WebDriverWait(browser, 60)
+    wait.until(lambda d: "8 images" in d.find_element(By.ID, "index-badge").text)
+    browser.find_element(By.ID, "image-input").send_keys(str(photos / "flower_1" / "view1.png"))
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#results .card")) == 8)
+    cards = browser.find_elements(By.CSS_SELECTOR, "#results .card")
+    assert cards[0].get_attribute("data-path") == "flower_1/view1.png"
+    assert "flower_1" in cards[0].text and "verified" in cards[0].text and "#1" in cards[0].text
+    assert cards[1].get_attribute("data-path") == "flower_1/view0.png"  # the object's other view
+    wait.until(lambda d: d.execute_script("const i = document.querySelector('#results img'); return i.complete && i.naturalWidth > 0"))
+    summary = browser.find_element(By.ID, "query-summary").text
+    assert "8 hits" in summary and "keypoints" in summary
+
+    cards[1].click()
+    wait.until(lambda d: "verified matches" in d.find_element(By.ID, "match-info").text)
+    assert browser.find_element(By.ID, "match-view").get_attribute("open") is not None
+    verified = int(browser.find_element(By.ID, "match-info").text.split()[0])
+    assert verified > 10 and f"{verified} verified" in cards[1].text
+    assert browser.execute_script("return document.getElementById('match-canvas').width") > 256
+    browser.find_element(By.ID, "match-close").click()
+    assert severe_console_errors(browser) == []
+
+
+def test_drawn_mask_narrows_the_query(browser, site):
+    server, photos = site
+    browser.get(server.url + "/")
+    wait = WebDriverWait(browser, 60)
+    browser.find_element(By.ID, "image-input").send_keys(str(photos / "china_0" / "view0.png"))
+    wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#results .card"))
+    whole = int(browser.find_element(By.ID, "query-summary").text.split(" · ")[1].split()[0])
+    browser.find_element(By.ID, "draw-mask").click()
+    canvas = browser.find_element(By.ID, "mask-canvas")
+    ActionChains(browser).move_to_element_with_offset(canvas, -canvas.size["width"] // 4, 0).click_and_hold() \
+        .move_by_offset(5, 10).move_by_offset(5, -20).release().perform()
+    assert "mask: drawn" in browser.find_element(By.ID, "mask-state").text
+    browser.find_element(By.ID, "search-button").click()
+    wait.until(lambda d: d.find_element(By.ID, "query-summary").text.startswith("8 hits")
+               and int(d.find_element(By.ID, "query-summary").text.split(" · ")[1].split()[0]) != whole)
+    masked = int(browser.find_element(By.ID, "query-summary").text.split(" · ")[1].split()[0])
+    assert 0 < masked < whole
+    assert severe_console_errors(browser) == []
+
+
+def test_index_tab(browser, site):
+    server, _ = site
+    browser.get(server.url + "/")
+    wait = WebDriverWait(browser, 60)
+    browser.find_element(By.CSS_SELECTOR, "nav button[data-tab=index]").click()
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#gallery .card")) == 8)
+    table = browser.find_element(By.ID, "summary").text
+    assert "images 8" in table and "method dalf" in table and "server writes open" in table
+    assert "(8)" in browser.find_element(By.ID, "gallery-total").text
+    browser.find_element(By.CSS_SELECTOR, "nav button[data-tab=api]").click()
+    wait.until(lambda d: "POST /api/query" in d.find_element(By.ID, "endpoints").text)
+    assert severe_console_errors(browser) == []
+
+
+@pytest.fixture
+def writable_site(tmp_path, extractor):
+    """A server of its own, on 4 photos, for a test that writes."""
+    with serve_sample_photos(tmp_path, extractor, views=1) as server:
+        yield server, tmp_path
+
+
+def test_removal_updates_every_count_and_forms_empty_after_a_send(browser, writable_site):
+    server, root = writable_site
+    browser.get(server.url + "/")
+    wait = WebDriverWait(browser, 60)
+    browser.find_element(By.CSS_SELECTOR, "nav button[data-tab=index]").click()
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#gallery .card")) == 4)
+    browser.find_element(By.CSS_SELECTOR, "#gallery .card button.remove").click()
+    browser.switch_to.alert.accept()
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#gallery .card")) == 3 and "3 images" in d.find_element(By.ID, "index-badge").text)
+    wait.until(lambda d: "images 3" in d.find_element(By.ID, "summary").text)
+    assert "(3)" in browser.find_element(By.ID, "gallery-total").text  # no count left stale
+    browser.find_element(By.ID, "upload-files").send_keys(str(root / "photos" / "china_0" / "view0.png"))
+    browser.find_element(By.ID, "upload-folder").send_keys("again")
+    browser.find_element(By.CSS_SELECTOR, "#upload-form button[type=submit]").click()
+    wait.until(lambda d: "1 added" in d.find_element(By.ID, "message").text or "skipped" in d.find_element(By.ID, "message").text)
+    assert browser.find_element(By.ID, "upload-folder").get_attribute("value") == ""
+    assert browser.find_element(By.ID, "upload-files").get_attribute("value") == ""
+    assert severe_console_errors(browser) == []
+
+
+def test_a_refused_photo_disables_search_until_another_is_chosen(browser, site, tmp_path):
+    import cv2
+    import numpy as np
+
+    server, photos = site
+    flat = tmp_path / "flat.png"
+    cv2.imwrite(str(flat), np.full((120, 160, 3), 128, np.uint8))  # no keypoints: 422
+    browser.get(server.url + "/")
+    wait = WebDriverWait(browser, 60)
+    browser.find_element(By.ID, "image-input").send_keys(str(flat))
+    wait.until(lambda d: "Choose another photo" in d.find_element(By.ID, "message").text)
+    assert not browser.find_element(By.ID, "search-button").is_enabled()
+    browser.find_element(By.ID, "new-photo").click()
+    browser.find_element(By.ID, "image-input").send_keys(str(photos / "china_0" / "view0.png"))
+    wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#results .card"))
+    assert browser.find_element(By.ID, "search-button").is_enabled()
