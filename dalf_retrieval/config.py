@@ -53,9 +53,10 @@ def config_from_info(info: dict) -> IndexConfig:
     return config
 
 
-def validate(config: IndexConfig) -> None:
-    """Reject configurations that cannot work, naming the setting to change."""
-    if config.method not in ENGINE_METHODS:
+def validate(config: IndexConfig, given_method: str | None = None) -> None:
+    """Reject configurations that cannot work, naming the setting to change. ``method`` is
+    one the engine makes, or the name of a feature method given as an object (``given_method``)."""
+    if config.method not in ENGINE_METHODS and config.method != given_method:
         raise RetrievalError(f"unknown method {config.method!r}; choose one of {', '.join(ENGINE_METHODS)}")
     if config.encoding not in ENCODINGS:
         raise RetrievalError(f"unknown encoding {config.encoding!r}; choose one of {', '.join(ENCODINGS)}")

@@ -28,8 +28,8 @@ from .index.rows import ImageRow
 from .index.vocabulary import Quantiser
 from .ingest import Ingest
 from .linking import Linker
-from .methods import FeatureMethod, bounded_features, make_method
-from .opening import MethodSource, Opened, check_method, check_options, create_index, open_index
+from .methods import FeatureMethod, bounded_features
+from .opening import MethodSource, Opened, check_options, create_index, load_method, open_index
 from .rerank import DEFAULT_SHORTLIST
 from .results import AddReport, FolderScan, Hit, IndexedImage, Progress, RemovedImage
 from .scan import ImageEntry, entry_for, row_file, row_label
@@ -94,8 +94,7 @@ class RetrievalEngine:
     def method(self) -> FeatureMethod:
         """The feature method, loaded on first use and checked against the index's."""
         if self._method is None:
-            made = make_method(self.config.method, self.config.top_k, self.config.precision, self.weights)
-            self._method = check_method(made, self.config, self.store, self.directory)
+            self._method = load_method(self.config, self.store, self.directory, self.weights)
         return self._method
 
     def extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None, top_k: int | None = None) -> Features:

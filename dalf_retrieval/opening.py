@@ -15,7 +15,7 @@ from .config import IndexConfig, config_from_info, validate
 from .errors import IncompatibleIndexError, IndexNotFoundError, RetrievalError
 from .index.directory import CREATING_FILE, DB_FILE, index_state, refuse_unusable, writer_active, writer_lock
 from .index.store import FORMAT_VERSION, READABLE_FORMATS, Store, now
-from .methods import DALFMethod, FeatureMethod, make_method
+from .methods import ENGINE_METHODS, DALFMethod, FeatureMethod, make_method
 
 MethodSource = FeatureMethod | DALFExtractor | None
 
@@ -65,6 +65,16 @@ def check_method(method: FeatureMethod, config: IndexConfig, store: Store, direc
     return method
 
 
+def load_method(config: IndexConfig, store: Store, directory: Path, weights: str | os.PathLike | None) -> FeatureMethod:
+    """The feature method the index was built with, made again (a DALF one from ``weights``)
+    and checked; a method the engine does not make (one given as an object) must be given."""
+    if config.method not in ENGINE_METHODS:
+        raise IncompatibleIndexError(
+            f"{directory}: built with the feature method {config.method!r}, which the engine does not make; open it with that method given"
+        )
+    return check_method(make_method(config.method, config.top_k, config.precision, weights), config, store, directory)
+
+
 def check_options(config: IndexConfig, options: dict[str, object], directory: Path) -> None:
     """Refuse ``IndexConfig`` options that differ from what an existing index was built with."""
     if "precision" in options and config.method == "dalf":
@@ -88,7 +98,7 @@ def create_index(
 ) -> Opened:
     """A new, empty index in ``directory``, held for writing; the method is the one given,
     or the one ``config`` names loaded (a DALF one from ``weights``)."""
-    validate(config)
+    validate(config, None if feature_method is None else getattr(feature_method, "engine_name", "dalf"))
     refuse_unusable(directory, index_state(directory))
     try:
         directory.mkdir(parents=True, exist_ok=True)

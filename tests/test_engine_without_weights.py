@@ -1,0 +1,56 @@
+"""The engine's life cycle on a fake feature method: no weights, no network, a few seconds.
+The tests of test_engine.py run the same paths through DALF, the product's method."""
+
+from __future__ import annotations
+
+import cv2
+import pytest
+
+from dalf_retrieval.check import check_index
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.errors import IncompatibleIndexError, RetrievalError
+from dalf_retrieval.samples import make_sample_collection
+from fake_method import FakeMethod
+
+CONFIG = IndexConfig(method="fake", vocab_size=20, sample=2000, links=0)
+
+
+@pytest.fixture
+def indexed(tmp_path, monkeypatch):
+    monkeypatch.setenv("DALF_WEIGHTS", str(tmp_path / "no-weights-here.pth"))  # anything that loaded DALF would fail
+    root = tmp_path / "db"
+    make_sample_collection(root, objects_per_photo=2, views=2)
+    engine = RetrievalEngine.create(tmp_path / "idx", CONFIG, FakeMethod())
+    report = engine.index_folder(root)
+    yield engine, root, report
+    engine.close()
+
+
+def test_index_query_update_remove_and_restore(indexed):
+    engine, root, report = indexed
+    assert len(report.added) == 8 and not report.skipped and engine.summary()["method"] == "fake"
+    query = root / "china_0" / "view1.png"
+    hits = engine.query(query, k=3)
+    assert hits[0].path == "china_0/view1.png" and hits[0].verified > hits[1].verified
+    assert engine.index_folder(root).unchanged == sorted(report.added)  # nothing read again
+    cv2.imwrite(str(query), cv2.flip(cv2.imread(str(query)), 1))  # a changed file is indexed again
+    assert engine.index_folder(root).added == ["china_0/view1.png"]
+    assert engine.remove([query]) == ["china_0/view1.png"]
+    assert engine.index_folder(root).excluded == ["china_0/view1.png"]  # a removal sticks
+    assert engine.restore([query]).added == ["china_0/view1.png"]
+    assert engine.query(query, k=1)[0].path == "china_0/view1.png"
+    assert all(f.ok for f in check_index(engine))
+
+
+def test_a_reader_needs_the_method_the_index_was_built_with(indexed):
+    engine, root, _ = indexed
+    engine.close()
+    with RetrievalEngine.open(engine.directory) as reader, pytest.raises(IncompatibleIndexError, match="feature method 'fake', which"):
+        reader.query(root / "china_0" / "view0.png")
+    with RetrievalEngine.open(engine.directory, feature_method=FakeMethod()) as reader:
+        assert reader.query(root / "china_0" / "view0.png", k=1)[0].path == "china_0/view0.png"
+
+
+def test_an_unknown_method_name_without_the_method_is_refused(tmp_path):
+    with pytest.raises(RetrievalError, match="unknown method 'fake'"):
+        RetrievalEngine.create(tmp_path / "idx", CONFIG)
