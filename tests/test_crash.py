@@ -38,7 +38,9 @@ def committed_images(index_dir: Path) -> int:
 
 def run_until(db: Path, index_dir: Path, images: int, sig: int, during=None) -> int:
     """Start indexing, wait until ``images`` rows are committed, then send ``sig``."""
-    process = subprocess.Popen(index_command(db, index_dir), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # the child's SIGINT as a terminal's would be, whatever this test process inherited
+    process = subprocess.Popen(index_command(db, index_dir), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     try:
         while committed_images(index_dir) < images:
@@ -47,6 +49,7 @@ def run_until(db: Path, index_dir: Path, images: int, sig: int, during=None) -> 
             if during is not None:
                 during()
             time.sleep(0.05)
+        assert process.poll() is None, f"finished before the signal: {process.stdout.read().decode()}"
         process.send_signal(sig)
         process.wait(timeout=60)
     finally:
