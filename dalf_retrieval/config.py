@@ -3,7 +3,7 @@ the index is opened, with its validation (errors name the setting, not a command
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 from dalf_model.extractor import resolve_precision
 
@@ -49,7 +49,7 @@ def config_from_info(info: dict) -> IndexConfig:
         for f in fields(IndexConfig)
     })
     if config.search == "hnsw":  # the former approximate kind; the compressed index replaces it
-        return IndexConfig(**{**config.__dict__, "search": "compressed"})
+        return replace(config, search="compressed")
     return config
 
 

@@ -117,12 +117,18 @@ def test_drawn_mask_narrows_the_query(browser, site):
     assert severe_console_errors(browser) == []
 
 
-def test_index_tab(browser, site):
-    server, _ = site
-    browser.get(server.url + "/")
+def open_index_tab(browser, url: str, cards: int) -> WebDriverWait:
+    """Load the page, open its Index tab and wait until the gallery shows ``cards`` images."""
+    browser.get(url + "/")
     wait = WebDriverWait(browser, 60)
     browser.find_element(By.CSS_SELECTOR, "nav button[data-tab=index]").click()
-    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#gallery .card")) == 8)
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#gallery .card")) == cards)
+    return wait
+
+
+def test_index_tab(browser, site):
+    server, _ = site
+    wait = open_index_tab(browser, server.url, cards=8)
     table = browser.find_element(By.ID, "summary").text
     assert "images 8" in table and "method dalf" in table and "server writes open" in table
     assert "(8)" in browser.find_element(By.ID, "gallery-total").text
@@ -140,10 +146,7 @@ def writable_site(tmp_path, extractor):
 
 def test_removal_updates_every_count_and_forms_empty_after_a_send(browser, writable_site):
     server, root = writable_site
-    browser.get(server.url + "/")
-    wait = WebDriverWait(browser, 60)
-    browser.find_element(By.CSS_SELECTOR, "nav button[data-tab=index]").click()
-    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#gallery .card")) == 4)
+    wait = open_index_tab(browser, server.url, cards=4)
     browser.find_element(By.CSS_SELECTOR, "#gallery .card button.remove").click()
     browser.switch_to.alert.accept()
     wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#gallery .card")) == 3 and "3 images" in d.find_element(By.ID, "index-badge").text)
