@@ -51,14 +51,14 @@ def _broken_features(engine: RetrievalEngine, rows: list[ImageRow]) -> dict[int,
     broken = {}
     for row in rows:
         try:
-            features = engine.features.load(row["sha256"], (row["height"], row["width"]))
+            features, extracted = engine.features.load_counted(row["sha256"], (row["height"], row["width"]))
         except FileNotFoundError:
             broken[row["id"]] = "missing"
         except (OSError, ValueError, KeyError) as err:
             broken[row["id"]] = f"unreadable ({type(err).__name__})"
         else:
-            if len(features) != row["n_keypoints"] or len(features.descriptors) != len(features):
-                broken[row["id"]] = f"{len(features)} keypoints stored, {row['n_keypoints']} recorded"
+            if extracted != row["n_keypoints"] or len(features.descriptors) != len(features):
+                broken[row["id"]] = f"{extracted} keypoints stored, {row['n_keypoints']} recorded"
     return broken
 
 

@@ -9,6 +9,7 @@ from dalf_model.extractor import resolve_precision
 
 from .errors import RetrievalError
 from .index.bovw import ENCODINGS
+from .index.codec import COMPACT, FULL, CodecSpec
 from .index.vector_index import SEARCH_KINDS
 from .index.vocabulary import SAMPLES_PER_WORD
 from .methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE, ENGINE_METHODS
@@ -31,10 +32,11 @@ class IndexConfig:
     max_side: int = DEFAULT_MAX_SIDE  # extract from images downscaled to this longer side (0: full size)
     border_margin: int = DEFAULT_BORDER_MARGIN  # drop keypoints this many pixels from the image border (0: keep them)
     links: int = DEFAULT_LINK_CANDIDATES  # candidates verified per new image to link it to its views (0: no links)
+    stored_features: str = COMPACT  # what re-ranking reads per image: "compact" (~13 KB, ``index.codec``) or "full" (~270 KB)
 
 
-# what an index made before a setting was recorded did: DALF at full size, border keypoints kept, no links
-LEGACY_DEFAULTS = IndexConfig(max_side=0, border_margin=0, links=0)
+# what an index made before a setting was recorded did: DALF at full size, border keypoints kept, no links, full features
+LEGACY_DEFAULTS = IndexConfig(max_side=0, border_margin=0, links=0, stored_features=FULL)
 
 # index_info values are text; these are numbers (the configuration's, by its fields' types)
 NUMERIC_INFO = {"format_version", "last_image_id", "vectors_checkpoint"} | {
@@ -77,3 +79,7 @@ def validate(config: IndexConfig, given_method: str | None = None) -> None:
             raise RetrievalError(f"{name} must be >= 0, got {getattr(config, name)}")
     if config.top_k < 1:
         raise RetrievalError(f"top_k must be positive, got {config.top_k}")
+    try:
+        CodecSpec.parse(config.stored_features)
+    except ValueError as err:
+        raise RetrievalError(str(err)) from None

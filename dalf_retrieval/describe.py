@@ -9,8 +9,9 @@ from .index.store import Store
 from .index.vocabulary import Quantiser
 
 
-def summary(directory: Path, store: Store, quantiser: Quantiser | None) -> dict:
-    """Counts, sizes and the stored description, numbers as numbers (``NUMERIC_INFO``)."""
+def summary(directory: Path, store: Store, quantiser: Quantiser | None, stored: tuple[int, int]) -> dict:
+    """Counts, sizes and the stored description, numbers as numbers (``NUMERIC_INFO``);
+    ``stored``: (images, bytes) of the features re-ranking reads."""
     size = sum(f.stat().st_size for f in directory.rglob("*") if f.is_file())
     info = store.info()
     return {
@@ -21,5 +22,6 @@ def summary(directory: Path, store: Store, quantiser: Quantiser | None) -> dict:
         "vocabulary": quantiser.size if quantiser else None,
         "link_pairs": store.link_count(),
         "disk_bytes": size,
+        "stored_bytes_per_image": stored[1] // max(stored[0], 1),
         **{k: int(v) if k in NUMERIC_INFO else v for k, v in info.items() if k not in ("generation", "vectors_generation")},
     }

@@ -11,6 +11,7 @@ through ``search``; ``check`` inspects and repairs through the public methods he
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from collections.abc import Collection, Iterable, Iterator, Sequence
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from .config import IndexConfig
 from .errors import IncompatibleIndexError, RetrievalError, VocabularyError
 from .index.directory import index_exists, writer_active
 from .index.features_store import FeatureStore
+from .index.compaction import Compaction
 from .index.first_stage import FirstStage
 from .index.rows import ImageRow
 from .index.vocabulary import Quantiser
@@ -48,8 +50,9 @@ class RetrievalEngine:
         self._lock = opened.lock
         self.features = FeatureStore(self.directory, self.read_only)
         self.first_stage = FirstStage(self.directory, self.store, self.features, self.config, self.read_only)
+        self.compaction = Compaction(self.directory, self.store, self.features, self.first_stage, self.config, self.read_only)
         self.linker = Linker(self.store, self.first_stage, self.features.of_row, self.features.of_row_or_empty, self.config.links)
-        self._ingest = Ingest(self.directory, self.store, self.features, self.first_stage, self.linker, self.extract)
+        self._ingest = Ingest(self.directory, self.store, self.features, self.first_stage, self.compaction, self.linker, self.extract)
         self._search = Search(self.store, self.first_stage, self.features.of_row_or_empty, self.extract, bool(self.config.links),
                               self.config.max_side, self.config.method)
 
@@ -115,6 +118,13 @@ class RetrievalEngine:
         self._writable()
         self.first_stage.retrain(progress)
 
+    def compact(self, stored_features: str = "compact", progress: Progress | None = None) -> int:
+        """Make the stored features compact re-ranking data (``index.compaction``); images rewritten."""
+        self._writable()
+        rewritten = self.compaction.convert(stored_features, progress)
+        self.config = replace(self.config, stored_features=stored_features)
+        return rewritten
+
     # adding and removing (``ingest``, ``removal``) ----------------------------------------
     def add(self, paths: Iterable[str | os.PathLike], root: str | os.PathLike | None = None, progress: Progress | None = None) -> AddReport:
         """Index image files (masks ``<stem>.mask.png`` beside them are used); unchanged
@@ -131,8 +141,7 @@ class RetrievalEngine:
         self, folder: str | os.PathLike, prune: bool = True, progress: Progress | None = None,
         exclude: Sequence[str] = (), include_removed: bool = False,
     ) -> AddReport:
-        """Index every image under ``folder`` that ``scan_folder`` does not leave out; with
-        ``prune``, forget files that disappeared."""
+        """Index every image under ``folder`` ``scan_folder`` keeps; ``prune`` forgets files gone."""
         self._writable()
         scan = self.scan_folder(folder, exclude, include_removed)
         removed = self._ingest.prune(scan, save=False) if prune else []
@@ -163,8 +172,7 @@ class RetrievalEngine:
         return self._ingest.add_entries(entries, Path(os.path.abspath(root)), progress, features, finish)
 
     def finish(self, progress: Progress | None = None) -> None:
-        """End an update made of several ``add_features(finish=False)`` calls: the vocabulary,
-        vectors and links brought up to date once (``Ingest.finish``)."""
+        """End an update made of several ``add_features(finish=False)`` calls (``Ingest.finish``)."""
         self._writable()
         self._ingest.finish(progress)
 
@@ -179,9 +187,8 @@ class RetrievalEngine:
         self._ingest.record_skipped(skipped, Path(os.path.abspath(root)))
 
     def remove(self, paths: Iterable[str | os.PathLike], keep_out: bool = True) -> list[str]:
-        """Forget images, given as file paths or as their keys relative to their root. With
-        ``keep_out`` (the default) the removal is recorded, so that indexing their folder
-        leaves them out until ``restore`` or an ``add`` by name brings them back."""
+        """Forget images, given as file paths or keys. ``keep_out`` records the removal: indexing
+        their folder leaves them out until ``restore`` or an ``add`` by name brings them back."""
         self._writable()
         return removal.remove(self.store, self._ingest, paths, keep_out)
 
@@ -192,8 +199,7 @@ class RetrievalEngine:
         return self._ingest.forget(rows, save=False)
 
     def restore(self, paths: Iterable[str | os.PathLike], progress: Progress | None = None) -> AddReport:
-        """Undo ``remove`` for files given as paths or keys: forget their recorded removal
-        and index them again (a file that is gone is reported skipped)."""
+        """Undo ``remove`` for files given as paths or keys: index them again (gone ones are skipped)."""
         self._writable()
         return removal.restore(self.store, self._ingest, paths, progress)
 
@@ -215,15 +221,10 @@ class RetrievalEngine:
         rerank: int = DEFAULT_SHORTLIST, expand: bool = False, exclude: Collection[int] = (), refine: bool = True,
         keypoints: int | None = None,
     ) -> QueryResult:
-        """A query and what it found: the ``k`` best hits, leaving out the ids in ``exclude``
-        (e.g. ``identical(image)``: the query's own file), and their verified matches.
-
-        A query file's ``<stem>.mask.png`` beside it is its mask unless ``mask`` is given.
-        The first ``rerank`` candidates are re-scored by verified local matches, and with
-        ``expand`` the query is expanded by its verified results. A query without a mask
-        gets a second pass with ``refine``: the region its confident best hit's matches
-        cover, or else the whole photo, extracted enlarged (``rerank.region``).
-        ``keypoints``: see ``query_keypoints``."""
+        """A query and what it found: the ``k`` best hits, none of the ids in ``exclude`` (e.g.
+        ``identical(image)``), and their verified matches. A query file's ``<stem>.mask.png`` is
+        its mask unless ``mask`` is given; ``rerank``, ``expand`` and ``refine`` (a second pass of
+        a photo without a mask, ``rerank.region``) as in ``search``; ``keypoints``: ``query_keypoints``."""
         request = self._request(k, rerank, expand, exclude, keypoints)
         pixels, mask = query_input(image, mask)
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
@@ -263,7 +264,7 @@ class RetrievalEngine:
     # describing --------------------------------------------------------------------------
     def summary(self) -> dict:
         """What is in the index, for ``dalf-retrieve info`` (``describe.summary``)."""
-        return describe.summary(self.directory, self.store, self.quantiser)
+        return describe.summary(self.directory, self.store, self.quantiser, self.features.stored_bytes())
 
     def images(self) -> Iterator[IndexedImage]:
         """Every indexed image, by id, read page by page (memory does not grow with the index)."""

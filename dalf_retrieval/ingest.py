@@ -27,6 +27,7 @@ from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
 from .errors import RetrievalError
+from .index.compaction import Compaction
 from .index.features_store import FeatureStore
 from .index.first_stage import FirstStage
 from .index.rows import ImageRow
@@ -138,11 +139,11 @@ class Ingest:
     """Adding images to one index, which the caller holds for writing."""
 
     def __init__(
-        self, directory: Path, store: Store, features: FeatureStore, first_stage: FirstStage, linker: Linker,
-        extract: Callable[[np.ndarray, object], Features],
+        self, directory: Path, store: Store, features: FeatureStore, first_stage: FirstStage, compaction: Compaction,
+        linker: Linker, extract: Callable[[np.ndarray, object], Features],
     ):
         self.directory, self.store, self.features, self.first_stage = directory, store, features, first_stage
-        self.linker, self.extract = linker, extract
+        self.compaction, self.linker, self.extract = compaction, linker, extract
 
     def scan_folder(self, folder: str | os.PathLike, exclude: Sequence[str] = (), include_removed: bool = False) -> FolderScan:
         """The images under ``folder`` an update indexes: all but those matching one of the
@@ -225,12 +226,15 @@ class Ingest:
 
     def finish(self, progress: Progress | None = None) -> None:
         """The end of an update: retrain the vocabulary when the collection outgrew it, else
-        bring the vectors up to date (new images, or an earlier run cut short); then link
-        the images that have no links yet."""
+        bring the vectors up to date (new images, or an earlier run cut short); make the
+        stored features compact when it is time (``index.compaction``); then link the
+        images that have no links yet."""
         if self.first_stage.outgrown():
             self.first_stage.retrain()
         else:
             self.first_stage.update()
+        if self.compaction.due():
+            self.compaction.run(progress)
         self.linker.link_pending(progress)
 
     def prepare(self, entry: ImageEntry, root: str, batch: Batch, features: Features | None = None) -> Outcome | Skipped:

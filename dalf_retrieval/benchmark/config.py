@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 
 from ..errors import RetrievalError
 from ..index.bovw import ENCODINGS
+from ..index.codec import COMPACT, CodecSpec
 from ..methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE
 from ..rerank import DEFAULT_SHORTLIST
 from ..rerank.links import DEFAULT_LINK_CANDIDATES
@@ -33,12 +34,18 @@ class BenchmarkConfig:
     query_keypoints: int | None = None  # keypoints per query (None: top_k, as ``query``)
     links: int = DEFAULT_LINK_CANDIDATES  # candidates verified per database image to link it to its views
     encodings: tuple[str, ...] = ENCODINGS  # the rows reported per method
+    stored_features: tuple[str, ...] = (COMPACT,)  # how the index stores re-ranking data: a row set per method each
 
     def checked(self) -> BenchmarkConfig:
         """This configuration, refused when it cannot run."""
         unknown = [e for e in self.encodings if e not in ENCODINGS]
         if unknown or not self.encodings:
             raise RetrievalError(f"unknown encoding {unknown[0] if unknown else ''!r}; choose from {', '.join(ENCODINGS)}")
+        for stored in self.stored_features or ("",):
+            try:
+                CodecSpec.parse(stored)
+            except ValueError as err:
+                raise RetrievalError(str(err)) from None
         if self.expand and not self.rerank:
             raise RetrievalError("query expansion uses verified results: it needs re-ranking (rerank > 0)")
         return self

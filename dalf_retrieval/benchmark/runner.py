@@ -36,6 +36,7 @@ from .config import BenchmarkConfig
 from .dataset import Dataset
 from .metrics import K_MAX, accuracy_at_k, auc, mean_average_precision
 from .properties import missed_by_property
+from .shared_extractions import SharedExtractions
 
 logger = logging.getLogger(__name__)
 Progress = Callable[[int, int, str], None]
@@ -51,6 +52,7 @@ class EncodingResult:
     query_ms: list[float] = field(default_factory=list)  # engine time per query, extraction included
     vocabulary: int = 0  # visual words the engine trained
     confident: dict[str, int] = field(default_factory=dict)  # counts of confident hits (``confidence_counts``)
+    stored_bytes_per_image: int = 0  # what the index stores per image for re-ranking (``features.sqlite``'s blobs)
 
 
 @dataclass
@@ -141,6 +143,7 @@ def evaluate(
         try:
             engine.add_features([dataset.entries[k] for k in dataset.database], features, dataset.root)
             words = engine.quantiser.size if engine.quantiser else 0
+            stored_rows, stored_bytes = engine.features.stored_bytes()
             if exact_vocabulary and words != config.vocab_size:  # the engine sizes it by the descriptors it has
                 available = sum(len(features[k]) for k in dataset.database)
                 raise RetrievalError(
@@ -169,6 +172,7 @@ def evaluate(
     return EncodingResult(
         [round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings,
         round(mean_average_precision(hits, relevant), 4), query_ms, words, confidence_counts(dataset, rankings, confident),
+        stored_bytes // max(stored_rows, 1),
     )
 
 
@@ -206,7 +210,8 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
         "methods": {
             r.name: {
                 **{e: {"auc": v.auc, "map": v.map_at_k, "accuracy_at_k": v.accuracy_at_k,
-                       "query_ms": latency(v), "vocabulary": v.vocabulary, "confident": v.confident}
+                       "query_ms": latency(v), "vocabulary": v.vocabulary, "confident": v.confident,
+                       "stored_bytes_per_image": v.stored_bytes_per_image}
                    for e, v in r.encodings.items()},
                 "seconds_per_image": round(r.seconds_per_image, 4),
                 "features_from_cache": r.cached,
@@ -227,8 +232,8 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
         f"{shortlist}.",
         "",
         "| method | encoding | words | " + " | ".join(f"Acc@{k}" for k in REPORTED_K)
-        + " | AUC | mAP@20 | query ms (median / p95) | s / image |",
-        "|---|---|---:|" + "---:|" * (len(REPORTED_K) + 4),
+        + " | AUC | mAP@20 | query ms (median / p95) | s / image | stored B / image |",
+        "|---|---|---:|" + "---:|" * (len(REPORTED_K) + 5),
     ]
     for r in results:
         for encoding, v in r.encodings.items():
@@ -236,8 +241,11 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
             ms = latency(v)
             lines.append(
                 f"| {r.name} | {encoding} | {v.vocabulary} | {accs} | **{v.auc:.2f}** | {v.map_at_k:.2f} | "
-                f"{ms['median']:.0f} / {ms['p95']:.0f} | {r.seconds_per_image:.3f} |"
+                f"{ms['median']:.0f} / {ms['p95']:.0f} | {r.seconds_per_image:.3f} | {v.stored_bytes_per_image:,} |"
             )
+    if len(settings.get("stored_features", ())) > 1:
+        lines += ["", "Rows of one method differ only in what the index stores for re-ranking; they query with the "
+                  "same extracted features, so the rows after the first time their queries without the extraction."]
     if settings["rerank"]:
         lines += ["", f"Confident hits among each query's top {K_MAX}:", "",
                   "| method | encoding | unrelated hits confident | of all unrelated pairs | relevant hits confident | first hit confident: right / wrong |",
@@ -311,23 +319,26 @@ def run_benchmark(
             dataset, method, cache, progress, config.mask_margin, dataset.database, max_side=config.max_side,
             border_margin=config.border_margin,
         )
-        rows = {}
-        for encoding in config.encodings:
-            index_config = IndexConfig(
-                method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
-                encoding=encoding, top_k=config.top_k, seed=config.seed, search="exact", mask_margin=config.mask_margin,
-                max_side=config.max_side, border_margin=config.border_margin, links=links,
-            )
-            rows[encoding] = evaluate(
-                dataset, method, features, index_config, config.rerank, exact_vocabulary, config.expand, config.query_masks,
-                config.refine, config.query_keypoints,
-            )
-        results.append(MethodResult(method.name, per_image, cached, rows))
+        several = len(config.stored_features) > 1
+        querying = SharedExtractions(method) if several else method  # the rows of one method query with the same features
+        for stored in config.stored_features:
+            rows = {}
+            for encoding in config.encodings:
+                index_config = IndexConfig(
+                    method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
+                    encoding=encoding, top_k=config.top_k, seed=config.seed, search="exact", mask_margin=config.mask_margin,
+                    max_side=config.max_side, border_margin=config.border_margin, links=links, stored_features=stored,
+                )
+                rows[encoding] = evaluate(
+                    dataset, querying, features, index_config, config.rerank, exact_vocabulary, config.expand,
+                    config.query_masks, config.refine, config.query_keypoints,
+                )
+            results.append(MethodResult(f"{method.name}, {stored}" if several else method.name, per_image, cached, rows))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": config.top_k, "seed": config.seed,
         "mask_margin": config.mask_margin, "max_side": config.max_side, "border_margin": config.border_margin,
         "rerank": config.rerank, "expand": config.expand, "refine": config.refine,
-        "query_keypoints": config.query_keypoints or config.top_k, "links": links,
+        "query_keypoints": config.query_keypoints or config.top_k, "links": links, "stored_features": list(config.stored_features),
         "query_masks": "use" if config.query_masks else "none",
         "k_max": K_MAX, "encoding_shown": IndexConfig.encoding if IndexConfig.encoding in config.encodings else config.encodings[0],
     }

@@ -31,6 +31,7 @@ from ..engine import IndexConfig, RetrievalEngine
 from ..index.bovw import encode
 from ..index.store import encode_words, now
 from ..scan import ImageEntry
+from .rerank_data import RerankData
 
 VIEWS = 5
 KEYPOINTS = 1000
@@ -38,6 +39,8 @@ BULK_BATCH = 5000
 ADD_BATCH = 500  # images per add_features call while adding 1%
 QUERIES = 200
 RECALL_AT = 100
+BOOTSTRAP = 60  # images the vocabulary and the codec are trained on (``index.compaction`` waits for 50,000 descriptors)
+RERANK_K, RERANK_SHORTLIST = 20, 100  # the accurate mode's query: 20 hits, 100 candidates re-ranked
 Progress = Callable[[str], None]
 
 
@@ -56,7 +59,12 @@ class ScaleFigures:
     index_one_image_s: float  # 'dalf-retrieve index' of a folder with one new image, as a new process
     rss_bytes: int  # peak resident memory of a fresh process that opens the index and queries it
     disk_bytes_per_image: int  # database and vectors, per image
-    feature_bytes_per_image: int  # stored features of an added image (1,000 keypoints)
+    feature_bytes_per_image: int  # features.sqlite per image that has stored features
+    # the accurate mode (``rerank``: re-ranking data stored for every image), else None
+    rerank_bytes_per_image: int | None = None  # what the index stores per image for re-ranking (compact blobs)
+    query_rerank_p50_ms: float | None = None  # query_features, k=20, re-ranking 100 candidates (extraction excluded)
+    query_rerank_p95_ms: float | None = None
+    rerank_rss_bytes: int | None = None  # peak resident memory of a fresh process that opens the index and re-ranks a query
 
 
 class Collection:
@@ -95,13 +103,13 @@ def features_for(words: np.ndarray, centroids: np.ndarray, rng: np.random.Genera
 
 
 def _bootstrap(engine: RetrievalEngine, root: Path, rng: np.random.Generator, progress: Progress) -> np.ndarray:
-    """Let the engine train its full vocabulary from 40 images of clustered synthetic
-    descriptors; returns the centroids it learnt."""
+    """Let the engine train its full vocabulary and the codec of its stored features from
+    ``BOOTSTRAP`` images of clustered synthetic descriptors; returns the centroids it learnt."""
     words = engine.config.vocab_size
     anchors = rng.normal(size=(words, 128)).astype(np.float32)
     anchors /= np.linalg.norm(anchors, axis=1, keepdims=True)
     entries, given = [], {}
-    for n in range(40):
+    for n in range(BOOTSTRAP):
         entry = _file(root, f"bootstrap/{n}.bin", n)
         entries.append(entry)
         given[entry.key] = features_for(rng.integers(0, words, KEYPOINTS), anchors, rng)
@@ -145,9 +153,12 @@ def _exact_top(engine: RetrievalEngine, queries: np.ndarray, k: int) -> list[set
     return [set(row.tolist()) for row in best_ids]
 
 
-def _reader_rss(index_dir: Path, query_file: Path) -> int:
-    """Peak resident bytes of a new process that opens the index read-only and queries it
-    (Linux's VmHWM: getrusage's maxrss would include this process's peak, kept across exec)."""
+def _reader_rss(index_dir: Path, query: Features, workdir: Path, rerank: int = 0) -> int:
+    """Peak resident bytes of a new process that opens the index read-only and queries it,
+    re-ranking ``rerank`` candidates (Linux's VmHWM: getrusage's maxrss would include this
+    process's peak, kept across exec)."""
+    query_file = workdir / "query.npz"
+    np.savez(query_file, keypoints=query.keypoints, scores=query.scores, descriptors=query.descriptors)
     script = (
         "import sys, numpy as np\n"
         "from dalf_model import Features\n"
@@ -155,7 +166,7 @@ def _reader_rss(index_dir: Path, query_file: Path) -> int:
         "engine = RetrievalEngine.open(sys.argv[1])\n"
         "with np.load(sys.argv[2]) as q:\n"
         "    features = Features(q['keypoints'], q['scores'], q['descriptors'], (480, 640))\n"
-        "engine.query_features(features, k=100, rerank=0)\n"
+        f"engine.query_features(features, k={max(RECALL_AT, RERANK_K)}, rerank={rerank})\n"
         "print(next(l for l in open('/proc/self/status') if l.startswith('VmHWM')).split()[1])\n"
     )
     done = subprocess.run([sys.executable, "-c", script, str(index_dir), str(query_file)], check=True, capture_output=True, text=True)
@@ -173,11 +184,33 @@ def _index_one_image(index_dir: Path, folder: Path) -> float:
     return time.perf_counter() - start
 
 
+def _bulk_rerank_data(engine: RetrievalEngine, data: RerankData, images: int, progress: Progress) -> None:
+    """Re-ranking data for every bulk image, as a compact index stores it."""
+    for first in range(0, images, BULK_BATCH):
+        engine.features.save_blobs(data.blobs(np.arange(first, min(first + BULK_BATCH, images))))
+        progress(f"stored re-ranking data of {min(first + BULK_BATCH, images):,} of {images:,} images")
+
+
+def _rerank_latency(engine: RetrievalEngine, data: RerankData, picks: np.ndarray, first_stage: list[Features]) -> list[float]:
+    """Milliseconds of each accurate-mode query (``query_features``: the first stage, the
+    shortlist's data read and decoded, 100 candidates matched and verified)."""
+    queries = [data.query(int(p), f) for p, f in zip(picks, first_stage)]
+    engine.query_features(queries[0], k=RERANK_K, rerank=RERANK_SHORTLIST)  # warm
+    times = []
+    for features in queries:
+        began = time.perf_counter()
+        engine.query_features(features, k=RERANK_K, rerank=RERANK_SHORTLIST)
+        times.append(1000 * (time.perf_counter() - began))
+    return times
+
+
 def bench_scale(
-    images: int, progress: Progress = lambda message: None, workdir: Path | None = None, queries: int = QUERIES, search: str = "auto"
+    images: int, progress: Progress = lambda message: None, workdir: Path | None = None, queries: int = QUERIES, search: str = "auto",
+    rerank: bool = False,
 ) -> ScaleFigures:
     """Build an engine index of ``images`` synthetic images and measure it (module docstring);
-    ``search`` as ``IndexConfig.search``."""
+    ``search`` as ``IndexConfig.search``; ``rerank``: the accurate mode too, re-ranking data
+    stored for every image (``rerank_data``) and queries re-ranked."""
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         root, index_dir = Path(tmp) / "db", Path(tmp) / "idx"
         rng = np.random.default_rng(1)
@@ -185,6 +218,12 @@ def bench_scale(
         centroids = _bootstrap(engine, root, rng, progress)
         collection = Collection(len(centroids))
         _bulk_insert(engine, collection, images, root, progress)
+        data = None
+        if rerank:
+            if engine.features.codec is None:
+                raise RuntimeError("the index trained no codec for its stored features from the bootstrap images")
+            data = RerankData(engine.features.codec, centroids.shape[1], VIEWS, KEYPOINTS)
+            _bulk_rerank_data(engine, data, images, progress)
         progress("building the vectors")
         start = time.perf_counter()
         engine.first_stage.rebuild()
@@ -224,26 +263,45 @@ def bench_scale(
             hits = engine.first_stage.search(vector[None], RECALL_AT, {})
             times.append(1000 * (time.perf_counter() - began))
             found.append({image_id for image_id, _ in hits})
+        rerank_times = []
+        if data is not None:
+            progress("querying with re-ranking")
+            rerank_times = _rerank_latency(engine, data, picks, query_features)
         progress("exact search for recall")
         exact = _exact_top(engine, encoded, RECALL_AT)
         recall = float(np.mean([len(f & e) / len(e) for f, e in zip(found, exact)]))
 
-        query_file = Path(tmp) / "query.npz"
-        np.savez(query_file, keypoints=query_features[0].keypoints, scores=query_features[0].scores, descriptors=query_features[0].descriptors)
+        stored_rows, stored_bytes = engine.features.stored_bytes()
         engine.close()
         progress("indexing one more image with the CLI")
         one_image = _index_one_image(index_dir, Path(tmp) / "one")
         progress("measuring a reader's memory")
-        rss = _reader_rss(index_dir, query_file)
+        rss = _reader_rss(index_dir, query_features[0], Path(tmp))
+        rerank_rss = _reader_rss(index_dir, data.query(int(picks[0]), query_features[0]), Path(tmp), RERANK_SHORTLIST) if data else None
         sizes = {p.name: p.stat().st_size for p in index_dir.iterdir() if p.is_file()}
         features_bytes = sum(v for k, v in sizes.items() if k.startswith("features"))
         index_bytes = sum(sizes.values()) - features_bytes
-        total = images + added - len(removed) + 41
+        total = images + added - len(removed) + BOOTSTRAP + 1
+    accurate = (stored_bytes // max(stored_rows, 1), float(np.median(rerank_times)), float(np.percentile(rerank_times, 95)), rerank_rss) if data else ()
     return ScaleFigures(
         images, kind, build, add, vector_seconds, remove,
         float(np.median(times)), float(np.percentile(times, 95)), float(np.median(whole)), recall, one_image, rss,
-        index_bytes // total, features_bytes // (added + 41),
+        index_bytes // total, features_bytes // max(stored_rows, 1), *accurate,
     )
+
+
+def format_accurate(figures: list[ScaleFigures]) -> list[str]:
+    """The accurate mode's lines, for the sizes that measured it."""
+    measured = [f for f in figures if f.query_rerank_p50_ms is not None]
+    if not measured:
+        return []
+    lines = [f"accurate mode: k={RERANK_K}, {RERANK_SHORTLIST} candidates re-ranked from compact data (extraction excluded)",
+             f"{'images':>9} {'rerank B/img':>12} {'p50 ms':>7} {'p95 ms':>7} {'RSS MB':>7} {'disk GB':>8}"]
+    for f in measured:
+        disk = (f.disk_bytes_per_image + f.feature_bytes_per_image) * f.images / 1e9
+        lines.append(f"{f.images:>9,} {f.rerank_bytes_per_image:>12,} {f.query_rerank_p50_ms:>7.1f} {f.query_rerank_p95_ms:>7.1f} "
+                     f"{f.rerank_rss_bytes / 2**20:>7.0f} {disk:>8.1f}")
+    return lines
 
 
 def format_scale(figures: list[ScaleFigures]) -> str:
@@ -258,7 +316,7 @@ def format_scale(figures: list[ScaleFigures]) -> str:
         )
     for f in figures:
         lines.append(f"{f.images:,} images: adding 1% took {f.add_1pct_s / f.build_s:.1%} of a full rebuild of the vectors")
-    return "\n".join(lines)
+    return "\n".join(lines + format_accurate(figures))
 
 
 def as_json(figures: ScaleFigures) -> str:

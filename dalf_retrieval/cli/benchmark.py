@@ -21,6 +21,7 @@ from .app import WEIGHTS, app, cli_errors, console, method_bars, progress_bar
 def bench_retrieval(
     images: Optional[list[int]] = typer.Option(None, "--images", metavar="N", help="Measure the engine at this many synthetic images (repeatable, e.g. --images 100000 --images 1000000): build, +1%, -100, latency, recall, memory, disk."),
     as_json: bool = typer.Option(False, "--json", help="With --images: one JSON object per size, one per line."),
+    rerank: bool = typer.Option(False, "--rerank", help="With --images: the accurate mode too, re-ranking data stored for every image and queries re-ranking 100 candidates."),
     indexing: bool = typer.Option(True, help="Time indexing and queries on generated 640x480 images."),
     rerank_images: int = typer.Option(10_000, metavar="N", help="Images in the index the re-ranked vs plain query is timed on (0: skip)."),
     workdir: Optional[Path] = typer.Option(None, metavar="DIR", help="Folder for the temporary indexes (default: the system's temporary folder)."),
@@ -37,14 +38,14 @@ def bench_retrieval(
         for size in images:
             with console.status(f"{size:,} images...") as status:
                 report = (lambda message: None) if quiet else (lambda message: status.update(f"{size:,} images: {message}"))
-                figures.append(bench_scale.bench_scale(size, report, workdir))
+                figures.append(bench_scale.bench_scale(size, report, workdir, rerank=rerank))
             if as_json:
                 typer.echo(bench_scale.as_json(figures[-1]))
         if not as_json:
             typer.echo(bench_scale.format_scale(figures))
         return
-    if as_json:
-        raise DALFError("--json goes with --images")
+    if as_json or rerank:
+        raise DALFError(f"{'--json' if as_json else '--rerank'} goes with --images")
     from dalf_retrieval.benchmark import speed as bench
 
     if rerank_images < 0:
@@ -137,6 +138,7 @@ def benchmark(
     encodings: str = typer.Option("paper,tfidf,sqrt-tfidf", metavar="NAME,...", help="Histogram encodings to report, a row each per method (the engine's is sqrt-tfidf)."),
     query_keypoints: Optional[int] = typer.Option(None, metavar="N", help="Keypoints extracted per query (default: --top-k, as 'query' does)."),
     links: int = typer.Option(DEFAULT_LINK_CANDIDATES, metavar="N", help="Candidates verified per database image to link it to its views, as new indexes do (0: no links)."),
+    stored_features: str = typer.Option("compact", metavar="KIND,...", help="What the index stores for re-ranking: compact, full or opq<bytes>x<keypoints>; several (e.g. full,compact): rows side by side, queried with the same features."),
     weights: Optional[Path] = WEIGHTS,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
@@ -148,6 +150,7 @@ def benchmark(
     config = named(protocol, BenchmarkConfig(
         vocab_size, sample, top_k, seed, mask_margin, max_side, border_margin, rerank, query_masks == "use", expand, refine,
         query_keypoints, links, tuple(e.strip() for e in encodings.split(",") if e.strip()),
+        tuple(e.strip() for e in stored_features.split(",") if e.strip()),
     ))
     names = [m.strip() for m in methods.split(",") if m.strip()]
     start = time.perf_counter()

@@ -35,6 +35,7 @@ def index(
     max_side: Optional[int] = typer.Option(None, metavar="PX", help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
     border_margin: Optional[int] = typer.Option(None, metavar="PX", help="Drop keypoints this many pixels from the image border, before the top-k cut (new index: 16; 0: keep them)."),
     links: Optional[int] = typer.Option(None, metavar="N", help="Verify each new image against this many candidates and link it to the views it matches confidently; queries follow the links (new index: 20; 0: no links)."),
+    stored_features: Optional[str] = typer.Option(None, metavar="KIND", help="What re-ranking reads per image: compact (about 14 KB: the best 384 keypoints, product-quantised descriptors; once the index holds 50,000 keypoints), full (about 270 KB) or opq<bytes>x<keypoints> (new index: compact)."),
     rebuild_vocab: bool = typer.Option(False, "--rebuild-vocab", help="Retrain the vocabulary from the stored features."),
     prune: bool = typer.Option(True, help="Forget indexed files that are no longer in DB_DIR."),
     exclude: Optional[list[str]] = typer.Option(
@@ -63,7 +64,7 @@ def index(
     start = time.perf_counter()
     given = {"method": method, "vocab_size": vocab_size, "sample": sample, "encoding": encoding, "search": search,
              "precision": precision, "mask_margin": mask_margin, "max_side": max_side, "border_margin": border_margin,
-             "links": links}
+             "links": links, "stored_features": stored_features}
     scope = {"prune": prune, "exclude": exclude or (), "include_removed": include_removed}
     with RetrievalEngine.open_or_create(index_dir, weights=weights, **{k: v for k, v in given.items() if v is not None}) as engine:
         bar, update = progress_bar("indexing", quiet)
@@ -243,6 +244,27 @@ def info(index_dir: Path = INDEX_DIR, as_json: bool = typer.Option(False, "--jso
         return
     for key, value in summary.items():
         typer.echo(f"{key:<26} {'none yet' if value is None else value}")
+
+
+@app.command()
+@cli_errors
+def compact(
+    index_dir: Path = INDEX_DIR,
+    stored_features: str = typer.Option("compact", metavar="KIND", help="compact, or opq<bytes>x<keypoints>."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Store compact re-ranking data in an index that stores full features (older indexes, or 'index --stored-features full'), rewriting what it holds; queries go on meanwhile."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    start = time.perf_counter()
+    with RetrievalEngine.open(index_dir, read_only=False) as engine:
+        before = engine.features.stored_bytes()[1]
+        bar, update = progress_bar("compacting", quiet)
+        with bar:
+            rewritten = engine.compact(stored_features, update)
+        after = engine.features.stored_bytes()[1]
+    typer.echo(f"{rewritten} images rewritten, stored features {before / 1e6:.1f} MB -> {after / 1e6:.1f} MB "
+               f"in {time.perf_counter() - start:.1f} s -> {index_dir}")
 
 
 @app.command()

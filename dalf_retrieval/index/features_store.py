@@ -17,6 +17,12 @@ on a free list.
 Indexes of format 1 and 2 stored ``features/<sha[:2]>/<sha256>.npz`` files (format 1 with
 float32 descriptors). They are read where no row exists and deleted with their row; nothing
 is migrated.
+
+An index that stores compact re-ranking data (``codec``) writes layout 2 blobs: the best
+keypoints only, positions in 16 bits, descriptors as codes of the index's codec (the file
+``codec-<ident>.npz`` beside the database, named in each blob's header) or as bits. Both
+layouts are read whatever the index stores now, so a conversion cut short leaves a mix that
+works.
 """
 
 from __future__ import annotations
@@ -33,13 +39,18 @@ from dalf_model import Features
 from ..atomic import write_atomically
 from ..errors import DamagedIndexError, RetrievalError
 from . import guarded_sqlite
+from .codec import Codec, codec_file_name
 from .directory import FEATURES_DB, FEATURES_DIR
+from ..results import Progress
 from .rows import ImageRow
 from .store import connect_read_only
 
-MAGIC, LAYOUT = b"DRFT", 1
+MAGIC, LAYOUT, COMPACT_LAYOUT = b"DRFT", 1, 2
 HEADER = struct.Struct("<4sBcHI")  # magic, layout, descriptor tag, descriptor size, keypoints
-FLOAT16, BITS = b"e", b"?"  # half floats; 0/1 descriptors (ORB, AKAZE) as packed bits, exactly
+COMPACT_HEADER = struct.Struct("<IIII")  # codec ident (0: none, bits), keypoints extracted, width, height
+FLOAT16, BITS, CODES = b"e", b"?", b"q"  # half floats; 0/1 descriptors (ORB, AKAZE) as packed bits, exactly; codec codes
+POSITION_STEPS = 65535  # a compact keypoint's x (y) is stored as round(x / width * POSITION_STEPS)
+COMPACT_CHUNK = 200  # rows rewritten a transaction when an index turns compact
 WAL_LIMIT = 64 << 20  # bytes a WAL grown while readers held checkpoints back is cut back to
 
 
@@ -57,13 +68,68 @@ def encode_features(keypoints: np.ndarray, scores: np.ndarray, descriptors: np.n
     ])
 
 
-def decode_features(blob: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(keypoints, scores, float32 descriptors) of a blob; ValueError for one that is not."""
+def encode_compact(features: Features, codec: Codec) -> bytes:
+    """One image's compact blob (layout 2, ``compact_blob``): its ``codec.keypoints``
+    best-scoring keypoints, their descriptors as the codec's codes (as bits when binary).
+    No scores: re-ranking does not use them."""
+    keep = np.sort(np.argsort(-features.scores, kind="stable")[: codec.keypoints])
+    descriptors = features.descriptors[keep]
+    binary = bool(np.isin(descriptors, (0, 1)).all())
+    payload = np.packbits(descriptors.astype(np.uint8), axis=1) if binary else codec.encode(descriptors.astype(np.float32))
+    return compact_blob(features.keypoints[keep], payload, 0 if binary else codec.ident, features.descriptors.shape[1],
+                        len(features), features.image_size)
+
+
+def compact_blob(
+    keypoints: np.ndarray, payload: np.ndarray, ident: int, dims: int, extracted: int, image_size: tuple[int, int],
+) -> bytes:
+    """A compact blob: the header, the codec's ``ident`` (0: ``payload`` is packed bits of
+    ``dims``-d binary descriptors, else N x code bytes codes of codec ``ident``), the
+    keypoints ``extracted`` and the image's size, then the N keypoints (N x 2 uint16,
+    relative to the image's size: ``POSITION_STEPS``) and the payload."""
+    height, width = image_size
+    extent = np.array([max(width, 1), max(height, 1)], np.float64)
+    positions = np.clip(np.rint(keypoints / extent * POSITION_STEPS), 0, POSITION_STEPS).astype("<u2")
+    return b"".join([
+        HEADER.pack(MAGIC, COMPACT_LAYOUT, CODES if ident else BITS, dims, len(keypoints)),
+        COMPACT_HEADER.pack(ident, extracted, width, height), positions.tobytes(), np.ascontiguousarray(payload, np.uint8).tobytes(),
+    ])
+
+
+def blob_codec(blob: bytes) -> int | None:
+    """The codec ident a compact blob needs (0: none), or None for a full-layout blob."""
+    if len(blob) >= HEADER.size + COMPACT_HEADER.size and blob[4] == COMPACT_LAYOUT:
+        return COMPACT_HEADER.unpack_from(blob, HEADER.size)[0]
+    return None
+
+
+def _decode_compact(blob: bytes, tag: bytes, size: int, count: int, codec_for) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    ident, extracted, width, height = COMPACT_HEADER.unpack_from(blob, HEADER.size)
+    codec = codec_for(ident) if tag == CODES else None
+    row = (size + 7) // 8 if tag == BITS else codec.code_bytes
+    start = HEADER.size + COMPACT_HEADER.size
+    if len(blob) != start + count * (4 + row):
+        raise ValueError(f"{len(blob)} bytes, the header promises {start + count * (4 + row)}")
+    positions = np.frombuffer(blob, "<u2", 2 * count, start).reshape(count, 2).astype(np.float64)
+    keypoints = (positions / POSITION_STEPS * np.array([width, height], np.float64)).astype(np.float32)
+    data = np.frombuffer(blob, np.uint8, count * row, start + 4 * count).reshape(count, row)
+    descriptors = np.unpackbits(data, axis=1, count=size).astype(np.float32) if tag == BITS else codec.decode(data)
+    return keypoints, np.full(count, np.nan, np.float32), descriptors, extracted
+
+
+def decode_features(blob: bytes, codec_for=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(keypoints, scores, float32 descriptors, keypoints extracted) of a blob; ValueError
+    for one that is not. ``codec_for(ident)`` gives the codec a compact blob's codes need;
+    a compact blob's scores are NaN and its keypoints the best of those extracted."""
     if not isinstance(blob, bytes) or len(blob) < HEADER.size:
         raise ValueError(f"a {type(blob).__name__} of length {len(blob)}, not a blob with its header")
     magic, layout, tag, size, count = HEADER.unpack_from(blob)
+    if magic == MAGIC and layout == COMPACT_LAYOUT and tag in (BITS, CODES) and len(blob) >= HEADER.size + COMPACT_HEADER.size:
+        if tag == CODES and codec_for is None:
+            raise ValueError("a compact blob, and no codec to decode it with")
+        return _decode_compact(blob, tag, size, count, codec_for)
     if magic != MAGIC or layout != LAYOUT or tag not in (FLOAT16, BITS):
-        raise ValueError(f"not a features blob of layout {LAYOUT} (header {blob[:HEADER.size].hex()})")
+        raise ValueError(f"not a features blob of layout {LAYOUT} or {COMPACT_LAYOUT} (header {blob[:HEADER.size].hex()})")
     row = (size + 7) // 8 if tag == BITS else 2 * size
     if len(blob) != HEADER.size + count * (12 + row):
         raise ValueError(f"{len(blob)} bytes, the header promises {HEADER.size + count * (12 + row)}")
@@ -74,7 +140,21 @@ def decode_features(blob: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         descriptors = np.unpackbits(data, axis=1, count=size).astype(np.float32)
     else:
         descriptors = data.view("<f2").astype(np.float32)
-    return keypoints, scores, descriptors
+    return keypoints, scores, descriptors, count
+
+
+def _as_stored(descriptors: np.ndarray) -> np.ndarray:
+    """Descriptors as a full-layout blob stores them: float16-rounded, or bits exactly."""
+    if np.isin(descriptors, (0, 1)).all():
+        return descriptors.astype(np.float32)
+    return descriptors.astype("<f2").astype(np.float32)
+
+
+def _give_back_free_pages(db: sqlite3.Connection) -> None:
+    """Hand the database's free pages back to the file system (inside a transaction)."""
+    (free,) = db.execute("pragma freelist_count").fetchone()
+    for _ in range(free):  # Python's sqlite3 runs the pragma one page per call
+        db.execute("pragma incremental_vacuum(1)")
 
 
 def _create(path: Path) -> None:
@@ -95,7 +175,26 @@ class FeatureStore:
         self.database = directory / FEATURES_DB
         self.legacy_folder = directory / FEATURES_DIR
         self.read_only = read_only
+        self.codec: Codec | None = None  # what new features are stored with (None: in full)
+        self._codecs: dict[int, Codec] = {}
         self._db: sqlite3.Connection | None = None
+
+    def use_codec(self, codec: Codec | None) -> None:
+        """Store new features with ``codec`` (None: in full)."""
+        self.codec = codec
+        if codec is not None:
+            self._codecs[codec.ident] = codec
+
+    def codec_for(self, ident: int) -> Codec:
+        """The codec ``ident`` (``codec-<ident>.npz`` beside the database), loaded once."""
+        if ident not in self._codecs:
+            path = self.database.with_name(codec_file_name(ident))
+            try:
+                self._codecs[ident] = Codec.load(path)
+            except (OSError, ValueError, KeyError) as err:
+                problem = "is missing" if isinstance(err, FileNotFoundError) else f"is unreadable ({type(err).__name__})"
+                raise DamagedIndexError(f"{path}: the codec of the stored features {problem}") from None
+        return self._codecs[ident]
 
     def legacy_path(self, sha256: str) -> Path:
         """Where an index of format 1 or 2 kept an image's features."""
@@ -143,34 +242,72 @@ class FeatureStore:
         """Store each (sha256, features), replacing any stored for that sha256, in one
         transaction committed when it returns; returns the features as stored (descriptors
         rounded to float16), so what the caller quantises is what later reads give back."""
-        blobs = [(sha256, encode_features(f.keypoints, f.scores, f.descriptors)) for sha256, f in items]
+        codec = self.codec
+        if codec is None:
+            blobs = [(sha256, encode_features(f.keypoints, f.scores, f.descriptors)) for sha256, f in items]
+        else:
+            blobs = [(sha256, encode_compact(f, codec)) for sha256, f in items]
         db = self._connection(create=True)
         with db:
             db.executemany(
                 "insert into features (sha256, data) values (?, ?) on conflict (sha256) do update set data = excluded.data",
                 blobs,
             )
-        return [Features(*decode_features(blob), f.image_size) for (_, blob), (_, f) in zip(blobs, items)]
+        if codec is not None:  # all of them, rounded as a full store would: what the histograms are made of
+            return [Features(f.keypoints, f.scores, _as_stored(f.descriptors), f.image_size) for _, f in items]
+        return [Features(*decode_features(blob)[:3], f.image_size) for (_, blob), (_, f) in zip(blobs, items)]
 
-    def _read(self, sha256: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(keypoints, scores, float32 descriptors) of an image: its row, else its legacy
-        file; FileNotFoundError when neither exists (never stored, or removed meanwhile)."""
+    def compact_all(self, sizes: dict[str, tuple[int, int]], progress: Progress | None = None) -> int:
+        """Rewrite with ``codec`` every full-layout row of an image in ``sizes`` (sha256 ->
+        its (height, width)), ``COMPACT_CHUNK`` rows a transaction, then give the space back;
+        returns the rows rewritten. A run cut short leaves both layouts, which read alike,
+        and the next run goes on."""
+        db = self._connection()
+        if db is None or self.codec is None:
+            return 0
+        (total,) = db.execute("select count(*) from features").fetchone()
+        done, last, rewritten = 0, -1, 0
+        while rows := db.execute("select id, sha256, data from features where id > ? order by id limit ?", (last, COMPACT_CHUNK)).fetchall():
+            changed = [
+                (encode_compact(Features(*decode_features(blob)[:3], sizes[sha]), self.codec), row_id)
+                for row_id, sha, blob in rows if sha in sizes and blob_codec(blob) is None
+            ]
+            with db:
+                db.executemany("update features set data = ? where id = ?", changed)
+            rewritten += len(changed)
+            done, last = done + len(rows), rows[-1][0]
+            if progress:
+                progress(done, total, "compacting the stored features")
+        with db:
+            _give_back_free_pages(db)
+        return rewritten
+
+    def _read(self, sha256: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """(keypoints, scores, float32 descriptors, keypoints extracted) of an image: its
+        row, else its legacy file; FileNotFoundError when neither exists (never stored, or
+        removed meanwhile)."""
         db = self._connection()
         rows = db.execute("select data from features where sha256 = ?", (sha256,)).fetchall() if db else []
         if rows:
             try:
-                return decode_features(rows[0][0])
+                return decode_features(rows[0][0], self.codec_for)
             except ValueError as err:
                 raise ValueError(f"{self.database}: the features of {sha256} are damaged: {err}") from None
         try:
             with np.load(self.legacy_path(sha256)) as stored:
-                return stored["keypoints"], stored["scores"], stored["descriptors"].astype(np.float32)
+                descriptors = stored["descriptors"].astype(np.float32)
+                return stored["keypoints"], stored["scores"], descriptors, len(descriptors)
         except FileNotFoundError:
             raise FileNotFoundError(errno.ENOENT, f"{self.database}: no features stored for {sha256}") from None
 
     def load(self, sha256: str, image_size: tuple[int, int]) -> Features:
         """The stored features of an image whose pixels were ``image_size`` (height, width)."""
-        return Features(*self._read(sha256), image_size)
+        return self.load_counted(sha256, image_size)[0]
+
+    def load_counted(self, sha256: str, image_size: tuple[int, int]) -> tuple[Features, int]:
+        """The same, and how many keypoints were extracted (more than stored when compact)."""
+        keypoints, scores, descriptors, extracted = self._read(sha256)
+        return Features(keypoints, scores, descriptors, image_size), extracted
 
     def of_row(self, row: ImageRow) -> Features:
         """The stored features of an indexed image's row (OSError: they are lost)."""
@@ -193,9 +330,7 @@ class FeatureStore:
         if db is not None:
             with db:
                 db.execute("delete from features where sha256 = ?", (sha256,))
-                (free,) = db.execute("pragma freelist_count").fetchone()
-                for _ in range(free):  # Python's sqlite3 runs the pragma one page per call
-                    db.execute("pragma incremental_vacuum(1)")
+                _give_back_free_pages(db)
         self.legacy_path(sha256).unlink(missing_ok=True)
 
     def unused(self, used: set[str]) -> tuple[list[str], list[Path]]:
@@ -207,6 +342,24 @@ class FeatureStore:
         needed = {self.legacy_path(sha) for sha in used - stored}
         files = [p for p in self.legacy_folder.rglob("*") if p.is_file() and p not in needed] if self.legacy_folder.is_dir() else []
         return sorted(stored - used), sorted(files)
+
+    def blob(self, sha256: str) -> bytes | None:
+        """An image's stored blob as it is (None: no row)."""
+        db = self._connection()
+        row = db.execute("select data from features where sha256 = ?", (sha256,)).fetchone() if db else None
+        return None if row is None else row[0]
+
+    def save_blobs(self, blobs: list[tuple[str, bytes]]) -> None:
+        """Store ready-made blobs (sha256, ``encode_features`` or ``compact_blob``) in one
+        transaction: the scale benchmark's synthetic collection."""
+        db = self._connection(create=True)
+        with db:
+            db.executemany("insert into features (sha256, data) values (?, ?) on conflict (sha256) do update set data = excluded.data", blobs)
+
+    def stored_bytes(self) -> tuple[int, int]:
+        """(rows, bytes of their blobs) in the database (legacy files aside)."""
+        db = self._connection()
+        return tuple(db.execute("select count(*), coalesce(sum(length(data)), 0) from features").fetchone()) if db else (0, 0)
 
     def integrity(self) -> list[str]:
         """SQLite's integrity check of the database: ["ok"] when sound (or not made yet)."""

@@ -20,7 +20,7 @@ def to_legacy_layout(directory: Path, descriptors: type = np.float16) -> list[Pa
     db.close()
     store, written = FeatureStore(directory), []
     for sha, blob in rows:
-        keypoints, scores, stored = decode_features(blob)
+        keypoints, scores, stored, _ = decode_features(blob)
         path = store.legacy_path(sha)
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(path, keypoints=keypoints, scores=scores, descriptors=stored.astype(descriptors))

@@ -36,7 +36,7 @@ def features(seed: int, count: int = 1024, size: int = 128, binary: bool = False
 
 
 def as_stored(given: Features) -> Features:
-    return Features(*decode_features(encode_features(given.keypoints, given.scores, given.descriptors)), given.image_size)
+    return Features(*decode_features(encode_features(given.keypoints, given.scores, given.descriptors))[:3], given.image_size)
 
 
 def assert_same(a: Features, b: Features) -> None:
