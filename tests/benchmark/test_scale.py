@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from dalf_model import Features
 from dalf_retrieval.benchmark import scale
+from dalf_retrieval.benchmark.rerank_data import RerankData
+from dalf_retrieval.index import codec
+from dalf_retrieval.index.features_store import decode_features
+from dalf_retrieval.rerank import match_evidence
 from dalf_retrieval.index.first_stage import FirstStage
 from dalf_retrieval.cli import app
 
@@ -17,13 +22,34 @@ KEYS = {"images", "build_s", "add_1pct_s", "remove_100_s", "query_p50_ms", "quer
 
 @pytest.mark.slow  # 1,000 images
 def test_cli_prints_one_json_object_per_size(tmp_path):
-    result = CliRunner().invoke(app, ["bench-retrieval", "--images", "1000", "--json", "--workdir", str(tmp_path)])
+    result = CliRunner().invoke(app, ["bench-retrieval", "--images", "1000", "--rerank", "--json", "--workdir", str(tmp_path)])
     assert result.exit_code == 0, result.output
     figures = json.loads(result.stdout.strip().splitlines()[-1])
     assert KEYS <= figures.keys() and figures["images"] == 1000 and figures["kind"] == "exact"
     assert figures["recall_at_100"] == 1.0  # exact search is the reference itself
     assert figures["rss_bytes"] > 10**7 and figures["disk_bytes_per_image"] > 1000 and figures["build_s"] > 0
     assert figures["query_p95_ms"] >= figures["query_p50_ms"] > 0
+    # the accurate mode: compact data stored for every image, queries re-ranking 100 candidates
+    assert 10_000 < figures["rerank_bytes_per_image"] <= 16 * 1024
+    assert figures["query_rerank_p95_ms"] >= figures["query_rerank_p50_ms"] > figures["query_p50_ms"]
+    assert figures["rerank_rss_bytes"] > 10**7
+
+
+def test_synthetic_rerank_data_verifies_views_of_the_query_object_only(monkeypatch):
+    monkeypatch.setattr(codec, "MIN_TRAINING", 1000)
+    rng = np.random.default_rng(0)
+    trained = codec.train_codec(rng.standard_normal((2000, 32)).astype(np.float32), codec.CodecSpec(8, 200))
+    data = RerankData(trained, 32, scale.VIEWS, 1000)
+    first_stage = Features(rng.uniform(0, 400, (300, 2)).astype(np.float32), np.ones(300, np.float32),
+                           rng.standard_normal((300, 32)).astype(np.float32), (480, 640))
+    query = data.query(0, first_stage)
+    assert len(query) == 300 and np.array_equal(query.descriptors[:100], first_stage.descriptors[:100])
+    verified = {}
+    for sha, blob in data.blobs(np.array([1, 2, 7]), sha="image-{}"):  # 1 and 2: views of the query's object
+        keypoints, scores, descriptors, extracted = decode_features(blob, lambda ident: trained)
+        assert extracted == 1000 and len(keypoints) == 200
+        verified[sha] = match_evidence(query, Features(keypoints, scores, descriptors, (480, 640))).verified
+    assert min(verified["image-1"], verified["image-2"]) > 50 > 5 * verified["image-7"]
 
 
 @pytest.mark.slow  # 1,500 images
