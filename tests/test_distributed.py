@@ -242,7 +242,7 @@ def test_a_killed_worker_loses_and_duplicates_nothing(ray_module, collection, pl
 
 @pytest.mark.skipif(sys.platform != "linux", reason="finds Ray's worker processes in /proc")
 def test_a_worker_dead_for_good_stops_the_run_and_the_next_run_resumes(ray_module, collection, in_shared_cache, tmp_path):
-    from dalf_retrieval import distributed
+    from dalf_retrieval.distributed import extraction
 
     db = tmp_path / "db"
     for folder in sorted(collection.iterdir())[:10]:  # 40 images
@@ -254,7 +254,7 @@ def test_a_worker_dead_for_good_stops_the_run_and_the_next_run_resumes(ray_modul
 
     engine = RetrievalEngine.create(tmp_path / "idx", CONFIG)
     with pytest.MonkeyPatch.context() as patch, pytest.raises(RetrievalError, match="died once more after 0 restarts"):
-        patch.setattr(distributed, "MAX_RESTARTS", 0)
+        patch.setattr(extraction, "MAX_RESTARTS", 0)
         index_folder_on_ray(engine, db, workers=WORKERS, progress=kill_every_worker)
     committed = len(engine.store.images())
     assert 0 < committed < 40

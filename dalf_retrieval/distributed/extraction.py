@@ -9,14 +9,13 @@ brings the vocabulary and vectors up to date once at the end, so the index is th
 plain path builds (the same rows, ids, vocabulary and histograms).
 A crash of this process keeps every committed image and a rerun resumes; a worker that dies
 is restarted by Ray and its batches are redone, and nothing is committed twice since the
-writer skips unchanged files. Ray is an optional dependency, imported on first use.
+writer skips unchanged files. Ray is started or joined by ``session``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import socket
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -25,28 +24,19 @@ import torch
 from dalf_model import DALFError, Features
 from dalf_model.image_io import load_image
 
-from .engine import RetrievalEngine
-from .errors import IncompatibleIndexError, RetrievalError
-from .ingest import EXTRACTION_ERRORS, Skipped, skip_reason
-from .methods import bounded_features, make_method
-from .opening import built_with
-from .results import AddReport, Progress
-from .scan import ImageEntry
+from ..engine import RetrievalEngine
+from ..errors import IncompatibleIndexError, RetrievalError
+from ..ingest import EXTRACTION_ERRORS, Skipped, skip_reason
+from ..methods import bounded_features, make_method
+from ..opening import built_with
+from ..results import AddReport, Progress
+from ..scan import ImageEntry
+from .session import first_line, import_ray, ray_session
 
 BATCH_SIZE = 4  # images per call to a worker: few round trips, little redone when one dies
 QUEUED_PER_WORKER = 2  # batches waiting on each worker, so that it never waits for the writer
 MAX_RESTARTS = 3  # a worker that dies (killed, out of memory, node lost) is restarted this often
 FORWARDED_ENV = ("DALF_WEIGHTS", "DALF_CACHE_DIR")  # where workers find the weights and CPU tuning
-INSTALL_HINT = 'pip install "dalf-retrieval[ray]"'
-
-
-def import_ray():
-    """The ``ray`` module, or a one-line error saying how to install it."""
-    try:
-        import ray
-    except ImportError:
-        raise RetrievalError(f"distributed extraction needs Ray, which is not installed: {INSTALL_HINT}") from None
-    return ray
 
 
 class Extractor:
@@ -124,7 +114,7 @@ def index_folder_on_ray(
         progress(len(report.unchanged), len(entries), report.unchanged[-1])
     if todo:  # else Ray is not even started
         batches = [todo[i : i + batch_size] for i in range(0, len(todo), batch_size)]
-        with _session(ray, address, None if workers is None else workers * threads):
+        with ray_session(ray, address, None if workers is None else workers * threads):
             with _workers(ray, engine, _worker_count(ray, workers, threads, len(batches)), threads) as pool:
                 _commit_all(engine, root, _extracted(ray, pool, batches), report, progress, len(entries))
     # the vocabulary and vectors once, after the last image, as the plain path's one call does
@@ -140,40 +130,6 @@ def _worker_count(ray, workers: int | None, threads: int, batches: int) -> int:
     if need > total:
         raise RetrievalError(f"the Ray cluster has {total} CPUs, fewer than the {need} its workers would take ({threads} threads each)")
     return min(batches, workers or max(1, int(ray.available_resources().get("CPU", 0)) // threads))
-
-
-@contextlib.contextmanager
-def _session(ray, address: str | None, cpus: int | None) -> Iterator[None]:
-    """Ray for the run: the instance already initialised, else a new local one or the
-    cluster at ``address``, shut down afterwards. Workers' output stays in Ray's logs."""
-    if ray.is_initialized():
-        if address is not None:
-            raise RetrievalError(f"Ray is initialised in this process already; cannot also join {address}")
-        yield
-        return
-    if address is not None:
-        _check_reachable(address)
-    local = {"num_cpus": cpus, "include_dashboard": False} if address is None else {}
-    try:
-        ray.init(address=address or "local", log_to_driver=False, configure_logging=False, **local)
-    except (ConnectionError, RuntimeError, ValueError) as err:
-        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise RetrievalError(f"cannot {'start Ray' if address is None else f'reach the Ray cluster at {address}'}: {detail}") from None
-    try:
-        yield
-    finally:
-        ray.shutdown()
-
-
-def _check_reachable(address: str) -> None:
-    """Refuse a "host:port" nobody listens on: Ray itself would retry for many minutes."""
-    host, _, port = address.rpartition(":")
-    if "://" in address or not host or not port.isdigit():  # "auto", "ray://...": left to Ray
-        return
-    try:
-        socket.create_connection((host, int(port)), timeout=10).close()
-    except OSError as err:
-        raise RetrievalError(f"cannot reach the Ray cluster at {address}: {err.strerror or err}") from None
 
 
 @contextlib.contextmanager
@@ -233,7 +189,7 @@ def _extracted(ray, pool: list, batches: list[list[ImageEntry]]) -> Iterator[tup
         try:
             finished[number] = ray.get(ready)
         except ray.exceptions.RayActorError as err:
-            detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            detail = first_line(err)
             raise RetrievalError(
                 f"{batches[number][0].path}: the Ray worker extracting it or the {len(batches[number]) - 1} images "
                 f"after it died once more after {MAX_RESTARTS} restarts ({detail[:200]}); the images indexed before "
