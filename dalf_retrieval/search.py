@@ -142,20 +142,13 @@ class Search:
         hit the whole photo enlarged (nothing when it cannot be enlarged: it is at
         ``max_side`` already)."""
         best = first.evidence.get(first.found[0][0]) if first.found else None
-        whole = object_region.whole_photo(features.image_size)
-        if best is not None and best.confident:
-            region = object_region.verified_region(features.keypoints[best.pairs[:, 0]], features.image_size)
-        else:
-            region = whole
-        if region is None:
+        points = features.keypoints[best.pairs[:, 0]] if best is not None and best.confident else None
+        inside = object_region.second_pass(
+            pixels, features.image_size, points, self.max_side, lambda crop: self.extract(crop, None, request.top_k),
+        )
+        if inside is None:
             return first
-        crop, factor = object_region.region_pixels(pixels, region, self.max_side)
-        if factor == 1.0 and region == whole:
-            return first  # the first pass again
-        inside = self.extract(crop, None, request.top_k)
-        if len(inside) == 0:
-            return first
-        second = self.ranked(object_region.to_image(inside, region, factor, features.image_size), request)
+        second = self.ranked(inside, request)
         scores = dict(first.found)
         for image_id, score in second.found:
             scores[image_id] = max(score, scores.get(image_id, score))

@@ -13,6 +13,7 @@ re-ranking, and the enlargement never takes the longer side past the index's ``m
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -78,3 +79,25 @@ def to_image(features: Features, region: Region, factor: float, image_size: tupl
     """Features extracted from the enlarged region, in the whole image's pixels."""
     keypoints = (features.keypoints + 0.5) / factor - 0.5 + np.array([region.x0, region.y0], np.float32)
     return Features(keypoints.astype(np.float32), features.scores, features.descriptors, image_size)
+
+
+def second_pass(
+    pixels: np.ndarray, image_size: tuple[int, int], best_points: np.ndarray | None, max_side: int,
+    extract: Callable[[np.ndarray], Features],
+) -> Features | None:
+    """The features of a whole photo's second query, in its pixels, or None when it gets
+    none. ``best_points``: the query points of the confident best hit's verified matches
+    (None: no confident best hit, so the whole photo, enlarged); ``extract`` gives the
+    query's features of an image. None when the matches place no region, when the photo
+    cannot be enlarged (it is at ``max_side`` already), or when nothing is found inside."""
+    whole = whole_photo(image_size)
+    region = whole if best_points is None else verified_region(best_points, image_size)
+    if region is None:
+        return None
+    crop, factor = region_pixels(pixels, region, max_side)
+    if factor == 1.0 and region == whole:
+        return None  # the first pass again
+    inside = extract(crop)
+    if len(inside) == 0:
+        return None
+    return to_image(inside, region, factor, image_size)
