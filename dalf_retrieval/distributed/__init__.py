@@ -1,7 +1,14 @@
-"""Ray: indexing with the extraction on Ray workers (``extraction``); ``session`` starts or
-joins Ray."""
+"""Ray: indexing with the extraction on Ray workers (``extraction``), and collections of
+index shards queried together, one Ray actor per shard (``shards``; the actor's side in
+``shard``, the merging of the shards' hits in ``merge``); ``session`` starts or joins Ray
+for both."""
 
 from .extraction import BATCH_SIZE, Extractor, index_folder_on_ray
+from .merge import CollectionHit
 from .session import INSTALL_HINT, import_ray
+from .shards import Collection, CollectionResult, ShardsDownError, ShardSpec, ShardStatus, read_collection_file
 
-__all__ = ["BATCH_SIZE", "INSTALL_HINT", "Extractor", "import_ray", "index_folder_on_ray"]
+__all__ = [
+    "BATCH_SIZE", "INSTALL_HINT", "Collection", "CollectionHit", "CollectionResult", "Extractor",
+    "ShardSpec", "ShardStatus", "ShardsDownError", "import_ray", "index_folder_on_ray", "read_collection_file",
+]

@@ -1,0 +1,317 @@
+"""A collection: several index directories (shards) queried together, one Ray actor each.
+
+Each shard is an ordinary index, built where its images are with ``dalf-retrieve index``
+and its own writer. ``Collection`` starts (or joins) Ray and one ``ShardActor`` per shard,
+placed on the Ray node a shard names (``ShardSpec.node``) or wherever Ray puts it, each
+holding its index open read-only for the collection's life. A query is extracted once, here,
+with the shards' common feature method (shards whose features would differ are refused);
+its features go to every actor, which runs the engine's query path after extraction where
+its data lives, and the answers are merged by fused score (``merge``). A whole photo's
+second pass is placed, as the engine places it, on the merged best hit's verified matches,
+extracted here and sent again. A shard that is down (its index unopenable, its actor dead,
+an error, no answer in time) is named in the answer, which the others still give; a query
+no shard answers is an error.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shlex
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dalf_model import Features
+
+from ..errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError
+from ..index.directory import index_state
+from ..methods import FeatureMethod
+from ..rerank import DEFAULT_SHORTLIST
+from ..rerank import region as object_region
+from ..search import QueryRequest, query_input
+from .merge import CollectionHit, better_of_passes, merged
+from .session import first_line, import_ray, start_ray
+from .shard import FeatureSettings, ShardActor, ShardAnswer, ShardInfo
+
+START_TIMEOUT = 120.0  # seconds for every actor to start and open its index
+QUERY_TIMEOUT = 60.0  # seconds for the shards to answer one pass of a query
+ACTOR_RESTARTS = 3  # an actor that dies (out of memory, its process killed) is restarted and reopens its index
+
+
+class ShardsDownError(RetrievalError):
+    """No shard of a collection could answer."""
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """A shard: its index directory (absolute, as the node its actor runs on sees it), and
+    the address of the Ray node to run that actor on (None: wherever Ray places it)."""
+
+    directory: str
+    node: str | None = None
+
+
+@dataclass(frozen=True)
+class ShardStatus:
+    """How a shard fared: whether it answered, and if not, why."""
+
+    directory: str
+    node: str | None  # the address of the Ray node its actor runs on (None: it never started)
+    answered: bool
+    error: str | None = None
+    seconds: float | None = None  # its search time (both passes of a whole photo)
+
+
+@dataclass(frozen=True)
+class CollectionResult:
+    """A collection's answer: the merged hits, each shard's status, the query's features."""
+
+    hits: list[CollectionHit]
+    shards: list[ShardStatus]
+    features: Features
+
+    @property
+    def missing(self) -> list[ShardStatus]:
+        """The shards that did not answer: their hits are not in ``hits``."""
+        return [s for s in self.shards if not s.answered]
+
+
+@dataclass
+class Shard:
+    """One shard as the collection holds it: its actor, and why it is down since start (None: up)."""
+
+    spec: ShardSpec
+    actor: object | None = None
+    node: str | None = None
+    images: int = 0
+    settings: FeatureSettings | None = None
+    failure: str | None = None
+
+
+def read_collection_file(path: str | os.PathLike) -> list[ShardSpec]:
+    """The shards a collection file lists: one per line, its index directory (relative to
+    the file's folder, or absolute) and optionally the address of the Ray node that holds
+    it, separated by spaces (quote a path with spaces); ``#`` starts a comment."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise RetrievalError(f"{path}: cannot read the collection file ({getattr(err, 'strerror', None) or err})") from None
+    specs = []
+    for number, line in enumerate(text.splitlines(), 1):
+        try:
+            words = shlex.split(line, comments=True)
+        except ValueError as err:
+            raise RetrievalError(f"{path}, line {number}: {err}") from None
+        if len(words) > 2:
+            raise RetrievalError(f"{path}, line {number}: expected a shard directory and optionally a Ray node address, got {len(words)} words")
+        if words:
+            specs.append(ShardSpec(os.path.abspath(path.parent / os.path.expanduser(words[0])), words[1] if len(words) == 2 else None))
+    if not specs:
+        raise RetrievalError(f"{path}: the collection file lists no shard")
+    return specs
+
+
+class Collection:
+    """Shards queried as one collection: a context manager; ``close`` stops the actors (and
+    Ray, when this object started it).
+
+    ``shards``: index directories or ``ShardSpec``s. ``address``: None uses the Ray instance
+    this process has initialised, else starts a local one; "host:port" (or "auto") joins that
+    cluster. ``feature_method``: the shards' method, loaded already (else loaded here, a DALF
+    one from the checkpoint ``weights``). ``progress`` is told what is being started."""
+
+    def __init__(
+        self, shards: Sequence[ShardSpec | str | os.PathLike], address: str | None = None, weights: str | os.PathLike | None = None,
+        feature_method: FeatureMethod | None = None, timeout: float = QUERY_TIMEOUT, start_timeout: float = START_TIMEOUT,
+        progress: Callable[[str], None] | None = None,
+    ) -> None:
+        self.ray = import_ray("a collection of shards")
+        specs = [s if isinstance(s, ShardSpec) else ShardSpec(os.path.abspath(s)) for s in shards]
+        if not specs:
+            raise RetrievalError("a collection needs at least one shard")
+        listed = [s.directory for s in specs]
+        twice = next((d for d in listed if listed.count(d) > 1), None)
+        if twice is not None:
+            raise RetrievalError(f"shard {twice} is listed twice")
+        _refuse_missing(specs, local=address is None and not self.ray.is_initialized())
+        self.timeout, self.shards, self._started = timeout, [Shard(spec) for spec in specs], False
+        self._extracting = threading.Lock()  # OpenCV's detectors are not shared across threads; DALF is
+        tell = progress or (lambda message: None)
+        tell("starting a local Ray instance" if address is None and not self.ray.is_initialized() else "connecting to Ray")
+        self._started = start_ray(self.ray, address)
+        try:
+            tell(f"starting {len(specs)} shard actor{'s' if len(specs) > 1 else ''}")
+            self._start_actors(start_timeout)
+            self.settings = self._common_settings()
+            tell(f"loading the {self.settings.method} method")
+            self.method = self.settings.load_method(None if weights is None else os.fspath(weights)) if feature_method is None \
+                else self.settings.checked(feature_method)
+        except BaseException:
+            self.close()
+            raise
+
+    # starting -----------------------------------------------------------------------------
+    def _start_actors(self, timeout: float) -> None:
+        """One actor per shard, placed on its node; each describes its index, or why it has none."""
+        remote = self.ray.remote(ShardActor)
+        nodes = {n["NodeManagerAddress"]: n["NodeID"] for n in self.ray.nodes() if n.get("Alive")}
+        for shard in self.shards:
+            node = shard.spec.node
+            if node is not None and node not in nodes and node not in nodes.values():
+                shard.failure = f"no live Ray node at {node}"
+                continue
+            placement: dict = {"max_restarts": ACTOR_RESTARTS, "max_task_retries": 0}
+            if node is not None:
+                from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+                placement["scheduling_strategy"] = NodeAffinitySchedulingStrategy(nodes.get(node, node), soft=False)
+            shard.actor = remote.options(**placement).remote(shard.spec.directory)
+        calls = {s.actor.describe.remote(): s for s in self.shards if s.actor is not None}
+        ready, _ = self.ray.wait(list(calls), num_returns=len(calls), timeout=timeout) if calls else ([], [])
+        for ref, shard in calls.items():
+            info = self._reply(ref, ready, timeout, "to start")
+            if isinstance(info, str):
+                shard.failure = info
+            elif info.absent:
+                raise IndexNotFoundError(f"shard {info.failure}", remedy="index")
+            else:
+                shard.node, shard.images, shard.failure = info.node, info.images, info.failure
+                shard.settings = info.settings
+
+    def _common_settings(self) -> FeatureSettings:
+        """The feature settings every shard that opened shares; refused where one differs."""
+        up = [s for s in self.shards if s.failure is None]
+        if not up:
+            raise ShardsDownError("no shard of the collection could be opened: " + "; ".join(
+                f"{s.spec.directory}: {s.failure.removeprefix(s.spec.directory + ': ')}" for s in self.shards))
+        reference = up[0]
+        for shard in up[1:]:
+            differ = shard.settings.differences(reference.settings)
+            if differ:
+                raise IncompatibleIndexError(
+                    f"shard {shard.spec.directory}: built with other features than shard {reference.spec.directory} "
+                    f"({', '.join(differ)}); a collection's shards need the same feature method and settings"
+                )
+        return reference.settings
+
+    def _reply(self, ref, ready: list, timeout: float, what: str) -> ShardInfo | ShardAnswer | str:
+        """What an actor's call returned, or why it returned nothing."""
+        if ref not in ready:
+            return f"no answer within {timeout:g} s" + (f" {what}" if what else "")
+        try:
+            return self.ray.get(ref)
+        except self.ray.exceptions.RayActorError as err:
+            return f"its Ray actor is gone ({first_line(err)[:200]})"
+        except self.ray.exceptions.RayError as err:
+            return f"Ray: {first_line(err)[:200]}"
+
+    # querying -----------------------------------------------------------------------------
+    def extract(self, pixels: np.ndarray, mask: object, top_k: int | None = None) -> Features:
+        """A query's features of an image, as the shards' engines would extract them."""
+        lock = self._extracting if self.settings.method != "dalf" else contextlib.nullcontext()
+        with lock:
+            return self.settings.extract(self.method, pixels, mask, self.settings.top_k if top_k is None else top_k)
+
+    def search(
+        self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None,
+        rerank: int = DEFAULT_SHORTLIST, expand: bool = False, exclude_self: bool = False, refine: bool = True,
+        keypoints: int | None = None,
+    ) -> CollectionResult:
+        """``RetrievalEngine.search`` over the collection: the ``k`` best hits of all shards
+        (``exclude_self``: without the query's own file or copies of it), each shard's status.
+        A query file's ``<stem>.mask.png`` is its mask unless ``mask`` is given; without a
+        mask, ``refine`` gives the engine's second pass."""
+        pixels, mask = query_input(image, mask)
+        features = self.extract(pixels, mask, self.settings.top_k if keypoints is None else keypoints)
+        named = isinstance(image, (str, os.PathLike))
+        itself = os.path.abspath(image) if exclude_self and named else None
+        return self.search_features(features, k, f"{image}: " if named else "", rerank, expand,
+                                    pixels if refine and mask is None else None, itself, keypoints)
+
+    def search_features(
+        self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST, expand: bool = False,
+        refine_from: np.ndarray | None = None, itself: str | bytes | None = None, keypoints: int | None = None,
+    ) -> CollectionResult:
+        """The query after extraction, on every shard (``refine_from``: a whole photo's pixels,
+        for its second pass; ``itself``: the query's file or bytes, whose indexed copies are
+        left out); ``name`` prefixes the no-features error."""
+        request = QueryRequest.checked(k, rerank, expand, (), self.settings.top_k if keypoints is None else keypoints)
+        if len(features) == 0:
+            raise NoFeaturesError(f"{name}no {self.settings.method.upper()} keypoints found (inside the mask); cannot query")
+        refining = refine_from is not None and request.rerank > 0
+        count = max(request.k, request.rerank) if refining else request.k  # what the engine merges its two passes from
+        answers = self._ask(features, request, count, itself, refining)
+        if refining:
+            best = merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], 1)
+            points = answers[best[0].shard_index].best_points if best and best[0].confident else None
+            inside = object_region.second_pass(refine_from, features.image_size, points, self.settings.max_side,
+                                               lambda crop: self.extract(crop, None, request.top_k))
+            if inside is not None:
+                second = self._ask(inside, request, count, itself, False)
+                answers = [_both(a, b) for a, b in zip(answers, second)]
+        statuses = [ShardStatus(s.spec.directory, s.node, isinstance(a, ShardAnswer), None if isinstance(a, ShardAnswer) else a,
+                                a.seconds if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)]
+        if not any(s.answered for s in statuses):
+            raise ShardsDownError(f"{name}no shard answered: " + "; ".join(f"{s.directory}: {s.error}" for s in statuses))
+        hits = merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], k)
+        return CollectionResult(hits, statuses, features)
+
+    def _ask(self, features: Features, request: QueryRequest, count: int, itself: str | bytes | None, with_best: bool) -> list[ShardAnswer | str]:
+        """Each shard's answer to one pass, or why it has none; the features sent once to Ray's object store."""
+        sent = self.ray.put(features)
+        calls = {s.actor.query.remote(sent, count, request.rerank, request.expand, itself, with_best): i
+                 for i, s in enumerate(self.shards) if s.failure is None}
+        ready, _ = self.ray.wait(list(calls), num_returns=len(calls), timeout=self.timeout) if calls else ([], [])
+        answers: list[ShardAnswer | str] = [s.failure or "" for s in self.shards]
+        for ref, i in calls.items():
+            reply = self._reply(ref, ready, self.timeout, "")
+            answers[i] = reply.failure if isinstance(reply, ShardAnswer) and reply.failure else reply
+        return answers
+
+    # describing and closing ----------------------------------------------------------------
+    def describe(self) -> list[dict]:
+        """Each shard as it started: directory, node, images, and why it is down (None: up)."""
+        return [{"directory": s.spec.directory, "node": s.node, "images": s.images, "error": s.failure} for s in self.shards]
+
+    def close(self) -> None:
+        """Stop the actors, and Ray when this collection started it."""
+        for shard in self.shards:
+            if shard.actor is not None:
+                with contextlib.suppress(Exception):
+                    self.ray.kill(shard.actor)
+                shard.actor = None
+        if self._started:
+            self._started = False
+            self.ray.shutdown()
+
+    def __enter__(self) -> Collection:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _refuse_missing(specs: Sequence[ShardSpec], local: bool) -> None:
+    """Refuse, before Ray starts, a shard directory without an index that is there to see:
+    here, on a shard with no node named that exists here, or anywhere on a new local instance."""
+    for spec in specs:
+        if spec.node is None and (local or os.path.isdir(spec.directory)):
+            state = index_state(Path(spec.directory))
+            if state == "absent":
+                raise IndexNotFoundError(f"shard {spec.directory}: no index here; build one by indexing a folder", remedy="index")
+            if state == "not a directory":
+                raise RetrievalError(f"shard {spec.directory}: not a directory")
+
+
+def _both(first: ShardAnswer | str, second: ShardAnswer | str) -> ShardAnswer | str:
+    """A shard's answer to both passes of a whole photo, or why it failed one."""
+    if not isinstance(first, ShardAnswer):
+        return first
+    if not isinstance(second, ShardAnswer):
+        return f"second pass: {second}"
+    return ShardAnswer(better_of_passes(first.hits, second.hits), first.best_points, first.seconds + second.seconds)
