@@ -4,9 +4,12 @@ type named by its own bytes, a pixel count read from its header before anything 
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
+import threading
 import warnings
+from collections.abc import Iterator
 
 import cv2
 import numpy as np
@@ -16,6 +19,8 @@ from starlette.exceptions import HTTPException
 from dalf_model.image_io import MIN_SIDE
 
 from .errors import ServiceError
+
+RETRY_AFTER = 2  # seconds a client refused for a full queue is told to wait
 
 # what Pillow calls the formats both it (header) and OpenCV (pixels) read
 IMAGE_FORMATS = {"PNG": "image/png", "JPEG": "image/jpeg", "WEBP": "image/webp", "BMP": "image/bmp", "TIFF": "image/tiff"}
@@ -121,3 +126,32 @@ def decode_mask(data: bytes, name: str, max_pixels: int) -> np.ndarray:
     if mask is None:
         raise ServiceError(400, f"{name}: the mask could not be decoded (damaged or truncated?)")
     return mask > 0
+
+
+class QueryQueue:
+    """The queries queued or running and the bytes of their uploads, bounded: one more past
+    ``max_pending`` queries, or past ``max_bytes`` of uploads while others wait, is refused
+    with 503 and Retry-After. The lock is taken on the event loop: never held for long."""
+
+    def __init__(self, max_pending: int, max_bytes: int) -> None:
+        self.max_pending, self.max_bytes = max_pending, max_bytes
+        self.pending, self.held = 0, 0
+        self._lock = threading.Lock()
+
+    @contextlib.contextmanager
+    def admitted(self, held_bytes: int) -> Iterator[None]:
+        """A query holding ``held_bytes`` of upload, counted while the block runs, or refused."""
+        with self._lock:
+            if self.pending >= self.max_pending:
+                raise ServiceError(503, f"busy: {self.pending} queries are waiting; try again shortly", retry_after=RETRY_AFTER)
+            if self.pending and self.held + held_bytes > self.max_bytes:
+                raise ServiceError(503, f"busy: the waiting queries hold {self.held:,} bytes of uploads; try again shortly",
+                                   retry_after=RETRY_AFTER)
+            self.pending += 1
+            self.held += held_bytes
+        try:
+            yield
+        finally:
+            with self._lock:
+                self.pending -= 1
+                self.held -= held_bytes

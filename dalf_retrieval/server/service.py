@@ -42,13 +42,13 @@ from ..methods import DALFMethod, FeatureMethod, make_method
 from ..rerank import verified_matches
 from ..scan import IMAGE_SUFFIXES, is_mask, row_file, row_label, scan_images
 from .errors import ServiceError
+from .limits import QueryQueue
 from .security import inside, safe_folder
 from .settings import ServerSettings
 from .thumbnails import ThumbnailCache
 
 T = TypeVar("T")
 MAX_PAGE = 200  # images per listing page
-RETRY_AFTER = 2  # seconds a client refused for a full queue is told to wait
 
 
 @dataclass(frozen=True)
@@ -173,13 +173,12 @@ class RetrievalService:
         self.settings = settings = settings.with_defaults()
         self.directory = settings.index_dir
         self._lock = threading.Lock()  # held while a model loads
-        self._pending_lock = threading.Lock()  # taken on the event loop: never held for long
         self._dalf: dict[tuple[str, int], DALFMethod] = {}
         self._local = threading.local()  # per-thread OpenCV methods
         if method is not None and method.engine_name == "dalf":
             self._dalf[(method.precision, method.top_k)] = method
         self._queries = QueryCache(settings.query_cache)
-        self._pending, self._held = 0, 0  # queries queued or running, and the bytes of their uploads
+        self.queue = QueryQueue(settings.max_pending, settings.max_queued_bytes)  # queries queued or running
         self._summary: tuple[tuple, dict] | None = None
         self._damage: tuple[tuple, str] | None = None  # the database file as it was when a request found it damaged, and why
         self.thumbnails = ThumbnailCache(settings.thumbnail_dir or cache_dir() / "thumbnails", settings.thumbnail_cache_bytes)
@@ -248,24 +247,12 @@ class RetrievalService:
         ``max_queued_bytes`` of uploads) is refused with 503 and Retry-After. ``itself``: the
         uploaded file, whose byte-identical indexed copies are left out; ``refine``: the second
         pass of a query without a mask."""
-        with self._pending_lock:
-            if self._pending >= self.settings.max_pending:
-                raise ServiceError(503, f"busy: {self._pending} queries are waiting; try again shortly", retry_after=RETRY_AFTER)
-            if self._pending and self._held + held_bytes > self.settings.max_queued_bytes:
-                raise ServiceError(503, f"busy: the waiting queries hold {self._held:,} bytes of uploads; try again shortly",
-                                   retry_after=RETRY_AFTER)
-            self._pending += 1
-            self._held += held_bytes
-        try:
+        with self.queue.admitted(held_bytes):
             def job(engine: RetrievalEngine) -> QueryResult:
                 pixels, mask = decode()
                 return self._query(engine, pixels, mask, k, rerank, expand, itself, refine)
 
             return await self._search.run(job)
-        finally:
-            with self._pending_lock:
-                self._pending -= 1
-                self._held -= held_bytes
 
     def _query(
         self, engine: RetrievalEngine, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool,

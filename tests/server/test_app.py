@@ -589,8 +589,8 @@ def test_a_waiting_query_holds_only_its_upload_and_a_full_queue_is_503(shared_in
     finally:
         service.close()
     client = serve(index_dir, max_pending=1)
-    client.app.state.service._pending = 1  # as if one query were running
+    client.app.state.service.queue.pending = 1  # as if one query were running
     busy = client.post("/api/query", files={"image": ("q.png", (photos / "china_0" / "view0.png").read_bytes(), "image/png")})
     refused(busy, 503, "busy")
     assert busy.headers["retry-after"] == "2"
-    client.app.state.service._pending = 0
+    client.app.state.service.queue.pending = 0
