@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 from contextlib import asynccontextmanager
+from dataclasses import asdict
 from pathlib import Path
 
 from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
@@ -22,10 +23,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from dalf_model import DALFError, ImageError, MaskError
 
 from .. import __version__
+from ..distributed import CollectionHit
 from ..errors import (DamagedIndexError, IncompatibleIndexError, IndexLockedError, IndexNotFoundError, NoFeaturesError,
                       VocabularyError)
 from ..rerank import DEFAULT_SHORTLIST
+from ..results import Hit
 from . import schemas
+from .collection import CollectionQueryResult, CollectionService
 from .errors import ServiceError
 from .limits import BodyLimit, check_declared_type, decode_image, decode_mask, image_header
 from .security import HostGuard, safe_filename, write_refusal
@@ -94,9 +98,25 @@ def _install_error_handlers(app: FastAPI) -> None:
         return _error(500, f"internal error ({type(err).__name__}); the server's log has the details")
 
 
-def create_app(settings: ServerSettings, service: RetrievalService | None = None) -> FastAPI:
-    """The ASGI application for ``settings`` (``service``: one already made, e.g. by a test)."""
-    service = service or RetrievalService(settings)
+def service_for(settings: ServerSettings) -> RetrievalService | CollectionService:
+    """The service ``settings`` describe: on one index, or read-only on a collection of shards."""
+    return CollectionService(settings) if settings.shards else RetrievalService(settings)
+
+
+def hit_out(hit: Hit) -> dict:
+    """A hit as the API shows it; a collection's hit names its shard (its ids are the shard's)."""
+    out = {"rank": hit.rank, "id": hit.id, "score": round(hit.score, 6), "verified": hit.verified,
+           "significance": hit.significance, "confident": hit.confident, "path": hit.path,
+           "absolute_path": hit.absolute_path, "label": hit.label, "thumbnail": f"/api/images/{hit.id}/thumbnail"}
+    if isinstance(hit, CollectionHit):
+        out.update(shard=hit.shard, thumbnail=None)
+    return out
+
+
+def create_app(settings: ServerSettings, service: RetrievalService | CollectionService | None = None) -> FastAPI:
+    """The ASGI application for ``settings`` (``service``: one already made, e.g. by a test).
+    On a collection of shards: health, info and queries only."""
+    service = service or service_for(settings)
     settings = service.settings
 
     @asynccontextmanager
@@ -124,12 +144,6 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
         name = upload.filename or what
         check_declared_type(name, upload.content_type)
         return name, await upload.read()
-
-    @app.get("/", include_in_schema=False)
-    async def page() -> FileResponse:
-        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
-
-    app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     @app.get("/healthz", response_model=schemas.Health, summary="Liveness, and whether the index is there")
     async def healthz() -> dict:
@@ -179,12 +193,18 @@ def create_app(settings: ServerSettings, service: RetrievalService | None = None
             "query_id": result.query_id, "keypoints": result.keypoints, "width": width, "height": height,
             "seconds": {"extract": round(result.extract_seconds, 4), "search": round(result.search_seconds, 4),
                         "total": round(result.extract_seconds + result.search_seconds, 4)},
-            "confident": any(h.confident for h in result.hits),
-            "hits": [{"rank": h.rank, "id": h.id, "score": round(h.score, 6), "verified": h.verified,
-                      "significance": h.significance, "confident": h.confident, "path": h.path,
-                      "absolute_path": h.absolute_path, "label": h.label, "thumbnail": f"/api/images/{h.id}/thumbnail"}
-                     for h in hits],
+            "confident": any(h.confident for h in result.hits), "hits": [hit_out(h) for h in hits],
+            **({"shards": [asdict(s) for s in result.shards]} if isinstance(result, CollectionQueryResult) else {}),
         }
+
+    if settings.shards:  # a collection: no page (it lists and matches one index), no listings, no writes
+        return app
+
+    @app.get("/", include_in_schema=False)
+    async def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     @app.get("/api/match", response_model=schemas.MatchOut, responses=ERRORS,
              summary="The verified correspondences between a recent query and an indexed image")

@@ -11,12 +11,13 @@ from collections.abc import Callable
 import uvicorn
 
 from ..errors import RetrievalError
-from .app import create_app
+from .app import create_app, service_for
+from .collection import CollectionService
 from .service import RetrievalService
 from .settings import ServerSettings
 
 
-def _config(settings: ServerSettings, service: RetrievalService, log_level: str) -> uvicorn.Config:
+def _config(settings: ServerSettings, service: RetrievalService | CollectionService, log_level: str) -> uvicorn.Config:
     return uvicorn.Config(
         create_app(settings, service), host=settings.host, port=settings.port, log_level=log_level,
         server_header=False, proxy_headers=False, timeout_keep_alive=5, timeout_graceful_shutdown=5,
@@ -41,10 +42,13 @@ def _url_host(host: str) -> str:
     return f"[{host.strip('[]')}]" if ":" in host else host
 
 
-def serve(settings: ServerSettings, log_level: str = "info", announce: Callable[[str, RetrievalService], None] | None = None) -> None:
-    """Load the model, listen, and serve until interrupted; ``announce(url, service)`` is
-    called once listening."""
-    service = RetrievalService(settings)
+def serve(
+    settings: ServerSettings, log_level: str = "info",
+    announce: Callable[[str, RetrievalService | CollectionService], None] | None = None,
+) -> None:
+    """Load the model (on a collection: start its shards' actors), listen, and serve until
+    interrupted; ``announce(url, service)`` is called once listening."""
+    service = service_for(settings)
     sock = _bind(settings.host, settings.port)
     port = sock.getsockname()[1]
     if announce:
@@ -56,8 +60,10 @@ class ServerThread:
     """The real server on a daemon thread, on a free port of ``settings.host``; a context
     manager that waits until it accepts connections and stops it on exit."""
 
-    def __init__(self, settings: ServerSettings, service: RetrievalService | None = None, log_level: str = "warning") -> None:
-        self.service = service or RetrievalService(settings)
+    def __init__(
+        self, settings: ServerSettings, service: RetrievalService | CollectionService | None = None, log_level: str = "warning",
+    ) -> None:
+        self.service = service or service_for(settings)
         self._socket = _bind(settings.host, 0)
         self.port = self._socket.getsockname()[1]
         self.url = f"http://{_url_host(settings.host)}:{self.port}"

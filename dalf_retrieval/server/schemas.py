@@ -25,17 +25,27 @@ class HitOut(BaseModel):
     path: str = Field(description="The file relative to its collection folder.")
     absolute_path: str
     label: str = Field(description="The folder the file is in, relative to the collection.")
-    thumbnail: str = Field(description="URL of the image's thumbnail.")
+    thumbnail: str | None = Field(description="URL of the image's thumbnail (null on a collection of shards).")
+    shard: str | None = Field(None, description="On a collection of shards: the index directory of the shard holding the image (ids are unique within a shard only).")
+
+
+class ShardOut(BaseModel):
+    directory: str = Field(description="The shard's index directory.")
+    node: str | None = Field(description="The address of the Ray node its actor runs on (null: it never started).")
+    answered: bool = Field(description="Whether its hits are in the answer.")
+    error: str | None = Field(description="Why it did not answer (null: it answered).")
+    seconds: float | None = Field(description="Its search time (null: it did not answer).")
 
 
 class QueryOut(BaseModel):
-    query_id: str = Field(description="Names the query's features for /api/match while they are kept (the last few queries).")
+    query_id: str | None = Field(description="Names the query's features for /api/match while they are kept (the last few queries); null on a collection of shards.")
     confident: bool = Field(description="Whether any hit is confident: false means the object is probably not in the collection.")
     hits: list[HitOut]
     keypoints: int = Field(description="Keypoints found in the query (inside its mask).")
     width: int
     height: int
     seconds: dict[str, float] = Field(description="extract, search and total time on the server.")
+    shards: list[ShardOut] | None = Field(None, description="On a collection of shards: each shard, and whether it answered (a partial answer names those that did not).")
 
 
 class MatchOut(BaseModel):

@@ -7,8 +7,12 @@ import ipaddress
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..errors import RetrievalError
+
+if TYPE_CHECKING:
+    from ..distributed import ShardSpec
 
 TOKEN_ENV = "DALF_SERVE_TOKEN"  # where the command line reads the write token from when not given
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
@@ -46,6 +50,8 @@ class ServerSettings:
     thumbnail_dir: Path | None = None  # default: the user cache's thumbnails folder
     thumbnail_cache_bytes: int = 512 << 20
     allowed_hosts: tuple[str, ...] = field(default=())  # Host headers accepted besides the loopback names
+    shards: tuple[ShardSpec, ...] = field(default=())  # a collection of shards served read-only instead of ``index_dir``
+    ray_address: str | None = None  # the Ray cluster of the shards' actors (None: a new local instance)
 
     def validate(self) -> None:
         """Raise ``RetrievalError`` for settings that cannot or must not be served."""
@@ -60,7 +66,9 @@ class ServerSettings:
             raise RetrievalError("the write token must not begin or end with spaces (a client's header never carries them)")
         if self.token is not None and len(self.token) < 8:
             raise RetrievalError("the write token must be at least 8 characters")
-        if not is_loopback(self.host) and not self.token and not self.read_only:
+        if self.shards and self.collection is not None:
+            raise RetrievalError("a collection of shards is served read-only: it takes no folder for uploads")
+        if not is_loopback(self.host) and not self.token and not self.read_only and not self.shards:
             raise RetrievalError(
                 f"listening on {self.host} lets any machine that reaches it change the index; "
                 "give a write token, or serve read-only"
@@ -71,7 +79,7 @@ class ServerSettings:
     @property
     def writes(self) -> str:
         """How write endpoints are guarded: "off", "token" or "open" (loopback, no token)."""
-        if self.read_only:
+        if self.read_only or self.shards:
             return "off"
         return "token" if self.token else "open"
 
