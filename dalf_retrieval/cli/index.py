@@ -18,6 +18,7 @@ from dalf_retrieval.rerank import DEFAULT_SHORTLIST
 from dalf_retrieval.rerank.draw import MAX_LINES
 
 from .app import INDEX_DIR, WEIGHTS, app, cli_errors, console, progress_bar
+from .shards import RAY_ADDRESS_HELP, SHARDS_HELP
 
 
 @app.command()
@@ -84,7 +85,7 @@ def index(
     )
 
 
-def _queries(arguments: list[Path]) -> list[tuple[Path, str | None]]:
+def query_files(arguments: list[Path]) -> list[tuple[Path, str | None]]:
     """The query files the arguments name, each with why it cannot be queried (None: it
     can): a file as given, a folder's images as indexing finds them (masks left out)."""
     from dalf_retrieval.scan import scan_images
@@ -99,7 +100,7 @@ def _queries(arguments: list[Path]) -> list[tuple[Path, str | None]]:
     return queries
 
 
-def _hit_json(hit) -> dict:
+def hit_json(hit) -> dict:
     return {"rank": hit.rank, "id": hit.id, "score": round(hit.score, 6), "verified": hit.verified,
             "significance": hit.significance, "confident": hit.confident,
             "path": hit.path, "absolute_path": hit.absolute_path, "label": hit.label}
@@ -119,12 +120,17 @@ def query(
     refine: bool = typer.Option(True, "--refine/--no-refine", help="Query a photo without a mask a second time: the region its confident best hit's matches cover, else the photo enlarged (finds more views of a small object)."),
     confident_only: bool = typer.Option(False, "--confident-only", help="Show only confident hits: verified matches beyond what unrelated images reach."),
     weights: Optional[Path] = WEIGHTS,
-    as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "hits": [...]}, or {"query": IMAGE, "error": why}.'),
+    as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "hits": [...]}, or {"query": IMAGE, "error": why}; on a collection, each hit with its "shard" and the "shards" that answered or not.'),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown on stderr for several queries)."),
+    shards: Optional[list[Path]] = typer.Option(None, "--shards", metavar="PATH", help=SHARDS_HELP),
+    collection: Optional[Path] = typer.Option(None, "--collection", metavar="FILE", help="Search the collection of shards this file lists: one index directory per line (relative to the file), optionally followed by the address of the Ray node that holds it; # starts a comment."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP),
 ) -> None:
     """The K indexed images most similar to each IMAGE, the model loaded once.
 
-    A query that fails (unreadable, no keypoints) is reported, on stderr and as an error line with --json, and the others go on; the exit code is then 1."""
+    A query that fails (unreadable, no keypoints) is reported, on stderr and as an error line with --json, and the others go on; the exit code is then 1.
+
+    On a collection of shards (--shards, --collection) the hits of all shards are merged by score, each naming its shard; a shard that does not answer is named on stderr (and in --json) and the others' hits still come, exit code 0; --explain is not available there."""
     from dalf_retrieval.engine import RetrievalEngine
 
     if k <= 0:
@@ -135,10 +141,21 @@ def query(
         raise DALFError("--expand needs re-ranking; drop --rerank 0")
     if confident_only and rerank == 0:
         raise DALFError("--confident-only needs re-ranking, which finds the verified matches; drop --rerank 0")
-    queries = _queries(images)
+    queries = query_files(images)
     several = len(queries) > 1 or any(image.is_dir() for image in images)
     if mask is not None and several:
         raise DALFError("--mask goes with one query image; with several, each uses the <stem>.mask.png beside it")
+    if shards or collection:
+        from .shards import open_collection, query_collection, refuse_with_shards, shard_specs
+
+        refuse_with_shards(**{"--explain": explain})
+        with open_collection(shard_specs(shards, collection), ray_address, weights) as searched:
+            failed = query_collection(searched, queries, k, mask, rerank, expand, exclude_self, refine, confident_only, as_json, quiet, hit_json)
+        if failed and several:
+            console.print(f"{failed} of {len(queries)} queries failed", highlight=False)
+        if failed:
+            raise typer.Exit(1)
+        return
     failed = 0
     bar, update = progress_bar("querying", quiet or len(queries) < 2)
     with RetrievalEngine.open(index_dir, weights=weights) as engine, bar:
@@ -178,7 +195,7 @@ def _print_hits(engine, image: Path, result, hits: list, explain: Optional[Path]
         written = explain_hits(result, load_image(image), image.name, hits, engine.stored, folder)
         console.print(f"{len(written)} match picture{'' if len(written) == 1 else 's'} -> {folder}", highlight=False)
     if as_json:
-        typer.echo(json.dumps({"query": str(image), "hits": [_hit_json(h) for h in hits]}))
+        typer.echo(json.dumps({"query": str(image), "hits": [hit_json(h) for h in hits]}))
         return
     if several:
         typer.echo(("" if first else "\n") + f"==> {image} <==")

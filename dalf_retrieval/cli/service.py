@@ -11,6 +11,7 @@ from rich.markup import escape
 from dalf_retrieval.rerank import DEFAULT_SHORTLIST
 
 from .app import INDEX_DIR, VERBOSE, app, cli_errors, console
+from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, shard_specs
 
 
 @app.command()
@@ -29,22 +30,26 @@ def serve(
     thumbnail_dir: Optional[Path] = typer.Option(None, metavar="DIR", help="Thumbnail cache (default: thumbnails/ in the user cache)."),
     thumbnail_cache_mb: int = typer.Option(512, metavar="MB", help="Most disk space the thumbnails take; the least recently used go first."),
     allowed_host: Optional[list[str]] = typer.Option(None, metavar="NAME", help="A host name the page may be reached by besides localhost, when listening on loopback (repeatable)."),
+    shards: Optional[list[Path]] = typer.Option(None, "--shards", metavar="PATH", help=SHARDS_HELP + " Served read-only, the API without the page: health, info and queries, whose answers say which shards answered."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP),
 ) -> None:
-    """Serve the search page and the HTTP API (OpenAPI schema at /openapi.json) on an index."""
+    """Serve the search page and the HTTP API (OpenAPI schema at /openapi.json) on an index, or the query API on a collection of shards (--shards)."""
     from dalf_retrieval.server.run import serve as run_server
     from dalf_retrieval.server.settings import ServerSettings
 
+    specs = tuple(shard_specs(shards))
     settings = ServerSettings(
         index_dir, collection=collection, host=host, port=port, token=token or None, read_only=read_only, workers=workers,
         weights=weights, max_upload_bytes=int(max_upload_mb * (1 << 20)), max_pixels=max_pixels, thumbnail_dir=thumbnail_dir,
-        thumbnail_cache_bytes=thumbnail_cache_mb << 20, allowed_hosts=tuple(allowed_host or ()),
+        thumbnail_cache_bytes=thumbnail_cache_mb << 20, allowed_hosts=tuple(allowed_host or ()), shards=specs, ray_address=ray_address,
     )
+    served = f"a collection of {len(specs)} shard{'s' if len(specs) > 1 else ''}" if specs else escape(str(index_dir))
 
     def announce(url: str, service) -> None:
         writes = {"off": "read-only", "token": "writes need the token", "open": "writes open to this machine"}[service.settings.writes]
-        console.print(f"serving {escape(str(index_dir))} at {url} ({writes}); Ctrl-C stops", highlight=False, soft_wrap=True)
+        console.print(f"serving {served} at {url} ({writes}); Ctrl-C stops", highlight=False, soft_wrap=True)
 
-    console.print("loading the model...", highlight=False)
+    console.print("starting Ray, the shards' actors and the model..." if specs else "loading the model...", highlight=False)
     run_server(settings, log_level="info" if VERBOSE["on"] else "warning", announce=announce)
 
 
