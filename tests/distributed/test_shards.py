@@ -1,0 +1,294 @@
+"""A collection of shards on a local Ray instance (``distributed.shards``): two shards answer
+as one index holding both halves, a shard that is down makes a partial answer that names it
+(all down: an error), shards whose features differ are refused, a shard runs on the Ray node
+it names, and ``query --shards`` / ``serve --shards`` on the command line.
+
+One Ray instance (2 CPUs) for the module, as tests/test_distributed.py has; the command-line
+and service tests run in this process and use it too (a collection uses the Ray instance it
+finds), so that Ray starts once. Each collection starts an actor per shard (a few seconds).
+
+The data: a ``make-dataset`` dataset of 6 objects (4 views, 200 x 150) and 4 distractors: 6
+queries (each object's first view, with its mask) and 22 database images, split in halves by
+object folder (a shard is a folder of images on a machine). DALF, the engine's method: its
+features of the 22 images are extracted once (a few seconds at this size) and every index
+is built from them (``add_features``), as ``dalf-retrieve index`` would build it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from typer.testing import CliRunner
+
+from dalf_model.image_io import load_image
+from dalf_retrieval.cli import app as cli
+from dalf_retrieval.distributed import Collection, ShardsDownError, ShardSpec
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.errors import IndexNotFoundError
+from dalf_retrieval.methods import DALFMethod, bounded_features
+from dalf_retrieval.server import create_app
+
+pytestmark = pytest.mark.slow  # Ray: a local instance, an actor process per shard
+
+# links off: the fused score is then exactly verified + cosine (see assert_same_ranking)
+EXACT = IndexConfig(vocab_size=64, sample=6000, precision="float32", links=0)
+LINKED = IndexConfig(vocab_size=64, sample=6000, precision="float32")  # the engine's default links
+K = 20
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def ray_module():
+    ray = pytest.importorskip("ray")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from dalf_retrieval.benchmark.dataset import load_dataset
+    from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset
+
+    root = tmp_path_factory.mktemp("dataset")
+    make_dataset(root, DatasetSpec(objects=6, views=4, distractors=4, size=(200, 150), seed=2))
+    data = load_dataset(root)
+    assert len(data.queries) == 6 and len(data.database) == 22
+    return data
+
+
+@pytest.fixture(scope="module")
+def method(extractor):
+    return DALFMethod(extractor, top_k=EXACT.top_k)
+
+
+@pytest.fixture(scope="module")
+def features(dataset, method) -> dict:
+    """DALF's features of the database images, as every index here stores them."""
+    return {key: bounded_features(method, load_image(dataset.entries[key].path), dataset.entries[key].mask, EXACT.mask_margin,
+                                  EXACT.max_side, EXACT.border_margin) for key in dataset.database}
+
+
+def build(directory: Path, keys: list[str], config: IndexConfig, dataset, features, method) -> Path:
+    with RetrievalEngine.create(directory, config, method) as engine:
+        engine.add_features([dataset.entries[k] for k in keys], {k: features[k] for k in keys}, dataset.root)
+    return directory
+
+
+def halves(dataset) -> tuple[list[str], list[str]]:
+    """The database split by object folder: every other folder in each half."""
+    labels = sorted({dataset.labels[k] for k in dataset.database})
+    first = set(labels[::2])
+    return [k for k in dataset.database if dataset.labels[k] in first], [k for k in dataset.database if dataset.labels[k] not in first]
+
+
+def indexes(tmp_path_factory, config: IndexConfig, dataset, features, method) -> tuple[Path, Path, Path]:
+    """One index of the whole database, and the two halves' shards."""
+    root = tmp_path_factory.mktemp("indexes")
+    a, b = halves(dataset)
+    return (build(root / "one", dataset.database, config, dataset, features, method),
+            build(root / "shard_a", a, config, dataset, features, method), build(root / "shard_b", b, config, dataset, features, method))
+
+
+@pytest.fixture(scope="module")
+def exact(tmp_path_factory, dataset, features, method):
+    return indexes(tmp_path_factory, EXACT, dataset, features, method)
+
+
+@pytest.fixture(scope="module")
+def linked(tmp_path_factory, dataset, features, method):
+    return indexes(tmp_path_factory, LINKED, dataset, features, method)
+
+
+def assert_same_ranking(one: list, collection: list, full: list) -> None:
+    """The collection's top ``K`` equals the one index's, ties aside.
+
+    A tie: hits with the same verified count. With links off, a hit's fused score is its
+    verified count plus its first-stage cosine (in [0, 1]), so hits come in the order of their
+    counts and, within a count, of the cosine, which each shard computes with its own
+    vocabulary and idf (trained on its half alone), not the one index's. So within a tie the
+    order is not compared, nor which of a tie at rank ``K`` make the cut (those that do must be
+    images of that count in the one index's ranking of every image, ``full``). Everything else
+    is compared exactly: the sequence of verified counts, and for each image its path, label,
+    verified count, significance, confident flag and the score's integer part (its count)."""
+    assert [h.verified for h in collection] == [h.verified for h in one]
+    by_path = {h.path: h for h in full}
+    cut = one[-1].verified if len(full) > len(one) else None
+    for count in {h.verified for h in one}:
+        mine, theirs = {h.path for h in collection if h.verified == count}, {h.path for h in one if h.verified == count}
+        if count == cut:
+            assert mine <= {h.path for h in full if h.verified == count}
+        else:
+            assert mine == theirs
+    for h in collection:
+        same = by_path[h.path]
+        assert (h.label, h.verified, h.significance, h.confident, h.absolute_path) == (
+            same.label, same.verified, same.significance, same.confident, same.absolute_path)
+        assert 0 <= h.score - h.verified <= 1 + 1e-6 and 0 <= same.score - same.verified <= 1 + 1e-6
+
+
+def shard_of(collection_hit, dataset) -> str:
+    a, _ = halves(dataset)
+    return "shard_a" if collection_hit.path in a else "shard_b"
+
+
+def test_two_shards_answer_as_one_index_of_both_halves(ray_module, exact, dataset):
+    """Every query, with its mask and as a whole photo (the engine's second pass, placed on
+    the merged best hit's verified matches, extracted here); re-ranking 100 candidates, more
+    than either index holds, so that the one index and each shard verify every image.
+
+    A whole photo whose confident best hit is tied (two images with its count) is left out:
+    the second pass is placed on the best hit's matches, and which of the tie is first is the
+    cosine's choice."""
+    one_dir, a, b = exact
+    compared = 0
+    with RetrievalEngine.open(one_dir) as one, Collection([a, b]) as collection:
+        assert [s["images"] for s in collection.describe()] == [len(halves(dataset)[0]), len(halves(dataset)[1])]
+        for key in dataset.queries:
+            path = dataset.entries[key].path
+            for image in (path, load_image(path)):  # the file (its mask beside it), the whole photo
+                full = one.search(image, k=len(dataset.database)).hits  # every image, re-ranked
+                tied = sum(h.verified == full[0].verified for h in full) > 1 and full[0].confident
+                if isinstance(image, np.ndarray) and tied:
+                    continue
+                result = collection.search(image, k=K)
+                assert all(s.answered and s.error is None for s in result.shards) and not result.missing
+                assert [h.rank for h in result.hits] == list(range(1, K + 1))
+                assert all(h.shard == str(a if shard_of(h, dataset) == "shard_a" else b) for h in result.hits)
+                assert_same_ranking(full[:K], result.hits, full)
+                compared += 1
+    assert compared >= 10
+
+
+def test_with_links_every_confident_hit_of_one_index_is_found(ray_module, linked, dataset):
+    """Links are made within a shard (a shard links its own images), so a view reached
+    through a link in the one index is reached in the collection when its anchor is in its
+    shard; every confident hit of the one index is found, with the same verified matches."""
+    one_dir, a, b = linked
+    found = 0
+    with RetrievalEngine.open(one_dir) as one, Collection([a, b]) as collection:
+        for key in dataset.queries:
+            path = dataset.entries[key].path
+            for image in (path, load_image(path)):
+                expected = {h.path: h for h in one.search(image, k=K).hits if h.confident}
+                got = {h.path: h for h in collection.search(image, k=K).hits}
+                assert set(expected) <= set(got)
+                for name, h in expected.items():
+                    assert (got[name].verified, got[name].significance, got[name].confident) == (h.verified, h.significance, True)
+                found += len(expected)
+    assert found >= 12  # the queries do find their views
+
+
+def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(ray_module, exact, dataset):
+    one_dir, a, b = exact
+    query = dataset.entries[dataset.queries[0]].path
+    with Collection([a, b]) as collection:
+        whole = collection.search(query, k=K)
+        ray_module.kill(collection.shards[1].actor)
+        partial = collection.search(query, k=K)
+        status = {s.directory: s for s in partial.shards}
+        assert status[str(a)].answered and not status[str(b)].answered and "its Ray actor is gone" in status[str(b)].error
+        assert [s.directory for s in partial.missing] == [str(b)]
+        kept = [h.path for h in whole.hits if h.shard == str(a)]
+        assert [h.path for h in partial.hits][: len(kept)] == kept and all(h.shard == str(a) for h in partial.hits)
+        collection.timeout = 1e-4  # as if the other did not answer in time
+        with pytest.raises(ShardsDownError, match="no shard answered") as down:
+            collection.search(query, k=K)
+        assert f"{a}: no answer within 0.0001 s" in str(down.value) and f"{b}: " in str(down.value)
+
+
+def test_a_shard_unopenable_or_off_its_node_is_down_from_the_start(ray_module, exact, dataset, tmp_path):
+    one_dir, a, b = exact
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "index.sqlite").write_bytes(b"this is not an SQLite database" * 100)
+    here = ray_module.util.get_node_ip_address()
+    shards = [ShardSpec(str(a), here), ShardSpec(str(damaged)), ShardSpec(str(b), "203.0.113.9")]
+    with Collection(shards) as collection:
+        described = collection.describe()
+        assert described[0]["node"] == here and described[0]["error"] is None  # placed on its node
+        assert "damaged or not an SQLite database" in described[1]["error"]
+        assert described[2]["error"] == "no live Ray node at 203.0.113.9"
+        result = collection.search(dataset.entries[dataset.queries[0]].path, k=5)
+        assert [s.answered for s in result.shards] == [True, False, False] and all(h.shard == str(a) for h in result.hits)
+        assert result.shards[2].error == "no live Ray node at 203.0.113.9"
+
+
+def test_shards_that_are_not_indexes_or_differ_in_features_are_refused(ray_module, exact, dataset, tmp_path):
+    one_dir, a, b = exact
+    with pytest.raises(IndexNotFoundError, match=f"shard {tmp_path}: no index here"):
+        Collection([a, tmp_path])  # refused before any actor starts
+    sift = tmp_path / "sift"
+    with RetrievalEngine.create(sift, IndexConfig(method="sift", vocab_size=8, sample=80, precision="float32")) as engine:
+        engine.add([dataset.entries[k].path for k in dataset.database[:4]], root=dataset.root)
+    result = runner.invoke(cli, ["query", "--shards", str(a), "--shards", str(sift), str(dataset.entries[dataset.queries[0]].path)])
+    assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+    assert result.output.startswith(f"error: shard {sift}: built with other features")
+    for args, message in [(["--shards", str(tmp_path / "none")], f"shard {tmp_path / 'none'}: no index here"),  # found by its actor
+                          (["--shards", str(tmp_path)], "no index here"), (["--collection", str(tmp_path / "x.txt")], "cannot read"),
+                          (["--shards", str(a), "--explain", str(tmp_path)], "--explain is not available on a collection")]:
+        result = runner.invoke(cli, ["query", *args, str(dataset.entries[dataset.queries[0]].path)])
+        assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1 and message in result.output, result.output
+
+
+def test_query_command_on_a_collection(ray_module, exact, dataset, tmp_path):
+    one_dir, a, b = exact
+    listing = tmp_path / "collection.txt"
+    listing.write_text(f"# two halves\n{a} {ray_module.util.get_node_ip_address()}\n{os.path.relpath(b, tmp_path)}\n")
+    queries = [str(dataset.entries[k].path) for k in dataset.queries[:2]]
+    result = runner.invoke(cli, ["query", "--collection", str(listing), *queries, "--json", "-k", "5"])
+    assert result.exit_code == 0, result.output
+    lines = [json.loads(line) for line in result.stdout.splitlines()]
+    with RetrievalEngine.open(one_dir) as one:
+        for line, query in zip(lines, queries):
+            assert line["query"] == query and [s["answered"] for s in line["shards"]] == [True, True]
+            assert [s["directory"] for s in line["shards"]] == [str(a), str(b)] and all(s["error"] is None for s in line["shards"])
+            expected = one.search(query, k=5).hits
+            assert [h["verified"] for h in line["hits"]] == [h.verified for h in expected]
+            assert {h["shard"] for h in line["hits"]} <= {str(a), str(b)} and line["hits"][0]["confident"]
+    assert "2 of 2 shards up, 22 images" in result.stderr
+    text = runner.invoke(cli, ["query", "--shards", str(a), "--shards", str(b), queries[0], "-k", "3"])
+    assert text.exit_code == 0, text.output
+    header, *rows = text.stdout.splitlines()
+    assert header.split() == ["rank", "score", "verified", "sig", "hit", "shard", "path", "[label]"] and len(rows) == 3
+    assert rows[0].split()[5] in ("1", "2") and rows[0].split()[6] == lines[0]["hits"][0]["path"]
+
+
+def test_serve_command_answers_queries_on_a_collection_over_http(ray_module, exact, dataset, monkeypatch):
+    """``serve --shards``: the settings it makes serve the collection (the real server's
+    loop replaced by FastAPI's TestClient), read-only, with each shard's status; with one
+    shard's actor killed, the answer is partial and says so."""
+    from dalf_retrieval.server import run
+
+    one_dir, a, b = exact
+    query = dataset.entries[dataset.queries[0]].path
+    answers = {}
+
+    def serve_in_test(settings, log_level="warning", announce=None):
+        with TestClient(create_app(settings), base_url="http://127.0.0.1") as client:
+            def ask() -> dict:
+                return client.post("/api/query", params={"k": 5}, files={"image": (query.name, query.read_bytes(), "image/png")})
+
+            answers.update(whole=ask(), health=client.get("/healthz"), info=client.get("/api/info"),
+                           write=client.post("/api/images/paths", json={"paths": ["x"]}))
+            ray_module.kill(client.app.state.service.collection.shards[0].actor)
+            answers["partial"] = ask()
+
+    monkeypatch.setattr(run, "serve", serve_in_test)
+    result = runner.invoke(cli, ["serve", "--shards", str(a), "--shards", str(b)])
+    assert result.exit_code == 0, result.output
+    assert answers["whole"].status_code == 200, answers["whole"].text
+    body = answers["whole"].json()
+    assert [s["answered"] for s in body["shards"]] == [True, True] and body["query_id"] is None
+    assert body["hits"][0]["shard"] in (str(a), str(b)) and body["hits"][0]["confident"] and body["hits"][0]["thumbnail"] is None
+    assert answers["health"].json()["index"] == "ready" and answers["write"].status_code in (404, 405)
+    info = answers["info"].json()
+    assert info["server"]["writes"] == "off" and [s["directory"] for s in info["shards"]] == [str(a), str(b)]
+    partial = answers["partial"].json()
+    assert [s["answered"] for s in partial["shards"]] == [False, True] and "its Ray actor is gone" in partial["shards"][0]["error"]
+    assert partial["hits"] and all(h["shard"] == str(b) for h in partial["hits"])
