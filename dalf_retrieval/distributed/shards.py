@@ -123,7 +123,8 @@ class Collection:
     ``shards``: index directories or ``ShardSpec``s. ``address``: None uses the Ray instance
     this process has initialised, else starts a local one; "host:port" (or "auto") joins that
     cluster. ``feature_method``: the shards' method, loaded already (else loaded here, a DALF
-    one from the checkpoint ``weights``). ``progress`` is told what is being started."""
+    one from the checkpoint ``weights``). ``timeout``: seconds a query's pass waits for the
+    shards (``start_timeout``: for the actors to start); ``progress`` is told what is starting."""
 
     def __init__(
         self, shards: Sequence[ShardSpec | str | os.PathLike], address: str | None = None, weights: str | os.PathLike | None = None,
@@ -223,13 +224,13 @@ class Collection:
         keypoints: int | None = None,
     ) -> CollectionResult:
         """``RetrievalEngine.search`` over the collection: the ``k`` best hits of all shards
-        (``exclude_self``: without the query's own file or copies of it), each shard's status.
+        (``exclude_self``: without byte-identical copies of the query file), each shard's status.
         A query file's ``<stem>.mask.png`` is its mask unless ``mask`` is given; without a
         mask, ``refine`` gives the engine's second pass."""
         pixels, mask = query_input(image, mask)
         features = self.extract(pixels, mask, self.settings.top_k if keypoints is None else keypoints)
         named = isinstance(image, (str, os.PathLike))
-        itself = os.path.abspath(image) if exclude_self and named else None
+        itself = Path(image).read_bytes() if exclude_self and named else None  # its bytes: the shards' nodes may not see the file
         return self.search_features(features, k, f"{image}: " if named else "", rerank, expand,
                                     pixels if refine and mask is None else None, itself, keypoints)
 

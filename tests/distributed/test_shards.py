@@ -168,15 +168,16 @@ def test_two_shards_answer_as_one_index_of_both_halves(ray_module, exact, datase
 def test_with_links_every_confident_hit_of_one_index_is_found(ray_module, linked, dataset):
     """Links are made within a shard (a shard links its own images), so a view reached
     through a link in the one index is reached in the collection when its anchor is in its
-    shard; every confident hit of the one index is found, with the same verified matches."""
+    shard; every confident hit of the one index is found, with the same verified matches.
+    Each query with its mask and as a whole photo, extracted once for both."""
     one_dir, a, b = linked
     found = 0
     with RetrievalEngine.open(one_dir) as one, Collection([a, b]) as collection:
         for key in dataset.queries:
             path = dataset.entries[key].path
-            for image in (path, load_image(path)):
-                expected = {h.path: h for h in one.search(image, k=K).hits if h.confident}
-                got = {h.path: h for h in collection.search(image, k=K).hits}
+            for features, whole in ((one.query_image_features(path), None), (one.query_image_features(load_image(path)), load_image(path))):
+                expected = {h.path: h for h in one.query_features(features, K, refine_from=whole) if h.confident}
+                got = {h.path: h for h in collection.search_features(features, K, refine_from=whole).hits}
                 assert set(expected) <= set(got)
                 for name, h in expected.items():
                     assert (got[name].verified, got[name].significance, got[name].confident) == (h.verified, h.significance, True)
@@ -187,7 +188,10 @@ def test_with_links_every_confident_hit_of_one_index_is_found(ray_module, linked
 def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(ray_module, exact, dataset):
     one_dir, a, b = exact
     query = dataset.entries[dataset.queries[0]].path
+    own = dataset.database[-1]  # an indexed image as the query: itself first, unless left out
     with Collection([a, b]) as collection:
+        assert collection.search(dataset.entries[own].path, k=3).hits[0].path == own
+        assert own not in [h.path for h in collection.search(dataset.entries[own].path, k=K, exclude_self=True).hits]
         whole = collection.search(query, k=K)
         ray_module.kill(collection.shards[1].actor)
         partial = collection.search(query, k=K)
