@@ -20,6 +20,7 @@ nav:
   - How retrieval works: how-it-works.md
   - Benchmark and results: benchmark.md
   - Performance and scale: scale.md
+  - Collections of shards: shards.md
   - The DALF model: model.md
   - Extraction speed: speed.md
   - Training: training.md
