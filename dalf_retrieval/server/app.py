@@ -160,7 +160,8 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
             },
         }
 
-    @app.post("/api/query", response_model=schemas.QueryOut, responses=ERRORS, summary="Search by photo")
+    @app.post("/api/query", response_model=schemas.QueryOut, response_model_exclude_unset=True, responses=ERRORS,
+              summary="Search by photo")  # exclude_unset: no "shard"/"shards" keys for a single index
     async def query(
         image: UploadFile = File(..., description="The query photo (PNG, JPEG, WebP, BMP or TIFF)."),
         mask: UploadFile = File(None, description="Optional mask of the query's object, same size; non-zero = object."),
