@@ -169,20 +169,20 @@ def test_with_links_every_confident_hit_of_one_index_is_found(ray_module, linked
     """Links are made within a shard (a shard links its own images), so a view reached
     through a link in the one index is reached in the collection when its anchor is in its
     shard; every confident hit of the one index is found, with the same verified matches.
-    Each query with its mask and as a whole photo, extracted once for both."""
+    Each query with its mask, extracted once for both (whole photos: the test above)."""
     one_dir, a, b = linked
     found = 0
     with RetrievalEngine.open(one_dir) as one, Collection([a, b]) as collection:
         for key in dataset.queries:
             path = dataset.entries[key].path
-            for features, whole in ((one.query_image_features(path), None), (one.query_image_features(load_image(path)), load_image(path))):
-                expected = {h.path: h for h in one.query_features(features, K, refine_from=whole) if h.confident}
-                got = {h.path: h for h in collection.search_features(features, K, refine_from=whole).hits}
-                assert set(expected) <= set(got)
-                for name, h in expected.items():
-                    assert (got[name].verified, got[name].significance, got[name].confident) == (h.verified, h.significance, True)
-                found += len(expected)
-    assert found >= 12  # the queries do find their views
+            features = one.query_image_features(path)
+            expected = {h.path: h for h in one.query_features(features, K) if h.confident}
+            got = {h.path: h for h in collection.search_features(features, K).hits}
+            assert set(expected) <= set(got)
+            for name, h in expected.items():
+                assert (got[name].verified, got[name].significance, got[name].confident) == (h.verified, h.significance, True)
+            found += len(expected)
+    assert found >= 6  # the queries do find their views
 
 
 def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(ray_module, exact, dataset):
