@@ -4,9 +4,10 @@ Each shard ranks its own images by the engine's fused score (``Hit.score``): the
 local matches with the query (or, for a view linked to a confident hit, what it shares with
 the query through that view) plus the first-stage cosine, which only breaks ties since it
 is below 1. The verified count depends only on the query's features and the image's
-stored ones, so it is the same whichever shard holds the image: merged by this score, the
-collection ranks images as one index holding them all would, wherever verified counts
-differ. Only the cosine is the shard's own (its vocabulary and idf are trained on its images
+stored ones, so it is the same whichever shard holds the image (shards storing compact
+features each have their own codec, so there it is the same up to their quantisation):
+merged by this score, the collection ranks images as one index holding them all would,
+wherever verified counts differ. Only the cosine is the shard's own (its vocabulary and idf are trained on its images
 alone), so images with the same verified count may come in another order than one index
 would give, and hits past every shard's re-ranked shortlist (scored by the cosine alone)
 compare across shards only roughly. ``significance`` and ``confident`` (the calibrated

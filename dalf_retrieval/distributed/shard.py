@@ -32,7 +32,8 @@ from ..results import Hit
 @dataclass(frozen=True)
 class FeatureSettings:
     """What a query's features depend on: the method and its identity (a DALF checkpoint's
-    sha256, OpenCV's version), and the settings of ``bounded_features``."""
+    sha256, OpenCV's version), and the settings of ``bounded_features``; and what re-ranking
+    reads of each image (``stored_features``), which the verified counts merged depend on."""
 
     method: str
     identity: str
@@ -41,11 +42,13 @@ class FeatureSettings:
     mask_margin: int
     max_side: int
     border_margin: int
+    stored_features: str
 
     @classmethod
     def of(cls, config: IndexConfig, identity: str) -> FeatureSettings:
         """The settings an index built with ``config`` and a method of ``identity`` records."""
-        return cls(config.method, identity, config.top_k, config.precision, config.mask_margin, config.max_side, config.border_margin)
+        return cls(config.method, identity, config.top_k, config.precision, config.mask_margin, config.max_side, config.border_margin,
+                   config.stored_features)
 
     def differences(self, other: FeatureSettings) -> list[str]:
         """What differs from ``other``, as "name this vs that" (identities shortened)."""

@@ -64,3 +64,5 @@ def test_feature_settings_say_what_differs():
     assert sift.differences(dalf) == ["method sift vs dalf", "identity opencv4.10.0 vs aaaaaaaaaaaa...", "max_side 800 vs 1600"]
     other = FeatureSettings.of(IndexConfig(precision="float32", vocab_size=50, links=0, encoding="tfidf"), "a" * 64)
     assert other.differences(dalf) == []  # the first stage's own settings: each shard has its own
+    full = FeatureSettings.of(IndexConfig(precision="float32", stored_features="full"), "a" * 64)
+    assert full.differences(dalf) == ["stored_features full vs compact"]  # the verified counts merged depend on it

@@ -36,8 +36,10 @@ from dalf_retrieval.server import create_app
 pytestmark = pytest.mark.slow  # Ray: a local instance, an actor process per shard
 
 # links off: the fused score is then exactly verified + cosine (see assert_same_ranking)
-EXACT = IndexConfig(vocab_size=64, sample=6000, precision="float32", links=0)
-LINKED = IndexConfig(vocab_size=64, sample=6000, precision="float32")  # the engine's default links
+# full stored features: compact shards would each train their own codec (docs/shards.md), and the
+# comparison below is exact
+EXACT = IndexConfig(vocab_size=64, sample=6000, precision="float32", links=0, stored_features="full")
+LINKED = IndexConfig(vocab_size=64, sample=6000, precision="float32", stored_features="full")  # the engine's default links
 K = 20
 runner = CliRunner()
 
