@@ -22,10 +22,12 @@ from __future__ import annotations
 import hashlib
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import faiss
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from ..atomic import write_atomically
 
@@ -95,10 +97,14 @@ class Codec:
         return self._pq.compute_codes(np.ascontiguousarray(descriptors @ self.rotation.T, np.float32))
 
     def decode(self, codes: np.ndarray) -> np.ndarray:
-        """N x D float32 reconstructions of codes."""
+        """N x D float32 reconstructions of codes: each code's centroid, rotated back. On one
+        BLAS thread: a 384 x 128 x 128 product is too small to share, and two threads
+        contending with another busy process took 35 ms where one takes 1.4 (2-core EPYC)."""
         if self._pq is None:
             raise ValueError("this codec keeps binary descriptors, not codes")
-        return self._pq.decode(np.ascontiguousarray(codes, np.uint8)) @ self.rotation
+        parts = self.centroids[np.arange(self.code_bytes)[None, :], np.asarray(codes, np.intp)]
+        with _blas().limit(limits=1, user_api="blas"):
+            return parts.reshape(len(codes), -1) @ self.rotation
 
     def save(self, directory: Path) -> str:
         """Write the codec as ``codec-<ident>.npz`` in ``directory``; its file name."""
@@ -120,6 +126,12 @@ class Codec:
             if "centroids" in stored:
                 return cls(stored["rotation"].astype(np.float32), stored["centroids"].astype(np.float32), int(stored["keypoints"]))
             return cls(None, None, int(stored["keypoints"]))
+
+
+@lru_cache(maxsize=1)
+def _blas() -> ThreadpoolController:
+    """The process's BLAS libraries, found once (threadpoolctl: scikit-learn's own dependency)."""
+    return ThreadpoolController()
 
 
 def codec_file_name(ident: int) -> str:
