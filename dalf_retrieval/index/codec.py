@@ -22,14 +22,13 @@ from __future__ import annotations
 import hashlib
 import re
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import faiss
 import numpy as np
-from threadpoolctl import ThreadpoolController
 
 from ..atomic import write_atomically
+from ..threads import one_blas_thread
 
 FULL, COMPACT = "full", "compact"
 COMPACT_SPEC = "opq32x384"  # what "compact" means: measured on the benchmarks (docs/how-it-works.md)
@@ -97,13 +96,13 @@ class Codec:
         return self._pq.compute_codes(np.ascontiguousarray(descriptors @ self.rotation.T, np.float32))
 
     def decode(self, codes: np.ndarray) -> np.ndarray:
-        """N x D float32 reconstructions of codes: each code's centroid, rotated back. On one
-        BLAS thread: a 384 x 128 x 128 product is too small to share, and two threads
-        contending with another busy process took 35 ms where one takes 1.4 (2-core EPYC)."""
+        """N x D float32 reconstructions of codes: each code's centroid, rotated back (on one
+        BLAS thread: ``threads``; two contending with another busy process took 35 ms a
+        candidate where one takes 1.4, 2-core EPYC)."""
         if self._pq is None:
             raise ValueError("this codec keeps binary descriptors, not codes")
         parts = self.centroids[np.arange(self.code_bytes)[None, :], np.asarray(codes, np.intp)]
-        with _blas().limit(limits=1, user_api="blas"):
+        with one_blas_thread():
             return parts.reshape(len(codes), -1) @ self.rotation
 
     def save(self, directory: Path) -> str:
@@ -126,12 +125,6 @@ class Codec:
             if "centroids" in stored:
                 return cls(stored["rotation"].astype(np.float32), stored["centroids"].astype(np.float32), int(stored["keypoints"]))
             return cls(None, None, int(stored["keypoints"]))
-
-
-@lru_cache(maxsize=1)
-def _blas() -> ThreadpoolController:
-    """The process's BLAS libraries, found once (threadpoolctl: scikit-learn's own dependency)."""
-    return ThreadpoolController()
 
 
 def codec_file_name(ident: int) -> str:
