@@ -127,13 +127,14 @@ def _file(root: Path, key: str, number: int) -> ImageEntry:
 
 
 def _bulk_insert(engine: RetrievalEngine, collection: Collection, images: int, root: Path, progress: Progress) -> None:
-    """The bulk of the collection as rows with histograms (no features stored)."""
+    """The bulk of the collection as rows with histograms (no features stored), their links
+    made (none: a million images' linking is what the 1% added measures per image)."""
     for first in range(0, images, BULK_BATCH):
         numbers = np.arange(first, min(first + BULK_BATCH, images))
         counts = collection.histograms(numbers)
         engine.store.add_images([
             {"path": f"bulk/{n}.png", "root": str(root), "label": f"object_{n // VIEWS}", "width": 640, "height": 480,
-             "n_keypoints": KEYPOINTS, "sha256": f"bulk-{n}", "indexed_at": now(), "words": encode_words(c)}
+             "n_keypoints": KEYPOINTS, "sha256": f"bulk-{n}", "indexed_at": now(), "words": encode_words(c), "linked": 1}
             for n, c in zip(numbers, counts)
         ])
         progress(f"inserted {numbers[-1] + 1:,} of {images:,} histograms")
