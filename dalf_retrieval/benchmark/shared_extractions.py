@@ -25,7 +25,6 @@ class SharedExtractions:
         self.name, self.engine_name, self.precision = method.name, method.engine_name, method.precision
         self.top_k, self.descriptor_dim, self.identity = method.top_k, method.descriptor_dim, method.identity
         self.remembered: dict[tuple[str, str, int], Features] = {} if remembered is None else remembered
-        self.hits = 0  # extractions answered from memory
 
     @property
     def config(self) -> str:
@@ -36,9 +35,7 @@ class SharedExtractions:
 
     def extract(self, image: np.ndarray, mask: np.ndarray | None) -> Features:
         key = (_digest(image), "" if mask is None else _digest(mask), self.top_k)
-        if key in self.remembered:
-            self.hits += 1
-        else:
+        if key not in self.remembered:
             self.remembered[key] = self.method.extract(image, mask)
         return self.remembered[key]
 

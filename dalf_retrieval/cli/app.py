@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import logging
 import os
 import sys
@@ -137,3 +138,15 @@ def method_bars(quiet: bool):
     finally:
         for bar in bars:
             bar.stop()
+
+
+def query_error_message(image: Path, err: Exception) -> str:
+    """Why a query failed, prefixed by its file (once)."""
+    return str(err) if str(err).startswith(f"{image}: ") else f"{image}: {err}"
+
+
+def report_query_error(image: Path, message: str, as_json: bool) -> None:
+    """A failed query on stderr, and as its error line with --json."""
+    console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
+    if as_json:
+        typer.echo(json.dumps({"query": str(image), "error": message.removeprefix(f"{image}: ")}))

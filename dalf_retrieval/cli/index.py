@@ -17,7 +17,7 @@ from dalf_retrieval.methods.bounded import DEFAULT_BORDER_MARGIN
 from dalf_retrieval.rerank import DEFAULT_SHORTLIST
 from dalf_retrieval.rerank.draw import MAX_LINES
 
-from .app import INDEX_DIR, WEIGHTS, app, cli_errors, console, progress_bar
+from .app import INDEX_DIR, WEIGHTS, app, cli_errors, console, progress_bar, query_error_message, report_query_error
 from .shards import RAY_ADDRESS_HELP, SHARDS_HELP
 
 
@@ -170,12 +170,10 @@ def query(
                     if confident_only:
                         hits = [h for h in hits if h.confident]
             except (ImageError, MaskError, NoFeaturesError) as err:  # this query's own: the others go on
-                message = str(err) if str(err).startswith(f"{image}: ") else f"{image}: {err}"
+                message = query_error_message(image, err)
             if message is not None:
                 failed += 1
-                console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
-                if as_json:
-                    typer.echo(json.dumps({"query": str(image), "error": message.removeprefix(f"{image}: ")}))
+                report_query_error(image, message, as_json)
             else:
                 _print_hits(engine, image, result, hits, explain, as_json, several, first=done == 1)
             update(done, len(queries), str(image))

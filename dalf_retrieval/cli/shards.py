@@ -14,7 +14,7 @@ from rich.markup import escape
 from dalf_model import DALFError, ImageError, MaskError
 from dalf_retrieval.errors import NoFeaturesError
 
-from .app import console, progress_bar
+from .app import console, progress_bar, query_error_message, report_query_error
 
 SHARDS_HELP = ("Search a collection of shards instead of --index-dir: a shard's index directory, or a collection file listing "
                "them (repeatable). The query is extracted here once; each shard is searched by a Ray actor where it lives.")
@@ -63,12 +63,10 @@ def query_collection(
                 if message is None:
                     result = collection.search(image, k=k, mask=mask, rerank=rerank, expand=expand, exclude_self=exclude_self, refine=refine)
             except (ImageError, MaskError, NoFeaturesError, ShardsDownError) as err:  # this query's own: the others go on
-                message = str(err) if str(err).startswith(f"{image}: ") else f"{image}: {err}"
+                message = query_error_message(image, err)
             if message is not None:
                 failed += 1
-                console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
-                if as_json:
-                    typer.echo(json.dumps({"query": str(image), "error": message.removeprefix(f"{image}: ")}))
+                report_query_error(image, message, as_json)
             else:
                 hits = [h for h in result.hits if h.confident] if confident_only else result.hits
                 _print(image, result, hits, as_json, several, hit_json, first=done == 1)

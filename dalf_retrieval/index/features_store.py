@@ -247,12 +247,7 @@ class FeatureStore:
             blobs = [(sha256, encode_features(f.keypoints, f.scores, f.descriptors)) for sha256, f in items]
         else:
             blobs = [(sha256, encode_compact(f, codec)) for sha256, f in items]
-        db = self._connection(create=True)
-        with db:
-            db.executemany(
-                "insert into features (sha256, data) values (?, ?) on conflict (sha256) do update set data = excluded.data",
-                blobs,
-            )
+        self.save_blobs(blobs)
         if codec is not None:  # all of them, rounded as a full store would: what the histograms are made of
             return [Features(f.keypoints, f.scores, _as_stored(f.descriptors), f.image_size) for _, f in items]
         return [Features(*decode_features(blob)[:3], f.image_size) for (_, blob), (_, f) in zip(blobs, items)]
@@ -350,8 +345,9 @@ class FeatureStore:
         return None if row is None else row[0]
 
     def save_blobs(self, blobs: list[tuple[str, bytes]]) -> None:
-        """Store ready-made blobs (sha256, ``encode_features`` or ``compact_blob``) in one
-        transaction: the scale benchmark's synthetic collection."""
+        """Store blobs (sha256, ``encode_features`` or ``compact_blob``), replacing any stored
+        for those sha256s, in one transaction committed when it returns (``save_many``'s, and
+        the scale benchmark's synthetic collection)."""
         db = self._connection(create=True)
         with db:
             db.executemany("insert into features (sha256, data) values (?, ?) on conflict (sha256) do update set data = excluded.data", blobs)
