@@ -12,11 +12,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from dalf_model import Features
 
+from ..threads import map_candidates
 from .confidence import away_from_border, is_confident, significance
 from .matching import mutual_matches
 from .verify import consistent_matches
@@ -71,11 +73,10 @@ def verified_matches(query: Features, candidate: Features) -> np.ndarray:
 
 def rerank(query: Features, shortlist: Sequence[tuple[int, float]], load: Callable[[int], Features]) -> list[Scored]:
     """The shortlist of (id, first-stage score) re-scored, best first; ``load`` gives a
-    candidate's stored features."""
-    scored = []
-    for image_id, score in shortlist:
-        evidence = match_evidence(query, load(image_id))
-        scored.append(Scored(image_id, evidence.verified + score, evidence))
+    candidate's stored features (called in this thread; the matching runs on the cores'
+    worker threads, ``threads.map_candidates``)."""
+    found = map_candidates(partial(match_evidence, query), (load(image_id) for image_id, _ in shortlist))
+    scored = [Scored(image_id, evidence.verified + score, evidence) for (image_id, score), evidence in zip(shortlist, found)]
     return sorted(scored, key=lambda item: -item.score)
 
 

@@ -28,6 +28,25 @@ def test_mutual_matches_need_mutuality_and_the_ratio():
     assert mutual_matches(a[:1], b).shape == (0, 2)
 
 
+def _mutual_by_definition(a: np.ndarray, b: np.ndarray, ratio: float) -> list[list[int]]:
+    distances = ((a[:, None, :].astype(np.float64) - b[None, :, :]) ** 2).sum(-1)
+    pairs = []
+    for row, column in enumerate(distances.argmin(1)):
+        nearest, second = np.sort(distances[row])[:2]
+        if distances[:, column].argmin() == row and nearest <= ratio * ratio * second:
+            pairs.append([row, int(column)])
+    return pairs
+
+
+def test_mutual_matches_are_those_of_the_definition_ties_included():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(300, 16)).astype(np.float32)
+    b = np.concatenate([a[:120] + rng.normal(0, 0.3, (120, 16)).astype(np.float32), rng.normal(size=(60, 16)).astype(np.float32)])
+    a[200:210] = a[100:110]  # twins in a: both at their column's minimum, the first row is b's nearest
+    assert mutual_matches(a, b, ratio=0.95).tolist() == _mutual_by_definition(a, b, 0.95)
+    assert mutual_matches(b, a, ratio=1.0).tolist() == _mutual_by_definition(b, a, 1.0)
+
+
 def test_verifier_keeps_a_bent_grid_and_rejects_scrambled_matches():
     rng = np.random.default_rng(0)
     points = rng.uniform(0, 300, (200, 2)).astype(np.float32)
