@@ -4,7 +4,8 @@ one machine described in the header; optionally a per-stage profile with FLOP co
 Run as ``dalf-retrieve bench-extract`` or ``python -m dalf_model.bench``. The images are
 real photographs shipped with scikit-learn, resized to the requested size. Modes:
 ``literal`` (the specification followed literally, ``literal.py``: the baseline),
-``float32`` and ``bfloat16`` (the extractor's two precisions).
+``float32``, ``bfloat16`` and ``int8`` (the extractor's precisions; int8 where OpenVINO is
+installed).
 """
 
 from __future__ import annotations
@@ -26,10 +27,17 @@ from .extractor import DALFExtractor, load_dalf, resolve_precision
 from .image_io import to_gray_tensor
 from .literal import literal_extract
 from .network import DALF, detect
+from .openvino_runtime import openvino_available
 from .tuning import bfloat16_supported
 
 SAMPLE_PHOTOS = ("china.jpg", "flower.jpg")
-MODES = ("literal", "float32", "bfloat16")
+MODES = ("literal", "float32", "bfloat16", "int8")
+PROFILED = ("float32", "bfloat16")  # int8's stages run inside OpenVINO, out of reach of PyTorch's hooks
+
+
+def default_modes() -> tuple[str, ...]:
+    """Every mode this installation runs (int8 only where OpenVINO is installed)."""
+    return tuple(mode for mode in MODES if mode != "int8" or openvino_available())
 
 
 @dataclass(frozen=True)
@@ -91,16 +99,15 @@ def time_literal(network: DALF, images: list[np.ndarray], repeats: int, top_k: i
 @torch.inference_mode()
 def time_extractor(extractor: DALFExtractor, images: list[np.ndarray], repeats: int, top_k: int) -> StageTimes:
     """Median per-image seconds of the whole extraction and of its two halves."""
-    network = extractor.inference_network
     totals, backbones, describes, counts = [], [], [], []
     for image in images:
         extractor.extract(image, top_k=top_k)  # warm-up: oneDNN picks its kernels
         totals.append(_median_seconds(lambda: extractor.extract(image, top_k=top_k), repeats))
         gray = to_gray_tensor(image)
-        backbones.append(_median_seconds(lambda: network.dense(gray), repeats))
-        dense = network.dense(gray)
+        backbones.append(_median_seconds(lambda: extractor.dense(gray), repeats))
+        dense = extractor.dense(gray)
         keypoints, _ = detect(dense.heatmap[0, 0], top_k, extractor.threshold)
-        describes.append(_median_seconds(lambda: network.describe(gray, dense, keypoints, extractor.patch_batch), repeats))
+        describes.append(_median_seconds(lambda: extractor.describe(gray, dense, keypoints), repeats))
         counts.append(len(keypoints))
     return StageTimes(
         extractor.precision,
@@ -113,7 +120,7 @@ def time_extractor(extractor: DALFExtractor, images: list[np.ndarray], repeats: 
 
 
 def run(
-    modes: tuple[str, ...] = MODES,
+    modes: tuple[str, ...] | None = None,
     width: int = 640,
     height: int = 480,
     repeats: int = 5,
@@ -121,8 +128,10 @@ def run(
     threads: int | None = None,
     weights: str | None = None,
 ) -> list[StageTimes]:
-    """Time every mode on the sample photographs with ``threads`` torch threads."""
+    """Time every mode (default: ``default_modes``) on the sample photographs with
+    ``threads`` threads."""
     torch.set_num_threads(threads or os.cpu_count() or 1)
+    modes = modes or default_modes()
     images = sample_images(width, height)
     results = []
     for mode in modes:

@@ -20,14 +20,15 @@ from .descriptor import DESCRIPTOR_DIM
 from .errors import DALFError, ImageError
 from .image_io import MIN_SIDE, ImageSource, fit_to_side, load_image, load_mask, to_gray_tensor, to_original
 from .inference import fold_batchnorm
-from .network import DALF, DETECTION_THRESHOLD, detect
+from .network import DALF, DETECTION_THRESHOLD, DenseOutput, SparseOutput, detect
+from .openvino_runtime import compile_int8
 from .tuning import bfloat16_supported, machine_tuning
 from .warper import MAX_RADIUS
 from .weights import WEIGHTS_SHA256, file_sha256, load_state, resolve_weights
 
 logger = logging.getLogger(__name__)
 
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = ("float32", "bfloat16", "int8")
 MaskSource = ImageSource
 
 
@@ -54,8 +55,9 @@ class Features:
 
 
 def resolve_precision(precision: str) -> str:
-    """"auto" -> bfloat16 where it measured faster than float32 on this CPU (``tuning``),
-    else float32; an explicit precision is checked and returned."""
+    """"auto" -> the precision that measured fastest on this CPU (``tuning``: bfloat16 only
+    where native, int8 only where OpenVINO is installed), float32 when none beat it; an
+    explicit precision is checked and returned."""
     if precision == "auto":
         return machine_tuning().fastest_precision()
     if precision not in PRECISIONS:
@@ -68,9 +70,13 @@ class DALFExtractor:
 
     Args:
         network: a ``DALF`` with weights loaded.
-        precision: "float32" matches the reference up to float32 rounding (as close as the
-            reference is to itself on another CPU); "bfloat16" also runs the polar HardNet
-            in bfloat16: the same keypoints, descriptors close but not equal.
+        precision: "auto" is the fastest on this CPU (``resolve_precision``); "float32"
+            matches the reference up to float32 rounding (as close as the reference is to
+            itself on another CPU); "bfloat16" also runs the polar HardNet in bfloat16: the
+            same keypoints, descriptors close but not equal; "int8" runs the backbone and
+            the HardNet quantised on OpenVINO (``openvino_runtime``): other keypoints and
+            descriptors, the same retrieval figures within the benchmark's noise
+            (docs/model.md).
         max_side: downscale images whose longer side exceeds this before extraction;
             keypoints are still reported in original-image pixels. None keeps full size.
         threshold: minimum heat-map logit of a keypoint.
@@ -82,6 +88,7 @@ class DALFExtractor:
     Attributes:
         network: the network as loaded (BatchNorm unfolded, float32).
         inference_network: the copy ``extract`` runs (BatchNorm folded, channels-last).
+        compiled: in int8, the backbone and HardNet ``extract`` runs instead of the copy's.
     """
 
     def __init__(
@@ -95,8 +102,7 @@ class DALFExtractor:
         weights_sha256: str | None = None,
         patch_batch: int | None = None,
     ) -> None:
-        if precision not in PRECISIONS:
-            raise DALFError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
+        precision = resolve_precision(precision)
         if max_side is not None and max_side < 32:
             raise DALFError(f"max_side must be at least 32 pixels, got {max_side}")
         self.device = torch.device(device)
@@ -108,6 +114,7 @@ class DALFExtractor:
         plan = machine_tuning().plan(precision) if self.device.type == "cpu" else None  # tuned on CPUs
         self.patch_batch = patch_batch or (plan.patch_batch if plan else None)
         self.inference_network = fold_batchnorm(self.network)
+        self.compiled = compile_int8(self.inference_network) if precision == "int8" else None
         # Channels-last backbone: oneDNN's fastest float32 layout on every x86 ISA measured.
         # Folding and the layout move the heat map by float rounding only, as another CPU or
         # thread count does; bfloat16 stays out of the backbone, where it would shift logits
@@ -145,18 +152,27 @@ class DALFExtractor:
         keep = None if mask is None else load_mask(mask, size)
         gray, keep, scale = self._fit(gray, keep)
         gray = gray.to(self.device)
-        dense = self.inference_network.dense(gray)
+        dense = self.dense(gray)
         keep_tensor = None if keep is None else torch.from_numpy(keep).to(self.device)
         keypoints, scores = detect(dense.heatmap[0, 0], top_k, self.threshold, keep_tensor)
         if len(keypoints) == 0:
             return Features.empty(size)
-        sparse = self.inference_network.describe(gray, dense, keypoints, patch_batch=self.patch_batch)
+        sparse = self.describe(gray, dense, keypoints)
         return Features(
             to_original(keypoints.cpu().numpy(), scale),
             scores.float().cpu().numpy(),
             sparse.descriptors.cpu().numpy().astype(np.float32),
             size,
         )
+
+    def dense(self, gray: torch.Tensor) -> DenseOutput:
+        """The backbone's outputs for a 1 x 1 x H x W gray image, as this precision runs it."""
+        return self.compiled.dense(gray) if self.compiled else self.inference_network.dense(gray)
+
+    def describe(self, gray: torch.Tensor, dense: DenseOutput, keypoints: torch.Tensor) -> SparseOutput:
+        """The descriptors of N x 2 pixel keypoints of ``gray``, as this precision runs it."""
+        hardnet = self.compiled.hardnet if self.compiled else None
+        return self.inference_network.describe(gray, dense, keypoints, patch_batch=self.patch_batch, hardnet=hardnet)
 
     def extract_batch(
         self,

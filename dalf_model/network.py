@@ -7,6 +7,7 @@ Built with random weights and no disk or network access; ``weights.load_state`` 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -99,19 +100,22 @@ class DALF(nn.Module):
         dense: DenseOutput,
         keypoints: torch.Tensor,
         patch_batch: int | None = None,
+        hardnet: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> SparseOutput:
         """Descriptors for N x 2 pixel keypoints of ``gray`` (1 x 1 x H x W).
 
         ``patch_batch`` runs the polar HardNet over that many patches at a time: chunks that
-        stay in the CPU cache are several times faster than one huge batch.
+        stay in the CPU cache are several times faster than one huge batch. ``hardnet``
+        runs in its place when given (a compiled copy: ``openvino_runtime``).
         """
         size = gray.shape[-2:]
         distinct = sample_at_keypoints(dense.features, keypoints, size, mode="bicubic")
         param_features = sample_at_keypoints(dense.tps_features, keypoints, size, mode="bilinear")
         theta = self.tps_net.theta(param_features)
         patches = self.tps_net.sample_patches(gray.float(), keypoints, theta)
-        hardnet_input = patches.to(parameter_dtype(self.hardnet))
+        run = hardnet or self.hardnet
+        hardnet_input = patches if hardnet else patches.to(parameter_dtype(self.hardnet))
         chunks = hardnet_input.split(patch_batch) if patch_batch else [hardnet_input]
-        invariant = torch.cat([self.hardnet(chunk) for chunk in chunks]).float()
+        invariant = torch.cat([run(chunk) for chunk in chunks]).float()
         descriptors = self.fusion_layer(invariant, distinct)
         return SparseOutput(descriptors, invariant, distinct, patches)

@@ -210,14 +210,14 @@ def bench_extract(
     repeats: int = typer.Option(5, metavar="N", help="Timed runs per image (the median is reported)."),
     top_k: int = typer.Option(1024, "--top-k", "-k", metavar="N", help="Keypoints per image."),
     threads: Optional[int] = typer.Option(None, metavar="N", help="Torch threads (default: all cores)."),
-    modes: str = typer.Option(",".join(MODES), metavar="MODE,...", help="Comma-separated: literal (the unoptimised baseline), float32, bfloat16."),
-    profile: bool = typer.Option(False, help="Also print a per-stage profile (time, GFLOP, GFLOP/s) of each precision."),
+    modes: Optional[str] = typer.Option(None, metavar="MODE,...", help="Comma-separated: literal (the unoptimised baseline), float32, bfloat16, int8 (OpenVINO). Default: all this installation runs."),
+    profile: bool = typer.Option(False, help="Also print a per-stage profile (time, GFLOP, GFLOP/s) of each PyTorch precision."),
     weights: Optional[Path] = WEIGHTS,
 ) -> None:
     """Time extraction in each mode on bundled photographs, on this CPU (described first)."""
     from dalf_model import bench
 
-    chosen = tuple(mode.strip() for mode in modes.split(",") if mode.strip())
+    chosen = tuple(mode.strip() for mode in (modes or ",".join(bench.default_modes())).split(",") if mode.strip())
     unknown = [mode for mode in chosen if mode not in MODES]
     if unknown or not chosen:
         raise DALFError(f"unknown mode {', '.join(unknown) or '(none given)'}; choose from {', '.join(MODES)}")
@@ -226,7 +226,7 @@ def bench_extract(
     typer.echo(bench.format_report(results, width, height))
     if profile:
         image = bench.sample_images(width, height)[0]
-        for precision in (mode for mode in chosen if mode != "literal"):
+        for precision in (mode for mode in chosen if mode in bench.PROFILED):
             with console.status(f"profiling {precision}..."):
                 stages = bench.profile_stages(load_dalf(weights, precision=precision), image, repeats, top_k)
             typer.echo("\n" + bench.format_profile(stages, precision))

@@ -2,8 +2,8 @@
 ``extract(rgb, mask) -> Features`` (keypoints, scores, descriptors, image size), at most
 ``top_k`` by score, inside the mask.
 
-- ``dalf``: DALF (``dalf_model``), in the precision the index records; ``dalf-fast`` is the
-  benchmark's name for DALF in bfloat16;
+- ``dalf``: DALF (``dalf_model``), in the precision the index records; ``dalf-fast`` and
+  ``dalf-int8`` are the benchmark's names for DALF in bfloat16 and in int8 (OpenVINO);
 - ``sift``, ``orb``, ``akaze`` (where the installed OpenCV has it): OpenCV's detectors;
   ORB's and AKAZE's binary descriptors become 0/1 float vectors so K-Means applies to them.
 """
@@ -19,16 +19,17 @@ from .dalf import DALFMethod
 from .opencv import OPENCV_METHODS, OpenCVMethod
 
 ENGINE_METHODS = ("dalf", *OPENCV_METHODS)  # what an index can be built with
-METHODS = ("dalf", "dalf-fast", *OPENCV_METHODS)  # what the benchmark compares
+PRECISION_OF = {"dalf-fast": "bfloat16", "dalf-int8": "int8"}  # the benchmark's names of DALF in another precision
+METHODS = ("dalf", *PRECISION_OF, *OPENCV_METHODS)  # what the benchmark compares
 
 
 def make_method(name: str, top_k: int = 1024, precision: str = "float32", weights: str | os.PathLike | None = None) -> FeatureMethod:
     """The method called ``name``; ``precision`` and ``weights`` (the checkpoint; default:
-    resolved as ``load_dalf`` does) apply to DALF (``dalf-fast`` is bfloat16)."""
+    resolved as ``load_dalf`` does) apply to DALF (``PRECISION_OF`` fixes it for the others)."""
     if name not in METHODS:
         raise RetrievalError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
-    if name == "dalf-fast":
-        return DALFMethod(top_k=top_k, precision="bfloat16", weights=weights)
+    if name in PRECISION_OF:
+        return DALFMethod(top_k=top_k, precision=PRECISION_OF[name], weights=weights)
     if name == "dalf":
         return DALFMethod(top_k=top_k, precision=precision, weights=weights)
     return OpenCVMethod(name, top_k)

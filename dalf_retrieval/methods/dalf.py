@@ -23,7 +23,7 @@ class DALFMethod:
     ) -> None:
         self.extractor = extractor or load_dalf(weights, precision=precision)
         self.precision = self.extractor.precision
-        self.name = "dalf" if self.precision == "float32" else "dalf-fast"
+        self.name = {"bfloat16": "dalf-fast", "int8": "dalf-int8"}.get(self.precision, "dalf")
         self.top_k = top_k
         self.identity = str(self.extractor.weights_sha256)
 

@@ -1,0 +1,175 @@
+"""The backbone and the polar HardNet compiled by OpenVINO, their convolutions in int8.
+
+Why: the two networks are nearly all of an extraction's arithmetic (the README's profile),
+and OpenVINO's CPU plugin runs them faster than PyTorch: on a 2-core AMD EPYC (AVX2, one
+thread) float32 took the backbone from 0.62 to 0.41 s at 640x480 and the HardNet from 1.46
+to 0.81 s for 1,024 patches, and int8 to 0.24 and 0.48 s. int8 comes from post-training
+quantisation (NNCF, with its full bias correction: the fast one left the HardNet's output at
+a median cosine of 0.95 to float32's, the full one at 0.994), calibrated on the photographs
+bundled with scikit-image and scikit-learn (the demo's textures) and the polar patches the
+float32 network cuts from them. Which precision an extractor runs by default is measured per
+CPU (``tuning``); retrieval figures in int8 are the benchmark's (docs/model.md).
+
+The quantised models are kept in the user cache as OpenVINO IR, keyed by the network's
+parameters and the library versions: quantising takes about half a minute, once.
+Everything between the networks (detection, sampling, the TPS warp, the fusion layer)
+stays in PyTorch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import logging
+import os
+import tempfile
+import warnings
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .errors import DALFError
+from .network import DALF, DETECTION_THRESHOLD, DenseOutput, detect
+from .warper import PATCH_SIZE
+from .weights import cache_dir
+
+logger = logging.getLogger(__name__)
+
+CALIBRATION_SIZE = (640, 480)  # width, height of the calibration photographs
+CALIBRATION_PATCH_BATCH = 256  # polar patches per calibration sample of the HardNet
+CALIBRATION_KEYPOINTS = 1024
+RUNTIME_FORMAT = 1  # of the cached models: a change re-quantises
+SKIMAGE_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera", "brick", "grass", "gravel")
+SKLEARN_PHOTOS = ("china.jpg", "flower.jpg")
+INSTALL_HINT = "pip install 'dalf-retrieval[openvino]'"
+
+
+def openvino_available() -> bool:
+    """Whether OpenVINO and NNCF (the int8 path's two libraries) are installed; found
+    without importing them (NNCF's import takes seconds)."""
+    return all(importlib.util.find_spec(package) is not None for package in ("openvino", "nncf"))
+
+
+def runtime_versions() -> str:
+    """The installed OpenVINO's and NNCF's versions ("" without them)."""
+    return "-".join(metadata.version(package) for package in ("openvino", "nncf")) if openvino_available() else ""
+
+
+class _Dense(nn.Module):
+    """The backbone as one graph: gray image -> (heat map, features, TPS features)."""
+
+    def __init__(self, network: DALF) -> None:
+        super().__init__()
+        self.net, self.fcn = network.net, network.tps_net.fcn
+
+    def forward(self, gray: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        heatmap, features = self.net(gray)
+        return heatmap, features, self.fcn(features)
+
+
+class CompiledNetworks:
+    """The backbone and the HardNet of one network, compiled for this CPU."""
+
+    def __init__(self, dense, hardnet) -> None:
+        self._dense, self._hardnet = dense, hardnet
+
+    def dense(self, gray: torch.Tensor) -> DenseOutput:
+        """``DALF.dense`` of a 1 x 1 x H x W float32 gray image."""
+        heatmap, features, tps_features = self._dense(gray.float().numpy()).values()
+        return DenseOutput(torch.from_numpy(heatmap), torch.from_numpy(features), torch.from_numpy(tps_features))
+
+    def hardnet(self, patches: torch.Tensor) -> torch.Tensor:
+        """``PolarHardNet`` of N x 1 x 32 x 32 float32 patches: N x 64."""
+        (invariant,) = self._hardnet(np.ascontiguousarray(patches.float().numpy())).values()
+        return torch.from_numpy(invariant).flatten(1)
+
+
+def parameters_digest(network: nn.Module) -> str:
+    """sha256 of a network's parameters and buffers, in order: what its compiled models are
+    keyed by (a checkpoint's file checksum would miss a network changed in memory)."""
+    digest = hashlib.sha256()
+    for name, tensor in network.state_dict().items():
+        digest.update(name.encode() + tensor.detach().float().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def calibration_photos() -> list[np.ndarray]:
+    """The bundled photographs int8 is calibrated on, gray float32 1 x 1 x H x W in [0, 1]."""
+    import cv2
+    import skimage.data
+    from sklearn.datasets import load_sample_image
+
+    from .image_io import to_gray_tensor
+
+    photos = [getattr(skimage.data, name)() for name in SKIMAGE_PHOTOS] + [load_sample_image(name) for name in SKLEARN_PHOTOS]
+    return [to_gray_tensor(cv2.resize(photo, CALIBRATION_SIZE, interpolation=cv2.INTER_AREA)).numpy() for photo in photos]
+
+
+@torch.inference_mode()
+def _calibration_patches(network: DALF, photos: list[np.ndarray]) -> list[np.ndarray]:
+    """The polar patches the float32 network cuts around its keypoints of ``photos``, in
+    batches of ``CALIBRATION_PATCH_BATCH``."""
+    batches = []
+    for photo in photos:
+        gray = torch.from_numpy(photo)
+        dense = network.dense(gray)
+        keypoints, _ = detect(dense.heatmap[0, 0], CALIBRATION_KEYPOINTS, DETECTION_THRESHOLD)
+        if len(keypoints):
+            patches = network.describe(gray, dense, keypoints, patch_batch=CALIBRATION_PATCH_BATCH).patches
+            batches += [chunk.numpy() for chunk in patches.split(CALIBRATION_PATCH_BATCH)]
+    return batches
+
+
+def _quantised_models(network: DALF, directory: Path):
+    """The int8 backbone and HardNet as OpenVINO models: read from ``directory``, else
+    quantised now and written there (atomically: a directory renamed into place)."""
+    import openvino as ov
+
+    core = ov.Core()
+    names = ("dense.xml", "hardnet.xml")
+    if all((directory / name).is_file() for name in names):
+        try:
+            return tuple(core.read_model(directory / name) for name in names)
+        except RuntimeError as err:
+            logger.warning("the cached int8 models in %s cannot be read (%s); quantising again", directory, err)
+    import nncf
+
+    nncf.set_log_level(logging.WARNING)  # its notes on each quantiser placed; its progress bars stay
+    logger.warning("quantising DALF to int8 for this machine's OpenVINO (once, about half a minute)")
+    photos = calibration_photos()
+    patches = _calibration_patches(network, photos)
+    with warnings.catch_warnings():  # the conversion traces the networks; its notes on tracing are not the user's business
+        warnings.simplefilter("ignore")
+        float_dense = ov.convert_model(_Dense(network).eval(), example_input=torch.from_numpy(photos[0]), input=[(1, 1, -1, -1)])
+        float_hardnet = ov.convert_model(
+            network.hardnet.float().eval(), example_input=torch.from_numpy(patches[0]), input=[(-1, 1, PATCH_SIZE, PATCH_SIZE)]
+        )
+    dense = nncf.quantize(float_dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False)
+    hardnet = nncf.quantize(float_hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False)
+    try:
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".staging-"))
+        for name, model in zip(names, (dense, hardnet)):
+            ov.save_model(model, staging / name, compress_to_fp16=False)
+        os.replace(staging, directory)
+    except OSError as err:
+        logger.warning("could not keep the int8 models in %s (%s); they will be quantised again next time", directory, err)
+    return dense, hardnet
+
+
+def compile_int8(network: DALF, threads: int | None = None) -> CompiledNetworks:
+    """``network``'s backbone and HardNet (BatchNorm folded, float32) in int8, compiled for
+    ``threads`` CPU threads (default: PyTorch's)."""
+    if not openvino_available():
+        raise DALFError(f"int8 runs on OpenVINO and NNCF, which are not installed ({INSTALL_HINT})")
+    import openvino as ov
+
+    key = f"{parameters_digest(network)[:16]}-{runtime_versions()}-{RUNTIME_FORMAT}"
+    dense, hardnet = _quantised_models(network, cache_dir() / "openvino" / key)
+    settings = {"INFERENCE_NUM_THREADS": threads or torch.get_num_threads(), "INFERENCE_PRECISION_HINT": "f32",
+                "PERFORMANCE_HINT": "LATENCY"}
+    core = ov.Core()
+    return CompiledNetworks(core.compile_model(dense, "CPU", settings), core.compile_model(hardnet, "CPU", settings))

@@ -1,0 +1,92 @@
+"""DALF in int8 on OpenVINO: the same kind of features, cached quantised models, and the
+precision "auto" chooses by measurement."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from dalf_model import DALFError, load_dalf
+from dalf_model import openvino_runtime
+from dalf_model.extractor import PRECISIONS, resolve_precision
+from dalf_model.image_io import load_image
+from dalf_retrieval.rerank import match_evidence
+
+from ..conftest import SHARED, require
+
+pytestmark = pytest.mark.skipif(not openvino_runtime.openvino_available(), reason="OpenVINO and NNCF are not installed (pip install -e '.[openvino]')")
+
+
+@pytest.fixture(scope="session")
+def int8_cache(tmp_path_factory, tuning_file):
+    """A cache of its own for the int8 models, quantised once per session (about a minute)."""
+    cache = tmp_path_factory.mktemp("int8-cache")
+    shutil.copy(tuning_file, cache / tuning_file.name)
+    return cache
+
+
+@pytest.fixture(scope="session")
+def int8_extractor(weights_path, int8_cache):
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("DALF_CACHE_DIR", str(int8_cache))
+        return load_dalf(weights_path, precision="int8")
+
+
+@pytest.fixture(scope="session")
+def kanagawa():
+    return [load_image(require(SHARED / "data" / "real" / f"kanagawa_{n}.png")) for n in (1, 2)]
+
+
+def _near(a: np.ndarray, b: np.ndarray, pixels: float = 1.5) -> float:
+    """Share of a's keypoints with one of b's within ``pixels``."""
+    distances = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    return float((distances.min(1) <= pixels).mean())
+
+
+def test_int8_finds_most_of_float32s_keypoints_and_as_many_verified_matches(int8_extractor, extractor, kanagawa):
+    exact = [extractor.extract(image) for image in kanagawa]
+    fast = [int8_extractor.extract(image) for image in kanagawa]
+    for e, f in zip(exact, fast):
+        assert len(f) == len(e) == 1024 and f.descriptors.shape == (1024, 128)
+        assert np.allclose(np.linalg.norm(f.descriptors, axis=1), 1, atol=1e-4)
+        assert _near(e.keypoints, f.keypoints) > 0.5  # the heat map moves by quantisation: ranks near the cut change
+    verified_exact = match_evidence(*exact).verified
+    assert match_evidence(*fast).verified >= 0.8 * verified_exact
+
+
+def test_int8_takes_any_image_size_and_masks(int8_extractor, photo):
+    odd = photo[:333, :517]
+    features = int8_extractor.extract(odd)
+    assert len(features) > 100 and features.image_size == (333, 517)
+    assert (features.keypoints < [517, 333]).all()
+    mask = np.zeros(odd.shape[:2], np.uint8)
+    mask[:, :200] = 255
+    inside = int8_extractor.extract(odd, mask=mask)
+    assert len(inside) > 0 and (inside.keypoints[:, 0] < 200).all()
+
+
+def test_quantised_models_are_cached_and_read_back(int8_extractor, int8_cache, weights_path, monkeypatch, photo):
+    (kept,) = list((int8_cache / "openvino").iterdir())
+    assert {p.name for p in kept.iterdir()} >= {"dense.xml", "dense.bin", "hardnet.xml", "hardnet.bin"}
+    monkeypatch.setenv("DALF_CACHE_DIR", str(int8_cache))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("quantised again")
+
+    monkeypatch.setattr("nncf.quantize", refuse)
+    again = load_dalf(weights_path, precision="int8")
+    assert np.array_equal(int8_extractor.extract(photo).descriptors, again.extract(photo).descriptors)
+
+
+def test_int8_without_openvino_says_what_to_install(weights_path, monkeypatch):
+    monkeypatch.setattr(openvino_runtime, "openvino_available", lambda: False)
+    with pytest.raises(DALFError, match="OpenVINO and NNCF"):
+        load_dalf(weights_path, precision="int8")
+
+
+def test_auto_is_a_precision_this_machine_runs(weights_path, tuning_file):
+    chosen = resolve_precision("auto")
+    assert chosen in PRECISIONS
+    assert load_dalf(weights_path, precision="auto").precision == chosen
