@@ -40,18 +40,38 @@ def tuning_file(tmp_path_factory) -> Path:
         return tuning.keep_in_cache()
 
 
-MODEL_FIXTURES = {"weights_path", "extractor", "fast_extractor", "tuning_file"}  # the tests that run the network
+MODEL_FIXTURES = {"weights_path", "extractor", "fast_extractor", "int8_extractor", "tuning_file"}  # the tests that run the network
+
+
+@pytest.fixture(scope="session")
+def openvino_models(tmp_path_factory) -> Path:
+    """Where the session keeps DALF's int8 models: quantised by the first test that needs
+    them (about a minute), read by the others."""
+    return tmp_path_factory.mktemp("openvino")
+
+
+def _fill_cache(cache: Path, tuning_file: Path, openvino_models: Path) -> Path:
+    """``cache`` with the session's tuning and int8 models in it."""
+    shutil.copy(tuning_file, cache / tuning_file.name)
+    (cache / "openvino").symlink_to(openvino_models, target_is_directory=True)
+    return cache
+
+
+@pytest.fixture(scope="session")
+def session_cache(tmp_path_factory, tuning_file, openvino_models) -> Path:
+    """The cache the session's extractors are loaded with (session fixtures are made before
+    any test's ``private_cache``)."""
+    return _fill_cache(tmp_path_factory.mktemp("session-cache"), tuning_file, openvino_models)
 
 
 @pytest.fixture(autouse=True)
 def private_cache(request, tmp_path_factory, monkeypatch):
     """Never touch the user's real cache directory. A test that runs the network starts
-    with the session's HardNet tuning (measured once, a few seconds), so that neither it nor
-    its subprocesses measure it again; the others never pay for it."""
+    with the session's HardNet tuning (measured once, a few seconds) and its int8 models, so
+    that neither it nor its subprocesses measure or quantise again; the others never pay."""
     cache = tmp_path_factory.mktemp("cache")
     if MODEL_FIXTURES & set(request.fixturenames):
-        tuning_file = request.getfixturevalue("tuning_file")
-        shutil.copy(tuning_file, cache / tuning_file.name)
+        _fill_cache(cache, request.getfixturevalue("tuning_file"), request.getfixturevalue("openvino_models"))
     monkeypatch.setenv("DALF_CACHE_DIR", str(cache))
 
 
@@ -60,18 +80,27 @@ def weights_path() -> Path:
     return require(WEIGHTS)
 
 
-@pytest.fixture(scope="session")
-def extractor(weights_path):
+def _load(weights_path: Path, cache: Path, precision: str):
     from dalf_model import load_dalf
 
-    return load_dalf(weights_path)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("DALF_CACHE_DIR", str(cache))
+        return load_dalf(weights_path, precision=precision)
 
 
 @pytest.fixture(scope="session")
-def fast_extractor(weights_path):
-    from dalf_model import load_dalf
+def extractor(weights_path, session_cache):
+    return _load(weights_path, session_cache, "float32")
 
-    return load_dalf(weights_path, precision="bfloat16")
+
+@pytest.fixture(scope="session")
+def fast_extractor(weights_path, session_cache):
+    return _load(weights_path, session_cache, "bfloat16")
+
+
+@pytest.fixture(scope="session")
+def int8_extractor(weights_path, session_cache):
+    return _load(weights_path, session_cache, "int8")  # quantised into ``openvino_models`` if not yet
 
 
 @pytest.fixture(scope="session")

@@ -36,7 +36,7 @@ from .config import BenchmarkConfig
 from .dataset import Dataset
 from .metrics import K_MAX, accuracy_at_k, auc, mean_average_precision
 from .properties import missed_by_property
-from .shared_extractions import SharedExtractions
+from .shared_extractions import SharedExtractions, replayed_seconds
 
 logger = logging.getLogger(__name__)
 Progress = Callable[[int, int, str], None]
@@ -155,12 +155,13 @@ def evaluate(
                 entry = dataset.entries[query]
                 pixels = load_image(entry.path)  # decoding is not timed: the file may come from anywhere
                 mask = entry.mask if query_masks else None
-                start = time.perf_counter()
+                start, replayed = time.perf_counter(), replayed_seconds(method)
                 try:
                     hits = engine.query(pixels, K_MAX, mask, rerank, expand, refine=refine, keypoints=query_keypoints)
                 except NoFeaturesError:
                     hits = []  # no features: no ranking
-                query_ms.append(1000 * (time.perf_counter() - start))
+                # an extraction shared with an earlier row counts as long as it took there
+                query_ms.append(1000 * (time.perf_counter() - start + replayed_seconds(method) - replayed))
                 rankings[query] = [hit.path for hit in hits]
                 confident[query] = [bool(hit.confident) for hit in hits]
         finally:
@@ -243,9 +244,8 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
                 f"| {r.name} | {encoding} | {v.vocabulary} | {accs} | **{v.auc:.2f}** | {v.map_at_k:.2f} | "
                 f"{ms['median']:.0f} / {ms['p95']:.0f} | {r.seconds_per_image:.3f} | {v.stored_bytes_per_image:,} |"
             )
-    if len(settings.get("stored_features", ())) > 1:
-        lines += ["", "Rows of one method differ only in what the index stores for re-ranking; they query with the "
-                  "same extracted features, so the rows after the first time their queries without the extraction."]
+    lines += ["", "The rows of one method query with the same extracted features (extracted once; each row's "
+              "query times include the extraction as long as it took)."]
     if settings["rerank"]:
         lines += ["", f"Confident hits among each query's top {K_MAX}:", "",
                   "| method | encoding | unrelated hits confident | of all unrelated pairs | relevant hits confident | first hit confident: right / wrong |",
@@ -320,7 +320,7 @@ def run_benchmark(
             border_margin=config.border_margin,
         )
         several = len(config.stored_features) > 1
-        querying = SharedExtractions(method) if several else method  # the rows of one method query with the same features
+        querying = SharedExtractions(method)  # every row of one method queries with the same features, extracted once
         for stored in config.stored_features:
             rows = {}
             for encoding in config.encodings:

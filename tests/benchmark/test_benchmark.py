@@ -142,3 +142,31 @@ def test_bench_defaults_times_both_sides_and_reports_the_ratio(tiny_dataset, wei
     assert lines[3].startswith("ratio today / previous: indexing ") and "query " in lines[3]
     bad = runner.invoke(app, ["bench-defaults", str(tiny_dataset), "--images", "1"])
     assert bad.exit_code == 1 and "--images must be at least 2" in bad.output
+
+
+def test_shared_extractions_extract_once_and_replay_the_time_it_took():
+    import numpy as np
+
+    from dalf_model import Features
+    from dalf_retrieval.benchmark.shared_extractions import SharedExtractions, replayed_seconds
+
+    class Counting:
+        name = engine_name = "counting"
+        precision, top_k, descriptor_dim, identity, config = "float32", 8, 2, "x", "c"
+        calls = 0
+
+        def with_top_k(self, top_k):
+            return self
+
+        def extract(self, image, mask):
+            Counting.calls += 1
+            return Features.empty(image.shape[:2], 2)
+
+    shared = SharedExtractions(Counting())
+    image = np.zeros((4, 5), np.uint8)
+    first = shared.extract(image, None)
+    ((_, seconds),) = shared.memory.results.values()
+    assert shared.extract(image, None) is first and shared.with_top_k(4).memory is shared.memory
+    assert Counting.calls == 1 and replayed_seconds(shared) == seconds > 0
+    shared.extract(image, np.ones((4, 5), np.uint8))  # another mask: another extraction
+    assert Counting.calls == 2 and replayed_seconds(Counting()) == 0.0

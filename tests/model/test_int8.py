@@ -3,7 +3,8 @@ precision "auto" chooses by measurement."""
 
 from __future__ import annotations
 
-import shutil
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,21 +18,6 @@ from dalf_retrieval.rerank import match_evidence
 from ..conftest import SHARED, require
 
 pytestmark = pytest.mark.skipif(not openvino_runtime.openvino_available(), reason="OpenVINO and NNCF are not installed (pip install -e '.[openvino]')")
-
-
-@pytest.fixture(scope="session")
-def int8_cache(tmp_path_factory, tuning_file):
-    """A cache of its own for the int8 models, quantised once per session (about a minute)."""
-    cache = tmp_path_factory.mktemp("int8-cache")
-    shutil.copy(tuning_file, cache / tuning_file.name)
-    return cache
-
-
-@pytest.fixture(scope="session")
-def int8_extractor(weights_path, int8_cache):
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("DALF_CACHE_DIR", str(int8_cache))
-        return load_dalf(weights_path, precision="int8")
 
 
 @pytest.fixture(scope="session")
@@ -67,10 +53,9 @@ def test_int8_takes_any_image_size_and_masks(int8_extractor, photo):
     assert len(inside) > 0 and (inside.keypoints[:, 0] < 200).all()
 
 
-def test_quantised_models_are_cached_and_read_back(int8_extractor, int8_cache, weights_path, monkeypatch, photo):
-    (kept,) = list((int8_cache / "openvino").iterdir())
+def test_quantised_models_are_cached_and_read_back(int8_extractor, weights_path, monkeypatch, photo):
+    (kept,) = [p for p in (Path(os.environ["DALF_CACHE_DIR"]) / "openvino").iterdir() if not p.name.startswith(".")]
     assert {p.name for p in kept.iterdir()} >= {"dense.xml", "dense.bin", "hardnet.xml", "hardnet.bin"}
-    monkeypatch.setenv("DALF_CACHE_DIR", str(int8_cache))
 
     def refuse(*args, **kwargs):
         raise AssertionError("quantised again")
