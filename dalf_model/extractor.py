@@ -55,9 +55,9 @@ class Features:
 
 
 def resolve_precision(precision: str) -> str:
-    """"auto" -> the precision that measured fastest on this CPU (``tuning``: bfloat16 only
-    where native, int8 only where OpenVINO is installed), float32 when none beat it; an
-    explicit precision is checked and returned."""
+    """"auto" -> bfloat16 where it measured faster than float32 on this CPU (``tuning``),
+    else float32; never int8, which loses retrieval accuracy on whole photos of small
+    objects (docs/model.md); an explicit precision is checked and returned."""
     if precision == "auto":
         return machine_tuning().fastest_precision()
     if precision not in PRECISIONS:
@@ -74,9 +74,9 @@ class DALFExtractor:
             matches the reference up to float32 rounding (as close as the reference is to
             itself on another CPU); "bfloat16" also runs the polar HardNet in bfloat16: the
             same keypoints, descriptors close but not equal; "int8" runs the backbone and
-            the HardNet quantised on OpenVINO (``openvino_runtime``): other keypoints and
-            descriptors, the same retrieval figures within the benchmark's noise
-            (docs/model.md).
+            the HardNet quantised on OpenVINO (``openvino_runtime``): 2-3x faster, other
+            keypoints and descriptors, retrieval as good on masked queries and worse on
+            whole photos of small objects (docs/model.md).
         max_side: downscale images whose longer side exceeds this before extraction;
             keypoints are still reported in original-image pixels. None keeps full size.
         threshold: minimum heat-map logit of a keypoint.
@@ -111,7 +111,8 @@ class DALFExtractor:
         self.threshold = threshold
         self.weights_sha256 = weights_sha256
         self.network = network.eval().to(self.device)
-        plan = machine_tuning().plan(precision) if self.device.type == "cpu" else None  # tuned on CPUs
+        # tuned on CPUs; OpenVINO takes int8's patches in one call, its fastest
+        plan = machine_tuning().plan(precision) if self.device.type == "cpu" and precision != "int8" else None
         self.patch_batch = patch_batch or (plan.patch_batch if plan else None)
         self.inference_network = fold_batchnorm(self.network)
         self.compiled = compile_int8(self.inference_network) if precision == "int8" else None

@@ -7,8 +7,9 @@ to 0.81 s for 1,024 patches, and int8 to 0.24 and 0.48 s. int8 comes from post-t
 quantisation (NNCF, with its full bias correction: the fast one left the HardNet's output at
 a median cosine of 0.95 to float32's, the full one at 0.994), calibrated on the photographs
 bundled with scikit-image and scikit-learn (the demo's textures) and the polar patches the
-float32 network cuts from them. Which precision an extractor runs by default is measured per
-CPU (``tuning``); retrieval figures in int8 are the benchmark's (docs/model.md).
+float32 network cuts from them. int8 is a precision to ask for, not one ``auto`` picks: the
+benchmark found it as accurate on masked queries and 4 AUC worse on whole photos of small
+objects in clutter (docs/model.md).
 
 The quantised models are kept in the user cache as OpenVINO IR, keyed by the network's
 parameters and the library versions: quantising takes about half a minute, once.

@@ -6,13 +6,11 @@ and several times slower without them; the patch batch that stays in cache and t
 layout oneDNN prefers depend on the cache sizes and the kernel ISA. So the first extractor
 built on a machine times every combination on synthetic patches (a few seconds, once) and
 keeps the result in the user cache, keyed by ``cpu.CPUInfo.fingerprint`` (CPU, ISA caps,
-threads, torch version) and ``runtime_tag`` (OpenVINO's version, where installed). The
-backbone has one layout (channels-last), the fastest on every ISA measured.
+threads, torch version). The backbone has one layout (channels-last), the fastest on every
+ISA measured.
 
-Where OpenVINO is installed, the HardNet in int8 (``openvino_runtime``) is timed beside them:
-a random network quantised on random patches, as fast as the real one. ``precision="auto"``
-then means the fastest of float32, bfloat16 (only where native) and int8 (only where
-installed), so auto is never slower than float32.
+``precision="auto"`` then means bfloat16 only where it measured faster than float32, so auto
+is never slower than float32.
 """
 
 from __future__ import annotations
@@ -22,7 +20,6 @@ import logging
 import os
 import tempfile
 import time
-import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -39,15 +36,14 @@ logger = logging.getLogger(__name__)
 PATCH_BATCHES = (32, 64, 128)
 PROBE_PATCHES = 256
 PROBE_ROUNDS = 2  # timed rounds per candidate, after one warm-up round; the minimum counts
-TUNING_FORMAT = 2
-INT8_PATCH_BATCHES = (64, 128, 256)  # OpenVINO's fastest are larger than PyTorch's
+TUNING_FORMAT = 1
 
 
 @dataclass(frozen=True)
 class HardNetPlan:
     """How to run the polar HardNet in one precision, and how fast that was."""
 
-    precision: str  # "float32", "bfloat16" or "int8"
+    precision: str  # "float32" or "bfloat16"
     patch_batch: int
     channels_last: bool
     seconds_per_1024: float  # measured seconds for 1024 patches
@@ -55,8 +51,7 @@ class HardNetPlan:
 
 @dataclass(frozen=True)
 class Tuning:
-    """The fastest plan per precision on one machine (bfloat16 only where native, int8 only
-    where OpenVINO is installed)."""
+    """The fastest plan per precision on one machine (bfloat16 only where native)."""
 
     fingerprint: str
     plans: dict[str, HardNetPlan]
@@ -82,33 +77,9 @@ def _probe_network(dtype: torch.dtype, channels_last: bool) -> torch.nn.Module:
     return network.to(dtype=dtype, memory_format=torch.channels_last if channels_last else torch.contiguous_format)
 
 
-def _int8_probe(patches: torch.Tensor):
-    """A randomly initialised HardNet quantised on ``patches`` and compiled by OpenVINO."""
-    import nncf
-    import openvino as ov
-
-    network = _probe_network(torch.float32, False)
-    with warnings.catch_warnings():  # notes on tracing, not the user's business
-        warnings.simplefilter("ignore")
-        model = ov.convert_model(network, example_input=patches, input=[(-1, 1, PATCH_SIZE, PATCH_SIZE)])
-    quantised = nncf.quantize(model, nncf.Dataset([patches.numpy()]), subset_size=1)
-    settings = {"INFERENCE_NUM_THREADS": torch.get_num_threads(), "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
-    compiled = ov.Core().compile_model(quantised, "CPU", settings)
-    return lambda chunk: compiled(chunk.numpy())
-
-
-def runtime_tag() -> str:
-    """What besides the CPU decides the tuning: whether (and which) OpenVINO is installed."""
-    from .openvino_runtime import runtime_versions
-
-    return f"openvino{runtime_versions()}" if runtime_versions() else "torch"
-
-
 @torch.inference_mode()
 def measure() -> Tuning:
     """Time every (precision, layout, patch batch) on synthetic patches; keep the fastest."""
-    from .openvino_runtime import openvino_available
-
     precisions = ("float32", "bfloat16") if bfloat16_supported() else ("float32",)
     generator = torch.Generator().manual_seed(0)
     patches = torch.rand(PROBE_PATCHES, 1, PATCH_SIZE, PATCH_SIZE, generator=generator)
@@ -118,9 +89,6 @@ def measure() -> Tuning:
             dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
             network, inputs = _probe_network(dtype, channels_last), patches.to(dtype)
             candidates += [(precision, channels_last, batch, network, inputs) for batch in PATCH_BATCHES]
-    if openvino_available():
-        int8 = _int8_probe(patches)
-        candidates += [("int8", False, batch, int8, patches) for batch in INT8_PATCH_BATCHES]
     best: dict[tuple, float] = {}
     for round_ in range(PROBE_ROUNDS + 1):  # interleaved, so a noisy moment hits all alike
         for precision, channels_last, batch, network, inputs in candidates:
@@ -135,12 +103,7 @@ def measure() -> Tuning:
     for (precision, channels_last, batch), seconds in sorted(best.items(), key=lambda item: item[1]):
         if precision not in plans:
             plans[precision] = HardNetPlan(precision, batch, channels_last, seconds * 1024 / PROBE_PATCHES)
-    return Tuning(machine_fingerprint(), plans)
-
-
-def machine_fingerprint() -> str:
-    """The CPU's fingerprint and the runtime's tag: what a tuning is kept under."""
-    return f"{cpu_info().fingerprint()}-{runtime_tag()}"
+    return Tuning(cpu_info().fingerprint(), plans)
 
 
 def _cache_path(fingerprint: str) -> Path:
@@ -174,7 +137,7 @@ _memo: dict[str, Tuning] = {}
 
 def machine_tuning() -> Tuning:
     """This machine's tuning: from memory, else the user cache, else measured now."""
-    fingerprint = machine_fingerprint()
+    fingerprint = cpu_info().fingerprint()
     if fingerprint in _memo:
         return _memo[fingerprint]
     path = _cache_path(fingerprint)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from .rerank import region as object_region
 from .rerank import rerank as shortlist_rerank
 from .results import Hit
 from .scan import mask_for, row_file, row_label
+from .threads import map_candidates
 
 Extract = Callable[[np.ndarray, object, int], Features]  # (pixels, mask, top_k) -> the index's features of an image
 
@@ -203,7 +205,8 @@ class Search:
         rows.update(self.store.images_by_id([i for i in new if i not in rows]))
         new = [i for i in new if i in rows]  # removed meanwhile: left out
         scored = [Scored(s.id, max(s.score, through.get(s.id, 0.0)), s.evidence) for s in head]
-        for image_id, cosine in zip(new, self.first_stage.exact_vectors(new, rows) @ vector[0]):
-            evidence[image_id] = match_evidence(features, load(image_id))
+        matched = map_candidates(partial(match_evidence, features), (load(image_id) for image_id in new))
+        for image_id, cosine, found in zip(new, self.first_stage.exact_vectors(new, rows) @ vector[0], matched):
+            evidence[image_id] = found
             scored.append(Scored(image_id, max(float(evidence[image_id].verified), through[image_id]) + float(cosine), evidence[image_id]))
         return sorted(scored, key=lambda item: -item.score)

@@ -12,6 +12,7 @@ reductions release the GIL, so a 100-candidate shortlist takes about 1 / cores t
 from __future__ import annotations
 
 import os
+import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -31,8 +32,14 @@ _limiter = None  # threadpoolctl's limiter while any is
 
 
 @lru_cache(maxsize=1)
+def _controller_for(modules: int) -> ThreadpoolController:
+    return ThreadpoolController()  # the process's BLAS libraries: 1.6 ms to find
+
+
 def _controller() -> ThreadpoolController:
-    return ThreadpoolController()  # the process's BLAS libraries, found once
+    """The BLAS libraries loaded now: found again after an import (an extension module may
+    bring its own BLAS, which a controller made before it would not limit)."""
+    return _controller_for(len(sys.modules))
 
 
 @contextmanager

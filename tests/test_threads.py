@@ -15,28 +15,15 @@ def _blas_threads() -> list[int]:
     return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas" and lib.get("threading_layer") == "pthreads"]
 
 
-def test_overlapping_blocks_in_several_threads_hold_one_thread_and_restore_the_original():
+def test_candidates_are_matched_on_one_blas_thread_and_the_original_comes_back():
     original = _blas_threads()
     assert original, "no pthreads BLAS library loaded: nothing to check"
-    inside, release, seen = threading.Barrier(3, timeout=30), threading.Event(), []
-
-    def hold() -> None:
+    inside = map_candidates(lambda _: _blas_threads(), range(8))
+    assert all(n == 1 for threads in inside for n in threads)
+    with one_blas_thread():  # nested in another block: the outer one's limit holds until it ends
         with one_blas_thread():
-            inside.wait()
-            release.wait(30)
-            seen.append(_blas_threads())  # the other thread may have left its block already
-
-    workers = [threading.Thread(target=hold, daemon=True) for _ in range(2)]
-    for worker in workers:
-        worker.start()
-    try:
-        inside.wait()
+            pass
         assert all(n == 1 for n in _blas_threads())
-    finally:
-        release.set()
-        for worker in workers:
-            worker.join(30)
-    assert all(n == 1 for threads in seen for n in threads)
     assert _blas_threads() == original
 
 

@@ -14,9 +14,11 @@ view's ``confident`` flag still says what its own matches with the query say.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import partial
 
 from dalf_model import Features
 
+from ..threads import map_candidates
 from . import Scored, match_evidence
 from .expansion import TRANSITIVE_WEIGHT
 
@@ -27,13 +29,10 @@ Link = tuple[int, int]  # (other image id, verified matches)
 
 
 def confident_links(features: Features, candidates: Sequence[int], load: Callable[[int], Features]) -> list[Link]:
-    """The ``candidates`` (ids) whose stored features (``load``) match ``features`` confidently."""
-    links = []
-    for image_id in candidates:
-        evidence = match_evidence(features, load(image_id))
-        if evidence.confident:
-            links.append((image_id, evidence.verified))
-    return links
+    """The ``candidates`` (ids) whose stored features (``load``, called in this thread) match
+    ``features`` confidently; matched on the cores' worker threads (``threads``)."""
+    found = map_candidates(partial(match_evidence, features), (load(image_id) for image_id in candidates))
+    return [(image_id, evidence.verified) for image_id, evidence in zip(candidates, found) if evidence.confident]
 
 
 def anchors(head: Sequence[Scored]) -> list[Scored]:

@@ -1,5 +1,5 @@
 """DALF in int8 on OpenVINO: the same kind of features, cached quantised models, and the
-precision "auto" chooses by measurement."""
+precision "auto" never picks it (it loses accuracy on whole photos: docs/model.md)."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def test_int8_without_openvino_says_what_to_install(weights_path, monkeypatch):
         load_dalf(weights_path, precision="int8")
 
 
-def test_auto_is_a_precision_this_machine_runs(weights_path, tuning_file):
+def test_auto_never_picks_int8(weights_path, tuning_file):
     chosen = resolve_precision("auto")
-    assert chosen in PRECISIONS
+    assert chosen in PRECISIONS and chosen != "int8"
     assert load_dalf(weights_path, precision="auto").precision == chosen

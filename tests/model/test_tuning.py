@@ -8,7 +8,6 @@ import pytest
 
 from dalf_model import tuning
 from dalf_model.extractor import resolve_precision
-from dalf_model.openvino_runtime import openvino_available
 from dalf_model.tuning import HardNetPlan, Tuning
 
 
@@ -21,17 +20,15 @@ def fake_tuning(float32_seconds: float, bfloat16_seconds: float | None) -> Tunin
     plans = {"float32": HardNetPlan("float32", 64, False, float32_seconds)}
     if bfloat16_seconds is not None:
         plans["bfloat16"] = HardNetPlan("bfloat16", 128, True, bfloat16_seconds)
-    return Tuning(tuning.machine_fingerprint(), plans)
+    return Tuning(tuning.cpu_info().fingerprint(), plans)
 
 
 def test_measure_finds_a_plan_per_native_precision():
     measured = tuning.measure()
     expected = {"float32", "bfloat16"} if tuning.bfloat16_supported() else {"float32"}
-    expected |= {"int8"} if openvino_available() else set()
     assert set(measured.plans) == expected
     for name, plan in measured.plans.items():
-        batches = tuning.INT8_PATCH_BATCHES if name == "int8" else tuning.PATCH_BATCHES
-        assert plan.precision == name and plan.patch_batch in batches and plan.seconds_per_1024 > 0
+        assert plan.precision == name and plan.patch_batch in tuning.PATCH_BATCHES and plan.seconds_per_1024 > 0
 
 
 @pytest.mark.parametrize("bf16_seconds, expected", [(0.1, "bfloat16"), (0.5, "float32"), (None, "float32")])
@@ -61,13 +58,13 @@ def test_measured_once_then_read_from_the_cache(fresh_memo, monkeypatch, tmp_pat
 
 def test_unreadable_or_foreign_cache_is_measured_again(fresh_memo, monkeypatch, tmp_path):
     monkeypatch.setenv("DALF_CACHE_DIR", str(tmp_path))
-    path = tuning._cache_path(tuning.machine_fingerprint())
+    path = tuning._cache_path(tuning.cpu_info().fingerprint())
     monkeypatch.setattr(tuning, "measure", lambda: fake_tuning(0.3, None))
     for content in ("{not json", json.dumps({"format": tuning.TUNING_FORMAT, "fingerprint": "other", "plans": {}})):
         path.write_text(content)
         monkeypatch.setattr(tuning, "_memo", {})
         assert set(tuning.machine_tuning().plans) == {"float32"}
-    assert json.loads(path.read_text())["fingerprint"] == tuning.machine_fingerprint()
+    assert json.loads(path.read_text())["fingerprint"] == tuning.cpu_info().fingerprint()
 
 
 def test_unwritable_cache_still_works(fresh_memo, monkeypatch, tmp_path, caplog):
