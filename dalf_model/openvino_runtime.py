@@ -24,6 +24,7 @@ import importlib.util
 import logging
 import os
 import tempfile
+import threading
 import warnings
 from importlib import metadata
 from pathlib import Path
@@ -72,19 +73,28 @@ class _Dense(nn.Module):
 
 
 class CompiledNetworks:
-    """The backbone and the HardNet of one network, compiled for this CPU."""
+    """The backbone and the HardNet of one network, compiled for this CPU. An OpenVINO
+    inference request serves one call at a time, so each thread gets its own (the service
+    extracts on several)."""
 
     def __init__(self, dense, hardnet) -> None:
-        self._dense, self._hardnet = dense, hardnet
+        self._models = {"dense": dense, "hardnet": hardnet}
+        self._local = threading.local()
+
+    def _run(self, which: str, inputs: np.ndarray) -> list[np.ndarray]:
+        requests = self._local.__dict__.setdefault("requests", {})
+        if which not in requests:
+            requests[which] = self._models[which].create_infer_request()
+        return list(requests[which].infer(inputs).values())
 
     def dense(self, gray: torch.Tensor) -> DenseOutput:
         """``DALF.dense`` of a 1 x 1 x H x W float32 gray image."""
-        heatmap, features, tps_features = self._dense(gray.float().numpy()).values()
+        heatmap, features, tps_features = self._run("dense", gray.float().numpy())
         return DenseOutput(torch.from_numpy(heatmap), torch.from_numpy(features), torch.from_numpy(tps_features))
 
     def hardnet(self, patches: torch.Tensor) -> torch.Tensor:
         """``PolarHardNet`` of N x 1 x 32 x 32 float32 patches: N x 64."""
-        (invariant,) = self._hardnet(np.ascontiguousarray(patches.float().numpy())).values()
+        (invariant,) = self._run("hardnet", np.ascontiguousarray(patches.float().numpy()))
         return torch.from_numpy(invariant).flatten(1)
 
 

@@ -75,3 +75,12 @@ def test_auto_never_picks_int8(weights_path, tuning_file):
     chosen = resolve_precision("auto")
     assert chosen in PRECISIONS and chosen != "int8"
     assert load_dalf(weights_path, precision="auto").precision == chosen
+
+
+def test_int8_extracts_in_several_threads_at_once(int8_extractor, kanagawa):
+    from concurrent.futures import ThreadPoolExecutor
+
+    alone = [int8_extractor.extract(image).descriptors for image in kanagawa]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(lambda image: int8_extractor.extract(image).descriptors, kanagawa * 4))
+    assert all(np.array_equal(t, alone[i % 2]) for i, t in enumerate(together))
