@@ -6,7 +6,10 @@ k-means++ initialisation on 10,000 x 128 descriptors (0.1 s vs 1.1 s here), and 
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import threading
+from collections import OrderedDict
 from collections.abc import Iterable
 
 import faiss
@@ -46,8 +49,31 @@ def sample_evenly(
     return np.ascontiguousarray(np.concatenate(picks).astype(np.float32))
 
 
+_trained: OrderedDict[str, np.ndarray] = OrderedDict()  # the last vocabularies trained, by their inputs' digest
+_trained_lock = threading.Lock()
+REMEMBERED_VOCABULARIES = 4
+
+
 def train_vocabulary(samples: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
-    """K-Means centroids (size x 128, float32) of the sampled descriptors."""
+    """K-Means centroids (size x 128, float32) of the sampled descriptors. The last few are
+    remembered by a digest of their inputs: indexes built from the same features (the
+    benchmark's rows, one per encoding) train their vocabulary once, where K-Means took 10-20
+    s each on 2 cores; hashing the samples takes a hundredth of that."""
+    samples = np.ascontiguousarray(samples, np.float32)
+    key = hashlib.sha256(samples.tobytes() + str((samples.shape, size, seed, KMEANS_ITERATIONS)).encode()).hexdigest()
+    with _trained_lock:
+        if key in _trained:
+            _trained.move_to_end(key)
+            return _trained[key].copy()
+    centroids = _kmeans(samples, size, seed)
+    with _trained_lock:
+        _trained[key] = centroids.copy()
+        while len(_trained) > REMEMBERED_VOCABULARIES:
+            _trained.popitem(last=False)
+    return centroids
+
+
+def _kmeans(samples: np.ndarray, size: int, seed: int) -> np.ndarray:
     if len(samples) < size:
         raise VocabularyError(
             f"only {len(samples)} descriptors for a vocabulary of {size} words; add images or use fewer words (vocab_size)"
@@ -56,7 +82,7 @@ def train_vocabulary(samples: np.ndarray, size: int, seed: int = 0) -> np.ndarra
         logger.warning("only %.1f descriptors per visual word; the vocabulary may be poor", len(samples) / size)
     kmeans = faiss.Kmeans(samples.shape[1], size, niter=KMEANS_ITERATIONS, seed=seed, verbose=False)
     kmeans.cp.min_points_per_centroid = 1  # our own warning above covers thin vocabularies
-    kmeans.train(np.ascontiguousarray(samples, np.float32))
+    kmeans.train(samples)
     return kmeans.centroids.astype(np.float32)
 
 
