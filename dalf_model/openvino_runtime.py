@@ -12,7 +12,7 @@ benchmark found it as accurate on masked queries and 4 AUC worse on whole photos
 objects in clutter (docs/model.md).
 
 The quantised models are kept in the user cache as OpenVINO IR, keyed by the network's
-parameters and the library versions: quantising takes about half a minute, once.
+parameters and the library versions: quantising takes about a minute, once.
 Everything between the networks (detection, sampling, the TPS warp, the fusion layer)
 stays in PyTorch.
 """
@@ -47,6 +47,14 @@ RUNTIME_FORMAT = 1  # of the cached models: a change re-quantises
 SKIMAGE_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera", "brick", "grass", "gravel")
 SKLEARN_PHOTOS = ("china.jpg", "flower.jpg")
 INSTALL_HINT = "pip install 'dalf-retrieval[openvino]'"
+TELEMETRY_OPT_OUT = "OPENVINO_TELEMETRY_OPTOUT"  # OpenVINO's conversion and NNCF report usage by default
+
+
+def _without_telemetry() -> None:
+    """Keep OpenVINO's and NNCF's usage reports off in this process unless the user asked
+    for them (the variable set to anything): a library converting models on the user's
+    behalf should not report on it, and its sending threads hang without a network."""
+    os.environ.setdefault(TELEMETRY_OPT_OUT, "1")
 
 
 def openvino_available() -> bool:
@@ -137,6 +145,7 @@ def _calibration_patches(network: DALF, photos: list[np.ndarray]) -> list[np.nda
 def _quantised_models(network: DALF, directory: Path):
     """The int8 backbone and HardNet as OpenVINO models: read from ``directory``, else
     quantised now and written there (atomically: a directory renamed into place)."""
+    _without_telemetry()
     import openvino as ov
 
     core = ov.Core()
@@ -149,7 +158,7 @@ def _quantised_models(network: DALF, directory: Path):
     import nncf
 
     nncf.set_log_level(logging.WARNING)  # its notes on each quantiser placed; its progress bars stay
-    logger.warning("quantising DALF to int8 for this machine's OpenVINO (once, about half a minute)")
+    logger.warning("quantising DALF to int8 for this machine's OpenVINO (once, about a minute)")
     photos = calibration_photos()
     patches = _calibration_patches(network, photos)
     with warnings.catch_warnings():  # the conversion traces the networks; its notes on tracing are not the user's business
@@ -176,6 +185,7 @@ def compile_int8(network: DALF, threads: int | None = None) -> CompiledNetworks:
     ``threads`` CPU threads (default: PyTorch's)."""
     if not openvino_available():
         raise DALFError(f"int8 runs on OpenVINO and NNCF, which are not installed ({INSTALL_HINT})")
+    _without_telemetry()
     import openvino as ov
 
     key = f"{parameters_digest(network)[:16]}-{runtime_versions()}-{RUNTIME_FORMAT}"

@@ -54,6 +54,7 @@ def test_int8_takes_any_image_size_and_masks(int8_extractor, photo):
 
 
 def test_quantised_models_are_cached_and_read_back(int8_extractor, weights_path, monkeypatch, photo):
+    assert os.environ.get("OPENVINO_TELEMETRY_OPTOUT") == "1"  # OpenVINO's usage reports stay off
     (kept,) = [p for p in (Path(os.environ["DALF_CACHE_DIR"]) / "openvino").iterdir() if not p.name.startswith(".")]
     assert {p.name for p in kept.iterdir()} >= {"dense.xml", "dense.bin", "hardnet.xml", "hardnet.bin"}
 
