@@ -82,8 +82,8 @@ def test_cache_is_used(weights_path, no_env):
 
 
 def downloaded_files() -> list[str]:
-    """What the cache holds besides the CPU tuning file the test fixtures put there."""
-    return sorted(p.name for p in cache_dir().glob("*") if not p.name.startswith("tuning-"))
+    """What the cache holds besides the CPU tuning file and the int8 models the test fixtures put there."""
+    return sorted(p.name for p in cache_dir().glob("*") if not p.name.startswith("tuning-") and p.name != "openvino")
 
 
 def test_download_is_verified_then_cached(weights_path, serve, no_env):
