@@ -26,10 +26,17 @@ def mutual_matches(a: np.ndarray, b: np.ndarray, ratio: float = RATIO) -> np.nda
     rows = np.arange(len(a))
     nearest = distances.argmin(1)
     best = distances[rows, nearest]
-    # b's nearest in a, from column minima: numpy's argmin down columns copies the matrix
-    # (1.7 ms of a 1024 x 384 pair's 4.7); the first row at its column's minimum, as argmin
-    mutual = np.flatnonzero(best <= distances.min(0)[nearest])
-    mutual = np.sort(mutual[np.unique(nearest[mutual], return_index=True)[1]])
+    # b's nearest in a from column minima: numpy's argmin down columns copies the matrix (1.7
+    # ms of a 1024 x 384 pair's 4.7). A row at its column's minimum is that column's nearest
+    # unless an earlier row ties it there (binary descriptors tie often): argmin's first row
+    column_min = distances.min(0)
+    mutual = np.flatnonzero(best <= column_min[nearest])
+    at_min = distances == column_min[None, :]
+    tied = np.flatnonzero(at_min.sum(0) > 1)
+    if len(tied):
+        first = np.full(len(b), -1)
+        first[tied] = at_min[:, tied].argmax(0)
+        mutual = mutual[(first[nearest[mutual]] < 0) | (first[nearest[mutual]] == mutual)]
     distances[rows, nearest] = np.inf
     second = distances[mutual].min(1)
     keep = mutual[best[mutual] <= (ratio * ratio) * second]

@@ -45,6 +45,10 @@ def test_mutual_matches_are_those_of_the_definition_ties_included():
     a[200:210] = a[100:110]  # twins in a: both at their column's minimum, the first row is b's nearest
     assert mutual_matches(a, b, ratio=0.95).tolist() == _mutual_by_definition(a, b, 0.95)
     assert mutual_matches(b, a, ratio=1.0).tolist() == _mutual_by_definition(b, a, 1.0)
+    bits = rng.integers(0, 2, (200, 12)).astype(np.float32)  # binary descriptors: ties in rows and columns alike
+    other = np.where(rng.random((150, 12)) < 0.1, 1 - bits[:150], bits[:150])
+    assert mutual_matches(bits, other, ratio=1.0).tolist() == _mutual_by_definition(bits, other, 1.0)
+    assert mutual_matches(other, bits, ratio=0.95).tolist() == _mutual_by_definition(other, bits, 0.95)
 
 
 def test_verifier_keeps_a_bent_grid_and_rejects_scrambled_matches():
