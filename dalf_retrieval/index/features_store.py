@@ -151,8 +151,12 @@ def _as_stored(descriptors: np.ndarray) -> np.ndarray:
 
 
 def _give_back_free_pages(db: sqlite3.Connection) -> None:
-    """Hand the database's free pages back to the file system (inside a transaction)."""
+    """Hand the database's free pages back to the file system, in the caller's transaction
+    or one begun here, which the caller's ``with db`` commits: outside one, every page was
+    its own commit (40 s for 5,000 pages, against 0.2 s in one)."""
     (free,) = db.execute("pragma freelist_count").fetchone()
+    if free and not db.in_transaction:
+        db.execute("begin")
     for _ in range(free):  # Python's sqlite3 runs the pragma one page per call
         db.execute("pragma incremental_vacuum(1)")
 
