@@ -29,6 +29,7 @@ import numpy as np
 
 from ..atomic import write_atomically
 from ..threads import one_blas_thread
+from .remembered import Remembered, digest
 
 FULL, COMPACT = "full", "compact"
 COMPACT_SPEC = "opq32x384"  # what "compact" means: measured on the benchmarks (docs/how-it-works.md)
@@ -158,13 +159,23 @@ def train_codec(samples: np.ndarray, spec: CodecSpec, seed: int = 0) -> Codec:
         raise ValueError(f"{len(samples)} descriptors are too few to train a codec on (at least {MIN_TRAINING})")
     rng = np.random.default_rng(seed)
     samples = np.ascontiguousarray(samples[rng.permutation(len(samples))[:TRAINING_SAMPLE]], np.float32)
-    opq = faiss.OPQMatrix(dims, spec.code_bytes)  # its random start is FAISS's fixed seed: the same samples give the same codec
+    key = digest(samples, spec.code_bytes, seed, OPQ_ITERATIONS)
+    rotation, centroids = _trained.get(key, lambda: _train_float(samples, spec.code_bytes, seed))
+    return Codec(rotation, centroids, spec.keypoints)
+
+
+_trained: Remembered[tuple[np.ndarray, np.ndarray]] = Remembered(4, lambda arrays: tuple(a.copy() for a in arrays))
+
+
+def _train_float(samples: np.ndarray, code_bytes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The OPQ rotation and the product quantiser's centroids trained on ``samples``."""
+    dims = samples.shape[1]
+    opq = faiss.OPQMatrix(dims, code_bytes)  # its random start is FAISS's fixed seed: the same samples give the same codec
     opq.niter = OPQ_ITERATIONS
-    trainer = _quantiser(dims, spec.code_bytes, seed)  # the one OPQ trains with (FAISS's own warns on small samples);
+    trainer = _quantiser(dims, code_bytes, seed)  # the one OPQ trains with (FAISS's own warns on small samples);
     opq.pq = trainer  # FAISS keeps only a pointer: ``trainer`` holds it alive while OPQ trains
     opq.train(samples)
     rotation = faiss.vector_to_array(opq.A).reshape(dims, dims).astype(np.float32)
-    pq = _quantiser(dims, spec.code_bytes, seed)
+    pq = _quantiser(dims, code_bytes, seed)
     pq.train(np.ascontiguousarray(samples @ rotation.T))
-    centroids = faiss.vector_to_array(pq.centroids).reshape(spec.code_bytes, CENTROIDS, dims // spec.code_bytes)
-    return Codec(rotation, centroids, spec.keypoints)
+    return rotation, faiss.vector_to_array(pq.centroids).reshape(code_bytes, CENTROIDS, dims // code_bytes)

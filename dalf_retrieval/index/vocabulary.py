@@ -6,16 +6,14 @@ k-means++ initialisation on 10,000 x 128 descriptors (0.1 s vs 1.1 s here), and 
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import threading
-from collections import OrderedDict
 from collections.abc import Iterable
 
 import faiss
 import numpy as np
 
 from ..errors import VocabularyError
+from .remembered import Remembered, digest
 
 logger = logging.getLogger(__name__)
 
@@ -49,28 +47,14 @@ def sample_evenly(
     return np.ascontiguousarray(np.concatenate(picks).astype(np.float32))
 
 
-_trained: OrderedDict[str, np.ndarray] = OrderedDict()  # the last vocabularies trained, by their inputs' digest
-_trained_lock = threading.Lock()
-REMEMBERED_VOCABULARIES = 4
+_trained: Remembered[np.ndarray] = Remembered(4, np.copy)  # the last vocabularies trained (remembered.py says why)
 
 
 def train_vocabulary(samples: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
-    """K-Means centroids (size x 128, float32) of the sampled descriptors. The last few are
-    remembered by a digest of their inputs: indexes built from the same features (the
-    benchmark's rows, one per encoding) train their vocabulary once, where K-Means took 10-20
-    s each on 2 cores; hashing the samples takes a hundredth of that."""
+    """K-Means centroids (size x 128, float32) of the sampled descriptors; the last few are
+    remembered by a digest of their inputs (``Remembered``)."""
     samples = np.ascontiguousarray(samples, np.float32)
-    key = hashlib.sha256(samples.tobytes() + str((samples.shape, size, seed, KMEANS_ITERATIONS)).encode()).hexdigest()
-    with _trained_lock:
-        if key in _trained:
-            _trained.move_to_end(key)
-            return _trained[key].copy()
-    centroids = _kmeans(samples, size, seed)
-    with _trained_lock:
-        _trained[key] = centroids.copy()
-        while len(_trained) > REMEMBERED_VOCABULARIES:
-            _trained.popitem(last=False)
-    return centroids
+    return _trained.get(digest(samples, size, seed, KMEANS_ITERATIONS), lambda: _kmeans(samples, size, seed))
 
 
 def _kmeans(samples: np.ndarray, size: int, seed: int) -> np.ndarray:
