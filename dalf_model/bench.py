@@ -4,8 +4,8 @@ one machine described in the header; optionally a per-stage profile with FLOP co
 Run as ``dalf-retrieve bench-extract`` or ``python -m dalf_model.bench``. The images are
 real photographs shipped with scikit-learn, resized to the requested size. Modes:
 ``literal`` (the specification followed literally, ``literal.py``: the baseline),
-``float32``, ``bfloat16`` and ``int8`` (the extractor's precisions; int8 where OpenVINO is
-installed).
+``float32``, ``bfloat16``, ``float32-openvino``, ``int8-hardnet`` and ``int8`` (the
+extractor's precisions; the last three where OpenVINO is installed).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from .cpu import cpu_info
-from .extractor import DALFExtractor, load_dalf, resolve_precision
+from .extractor import OPENVINO_PRECISIONS, DALFExtractor, load_dalf, resolve_precision
 from .image_io import to_gray_tensor
 from .literal import literal_extract
 from .network import DALF, detect
@@ -31,13 +31,13 @@ from .openvino_runtime import openvino_available
 from .tuning import bfloat16_supported
 
 SAMPLE_PHOTOS = ("china.jpg", "flower.jpg")
-MODES = ("literal", "float32", "bfloat16", "int8")
-PROFILED = ("float32", "bfloat16")  # int8's stages run inside OpenVINO, out of reach of PyTorch's hooks
+MODES = ("literal", "float32", "bfloat16", *OPENVINO_PRECISIONS)
+PROFILED = ("float32", "bfloat16")  # OpenVINO's stages run out of reach of PyTorch's hooks
 
 
 def default_modes() -> tuple[str, ...]:
-    """Every mode this installation runs (int8 only where OpenVINO is installed)."""
-    return tuple(mode for mode in MODES if mode != "int8" or openvino_available())
+    """Every mode this installation runs (OpenVINO's only where it is installed)."""
+    return tuple(mode for mode in MODES if mode not in OPENVINO_PRECISIONS or openvino_available())
 
 
 @dataclass(frozen=True)
@@ -149,12 +149,12 @@ def format_report(results: list[StageTimes], width: int, height: int) -> str:
     lines = [
         cpu_info().summary(),
         f"DALF extraction, {width}x{height}; auto precision here: {resolve_precision('auto')}{emulated}",
-        f"{'mode':<9} {'s/image':>8} {'backbone':>9} {'describe':>9} {'keypoints':>9} {'batch':>6} {'speed-up':>8}",
+        f"{'mode':<12} {'s/image':>8} {'backbone':>9} {'describe':>9} {'keypoints':>9} {'batch':>6} {'speed-up':>8}",
     ]
     for r in results:
         batch = "all" if r.patch_batch is None else str(r.patch_batch)
         lines.append(
-            f"{r.mode:<9} {r.total:>8.3f} {r.backbone:>9.3f} {r.descriptors:>9.3f} "
+            f"{r.mode:<12} {r.total:>8.3f} {r.backbone:>9.3f} {r.descriptors:>9.3f} "
             f"{r.keypoints:>9.0f} {batch:>6} {results[0].total / r.total:>7.2f}x"
         )
     lines.append(f"peak RSS {peak_rss_mib():.0f} MiB")

@@ -21,14 +21,15 @@ from .errors import DALFError, ImageError
 from .image_io import MIN_SIDE, ImageSource, fit_to_side, load_image, load_mask, to_gray_tensor, to_original
 from .inference import fold_batchnorm
 from .network import DALF, DETECTION_THRESHOLD, DenseOutput, SparseOutput, detect
-from .openvino_runtime import compile_int8
+from .openvino_runtime import NETWORKS_OF, compile_networks, openvino_available
 from .tuning import bfloat16_supported, machine_tuning
 from .warper import MAX_RADIUS
 from .weights import WEIGHTS_SHA256, file_sha256, load_state, resolve_weights
 
 logger = logging.getLogger(__name__)
 
-PRECISIONS = ("float32", "bfloat16", "int8")
+OPENVINO_PRECISIONS = tuple(NETWORKS_OF)  # "float32-openvino", "int8-hardnet", "int8"
+PRECISIONS = ("float32", "bfloat16", *OPENVINO_PRECISIONS)
 MaskSource = ImageSource
 
 
@@ -55,14 +56,33 @@ class Features:
 
 
 def resolve_precision(precision: str) -> str:
-    """"auto" -> bfloat16 where it measured faster than float32 on this CPU (``tuning``),
-    else float32; never int8, which loses retrieval accuracy on whole photos of small
-    objects (docs/model.md); an explicit precision is checked and returned."""
+    """"auto" -> the fastest on this CPU of the precisions as accurate as float32
+    (``tuning.AUTO_PRECISIONS``): float32, bfloat16 where native, float32-openvino where
+    OpenVINO is installed; never int8 or int8-hardnet, which lose retrieval accuracy on
+    whole photos of small objects (docs/speed.md). An explicit precision is checked and
+    returned."""
     if precision == "auto":
         return machine_tuning().fastest_precision()
     if precision not in PRECISIONS:
         raise DALFError(f"unknown precision {precision!r}; choose auto or one of {', '.join(PRECISIONS)}")
     return precision
+
+
+SAME_FEATURES = {"float32-openvino": "float32"}  # precisions whose features are another's up to float rounding
+
+
+def runnable_precision(precision: str) -> str:
+    """``precision``, or the one with the same features where it cannot run here: an index
+    built as float32-openvino (``auto`` with OpenVINO installed) opens, and is queried in
+    float32, where OpenVINO is not installed."""
+    if precision in SAME_FEATURES and not openvino_available():
+        return SAME_FEATURES[precision]
+    return precision
+
+
+def same_features(a: str, b: str) -> bool:
+    """Whether precisions ``a`` and ``b`` give the same features up to float rounding."""
+    return SAME_FEATURES.get(a, a) == SAME_FEATURES.get(b, b)
 
 
 class DALFExtractor:
@@ -76,7 +96,10 @@ class DALFExtractor:
             same keypoints, descriptors close but not equal; "int8" runs the backbone and
             the HardNet quantised on OpenVINO (``openvino_runtime``): 2-3x faster, other
             keypoints and descriptors, retrieval as good on masked queries and worse on
-            whole photos of small objects (docs/model.md).
+            whole photos of small objects (docs/speed.md); "int8-hardnet" runs the backbone
+            in float32 on OpenVINO (float32's keypoints, up to rounding) and only the
+            HardNet in int8, and loses as much; "float32-openvino" runs both networks in
+            float32 on OpenVINO: float32's features up to rounding, faster on some CPUs.
         max_side: downscale images whose longer side exceeds this before extraction;
             keypoints are still reported in original-image pixels. None keeps full size.
         threshold: minimum heat-map logit of a keypoint.
@@ -88,7 +111,7 @@ class DALFExtractor:
     Attributes:
         network: the network as loaded (BatchNorm unfolded, float32).
         inference_network: the copy ``extract`` runs (BatchNorm folded, channels-last).
-        compiled: in int8, the backbone and HardNet ``extract`` runs instead of the copy's.
+        compiled: on OpenVINO, the backbone and HardNet ``extract`` runs instead of the copy's.
     """
 
     def __init__(
@@ -111,11 +134,12 @@ class DALFExtractor:
         self.threshold = threshold
         self.weights_sha256 = weights_sha256
         self.network = network.eval().to(self.device)
-        # tuned on CPUs; OpenVINO takes int8's patches in one call, its fastest
-        plan = machine_tuning().plan(precision) if self.device.type == "cpu" and precision != "int8" else None
+        # tuned on CPUs; OpenVINO takes all patches in one call, its fastest
+        on_openvino = precision in OPENVINO_PRECISIONS
+        plan = machine_tuning().plan(precision) if self.device.type == "cpu" and not on_openvino else None
         self.patch_batch = patch_batch or (plan.patch_batch if plan else None)
         self.inference_network = fold_batchnorm(self.network)
-        self.compiled = compile_int8(self.inference_network) if precision == "int8" else None
+        self.compiled = compile_networks(self.inference_network, precision) if on_openvino else None
         # Channels-last backbone: oneDNN's fastest float32 layout on every x86 ISA measured.
         # Folding and the layout move the heat map by float rounding only, as another CPU or
         # thread count does; bfloat16 stays out of the backbone, where it would shift logits

@@ -25,6 +25,7 @@ import logging
 import os
 import tempfile
 import threading
+import time
 import warnings
 from importlib import metadata
 from pathlib import Path
@@ -43,7 +44,7 @@ logger = logging.getLogger(__name__)
 CALIBRATION_SIZE = (640, 480)  # width, height of the calibration photographs
 CALIBRATION_PATCH_BATCH = 256  # polar patches per calibration sample of the HardNet
 CALIBRATION_KEYPOINTS = 1024
-RUNTIME_FORMAT = 1  # of the cached models: a change re-quantises
+RUNTIME_FORMAT = 3  # of the cached models: a change re-quantises
 SKIMAGE_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera", "brick", "grass", "gravel")
 SKLEARN_PHOTOS = ("china.jpg", "flower.jpg")
 INSTALL_HINT = "pip install 'dalf-retrieval[openvino]'"
@@ -142,55 +143,105 @@ def _calibration_patches(network: DALF, photos: list[np.ndarray]) -> list[np.nda
     return batches
 
 
-def _quantised_models(network: DALF, directory: Path):
-    """The int8 backbone and HardNet as OpenVINO models: read from ``directory``, else
-    quantised now and written there (atomically: a directory renamed into place)."""
-    _without_telemetry()
+NETWORKS_OF = {  # precision -> (backbone, HardNet)
+    "float32-openvino": ("float32", "float32"),
+    "int8-hardnet": ("float32", "int8"),
+    "int8": ("int8", "int8"),
+}
+
+
+def _float_models(network: DALF, gray: torch.Tensor, patches: torch.Tensor) -> tuple:
+    """The backbone and the HardNet converted to OpenVINO as they are (float32), traced on
+    the example inputs, with dynamic image and batch sizes."""
     import openvino as ov
 
-    core = ov.Core()
-    names = ("dense.xml", "hardnet.xml")
-    if all((directory / name).is_file() for name in names):
-        try:
-            return tuple(core.read_model(directory / name) for name in names)
-        except RuntimeError as err:
-            logger.warning("the cached int8 models in %s cannot be read (%s); quantising again", directory, err)
-    import nncf
-
-    nncf.set_log_level(logging.WARNING)  # its notes on each quantiser placed; its progress bars stay
-    logger.warning("quantising DALF to int8 for this machine's OpenVINO (once, about a minute)")
-    photos = calibration_photos()
-    patches = _calibration_patches(network, photos)
     with warnings.catch_warnings():  # the conversion traces the networks; its notes on tracing are not the user's business
         warnings.simplefilter("ignore")
-        float_dense = ov.convert_model(_Dense(network).eval(), example_input=torch.from_numpy(photos[0]), input=[(1, 1, -1, -1)])
-        float_hardnet = ov.convert_model(
-            network.hardnet.float().eval(), example_input=torch.from_numpy(patches[0]), input=[(-1, 1, PATCH_SIZE, PATCH_SIZE)]
-        )
-    dense = nncf.quantize(float_dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False)
-    hardnet = nncf.quantize(float_hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False)
-    try:
-        directory.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".staging-"))
-        for name, model in zip(names, (dense, hardnet)):
-            ov.save_model(model, staging / name, compress_to_fp16=False)
-        os.replace(staging, directory)
-    except OSError as err:
-        logger.warning("could not keep the int8 models in %s (%s); they will be quantised again next time", directory, err)
+        dense = ov.convert_model(_Dense(network).eval(), example_input=gray, input=[(1, 1, -1, -1)])
+        hardnet = ov.convert_model(network.hardnet.float().eval(), example_input=patches, input=[(-1, 1, PATCH_SIZE, PATCH_SIZE)])
     return dense, hardnet
 
 
-def compile_int8(network: DALF, threads: int | None = None) -> CompiledNetworks:
-    """``network``'s backbone and HardNet (BatchNorm folded, float32) in int8, compiled for
-    ``threads`` CPU threads (default: PyTorch's)."""
-    if not openvino_available():
-        raise DALFError(f"int8 runs on OpenVINO and NNCF, which are not installed ({INSTALL_HINT})")
+def _made_models(network: DALF, precision: str) -> tuple:
+    """``precision``'s backbone and HardNet as OpenVINO models, quantised where it asks."""
+    photos = calibration_photos()
+    patches = _calibration_patches(network, photos)
+    dense, hardnet = _float_models(network, torch.from_numpy(photos[0]), torch.from_numpy(patches[0]))
+    dense_precision, hardnet_precision = NETWORKS_OF[precision]
+    if hardnet_precision == "int8":
+        import nncf
+
+        nncf.set_log_level(logging.WARNING)  # its notes on each quantiser placed; its progress bars stay
+        logger.warning("quantising DALF to %s for this machine's OpenVINO (once, about a minute)", precision)
+        if dense_precision == "int8":
+            dense = nncf.quantize(dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False)
+        hardnet = nncf.quantize(hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False)
+    return dense, hardnet
+
+
+def _cached_models(network: DALF, precision: str, directory: Path) -> tuple:
+    """``precision``'s two OpenVINO models: read from ``directory``, else made now and
+    written there (atomically: a directory renamed into place)."""
     _without_telemetry()
     import openvino as ov
 
-    key = f"{parameters_digest(network)[:16]}-{runtime_versions()}-{RUNTIME_FORMAT}"
-    dense, hardnet = _quantised_models(network, cache_dir() / "openvino" / key)
-    settings = {"INFERENCE_NUM_THREADS": threads or torch.get_num_threads(), "INFERENCE_PRECISION_HINT": "f32",
-                "PERFORMANCE_HINT": "LATENCY"}
+    names = ("dense.xml", "hardnet.xml")
+    if all((directory / name).is_file() for name in names):
+        try:
+            return tuple(ov.Core().read_model(directory / name) for name in names)
+        except RuntimeError as err:
+            logger.warning("the cached OpenVINO models in %s cannot be read (%s); converting again", directory, err)
+    models = _made_models(network, precision)
+    try:
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".staging-"))
+        for name, model in zip(names, models):
+            ov.save_model(model, staging / name, compress_to_fp16=False)
+        os.replace(staging, directory)
+    except OSError as err:
+        logger.warning("could not keep the OpenVINO models in %s (%s); they will be converted again next time", directory, err)
+    return models
+
+
+def _compile(dense, hardnet, threads: int) -> CompiledNetworks:
+    import openvino as ov
+
+    settings = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
     core = ov.Core()
     return CompiledNetworks(core.compile_model(dense, "CPU", settings), core.compile_model(hardnet, "CPU", settings))
+
+
+def compile_networks(network: DALF, precision: str, threads: int | None = None) -> CompiledNetworks:
+    """``network``'s backbone and HardNet (BatchNorm folded, float32) on OpenVINO for
+    ``threads`` CPU threads (default: PyTorch's), in ``NETWORKS_OF[precision]``: int8
+    quantises both, int8-hardnet the HardNet only (the backbone in float32 finds float32's
+    keypoints), float32-openvino neither."""
+    if not openvino_available():
+        raise DALFError(f"{precision} runs on OpenVINO and NNCF, which are not installed ({INSTALL_HINT})")
+    _without_telemetry()
+    key = f"{parameters_digest(network)[:16]}-{runtime_versions()}-{RUNTIME_FORMAT}"
+    dense, hardnet = _cached_models(network, precision, cache_dir() / "openvino" / key / precision)
+    return _compile(dense, hardnet, threads or torch.get_num_threads())
+
+
+def probe_seconds(threads: int, rounds: int = 2) -> dict[str, float]:
+    """Seconds "float32-openvino", the OpenVINO precision ``auto`` may pick, spends in its
+    two networks on this CPU: the backbone on a 640x480 image and the HardNet over 1,024
+    patches (the minimum of ``rounds`` after a warm-up). Random weights: speed does not
+    depend on the values, and the real network's models need not exist yet."""
+    _without_telemetry()
+    from .inference import fold_batchnorm
+
+    torch.manual_seed(0)
+    width, height = CALIBRATION_SIZE
+    gray = torch.rand(1, 1, height, width)
+    patches = torch.rand(CALIBRATION_KEYPOINTS, 1, PATCH_SIZE, PATCH_SIZE)
+    compiled = _compile(*_float_models(fold_batchnorm(DALF()), gray, patches[:8]), threads)
+    best = float("inf")
+    for round_ in range(rounds + 1):
+        start = time.perf_counter()
+        compiled.dense(gray)
+        compiled.hardnet(patches)
+        if round_ > 0:
+            best = min(best, time.perf_counter() - start)
+    return {"float32-openvino": best}

@@ -1,4 +1,4 @@
-"""Per-machine choice of how the polar HardNet runs, by measurement.
+"""Per-machine choice of how the polar HardNet runs, and of what ``auto`` means, by measurement.
 
 The HardNet over up to 1024 polar patches is half of an extraction, and what is fastest
 for it differs between CPUs: bfloat16 is 2-3x faster than float32 with AMX or AVX-512 BF16
@@ -7,10 +7,13 @@ layout oneDNN prefers depend on the cache sizes and the kernel ISA. So the first
 built on a machine times every combination on synthetic patches (a few seconds, once) and
 keeps the result in the user cache, keyed by ``cpu.CPUInfo.fingerprint`` (CPU, ISA caps,
 threads, torch version). The backbone has one layout (channels-last), the fastest on every
-ISA measured.
+ISA measured; it is timed too, since "int8-hardnet" replaces it with OpenVINO's.
 
-``precision="auto"`` then means bfloat16 only where it measured faster than float32, so auto
-is never slower than float32.
+``precision="auto"`` then means the fastest of ``AUTO_PRECISIONS`` on this machine's two
+networks (backbone at 640x480 plus HardNet over 1,024 patches), so auto is never slower than
+float32. Those are the precisions whose retrieval the benchmark measured within 0.5 AUC of
+float32 (docs/model.md); "int8" is not one of them, and "int8-hardnet" is timed only where
+OpenVINO is installed.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import logging
 import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -28,6 +31,8 @@ import torch
 from .cpu import cpu_info
 from .descriptor import PolarHardNet
 from .inference import fold_batchnorm
+from .network import DALF
+from .openvino_runtime import openvino_available, probe_seconds, runtime_versions
 from .warper import PATCH_SIZE
 from .weights import cache_dir
 
@@ -36,7 +41,9 @@ logger = logging.getLogger(__name__)
 PATCH_BATCHES = (32, 64, 128)
 PROBE_PATCHES = 256
 PROBE_ROUNDS = 2  # timed rounds per candidate, after one warm-up round; the minimum counts
-TUNING_FORMAT = 1
+TUNING_FORMAT = 2
+AUTO_PRECISIONS = ("float32", "bfloat16", "float32-openvino")
+PROBE_IMAGE = (480, 640)  # height, width the backbone is timed at
 
 
 @dataclass(frozen=True)
@@ -51,13 +58,23 @@ class HardNetPlan:
 
 @dataclass(frozen=True)
 class Tuning:
-    """The fastest plan per precision on one machine (bfloat16 only where native)."""
+    """The fastest HardNet plan per PyTorch precision on one machine (bfloat16 only where
+    native), and how long each precision ``auto`` may pick takes in its two networks."""
 
     fingerprint: str
     plans: dict[str, HardNetPlan]
+    backbone_seconds: float = 0.0  # PyTorch's float32 backbone at 640x480
+    openvino_seconds: dict[str, float] = field(default_factory=dict)  # both networks, per OpenVINO precision timed
+
+    def network_seconds(self) -> dict[str, float]:
+        """Seconds of the backbone plus 1,024 patches through the HardNet, per precision timed."""
+        seconds = {name: self.backbone_seconds + plan.seconds_per_1024 for name, plan in self.plans.items()}
+        return {**seconds, **self.openvino_seconds}
 
     def fastest_precision(self) -> str:
-        return min(self.plans.values(), key=lambda plan: plan.seconds_per_1024).precision
+        """The fastest of ``AUTO_PRECISIONS`` timed here."""
+        seconds = {name: value for name, value in self.network_seconds().items() if name in AUTO_PRECISIONS}
+        return min(seconds, key=seconds.__getitem__)
 
     def plan(self, precision: str) -> HardNetPlan:
         """The plan for ``precision``; bfloat16 without native kernels runs as float32 would."""
@@ -103,7 +120,25 @@ def measure() -> Tuning:
     for (precision, channels_last, batch), seconds in sorted(best.items(), key=lambda item: item[1]):
         if precision not in plans:
             plans[precision] = HardNetPlan(precision, batch, channels_last, seconds * 1024 / PROBE_PATCHES)
-    return Tuning(cpu_info().fingerprint(), plans)
+    threads = torch.get_num_threads()
+    openvino = probe_seconds(threads, PROBE_ROUNDS) if openvino_available() else {}
+    return Tuning(cpu_info().fingerprint(), plans, _backbone_seconds(), openvino)
+
+
+def _backbone_seconds() -> float:
+    """The float32 backbone (channels-last, as the extractor runs it) on a 640x480 image."""
+    torch.manual_seed(0)
+    network = fold_batchnorm(DALF())
+    network.net.to(memory_format=torch.channels_last)
+    network.tps_net.fcn.to(memory_format=torch.channels_last)
+    gray = torch.rand(1, 1, *PROBE_IMAGE)
+    best = float("inf")
+    for round_ in range(PROBE_ROUNDS + 1):
+        start = time.perf_counter()
+        network.dense(gray)
+        if round_ > 0:
+            best = min(best, time.perf_counter() - start)
+    return best
 
 
 def _cache_path(fingerprint: str) -> Path:
@@ -113,16 +148,18 @@ def _cache_path(fingerprint: str) -> Path:
 def _load(path: Path, fingerprint: str) -> Tuning | None:
     try:
         data = json.loads(path.read_text())
-        if data.get("format") != TUNING_FORMAT or data.get("fingerprint") != fingerprint:
-            return None
-        return Tuning(fingerprint, {name: HardNetPlan(**plan) for name, plan in data["plans"].items()})
+        if (data.get("format"), data.get("fingerprint"), data.get("runtimes")) != (TUNING_FORMAT, fingerprint, runtime_versions()):
+            return None  # another format, machine, or OpenVINO installed since
+        plans = {name: HardNetPlan(**plan) for name, plan in data["plans"].items()}
+        return Tuning(fingerprint, plans, float(data["backbone_seconds"]), dict(data["openvino_seconds"]))
     except (OSError, ValueError, KeyError, TypeError):
         return None  # absent or unreadable: measure again
 
 
 def _save(path: Path, tuning: Tuning) -> None:
-    data = {"format": TUNING_FORMAT, "fingerprint": tuning.fingerprint, "cpu": asdict(cpu_info()),
-            "plans": {name: asdict(plan) for name, plan in tuning.plans.items()}}
+    data = {"format": TUNING_FORMAT, "fingerprint": tuning.fingerprint, "runtimes": runtime_versions(), "cpu": asdict(cpu_info()),
+            "plans": {name: asdict(plan) for name, plan in tuning.plans.items()},
+            "backbone_seconds": tuning.backbone_seconds, "openvino_seconds": tuning.openvino_seconds}
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile("w", dir=path.parent, suffix=".tmp", delete=False) as handle:
@@ -143,7 +180,7 @@ def machine_tuning() -> Tuning:
     path = _cache_path(fingerprint)
     tuning = _load(path, fingerprint)
     if tuning is None:
-        logger.info("timing the polar HardNet settings on this CPU (once per machine, a few seconds)")
+        logger.info("timing DALF's networks on this CPU (once per machine, a few seconds)")
         tuning = measure()
         _save(path, tuning)
     _memo[fingerprint] = tuning

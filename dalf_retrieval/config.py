@@ -27,7 +27,7 @@ class IndexConfig:
     top_k: int = 1024  # keypoints per image
     seed: int = 0  # K-Means and sampling seed
     search: str = "auto"  # "exact", "compressed" (IVF-PQ, for millions) or "auto" (compressed from 50,000 images)
-    precision: str = "auto"  # DALF: "float32", "bfloat16", "int8" (OpenVINO) or "auto" (bfloat16 where it measured faster, else float32)
+    precision: str = "auto"  # DALF: "float32", "bfloat16", "float32-openvino", "int8-hardnet", "int8" or "auto" (the fastest as accurate as float32 here)
     mask_margin: int = 0  # keep keypoints this many pixels inside their mask (0: the paper's protocol)
     max_side: int = DEFAULT_MAX_SIDE  # extract from images downscaled to this longer side (0: full size)
     border_margin: int = DEFAULT_BORDER_MARGIN  # drop keypoints this many pixels from the image border (0: keep them)

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from dalf_model import DALFExtractor
-from dalf_model.extractor import resolve_precision
+from dalf_model.extractor import resolve_precision, runnable_precision
 
 from . import __version__
 from .config import IndexConfig, config_from_info, validate
@@ -72,7 +72,7 @@ def load_method(config: IndexConfig, store: Store, directory: Path, weights: str
         raise IncompatibleIndexError(
             f"{directory}: built with the feature method {config.method!r}, which the engine does not make; open it with that method given"
         )
-    return check_method(make_method(config.method, config.top_k, config.precision, weights), config, store, directory)
+    return check_method(make_method(config.method, config.top_k, runnable_precision(config.precision), weights), config, store, directory)
 
 
 def check_options(config: IndexConfig, options: dict[str, object], directory: Path) -> None:

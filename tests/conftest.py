@@ -40,7 +40,7 @@ def tuning_file(tmp_path_factory) -> Path:
         return tuning.keep_in_cache()
 
 
-MODEL_FIXTURES = {"weights_path", "extractor", "fast_extractor", "int8_extractor", "tuning_file"}  # the tests that run the network
+MODEL_FIXTURES = {"weights_path", "extractor", "fast_extractor", "int8_extractor", "int8_hardnet_extractor", "tuning_file"}  # the tests that run the network
 
 
 @pytest.fixture(scope="session")
@@ -101,6 +101,11 @@ def fast_extractor(weights_path, session_cache):
 @pytest.fixture(scope="session")
 def int8_extractor(weights_path, session_cache):
     return _load(weights_path, session_cache, "int8")  # quantised into ``openvino_models`` if not yet
+
+
+@pytest.fixture(scope="session")
+def int8_hardnet_extractor(weights_path, session_cache):
+    return _load(weights_path, session_cache, "int8-hardnet")
 
 
 @pytest.fixture(scope="session")

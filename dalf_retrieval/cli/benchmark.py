@@ -120,7 +120,7 @@ def make_dataset(
 @cli_errors
 def benchmark(
     dataset: Path = typer.Argument(..., metavar="DATASET", help="Dataset folder (one folder per object; see docs/benchmark.md)."),
-    methods: str = typer.Option("dalf,sift,orb", metavar="NAME,...", help="Comma-separated: dalf, dalf-fast (bfloat16), dalf-int8 (OpenVINO), sift, orb, akaze."),
+    methods: str = typer.Option("dalf,sift,orb", metavar="NAME,...", help="Comma-separated: dalf, dalf-fast (bfloat16), dalf-openvino (float32), dalf-int8-hardnet, dalf-int8 (OpenVINO), sift, orb, akaze."),
     out: Path = typer.Option(Path("benchmark_results"), metavar="DIR", help="Folder for results.json/.md and the plots."),
     vocab_size: Optional[int] = typer.Option(None, metavar="N", help="Visual words per method (default: the engine's, 2000; paper protocol: 300)."),
     sample: Optional[int] = typer.Option(None, metavar="N", help="Descriptors sampled evenly over the database images (default: the engine's, 100000; paper protocol: 10000)."),

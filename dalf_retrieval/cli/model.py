@@ -210,7 +210,7 @@ def bench_extract(
     repeats: int = typer.Option(5, metavar="N", help="Timed runs per image (the median is reported)."),
     top_k: int = typer.Option(1024, "--top-k", "-k", metavar="N", help="Keypoints per image."),
     threads: Optional[int] = typer.Option(None, metavar="N", help="Torch threads (default: all cores)."),
-    modes: Optional[str] = typer.Option(None, metavar="MODE,...", help="Comma-separated: literal (the unoptimised baseline), float32, bfloat16, int8 (OpenVINO). Default: all this installation runs."),
+    modes: Optional[str] = typer.Option(None, metavar="MODE,...", help="Comma-separated: literal (the unoptimised baseline), float32, bfloat16, float32-openvino, int8-hardnet, int8 (OpenVINO). Default: all this installation runs."),
     profile: bool = typer.Option(False, help="Also print a per-stage profile (time, GFLOP, GFLOP/s) of each PyTorch precision."),
     weights: Optional[Path] = WEIGHTS,
 ) -> None:

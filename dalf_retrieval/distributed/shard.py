@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dalf_model import Features
+from dalf_model.extractor import runnable_precision, same_features
 
 from ..config import IndexConfig
 from ..engine import RetrievalEngine
@@ -61,7 +62,7 @@ class FeatureSettings:
 
     def load_method(self, weights: str | None = None) -> FeatureMethod:
         """The method these settings name, loaded (a DALF one from the checkpoint ``weights``)."""
-        return self.checked(make_method(self.method, self.top_k, self.precision, weights))
+        return self.checked(make_method(self.method, self.top_k, runnable_precision(self.precision), weights))
 
     def checked(self, method: FeatureMethod) -> FeatureMethod:
         """``method`` when it makes these settings' features; else the error says what differs."""
@@ -72,7 +73,7 @@ class FeatureSettings:
             raise IncompatibleIndexError(
                 f"the shards were built with {what} {self.identity[:12]}..., not {method.identity[:12]}...; use those"
             )
-        if method.precision != self.precision:
+        if not same_features(method.precision, self.precision):
             raise IncompatibleIndexError(f"the shards were built with {self.method} in {self.precision}, not {method.precision}")
         return method
 

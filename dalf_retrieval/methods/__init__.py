@@ -2,8 +2,9 @@
 ``extract(rgb, mask) -> Features`` (keypoints, scores, descriptors, image size), at most
 ``top_k`` by score, inside the mask.
 
-- ``dalf``: DALF (``dalf_model``), in the precision the index records; ``dalf-fast`` and
-  ``dalf-int8`` are the benchmark's names for DALF in bfloat16 and in int8 (OpenVINO);
+- ``dalf``: DALF (``dalf_model``), in the precision the index records; ``dalf-fast``,
+  ``dalf-openvino``, ``dalf-int8-hardnet`` and ``dalf-int8`` are the benchmark's names for
+  DALF in bfloat16 and on OpenVINO in float32, with its HardNet in int8, and in int8;
 - ``sift``, ``orb``, ``akaze`` (where the installed OpenCV has it): OpenCV's detectors;
   ORB's and AKAZE's binary descriptors become 0/1 float vectors so K-Means applies to them.
 """
@@ -15,11 +16,10 @@ import os
 from ..errors import RetrievalError
 from .base import FeatureMethod
 from .bounded import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE, bounded_features
-from .dalf import DALFMethod
+from .dalf import PRECISION_OF, DALFMethod
 from .opencv import OPENCV_METHODS, OpenCVMethod
 
 ENGINE_METHODS = ("dalf", *OPENCV_METHODS)  # what an index can be built with
-PRECISION_OF = {"dalf-fast": "bfloat16", "dalf-int8": "int8"}  # the benchmark's names of DALF in another precision
 METHODS = ("dalf", *PRECISION_OF, *OPENCV_METHODS)  # what the benchmark compares
 
 

@@ -9,6 +9,8 @@ import numpy as np
 from dalf_model import DALFExtractor, Features, load_dalf
 from dalf_model.descriptor import DESCRIPTOR_DIM
 
+PRECISION_OF = {"dalf-fast": "bfloat16", "dalf-openvino": "float32-openvino", "dalf-int8": "int8", "dalf-int8-hardnet": "int8-hardnet"}  # the benchmark's names of DALF in another precision
+
 
 class DALFMethod:
     """DALF keypoints and descriptors; pass ``extractor`` to reuse a loaded one, else the
@@ -23,7 +25,7 @@ class DALFMethod:
     ) -> None:
         self.extractor = extractor or load_dalf(weights, precision=precision)
         self.precision = self.extractor.precision
-        self.name = {"bfloat16": "dalf-fast", "int8": "dalf-int8"}.get(self.precision, "dalf")
+        self.name = {precision: name for name, precision in PRECISION_OF.items()}.get(self.precision, "dalf")
         self.top_k = top_k
         self.identity = str(self.extractor.weights_sha256)
 

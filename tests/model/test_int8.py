@@ -1,5 +1,6 @@
-"""DALF in int8 on OpenVINO: the same kind of features, cached quantised models, and the
-precision "auto" never picks it (it loses accuracy on whole photos: docs/model.md)."""
+"""DALF in int8 on OpenVINO: the same kind of features, cached quantised models; "auto"
+never picks int8 (it loses accuracy on whole photos: docs/model.md) and may pick
+int8-hardnet, whose float32 backbone finds float32's keypoints."""
 
 from __future__ import annotations
 
@@ -56,7 +57,7 @@ def test_int8_takes_any_image_size_and_masks(int8_extractor, photo):
 def test_quantised_models_are_cached_and_read_back(int8_extractor, weights_path, monkeypatch, photo):
     assert os.environ.get("OPENVINO_TELEMETRY_OPTOUT") == "1"  # OpenVINO's usage reports stay off
     (kept,) = [p for p in (Path(os.environ["DALF_CACHE_DIR"]) / "openvino").iterdir() if not p.name.startswith(".")]
-    assert {p.name for p in kept.iterdir()} >= {"dense.xml", "dense.bin", "hardnet.xml", "hardnet.bin"}
+    assert {p.name for p in (kept / "int8").iterdir()} == {"dense.xml", "dense.bin", "hardnet.xml", "hardnet.bin"}
 
     def refuse(*args, **kwargs):
         raise AssertionError("quantised again")
@@ -76,6 +77,29 @@ def test_auto_never_picks_int8(weights_path, tuning_file):
     chosen = resolve_precision("auto")
     assert chosen in PRECISIONS and chosen != "int8"
     assert load_dalf(weights_path, precision="auto").precision == chosen
+
+
+def test_int8_hardnet_keeps_float32s_keypoints_and_nearly_its_descriptors(int8_hardnet_extractor, extractor, photo, kanagawa):
+    exact, fast = extractor.extract(photo), int8_hardnet_extractor.extract(photo)
+    assert len(fast) == len(exact) == 1024
+    # OpenVINO's float32 rounds otherwise, which only reorders exact ties: a photograph has
+    # few (all 1,024 are the same here), flat print areas many (Kanagawa's keep ~60%)
+    same = np.argwhere((exact.keypoints[:, None, :] == fast.keypoints[None, :, :]).all(axis=2))
+    assert len(same) > 0.97 * len(exact)
+    cosine = (exact.descriptors[same[:, 0]] * fast.descriptors[same[:, 1]]).sum(axis=1)
+    assert np.median(cosine) > 0.99  # only the HardNet's half of each descriptor is quantised
+    # the Kanagawa pair (flat print, its keypoints partly other ties): 154 verified matches against 226 here
+    verified_exact = match_evidence(*(extractor.extract(image) for image in kanagawa)).verified
+    assert match_evidence(*(int8_hardnet_extractor.extract(image) for image in kanagawa)).verified >= 0.6 * verified_exact
+
+
+def test_float32_on_openvino_is_float32_up_to_rounding(weights_path, session_cache, extractor, photo, monkeypatch):
+    monkeypatch.setenv("DALF_CACHE_DIR", str(session_cache))
+    exact, other = extractor.extract(photo), load_dalf(weights_path, precision="float32-openvino").extract(photo)
+    same = np.argwhere((exact.keypoints[:, None, :] == other.keypoints[None, :, :]).all(axis=2))
+    assert len(other) == 1024 and len(same) > 0.97 * len(exact)
+    cosine = (exact.descriptors[same[:, 0]] * other.descriptors[same[:, 1]]).sum(axis=1)
+    assert cosine.min() > 0.9999
 
 
 def test_int8_extracts_in_several_threads_at_once(int8_extractor, kanagawa):

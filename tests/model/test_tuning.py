@@ -16,24 +16,32 @@ def fresh_memo(monkeypatch):
     monkeypatch.setattr(tuning, "_memo", {})
 
 
-def fake_tuning(float32_seconds: float, bfloat16_seconds: float | None) -> Tuning:
+def fake_tuning(float32_seconds: float, bfloat16_seconds: float | None, openvino: dict[str, float] | None = None) -> Tuning:
     plans = {"float32": HardNetPlan("float32", 64, False, float32_seconds)}
     if bfloat16_seconds is not None:
         plans["bfloat16"] = HardNetPlan("bfloat16", 128, True, bfloat16_seconds)
-    return Tuning(tuning.cpu_info().fingerprint(), plans)
+    return Tuning(tuning.cpu_info().fingerprint(), plans, 0.2, openvino or {})
 
 
-def test_measure_finds_a_plan_per_native_precision():
+def test_measure_finds_a_plan_per_native_precision_and_times_openvino_where_installed():
     measured = tuning.measure()
     expected = {"float32", "bfloat16"} if tuning.bfloat16_supported() else {"float32"}
     assert set(measured.plans) == expected
     for name, plan in measured.plans.items():
         assert plan.precision == name and plan.patch_batch in tuning.PATCH_BATCHES and plan.seconds_per_1024 > 0
+    assert measured.backbone_seconds > 0
+    assert set(measured.openvino_seconds) == ({"float32-openvino"} if tuning.openvino_available() else set())
+    assert all(seconds > 0 for seconds in measured.network_seconds().values())
 
 
-@pytest.mark.parametrize("bf16_seconds, expected", [(0.1, "bfloat16"), (0.5, "float32"), (None, "float32")])
-def test_auto_precision_is_never_slower_than_float32(monkeypatch, bf16_seconds, expected):
-    monkeypatch.setattr(tuning, "machine_tuning", lambda: fake_tuning(0.3, bf16_seconds))
+@pytest.mark.parametrize("bf16_seconds, openvino, expected", [
+    (0.1, {}, "bfloat16"), (0.5, {}, "float32"), (None, {}, "float32"),
+    (None, {"float32-openvino": 0.4}, "float32-openvino"), (None, {"float32-openvino": 0.6}, "float32"),
+    (0.1, {"float32-openvino": 0.4}, "bfloat16"),  # 0.2 + 0.1 for bfloat16's backbone and HardNet
+    (None, {"int8": 0.1, "int8-hardnet": 0.2, "float32-openvino": 0.6}, "float32"),  # int8 ones are never auto's
+])
+def test_auto_precision_is_the_fastest_accurate_one(monkeypatch, bf16_seconds, openvino, expected):
+    monkeypatch.setattr(tuning, "machine_tuning", lambda: fake_tuning(0.3, bf16_seconds, openvino))
     monkeypatch.setattr("dalf_model.extractor.machine_tuning", tuning.machine_tuning)
     assert resolve_precision("auto") == expected
 
@@ -60,7 +68,9 @@ def test_unreadable_or_foreign_cache_is_measured_again(fresh_memo, monkeypatch, 
     monkeypatch.setenv("DALF_CACHE_DIR", str(tmp_path))
     path = tuning._cache_path(tuning.cpu_info().fingerprint())
     monkeypatch.setattr(tuning, "measure", lambda: fake_tuning(0.3, None))
-    for content in ("{not json", json.dumps({"format": tuning.TUNING_FORMAT, "fingerprint": "other", "plans": {}})):
+    foreign = {"format": tuning.TUNING_FORMAT, "fingerprint": "other", "runtimes": tuning.runtime_versions(), "plans": {}}
+    stale = {**foreign, "fingerprint": tuning.cpu_info().fingerprint(), "runtimes": "another-openvino"}
+    for content in ("{not json", json.dumps(foreign), json.dumps(stale)):
         path.write_text(content)
         monkeypatch.setattr(tuning, "_memo", {})
         assert set(tuning.machine_tuning().plans) == {"float32"}
@@ -74,3 +84,14 @@ def test_unwritable_cache_still_works(fresh_memo, monkeypatch, tmp_path, caplog)
     monkeypatch.setattr(tuning, "measure", lambda: fake_tuning(0.3, None))
     assert tuning.machine_tuning().fastest_precision() == "float32"
     assert "could not keep the CPU tuning" in caplog.text
+
+
+def test_float32_on_openvino_has_float32s_features_and_runs_as_float32_without_openvino(monkeypatch):
+    from dalf_model.extractor import runnable_precision, same_features
+
+    assert same_features("float32-openvino", "float32") and not same_features("int8-hardnet", "float32")
+    monkeypatch.setattr("dalf_model.extractor.openvino_available", lambda: True)
+    assert runnable_precision("float32-openvino") == "float32-openvino"
+    monkeypatch.setattr("dalf_model.extractor.openvino_available", lambda: False)
+    assert runnable_precision("float32-openvino") == "float32"  # an index built with it still opens
+    assert runnable_precision("int8") == "int8"  # other features: the error says what to install
