@@ -1,18 +1,21 @@
-"""The backbone and the polar HardNet compiled by OpenVINO, their convolutions in int8.
+"""The backbone and the polar HardNet compiled by OpenVINO, in float32 or int8.
 
 Why: the two networks are nearly all of an extraction's arithmetic (the README's profile),
 and OpenVINO's CPU plugin runs them faster than PyTorch: on a 2-core AMD EPYC (AVX2, one
 thread) float32 took the backbone from 0.62 to 0.41 s at 640x480 and the HardNet from 1.46
-to 0.81 s for 1,024 patches, and int8 to 0.24 and 0.48 s. int8 comes from post-training
-quantisation (NNCF, with its full bias correction: the fast one left the HardNet's output at
-a median cosine of 0.95 to float32's, the full one at 0.994), calibrated on the photographs
-bundled with scikit-image and scikit-learn (the demo's textures) and the polar patches the
-float32 network cuts from them. int8 is a precision to ask for, not one ``auto`` picks: the
-benchmark found it as accurate on masked queries and 4 AUC worse on whole photos of small
-objects in clutter (docs/model.md).
+to 0.81 s for 1,024 patches, and int8 to 0.24 and 0.48 s. Precisions (``NETWORKS_OF``):
+"float32-openvino" converts both as they are (float32's features up to rounding: one
+``auto`` may pick, where ``tuning`` timed it faster), "int8-hardnet" quantises the HardNet
+only, "int8" both. int8 comes from post-training quantisation (NNCF, with its full bias
+correction: the fast one left the HardNet's output at a median cosine of 0.95 to float32's,
+the full one 0.994), calibrated on the photographs bundled with scikit-image and
+scikit-learn (the demo's textures) and the polar patches the float32 network cuts from
+them. The int8 ones are precisions to ask for, not ones ``auto`` picks: the benchmark found
+them as accurate on masked queries and 2-4 AUC worse on whole photos of small objects in
+clutter (docs/speed.md).
 
-The quantised models are kept in the user cache as OpenVINO IR, keyed by the network's
-parameters and the library versions: quantising takes about a minute, once.
+The models are kept in the user cache as OpenVINO IR, keyed by the network's parameters,
+the library versions and the precision: quantising takes about a minute, once.
 Everything between the networks (detection, sampling, the TPS warp, the fusion layer)
 stays in PyTorch.
 """
