@@ -18,10 +18,8 @@ import sys
 WAIT_POLICY = "OMP_WAIT_POLICY"
 
 
-def let_idle_threads_sleep() -> bool:
-    """Ask OpenMP for sleeping idle threads unless PyTorch is loaded already or the user
-    chose a policy; whether it will apply."""
-    if "torch" in sys.modules:
-        return os.environ.get(WAIT_POLICY, "").upper() == "PASSIVE"
-    os.environ.setdefault(WAIT_POLICY, "PASSIVE")
-    return os.environ[WAIT_POLICY].upper() == "PASSIVE"
+def let_idle_threads_sleep() -> None:
+    """Ask OpenMP for sleeping idle threads unless PyTorch is loaded already (too late) or
+    the user chose a policy."""
+    if "torch" not in sys.modules:
+        os.environ.setdefault(WAIT_POLICY, "PASSIVE")

@@ -166,16 +166,18 @@ def _float_models(network: DALF, gray: torch.Tensor, patches: torch.Tensor) -> t
 
 
 def _made_models(network: DALF, precision: str) -> tuple:
-    """``precision``'s backbone and HardNet as OpenVINO models, quantised where it asks."""
-    photos = calibration_photos()
-    patches = _calibration_patches(network, photos)
-    dense, hardnet = _float_models(network, torch.from_numpy(photos[0]), torch.from_numpy(patches[0]))
+    """``precision``'s backbone and HardNet as OpenVINO models, quantised where it asks (only
+    then are the calibration photos run through the float32 network)."""
+    width, height = CALIBRATION_SIZE
+    dense, hardnet = _float_models(network, torch.zeros(1, 1, height, width), torch.zeros(8, 1, PATCH_SIZE, PATCH_SIZE))
     dense_precision, hardnet_precision = NETWORKS_OF[precision]
     if hardnet_precision == "int8":
         import nncf
 
         nncf.set_log_level(logging.WARNING)  # its notes on each quantiser placed; its progress bars stay
         logger.warning("quantising DALF to %s for this machine's OpenVINO (once, about a minute)", precision)
+        photos = calibration_photos()
+        patches = _calibration_patches(network, photos)
         if dense_precision == "int8":
             dense = nncf.quantize(dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False)
         hardnet = nncf.quantize(hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False)

@@ -7,12 +7,12 @@ layout oneDNN prefers depend on the cache sizes and the kernel ISA. So the first
 built on a machine times every combination on synthetic patches (a few seconds, once) and
 keeps the result in the user cache, keyed by ``cpu.CPUInfo.fingerprint`` (CPU, ISA caps,
 threads, torch version). The backbone has one layout (channels-last), the fastest on every
-ISA measured; it is timed too, since "int8-hardnet" replaces it with OpenVINO's.
+ISA measured; it is timed too, since "float32-openvino" replaces it with OpenVINO's.
 
 ``precision="auto"`` then means the fastest of ``AUTO_PRECISIONS`` on this machine's two
 networks (backbone at 640x480 plus HardNet over 1,024 patches), so auto is never slower than
 float32. Those are the precisions whose retrieval the benchmark measured within 0.5 AUC of
-float32 (docs/model.md); "int8" is not one of them, and "int8-hardnet" is timed only where
+float32 (docs/speed.md); the int8 ones are not, and "float32-openvino" is timed only where
 OpenVINO is installed.
 """
 

@@ -1,6 +1,6 @@
-"""DALF in int8 on OpenVINO: the same kind of features, cached quantised models; "auto"
-never picks int8 (it loses accuracy on whole photos: docs/model.md) and may pick
-int8-hardnet, whose float32 backbone finds float32's keypoints."""
+"""DALF on OpenVINO: int8's features of the same kind, cached quantised models, the int8
+HardNet beside float32's keypoints, float32 on OpenVINO as float32; "auto" never picks the
+int8 ones (they lose accuracy on whole photos: docs/speed.md)."""
 
 from __future__ import annotations
 
