@@ -146,16 +146,16 @@ def run(
 def format_report(results: list[StageTimes], width: int, height: int) -> str:
     """The machine, then a plain-text table with each mode's speed-up over the first."""
     emulated = "" if bfloat16_supported() else " (bfloat16 is emulated on this CPU)"
-    width = max([len("mode"), *(len(r.mode) for r in results)])
+    column = max([len("mode"), *(len(r.mode) for r in results)])
     lines = [
         cpu_info().summary(),
         f"DALF extraction, {width}x{height}; auto precision here: {resolve_precision('auto')}{emulated}",
-        f"{'mode':<{width}} {'s/image':>8} {'backbone':>9} {'describe':>9} {'keypoints':>9} {'batch':>6} {'speed-up':>8}",
+        f"{'mode':<{column}} {'s/image':>8} {'backbone':>9} {'describe':>9} {'keypoints':>9} {'batch':>6} {'speed-up':>8}",
     ]
     for r in results:
         batch = "all" if r.patch_batch is None else str(r.patch_batch)
         lines.append(
-            f"{r.mode:<{width}} {r.total:>8.3f} {r.backbone:>9.3f} {r.descriptors:>9.3f} "
+            f"{r.mode:<{column}} {r.total:>8.3f} {r.backbone:>9.3f} {r.descriptors:>9.3f} "
             f"{r.keypoints:>9.0f} {batch:>6} {results[0].total / r.total:>7.2f}x"
         )
     lines.append(f"peak RSS {peak_rss_mib():.0f} MiB")

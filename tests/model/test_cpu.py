@@ -50,6 +50,7 @@ def test_bench_extract_columns_stay_aligned_with_long_mode_names(monkeypatch):
     monkeypatch.setattr(bench, "resolve_precision", lambda precision: "float32")
     rows = [bench.StageTimes("literal", 3.0, 0.6, 2.4, 1024, None), bench.StageTimes("float32-openvino", 0.7, 0.3, 0.4, 1024, None)]
     lines = bench.format_report(rows, 640, 480).splitlines()
+    assert any("DALF extraction, 640x480;" in line for line in lines)  # the image size, not the column's width
     table = [line for line in lines if line.startswith(("mode", "literal", "float32-openvino"))]
     assert len(table) == 3 and len({line.index("x", 60) for line in table[1:]}) == 1
     assert len({len(line) for line in table}) == 1  # every row as wide as the header
