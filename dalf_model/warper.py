@@ -89,17 +89,26 @@ class TPSWarper(nn.Module):
         """N x 128 sampled parameter features -> N x 66 x 2 TPS parameters."""
         return self.attn(param_features).view(-1, N_TPS_PARAMS, 2)
 
+    def _displacements(self, theta: torch.Tensor) -> torch.Tensor:
+        """``kernel @ theta`` for N x 66 x 2 ``theta``: N x 1024 x 2, as one (1024 x 66) @
+        (66 x 2N) product; broadcasting the kernel ran N products of two columns each, about
+        half of the patch sampling's time."""
+        count = len(theta)
+        columns = theta.permute(1, 0, 2).reshape(N_TPS_PARAMS, 2 * count)
+        return (self.kernel @ columns).view(-1, count, 2).transpose(0, 1).contiguous()
+
     def sample_patches(
         self, gray: torch.Tensor, keypoints: torch.Tensor, theta: torch.Tensor
     ) -> torch.Tensor:
         """Sample N x 1 x 32 x 32 warped polar patches from the 1 x 1 x H x W image."""
         height, width = gray.shape[-2:]
         centres = keypoints * keypoints.new_tensor([2.0 / width, 2.0 / height]) - 1.0
-        polar = polar_offsets(width, height).to(keypoints.device).view(1, -1, 2)
-        absolute = polar + centres[:, None, :]
-        vmin = absolute.min(dim=1, keepdim=True).values
-        ptp = absolute.max(dim=1, keepdim=True).values - vmin
-        warped = self.grid + torch.matmul(self.kernel, theta.float())
+        polar = polar_offsets(width, height).to(keypoints.device).view(-1, 2)
+        # Adding a centre is monotonic in floating point, so the extremes of a patch's points
+        # are the polar grid's extremes plus its centre, to the bit: no N x 1024 x 2 sums.
+        vmin = (polar.min(0).values + centres)[:, None, :]
+        ptp = (polar.max(0).values + centres)[:, None, :] - vmin
+        warped = self.grid + self._displacements(theta.float())
         points = (warped - CONDITION_OFFSET) / CONDITION_SCALE * ptp + vmin
         grid = points.view(1, -1, PATCH_SIZE * PATCH_SIZE, 2).to(gray.dtype)
         patches = F.grid_sample(gray, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
