@@ -47,7 +47,7 @@ logger = logging.getLogger(__name__)
 CALIBRATION_SIZE = (640, 480)  # width, height of the calibration photographs
 CALIBRATION_PATCH_BATCH = 256  # polar patches per calibration sample of the HardNet
 CALIBRATION_KEYPOINTS = 1024
-RUNTIME_FORMAT = 3  # of the cached models: a change re-quantises
+RUNTIME_FORMAT = 4  # of the cached models: a change re-quantises
 SKIMAGE_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera", "brick", "grass", "gravel")
 SKLEARN_PHOTOS = ("china.jpg", "flower.jpg")
 INSTALL_HINT = "pip install 'dalf-retrieval[openvino]'"
@@ -65,6 +65,12 @@ def openvino_available() -> bool:
     """Whether OpenVINO and NNCF (the int8 path's two libraries) are installed; found
     without importing them (NNCF's import takes seconds)."""
     return all(importlib.util.find_spec(package) is not None for package in ("openvino", "nncf"))
+
+
+def model_version() -> str:
+    """What the compiled models of a precision depend on besides the weights: the library
+    versions and ``RUNTIME_FORMAT`` (a cache of features made with them names it)."""
+    return f"{runtime_versions()}-{RUNTIME_FORMAT}"
 
 
 def runtime_versions() -> str:
@@ -180,8 +186,21 @@ def _made_models(network: DALF, precision: str) -> tuple:
         patches = _calibration_patches(network, photos)
         if dense_precision == "int8":
             dense = nncf.quantize(dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False)
-        hardnet = nncf.quantize(hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False)
+        hardnet = nncf.quantize(hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False,
+                                ignored_scope=_float_hardnet_layers(hardnet))
     return dense, hardnet
+
+
+def _float_hardnet_layers(hardnet):
+    """The HardNet's convolutions int8 leaves in float32: the first (one input channel) and
+    the four radial ones after the angle pooling (the descriptor's own layers), together
+    under 2% of its arithmetic. Quantised, they moved the most matches for the least time:
+    on the hard preset's photos the mutual nearest neighbours float32 finds kept 82.5% with
+    every layer int8, 87.5% with these in float32 (docs/speed.md)."""
+    import nncf
+
+    convolutions = [op.get_friendly_name() for op in hardnet.get_ordered_ops() if op.get_type_name() == "Convolution"]
+    return nncf.IgnoredScope(names=convolutions[:1] + convolutions[-4:])
 
 
 def _cached_models(network: DALF, precision: str, directory: Path) -> tuple:
@@ -224,7 +243,7 @@ def compile_networks(network: DALF, precision: str, threads: int | None = None) 
     if not openvino_available():
         raise DALFError(f"{precision} runs on OpenVINO and NNCF, which are not installed ({INSTALL_HINT})")
     _without_telemetry()
-    key = f"{parameters_digest(network)[:16]}-{runtime_versions()}-{RUNTIME_FORMAT}"
+    key = f"{parameters_digest(network)[:16]}-{model_version()}"
     dense, hardnet = _cached_models(network, precision, cache_dir() / "openvino" / key / precision)
     return _compile(dense, hardnet, threads or torch.get_num_threads())
 

@@ -8,6 +8,8 @@ import numpy as np
 
 from dalf_model import DALFExtractor, Features, load_dalf
 from dalf_model.descriptor import DESCRIPTOR_DIM
+from dalf_model.extractor import OPENVINO_PRECISIONS
+from dalf_model.openvino_runtime import model_version
 
 PRECISION_OF = {"dalf-fast": "bfloat16", "dalf-openvino": "float32-openvino", "dalf-int8": "int8", "dalf-int8-hardnet": "int8-hardnet"}  # the benchmark's names of DALF in another precision
 
@@ -31,7 +33,9 @@ class DALFMethod:
 
     @property
     def config(self) -> str:
-        return f"k{self.top_k}-{self.precision}-{self.identity[:12]}"
+        """What its features depend on; OpenVINO's models also on the runtime's versions."""
+        runtime = f"-{model_version()}" if self.precision in OPENVINO_PRECISIONS else ""
+        return f"k{self.top_k}-{self.precision}{runtime}-{self.identity[:12]}"
 
     def with_top_k(self, top_k: int) -> DALFMethod:
         return self if top_k == self.top_k else DALFMethod(self.extractor, top_k)

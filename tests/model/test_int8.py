@@ -109,3 +109,14 @@ def test_int8_extracts_in_several_threads_at_once(int8_extractor, kanagawa):
     with ThreadPoolExecutor(4) as pool:
         together = list(pool.map(lambda image: int8_extractor.extract(image).descriptors, kanagawa * 4))
     assert all(np.array_equal(t, alone[i % 2]) for i, t in enumerate(together))
+
+
+def test_the_int8_hardnet_keeps_its_first_and_radial_convolutions_in_float32(int8_hardnet_extractor):
+    import openvino as ov
+
+    (kept,) = [p for p in (Path(os.environ["DALF_CACHE_DIR"]) / "openvino").iterdir() if not p.name.startswith(".")]
+    model = ov.Core().read_model(kept / "int8-hardnet" / "hardnet.xml")
+    convolutions = [op for op in model.get_ordered_ops() if op.get_type_name() == "Convolution"]
+    weights = [op.input_value(1).get_node() for op in convolutions]  # int8 ones: an i8 constant, converted and scaled
+    quantised = [w.get_type_name() == "Multiply" and "int8" in str(w.input_value(0).get_node().input_value(0).get_element_type()) for w in weights]
+    assert quantised == [False] + [True] * 5 + [False] * 4  # the first and the four after the angle pooling stay float32
