@@ -21,7 +21,7 @@ from .errors import DALFError, ImageError
 from .image_io import MIN_SIDE, ImageSource, fit_to_side, load_image, load_mask, to_gray_tensor, to_original
 from .inference import fold_batchnorm
 from .network import DALF, DETECTION_THRESHOLD, DenseOutput, SparseOutput, detect
-from .openvino_runtime import NETWORKS_OF, compile_networks, openvino_available
+from .openvino_runtime import INSTALL_HINT, NETWORKS_OF, compile_networks, openvino_available
 from .tuning import bfloat16_supported, machine_tuning
 from .warper import MAX_RADIUS
 from .weights import WEIGHTS_SHA256, file_sha256, load_state, resolve_weights
@@ -57,10 +57,10 @@ class Features:
 
 def resolve_precision(precision: str) -> str:
     """"auto" -> the fastest on this CPU of the precisions as accurate as float32
-    (``tuning.AUTO_PRECISIONS``): float32, bfloat16 where native, float32-openvino where
-    OpenVINO is installed; never int8 or int8-hardnet, which lose retrieval accuracy on
-    whole photos of small objects (docs/speed.md). An explicit precision is checked and
-    returned."""
+    (``tuning.AUTO_PRECISIONS``): float32, bfloat16 where native, float32-openvino and
+    int8-hardnet where OpenVINO is installed; never int8, which moves the keypoints and loses
+    retrieval accuracy on whole photos of small objects (docs/speed.md). An explicit
+    precision is checked and returned."""
     if precision == "auto":
         return machine_tuning().fastest_precision()
     if precision not in PRECISIONS:
@@ -69,14 +69,19 @@ def resolve_precision(precision: str) -> str:
 
 
 SAME_FEATURES = {"float32-openvino": "float32"}  # precisions whose features are another's up to float rounding
+WITHOUT_OPENVINO = {**SAME_FEATURES, "int8-hardnet": "float32"}  # what an index of these is queried in where OpenVINO is missing
 
 
 def runnable_precision(precision: str) -> str:
-    """``precision``, or the one with the same features where it cannot run here: an index
-    built as float32-openvino (``auto`` with OpenVINO installed) opens, and is queried in
-    float32, where OpenVINO is not installed."""
-    if precision in SAME_FEATURES and not openvino_available():
-        return SAME_FEATURES[precision]
+    """``precision``, or the nearest one that runs here: an index built as float32-openvino
+    or int8-hardnet (what ``auto`` picks with OpenVINO installed) opens, and is queried in
+    float32, where OpenVINO is not installed. int8-hardnet's keypoints are float32's and its
+    descriptors float32's at a median cosine of 0.999, so its index still answers."""
+    if precision in WITHOUT_OPENVINO and not openvino_available():
+        if precision not in SAME_FEATURES:
+            logger.warning("OpenVINO is not installed: querying this %s index in float32 (the same keypoints, "
+                           "descriptors within int8's rounding; %s for its own)", precision, INSTALL_HINT)
+        return WITHOUT_OPENVINO[precision]
     return precision
 
 
@@ -97,8 +102,9 @@ class DALFExtractor:
             the HardNet quantised on OpenVINO (``openvino_runtime``): 2-3x faster, other
             keypoints and descriptors, retrieval as good on masked queries and worse on
             whole photos of small objects (docs/speed.md); "int8-hardnet" runs the backbone
-            in float32 on OpenVINO (float32's keypoints, up to rounding) and only the
-            HardNet in int8, and loses as much; "float32-openvino" runs both networks in
+            in float32 on OpenVINO (float32's keypoints, up to rounding) and the HardNet's
+            middle layers in int8: retrieval within the benchmark's noise of float32, so
+            auto may pick it; "float32-openvino" runs both networks in
             float32 on OpenVINO: float32's features up to rounding, faster on some CPUs.
         max_side: downscale images whose longer side exceeds this before extraction;
             keypoints are still reported in original-image pixels. None keeps full size.

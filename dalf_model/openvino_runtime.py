@@ -6,13 +6,14 @@ thread) float32 took the backbone from 0.62 to 0.41 s at 640x480 and the HardNet
 to 0.81 s for 1,024 patches, and int8 to 0.24 and 0.48 s. Precisions (``NETWORKS_OF``):
 "float32-openvino" converts both as they are (float32's features up to rounding: one
 ``auto`` may pick, where ``tuning`` timed it faster), "int8-hardnet" quantises the HardNet
-only, "int8" both. int8 comes from post-training quantisation (NNCF, with its full bias
-correction: the fast one left the HardNet's output at a median cosine of 0.95 to float32's,
-the full one 0.994), calibrated on the photographs bundled with scikit-image and
-scikit-learn (the demo's textures) and the polar patches the float32 network cuts from
-them. The int8 ones are precisions to ask for, not ones ``auto`` picks: the benchmark found
-them as accurate on masked queries and 2-4 AUC worse on whole photos of small objects in
-clutter (docs/speed.md).
+but its first and last layers, "int8" both networks. int8 comes from post-training
+quantisation (NNCF, with its full bias correction: the fast one left the HardNet's output at
+a median cosine of 0.95 to float32's, the full one 0.994), calibrated on the photographs
+bundled with scikit-image and scikit-learn (the demo's textures) and the polar patches the
+float32 network cuts from them. "int8-hardnet" keeps float32's keypoints and retrieves within
+the benchmark's noise of float32, so ``auto`` may pick it too; "int8" moves the keypoints and
+is 2-4 AUC worse on whole photos of small objects in clutter, so it is only asked for
+(docs/speed.md).
 
 The models are kept in the user cache as OpenVINO IR, keyed by the network's parameters,
 the library versions and the precision: quantising takes about a minute, once.
@@ -22,10 +23,12 @@ stays in PyTorch.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.util
 import logging
 import os
+import sys
 import tempfile
 import threading
 import time
@@ -116,6 +119,16 @@ class CompiledNetworks:
         return torch.from_numpy(invariant).flatten(1)
 
 
+def _quantised(model, dataset, **options):
+    """``nncf.quantize`` with its progress bars on standard error: on standard output they
+    would end up in a command's answer (``query --json`` on the first int8 extraction)."""
+    import nncf
+
+    nncf.set_log_level(logging.WARNING)  # its notes on each quantiser placed; its progress bars stay
+    with contextlib.redirect_stdout(sys.stderr):
+        return nncf.quantize(model, dataset, **options)
+
+
 def parameters_digest(network: nn.Module) -> str:
     """sha256 of a network's parameters and buffers, in order: what its compiled models are
     keyed by (a checkpoint's file checksum would miss a network changed in memory)."""
@@ -180,14 +193,13 @@ def _made_models(network: DALF, precision: str) -> tuple:
     if hardnet_precision == "int8":
         import nncf
 
-        nncf.set_log_level(logging.WARNING)  # its notes on each quantiser placed; its progress bars stay
         logger.warning("quantising DALF to %s for this machine's OpenVINO (once, about a minute)", precision)
         photos = calibration_photos()
         patches = _calibration_patches(network, photos)
         if dense_precision == "int8":
-            dense = nncf.quantize(dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False)
-        hardnet = nncf.quantize(hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False,
-                                ignored_scope=_float_hardnet_layers(hardnet))
+            dense = _quantised(dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False)
+        hardnet = _quantised(hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False,
+                             ignored_scope=_float_hardnet_layers(hardnet))
     return dense, hardnet
 
 
@@ -249,23 +261,32 @@ def compile_networks(network: DALF, precision: str, threads: int | None = None) 
 
 
 def probe_seconds(threads: int, rounds: int = 2) -> dict[str, float]:
-    """Seconds "float32-openvino", the OpenVINO precision ``auto`` may pick, spends in its
-    two networks on this CPU: the backbone on a 640x480 image and the HardNet over 1,024
-    patches (the minimum of ``rounds`` after a warm-up). Random weights: speed does not
-    depend on the values, and the real network's models need not exist yet."""
+    """Seconds the OpenVINO precisions ``auto`` may pick ("float32-openvino",
+    "int8-hardnet") spend in their two networks on this CPU: the backbone on a 640x480 image
+    and the HardNet over 1,024 patches (the minimum of ``rounds`` after a warm-up). Random
+    weights: speed does not depend on the values, so the int8 HardNet is quantised from one
+    batch of random patches (seconds), and the real network's models need not exist yet."""
     _without_telemetry()
+    import nncf
+
     from .inference import fold_batchnorm
 
     torch.manual_seed(0)
     width, height = CALIBRATION_SIZE
     gray = torch.rand(1, 1, height, width)
     patches = torch.rand(CALIBRATION_KEYPOINTS, 1, PATCH_SIZE, PATCH_SIZE)
-    compiled = _compile(*_float_models(fold_batchnorm(DALF()), gray, patches[:8]), threads)
-    best = float("inf")
-    for round_ in range(rounds + 1):
-        start = time.perf_counter()
-        compiled.dense(gray)
-        compiled.hardnet(patches)
-        if round_ > 0:
-            best = min(best, time.perf_counter() - start)
-    return {"float32-openvino": best}
+    network = fold_batchnorm(DALF())
+    dense, hardnet = _float_models(network, gray, patches[:8])
+    _, quantisable = _float_models(network, gray, patches[:8])  # a copy of its own to quantise
+    calibration = nncf.Dataset([patches[:CALIBRATION_PATCH_BATCH].numpy()])
+    int8_hardnet = _quantised(quantisable, calibration, subset_size=1, ignored_scope=_float_hardnet_layers(quantisable))
+    float32, int8 = _compile(dense, hardnet, threads), _compile(dense, int8_hardnet, threads)
+    best = {"float32-openvino": float("inf"), "int8-hardnet": float("inf")}
+    for round_ in range(rounds + 1):  # interleaved, so a noisy moment hits both alike
+        for name, compiled in (("float32-openvino", float32), ("int8-hardnet", int8)):
+            start = time.perf_counter()
+            compiled.dense(gray)
+            compiled.hardnet(patches)
+            if round_ > 0:
+                best[name] = min(best[name], time.perf_counter() - start)
+    return best

@@ -12,8 +12,9 @@ ISA measured; it is timed too, since "float32-openvino" replaces it with OpenVIN
 ``precision="auto"`` then means the fastest of ``AUTO_PRECISIONS`` on this machine's two
 networks (backbone at 640x480 plus HardNet over 1,024 patches), so auto is never slower than
 float32. Those are the precisions whose retrieval the benchmark measured within 0.5 AUC of
-float32 (docs/speed.md); the int8 ones are not, and "float32-openvino" is timed only where
-OpenVINO is installed.
+float32 (docs/speed.md): "int8-hardnet" (float32's keypoints, the HardNet's middle layers
+int8) is, on average over seven runs; "int8" is not (its backbone moves the keypoints). The
+OpenVINO ones are timed only where OpenVINO is installed.
 """
 
 from __future__ import annotations
@@ -41,8 +42,8 @@ logger = logging.getLogger(__name__)
 PATCH_BATCHES = (32, 64, 128)
 PROBE_PATCHES = 256
 PROBE_ROUNDS = 2  # timed rounds per candidate, after one warm-up round; the minimum counts
-TUNING_FORMAT = 2
-AUTO_PRECISIONS = ("float32", "bfloat16", "float32-openvino")
+TUNING_FORMAT = 3
+AUTO_PRECISIONS = ("float32", "bfloat16", "float32-openvino", "int8-hardnet")
 PROBE_IMAGE = (480, 640)  # height, width the backbone is timed at
 
 

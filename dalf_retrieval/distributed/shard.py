@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dalf_model import Features
-from dalf_model.extractor import runnable_precision, same_features
+from dalf_model.extractor import WITHOUT_OPENVINO, runnable_precision, same_features
 
 from ..config import IndexConfig
 from ..engine import RetrievalEngine
@@ -73,7 +73,7 @@ class FeatureSettings:
             raise IncompatibleIndexError(
                 f"the shards were built with {what} {self.identity[:12]}..., not {method.identity[:12]}...; use those"
             )
-        if not same_features(method.precision, self.precision):
+        if not same_features(method.precision, self.precision) and method.precision != WITHOUT_OPENVINO.get(self.precision):
             raise IncompatibleIndexError(f"the shards were built with {self.method} in {self.precision}, not {method.precision}")
         return method
 

@@ -1,6 +1,6 @@
 """DALF on OpenVINO: int8's features of the same kind, cached quantised models, the int8
-HardNet beside float32's keypoints, float32 on OpenVINO as float32; "auto" never picks the
-int8 ones (they lose accuracy on whole photos: docs/speed.md)."""
+HardNet beside float32's keypoints, float32 on OpenVINO as float32; "auto" never picks int8
+(its backbone moves the keypoints and loses accuracy on whole photos: docs/speed.md)."""
 
 from __future__ import annotations
 

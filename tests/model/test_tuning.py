@@ -30,7 +30,7 @@ def test_measure_finds_a_plan_per_native_precision_and_times_openvino_where_inst
     for name, plan in measured.plans.items():
         assert plan.precision == name and plan.patch_batch in tuning.PATCH_BATCHES and plan.seconds_per_1024 > 0
     assert measured.backbone_seconds > 0
-    assert set(measured.openvino_seconds) == ({"float32-openvino"} if tuning.openvino_available() else set())
+    assert set(measured.openvino_seconds) == ({"float32-openvino", "int8-hardnet"} if tuning.openvino_available() else set())
     assert all(seconds > 0 for seconds in measured.network_seconds().values())
 
 
@@ -38,7 +38,8 @@ def test_measure_finds_a_plan_per_native_precision_and_times_openvino_where_inst
     (0.1, {}, "bfloat16"), (0.5, {}, "float32"), (None, {}, "float32"),
     (None, {"float32-openvino": 0.4}, "float32-openvino"), (None, {"float32-openvino": 0.6}, "float32"),
     (0.1, {"float32-openvino": 0.4}, "bfloat16"),  # 0.2 + 0.1 for bfloat16's backbone and HardNet
-    (None, {"int8": 0.1, "int8-hardnet": 0.2, "float32-openvino": 0.6}, "float32"),  # int8 ones are never auto's
+    (None, {"int8-hardnet": 0.3, "float32-openvino": 0.4}, "int8-hardnet"),
+    (None, {"int8": 0.1, "int8-hardnet": 0.6, "float32-openvino": 0.6}, "float32"),  # all-int8 is never auto's
 ])
 def test_auto_precision_is_the_fastest_accurate_one(monkeypatch, bf16_seconds, openvino, expected):
     monkeypatch.setattr(tuning, "machine_tuning", lambda: fake_tuning(0.3, bf16_seconds, openvino))
@@ -86,7 +87,7 @@ def test_unwritable_cache_still_works(fresh_memo, monkeypatch, tmp_path, caplog)
     assert "could not keep the CPU tuning" in caplog.text
 
 
-def test_float32_on_openvino_has_float32s_features_and_runs_as_float32_without_openvino(monkeypatch):
+def test_auto_picks_on_openvino_open_as_float32_without_openvino(monkeypatch):
     from dalf_model.extractor import runnable_precision, same_features
 
     assert same_features("float32-openvino", "float32") and not same_features("int8-hardnet", "float32")
@@ -94,4 +95,5 @@ def test_float32_on_openvino_has_float32s_features_and_runs_as_float32_without_o
     assert runnable_precision("float32-openvino") == "float32-openvino"
     monkeypatch.setattr("dalf_model.extractor.openvino_available", lambda: False)
     assert runnable_precision("float32-openvino") == "float32"  # an index built with it still opens
-    assert runnable_precision("int8") == "int8"  # other features: the error says what to install
+    assert runnable_precision("int8-hardnet") == "float32"  # auto's pick too: float32's keypoints, descriptors near
+    assert runnable_precision("int8") == "int8"  # other keypoints: the error says what to install
