@@ -88,7 +88,7 @@ def test_int8_hardnet_keeps_float32s_keypoints_and_nearly_its_descriptors(int8_h
     assert len(same) > 0.97 * len(exact)
     cosine = (exact.descriptors[same[:, 0]] * fast.descriptors[same[:, 1]]).sum(axis=1)
     assert np.median(cosine) > 0.99  # only the HardNet's half of each descriptor is quantised
-    # the Kanagawa pair (flat print, its keypoints partly other ties): 154 verified matches against 226 here
+    # the Kanagawa pair (flat print, its keypoints partly other ties): 179 verified matches against 215 here
     verified_exact = match_evidence(*(extractor.extract(image) for image in kanagawa)).verified
     assert match_evidence(*(int8_hardnet_extractor.extract(image) for image in kanagawa)).verified >= 0.6 * verified_exact
 
