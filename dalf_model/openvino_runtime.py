@@ -26,8 +26,10 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import importlib.util
+import json
 import logging
 import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -290,3 +292,24 @@ def probe_seconds(threads: int, rounds: int = 2) -> dict[str, float]:
             if round_ > 0:
                 best[name] = min(best[name], time.perf_counter() - start)
     return best
+
+
+def probe_seconds_apart(threads: int, rounds: int = 2) -> dict[str, float]:
+    """``probe_seconds`` in a child process. A process that has quantised the random network
+    with NNCF and run it was left crashing (SIGSEGV) on its next SIGINT, so Ctrl-C in a
+    command that happened to tune this machine would kill it instead of stopping it
+    cleanly; the child takes that state with it. Its standard error (NNCF's progress) is the
+    user's; its answer comes back as JSON on standard output."""
+    command = [sys.executable, "-m", "dalf_model.openvino_runtime", str(threads), str(rounds)]
+    try:
+        done = subprocess.run(command, stdout=subprocess.PIPE, check=True, timeout=600)
+        return {str(name): float(seconds) for name, seconds in json.loads(done.stdout).items()}
+    except (OSError, subprocess.SubprocessError, ValueError, AttributeError) as err:
+        logger.warning("could not time DALF on OpenVINO here (%s); auto leaves its precisions out", err)
+        return {}
+
+
+if __name__ == "__main__":  # the child of ``probe_seconds_apart``
+    with contextlib.redirect_stdout(sys.stderr):
+        answer = probe_seconds(int(sys.argv[1]), int(sys.argv[2]))
+    print(json.dumps(answer))

@@ -33,7 +33,7 @@ from .cpu import cpu_info
 from .descriptor import PolarHardNet
 from .inference import fold_batchnorm
 from .network import DALF
-from .openvino_runtime import openvino_available, probe_seconds, runtime_versions
+from .openvino_runtime import openvino_available, probe_seconds_apart, runtime_versions
 from .warper import PATCH_SIZE
 from .weights import cache_dir
 
@@ -122,7 +122,7 @@ def measure() -> Tuning:
         if precision not in plans:
             plans[precision] = HardNetPlan(precision, batch, channels_last, seconds * 1024 / PROBE_PATCHES)
     threads = torch.get_num_threads()
-    openvino = probe_seconds(threads, PROBE_ROUNDS) if openvino_available() else {}
+    openvino = probe_seconds_apart(threads, PROBE_ROUNDS) if openvino_available() else {}
     return Tuning(cpu_info().fingerprint(), plans, _backbone_seconds(), openvino)
 
 
