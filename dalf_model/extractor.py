@@ -57,10 +57,9 @@ class Features:
 
 def resolve_precision(precision: str) -> str:
     """"auto" -> the fastest on this CPU of the precisions as accurate as float32
-    (``tuning.AUTO_PRECISIONS``): float32, bfloat16 where native, float32-openvino and
-    int8-hardnet where OpenVINO is installed; never int8, which moves the keypoints and loses
-    retrieval accuracy on whole photos of small objects (docs/speed.md). An explicit
-    precision is checked and returned."""
+    (``tuning.AUTO_PRECISIONS``): float32, bfloat16 where native, float32-openvino,
+    int8-hardnet and int8 where OpenVINO is installed (docs/speed.md). An explicit precision
+    is checked and returned."""
     if precision == "auto":
         return machine_tuning().fastest_precision()
     if precision not in PRECISIONS:
@@ -69,17 +68,18 @@ def resolve_precision(precision: str) -> str:
 
 
 SAME_FEATURES = {"float32-openvino": "float32"}  # precisions whose features are another's up to float rounding
-WITHOUT_OPENVINO = {**SAME_FEATURES, "int8-hardnet": "float32"}  # what an index of these is queried in where OpenVINO is missing
+WITHOUT_OPENVINO = {**SAME_FEATURES, "int8-hardnet": "float32", "int8": "float32"}  # what an index of these is queried in where OpenVINO is missing
 
 
 def runnable_precision(precision: str) -> str:
-    """``precision``, or the nearest one that runs here: an index built as float32-openvino
-    or int8-hardnet (what ``auto`` picks with OpenVINO installed) opens, and is queried in
-    float32, where OpenVINO is not installed. int8-hardnet's keypoints are float32's and its
-    descriptors float32's at a median cosine of 0.999, so its index still answers."""
+    """``precision``, or the nearest one that runs here: an index built on OpenVINO (what
+    ``auto`` picks where it is installed) opens, and is queried in float32, where OpenVINO is
+    not installed. int8-hardnet's keypoints are float32's, int8's within 1.5 pixels of them
+    for 98%, and their descriptors float32's at a median cosine of 0.999, so the index still
+    answers."""
     if precision in WITHOUT_OPENVINO and not openvino_available():
         if precision not in SAME_FEATURES:
-            logger.warning("OpenVINO is not installed: querying this %s index in float32 (the same keypoints, "
+            logger.warning("OpenVINO is not installed: querying this %s index in float32 (keypoints and "
                            "descriptors within int8's rounding; %s for its own)", precision, INSTALL_HINT)
         return WITHOUT_OPENVINO[precision]
     return precision
@@ -98,14 +98,14 @@ class DALFExtractor:
         precision: "auto" is the fastest on this CPU (``resolve_precision``); "float32"
             matches the reference up to float32 rounding (as close as the reference is to
             itself on another CPU); "bfloat16" also runs the polar HardNet in bfloat16: the
-            same keypoints, descriptors close but not equal; "int8" runs the backbone and
-            the HardNet quantised on OpenVINO (``openvino_runtime``): 2-3x faster, other
-            keypoints and descriptors, retrieval as good on masked queries and worse on
-            whole photos of small objects (docs/speed.md); "int8-hardnet" runs the backbone
-            in float32 on OpenVINO (float32's keypoints, up to rounding) and the HardNet's
-            middle layers in int8: retrieval within the benchmark's noise of float32, so
-            auto may pick it; "float32-openvino" runs both networks in
-            float32 on OpenVINO: float32's features up to rounding, faster on some CPUs.
+            same keypoints, descriptors close but not equal; "int8" runs the middle layers
+            of both networks quantised on OpenVINO (``openvino_runtime``), the heat map's
+            path in float32: about 2x faster, nearly float32's keypoints; "int8-hardnet"
+            runs the backbone in float32 on OpenVINO (float32's keypoints, up to rounding)
+            and the HardNet's middle layers in int8; both retrieve within the benchmark's
+            noise of float32 (docs/speed.md), so auto may pick them; "float32-openvino" runs
+            both networks in float32 on OpenVINO: float32's features up to rounding, faster
+            on some CPUs.
         max_side: downscale images whose longer side exceeds this before extraction;
             keypoints are still reported in original-image pixels. None keeps full size.
         threshold: minimum heat-map logit of a keypoint.

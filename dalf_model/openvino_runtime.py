@@ -4,16 +4,18 @@ Why: the two networks are nearly all of an extraction's arithmetic (the README's
 and OpenVINO's CPU plugin runs them faster than PyTorch: on a 2-core AMD EPYC (AVX2, one
 thread) float32 took the backbone from 0.62 to 0.41 s at 640x480 and the HardNet from 1.46
 to 0.81 s for 1,024 patches, and int8 to 0.24 and 0.48 s. Precisions (``NETWORKS_OF``):
-"float32-openvino" converts both as they are (float32's features up to rounding: one
-``auto`` may pick, where ``tuning`` timed it faster), "int8-hardnet" quantises the HardNet
-but its first and last layers, "int8" both networks. int8 comes from post-training
+"float32-openvino" converts both as they are (float32's features up to rounding),
+"int8-hardnet" quantises the HardNet but its first and last layers, "int8" the backbone too
+but its heat map's path; ``auto`` may pick any of them where ``tuning`` timed it fastest.
+int8 comes from post-training
 quantisation (NNCF, with its full bias correction: the fast one left the HardNet's output at
 a median cosine of 0.95 to float32's, the full one 0.994), calibrated on the photographs
 bundled with scikit-image and scikit-learn (the demo's textures) and the polar patches the
-float32 network cuts from them. "int8-hardnet" keeps float32's keypoints and retrieves within
-the benchmark's noise of float32, so ``auto`` may pick it too; "int8" moves the keypoints and
-is 2-4 AUC worse on whole photos of small objects in clutter, so it is only asked for
-(docs/speed.md).
+float32 network cuts from them. "int8-hardnet" keeps float32's keypoints, "int8" keeps 98% of
+them within 1.5 pixels; both retrieve within the benchmark's noise of float32 (docs/speed.md).
+Which operations stay float32 was chosen by measurement (``_float_hardnet_parts``,
+``_float_backbone_parts``): quantising all of them moved the keypoints and lost 2-4 AUC on
+whole photos of small objects in clutter.
 
 The models are kept in the user cache as OpenVINO IR, keyed by the network's parameters,
 the library versions and the precision: quantising takes about a minute, once.
@@ -33,8 +35,8 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 import warnings
+from functools import partial
 from importlib import metadata
 from pathlib import Path
 
@@ -44,6 +46,7 @@ from torch import nn
 
 from .errors import DALFError
 from .network import DALF, DETECTION_THRESHOLD, DenseOutput, detect
+from .timing import fastest_seconds
 from .warper import PATCH_SIZE
 from .weights import cache_dir
 
@@ -52,7 +55,7 @@ logger = logging.getLogger(__name__)
 CALIBRATION_SIZE = (640, 480)  # width, height of the calibration photographs
 CALIBRATION_PATCH_BATCH = 256  # polar patches per calibration sample of the HardNet
 CALIBRATION_KEYPOINTS = 1024
-RUNTIME_FORMAT = 4  # of the cached models: a change re-quantises
+RUNTIME_FORMAT = 5  # of the cached models: a change re-quantises
 SKIMAGE_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera", "brick", "grass", "gravel")
 SKLEARN_PHOTOS = ("china.jpg", "flower.jpg")
 INSTALL_HINT = "pip install 'dalf-retrieval[openvino]'"
@@ -174,23 +177,29 @@ NETWORKS_OF = {  # precision -> (backbone, HardNet)
 }
 
 
-def _float_models(network: DALF, gray: torch.Tensor, patches: torch.Tensor) -> tuple:
-    """The backbone and the HardNet converted to OpenVINO as they are (float32), traced on
-    the example inputs, with dynamic image and batch sizes."""
+def _float_dense(network: DALF, gray: torch.Tensor):
+    """The backbone converted to OpenVINO as it is (float32), traced on ``gray``, for any image size."""
+    return _converted(_Dense(network).eval(), gray, (1, 1, -1, -1))
+
+
+def _float_hardnet(network: DALF, patches: torch.Tensor):
+    """The HardNet converted to OpenVINO as it is (float32), traced on ``patches``, for any batch size."""
+    return _converted(network.hardnet.float().eval(), patches, (-1, 1, PATCH_SIZE, PATCH_SIZE))
+
+
+def _converted(module: nn.Module, example: torch.Tensor, shape: tuple[int, ...]):
     import openvino as ov
 
-    with warnings.catch_warnings():  # the conversion traces the networks; its notes on tracing are not the user's business
+    with warnings.catch_warnings():  # the conversion traces the network; its notes on tracing are not the user's business
         warnings.simplefilter("ignore")
-        dense = ov.convert_model(_Dense(network).eval(), example_input=gray, input=[(1, 1, -1, -1)])
-        hardnet = ov.convert_model(network.hardnet.float().eval(), example_input=patches, input=[(-1, 1, PATCH_SIZE, PATCH_SIZE)])
-    return dense, hardnet
+        return ov.convert_model(module, example_input=example, input=[shape])
 
 
 def _made_models(network: DALF, precision: str) -> tuple:
     """``precision``'s backbone and HardNet as OpenVINO models, quantised where it asks (only
     then are the calibration photos run through the float32 network)."""
     width, height = CALIBRATION_SIZE
-    dense, hardnet = _float_models(network, torch.zeros(1, 1, height, width), torch.zeros(8, 1, PATCH_SIZE, PATCH_SIZE))
+    dense, hardnet = _float_dense(network, torch.zeros(1, 1, height, width)), _float_hardnet(network, torch.zeros(8, 1, PATCH_SIZE, PATCH_SIZE))
     dense_precision, hardnet_precision = NETWORKS_OF[precision]
     if hardnet_precision == "int8":
         import nncf
@@ -199,22 +208,44 @@ def _made_models(network: DALF, precision: str) -> tuple:
         photos = calibration_photos()
         patches = _calibration_patches(network, photos)
         if dense_precision == "int8":
-            dense = _quantised(dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False)
+            dense = _quantised(dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False,
+                               ignored_scope=_float_backbone_parts(dense))
         hardnet = _quantised(hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False,
-                             ignored_scope=_float_hardnet_layers(hardnet))
+                             ignored_scope=_float_hardnet_parts(hardnet))
     return dense, hardnet
 
 
-def _float_hardnet_layers(hardnet):
-    """The HardNet's convolutions int8 leaves in float32: the first (one input channel) and
-    the four radial ones after the angle pooling (the descriptor's own layers), together
-    under 2% of its arithmetic. Quantised, they moved the most matches for the least time:
-    on the hard preset's photos the mutual nearest neighbours float32 finds kept 82.5% with
-    every layer int8, 87.5% with these in float32 (docs/speed.md)."""
+def _float_hardnet_parts(hardnet):
+    """What int8 leaves in float32 in the HardNet: the first convolution (one input channel),
+    the four radial ones after the angle pooling (the descriptor's own layers), and the
+    instance norm and the angle pooling (NNCF would quantise their inputs, the patches and
+    the pooled features, although no int8 convolution reads them). Together under 2% of its
+    arithmetic. Quantised, they moved the most matches for the least time: the mutual
+    nearest neighbours float32 finds between views of the hard preset kept 88% with every
+    convolution int8 but these, 90% with the two operations too (docs/speed.md)."""
     import nncf
 
-    convolutions = [op.get_friendly_name() for op in hardnet.get_ordered_ops() if op.get_type_name() == "Convolution"]
-    return nncf.IgnoredScope(names=convolutions[:1] + convolutions[-4:])
+    convolutions = _convolutions(hardnet)
+    return nncf.IgnoredScope(names=convolutions[:1] + convolutions[-4:], types=["MVN", "AvgPool"], validate=False)
+
+
+def _float_backbone_parts(dense):
+    """What int8 leaves in float32 in the backbone: the first convolution, the heat map's
+    head (the two full-resolution convolutions that make the logits), the instance norm and
+    the upsamplings (NNCF would quantise their inputs, the image and the decoder's maps, on
+    the heat map's path). The keypoints then move about as much as under one gray level of
+    noise: 98% of float32's stay within 1.5 pixels (95% with every operation int8), and
+    about 1.6 of the 2.2x its full int8 gains remain (docs/speed.md)."""
+    import nncf
+
+    convolutions = _convolutions(dense)
+    head = [name for name in convolutions if "conv_heatmap" in name]
+    return nncf.IgnoredScope(names=convolutions[:1] + head, types=["MVN", "Interpolate"], validate=False)
+
+
+def _convolutions(model) -> list[str]:
+    """The names of ``model``'s convolutions, in the order they run."""
+    return [op.get_friendly_name() for op in model.get_ordered_ops() if op.get_type_name() == "Convolution"]
 
 
 def _cached_models(network: DALF, precision: str, directory: Path) -> tuple:
@@ -263,11 +294,11 @@ def compile_networks(network: DALF, precision: str, threads: int | None = None) 
 
 
 def probe_seconds(threads: int, rounds: int = 2) -> dict[str, float]:
-    """Seconds the OpenVINO precisions ``auto`` may pick ("float32-openvino",
-    "int8-hardnet") spend in their two networks on this CPU: the backbone on a 640x480 image
-    and the HardNet over 1,024 patches (the minimum of ``rounds`` after a warm-up). Random
-    weights: speed does not depend on the values, so the int8 HardNet is quantised from one
-    batch of random patches (seconds), and the real network's models need not exist yet."""
+    """Seconds each OpenVINO precision (``NETWORKS_OF``) spends in its two networks on this
+    CPU: the backbone on a 640x480 image and the HardNet over 1,024 patches (the minimum of
+    ``rounds`` after a warm-up). Random weights: speed does not depend on the values, so the
+    int8 networks are quantised from one random image and one batch of random patches
+    (seconds), and the real network's models need not exist yet."""
     _without_telemetry()
     import nncf
 
@@ -278,20 +309,19 @@ def probe_seconds(threads: int, rounds: int = 2) -> dict[str, float]:
     gray = torch.rand(1, 1, height, width)
     patches = torch.rand(CALIBRATION_KEYPOINTS, 1, PATCH_SIZE, PATCH_SIZE)
     network = fold_batchnorm(DALF())
-    dense, hardnet = _float_models(network, gray, patches[:8])
-    _, quantisable = _float_models(network, gray, patches[:8])  # a copy of its own to quantise
+    dense, hardnet = _float_dense(network, gray), _float_hardnet(network, patches[:8])
+    quantisable = _float_dense(network, gray), _float_hardnet(network, patches[:8])  # copies of their own: quantising changes a model
+    int8_dense = _quantised(quantisable[0], nncf.Dataset([gray.numpy()]), subset_size=1, ignored_scope=_float_backbone_parts(quantisable[0]))
     calibration = nncf.Dataset([patches[:CALIBRATION_PATCH_BATCH].numpy()])
-    int8_hardnet = _quantised(quantisable, calibration, subset_size=1, ignored_scope=_float_hardnet_layers(quantisable))
-    float32, int8 = _compile(dense, hardnet, threads), _compile(dense, int8_hardnet, threads)
-    best = {"float32-openvino": float("inf"), "int8-hardnet": float("inf")}
-    for round_ in range(rounds + 1):  # interleaved, so a noisy moment hits both alike
-        for name, compiled in (("float32-openvino", float32), ("int8-hardnet", int8)):
-            start = time.perf_counter()
-            compiled.dense(gray)
-            compiled.hardnet(patches)
-            if round_ > 0:
-                best[name] = min(best[name], time.perf_counter() - start)
-    return best
+    int8_hardnet = _quantised(quantisable[1], calibration, subset_size=1, ignored_scope=_float_hardnet_parts(quantisable[1]))
+    compiled = {"float32-openvino": _compile(dense, hardnet, threads), "int8-hardnet": _compile(dense, int8_hardnet, threads),
+                "int8": _compile(int8_dense, int8_hardnet, threads)}
+    return fastest_seconds({name: partial(_both_networks, networks, gray, patches) for name, networks in compiled.items()}, rounds)
+
+
+def _both_networks(networks: CompiledNetworks, gray: torch.Tensor, patches: torch.Tensor) -> None:
+    networks.dense(gray)
+    networks.hardnet(patches)
 
 
 def probe_seconds_apart(threads: int, rounds: int = 2) -> dict[str, float]:

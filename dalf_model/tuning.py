@@ -12,9 +12,10 @@ ISA measured; it is timed too, since "float32-openvino" replaces it with OpenVIN
 ``precision="auto"`` then means the fastest of ``AUTO_PRECISIONS`` on this machine's two
 networks (backbone at 640x480 plus HardNet over 1,024 patches), so auto is never slower than
 float32. Those are the precisions whose retrieval the benchmark measured within 0.5 AUC of
-float32 (docs/speed.md): "int8-hardnet" (float32's keypoints, the HardNet's middle layers
-int8) is, on average over seven runs; "int8" is not (its backbone moves the keypoints). The
-OpenVINO ones are timed only where OpenVINO is installed.
+float32 (docs/speed.md), on average over seven runs: "int8-hardnet" (float32's keypoints,
+the HardNet's middle layers int8) and "int8" (the backbone's middle layers int8 too, its
+heat map's path float32, so that 98% of the keypoints stay within 1.5 pixels). The OpenVINO
+ones are timed only where OpenVINO is installed.
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ import json
 import logging
 import os
 import tempfile
-import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -34,6 +35,7 @@ from .descriptor import PolarHardNet
 from .inference import fold_batchnorm
 from .network import DALF
 from .openvino_runtime import openvino_available, probe_seconds_apart, runtime_versions
+from .timing import fastest_seconds
 from .warper import PATCH_SIZE
 from .weights import cache_dir
 
@@ -42,8 +44,8 @@ logger = logging.getLogger(__name__)
 PATCH_BATCHES = (32, 64, 128)
 PROBE_PATCHES = 256
 PROBE_ROUNDS = 2  # timed rounds per candidate, after one warm-up round; the minimum counts
-TUNING_FORMAT = 3
-AUTO_PRECISIONS = ("float32", "bfloat16", "float32-openvino", "int8-hardnet")
+TUNING_FORMAT = 4
+AUTO_PRECISIONS = ("float32", "bfloat16", "float32-openvino", "int8-hardnet", "int8")
 PROBE_IMAGE = (480, 640)  # height, width the backbone is timed at
 
 
@@ -107,16 +109,8 @@ def measure() -> Tuning:
             dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
             network, inputs = _probe_network(dtype, channels_last), patches.to(dtype)
             candidates += [(precision, channels_last, batch, network, inputs) for batch in PATCH_BATCHES]
-    best: dict[tuple, float] = {}
-    for round_ in range(PROBE_ROUNDS + 1):  # interleaved, so a noisy moment hits all alike
-        for precision, channels_last, batch, network, inputs in candidates:
-            start = time.perf_counter()
-            for chunk in inputs.split(batch):
-                network(chunk)
-            seconds = time.perf_counter() - start
-            key = (precision, channels_last, batch)
-            if round_ > 0:
-                best[key] = min(best.get(key, float("inf")), seconds)
+    best = fastest_seconds({(precision, channels_last, batch): partial(_run_batched, network, inputs, batch)
+                            for precision, channels_last, batch, network, inputs in candidates}, PROBE_ROUNDS)
     plans = {}
     for (precision, channels_last, batch), seconds in sorted(best.items(), key=lambda item: item[1]):
         if precision not in plans:
@@ -133,13 +127,12 @@ def _backbone_seconds() -> float:
     network.net.to(memory_format=torch.channels_last)
     network.tps_net.fcn.to(memory_format=torch.channels_last)
     gray = torch.rand(1, 1, *PROBE_IMAGE)
-    best = float("inf")
-    for round_ in range(PROBE_ROUNDS + 1):
-        start = time.perf_counter()
-        network.dense(gray)
-        if round_ > 0:
-            best = min(best, time.perf_counter() - start)
-    return best
+    return fastest_seconds({"backbone": partial(network.dense, gray)}, PROBE_ROUNDS)["backbone"]
+
+
+def _run_batched(network: torch.nn.Module, patches: torch.Tensor, batch: int) -> None:
+    for chunk in patches.split(batch):
+        network(chunk)
 
 
 def _cache_path(fingerprint: str) -> Path:

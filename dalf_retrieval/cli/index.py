@@ -31,7 +31,7 @@ def index(
     sample: Optional[int] = typer.Option(None, metavar="N", help="Descriptors sampled evenly over the images to train it (new index: 100000)."),
     encoding: Optional[str] = typer.Option(None, metavar="NAME", help="Histogram encoding: sqrt-tfidf, tfidf or paper (new index: sqrt-tfidf)."),
     search: Optional[str] = typer.Option(None, metavar="KIND", help="exact, compressed (IVF-PQ, for millions of images) or auto (new index: auto = compressed from 50,000 images)."),
-    precision: Optional[str] = typer.Option(None, metavar="NAME", help="DALF precision: float32, bfloat16, float32-openvino, int8-hardnet, int8 (the last three on OpenVINO) or auto (new index: the fastest on this CPU of float32, bfloat16, float32-openvino and int8-hardnet)."),
+    precision: Optional[str] = typer.Option(None, metavar="NAME", help="DALF precision: float32, bfloat16, float32-openvino, int8-hardnet, int8 (the last three on OpenVINO) or auto (new index: the fastest on this CPU of them all)."),
     mask_margin: Optional[int] = typer.Option(None, metavar="PX", help="Keep keypoints this many pixels inside their mask (new index: 0)."),
     max_side: Optional[int] = typer.Option(None, metavar="PX", help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
     border_margin: Optional[int] = typer.Option(None, metavar="PX", help="Drop keypoints this many pixels from the image border, before the top-k cut (new index: 16; 0: keep them)."),

@@ -68,7 +68,7 @@ def test_feature_settings_say_what_differs():
     assert full.differences(dalf) == ["stored_features full vs compact"]  # the verified counts merged depend on it
 
 
-def test_shards_of_an_openvino_precision_take_float32s_method_and_refuse_other_keypoints():
+def test_shards_of_an_openvino_precision_take_float32s_method_and_refuse_other_precisions():
     from types import SimpleNamespace
 
     from dalf_retrieval.errors import IncompatibleIndexError
@@ -76,8 +76,8 @@ def test_shards_of_an_openvino_precision_take_float32s_method_and_refuse_other_k
     def method(precision):
         return SimpleNamespace(engine_name="dalf", identity="a" * 64, precision=precision)
 
-    for built in ("float32-openvino", "int8-hardnet"):  # auto's picks, queried in float32 without OpenVINO
+    for built in ("float32-openvino", "int8-hardnet", "int8"):  # auto's picks, queried in float32 without OpenVINO
         settings = FeatureSettings.of(IndexConfig(precision=built), "a" * 64)
         assert settings.checked(method("float32")).precision == "float32"
-    with pytest.raises(IncompatibleIndexError, match="in int8, not float32"):
-        FeatureSettings.of(IndexConfig(precision="int8"), "a" * 64).checked(method("float32"))
+    with pytest.raises(IncompatibleIndexError, match="in int8, not bfloat16"):
+        FeatureSettings.of(IndexConfig(precision="int8"), "a" * 64).checked(method("bfloat16"))

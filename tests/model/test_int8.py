@@ -1,19 +1,21 @@
-"""DALF on OpenVINO: int8's features of the same kind, cached quantised models, the int8
-HardNet beside float32's keypoints, float32 on OpenVINO as float32; "auto" never picks int8
-(its backbone moves the keypoints and loses accuracy on whole photos: docs/speed.md)."""
+"""DALF on OpenVINO: int8's features near float32's, cached quantised models, the int8
+HardNet beside float32's keypoints, float32 on OpenVINO as float32, and which operations the
+int8 recipes keep in float32 (docs/speed.md)."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from dalf_model import DALFError, load_dalf
 from dalf_model import openvino_runtime
-from dalf_model.extractor import PRECISIONS, resolve_precision
+from dalf_model.extractor import resolve_precision
 from dalf_model.image_io import load_image
+from dalf_model.tuning import AUTO_PRECISIONS
 from dalf_retrieval.rerank import match_evidence
 
 from ..conftest import SHARED, require
@@ -26,21 +28,36 @@ def kanagawa():
     return [load_image(require(SHARED / "data" / "real" / f"kanagawa_{n}.png")) for n in (1, 2)]
 
 
+@pytest.fixture(scope="session")
+def bag_frames() -> list[np.ndarray]:
+    """Frames 0, 60 and 120 of the bag being deformed (RGB)."""
+    video = cv2.VideoCapture(str(require(SHARED / "data" / "real" / "deform_bag.mp4")))
+    frames = []
+    for index in range(121):
+        ok, frame = video.read()
+        assert ok, "deform_bag.mp4 ended early"
+        if index % 60 == 0:
+            frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+    video.release()
+    return frames
+
+
 def _near(a: np.ndarray, b: np.ndarray, pixels: float = 1.5) -> float:
     """Share of a's keypoints with one of b's within ``pixels``."""
     distances = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
     return float((distances.min(1) <= pixels).mean())
 
 
-def test_int8_finds_most_of_float32s_keypoints_and_as_many_verified_matches(int8_extractor, extractor, kanagawa):
-    exact = [extractor.extract(image) for image in kanagawa]
-    fast = [int8_extractor.extract(image) for image in kanagawa]
-    for e, f in zip(exact, fast):
-        assert len(f) == len(e) == 1024 and f.descriptors.shape == (1024, 128)
-        assert np.allclose(np.linalg.norm(f.descriptors, axis=1), 1, atol=1e-4)
-        assert _near(e.keypoints, f.keypoints) > 0.5  # the heat map moves by quantisation: ranks near the cut change
-    verified_exact = match_evidence(*exact).verified
-    assert match_evidence(*fast).verified >= 0.8 * verified_exact
+def test_int8_finds_nearly_float32s_keypoints_and_as_many_verified_matches(int8_extractor, extractor, photo, bag_frames):
+    exact, fast = extractor.extract(photo), int8_extractor.extract(photo)
+    assert len(fast) == len(exact) == 1024 and fast.descriptors.shape == (1024, 128)
+    assert np.allclose(np.linalg.norm(fast.descriptors, axis=1), 1, atol=1e-4)
+    assert _near(exact.keypoints, fast.keypoints) > 0.9  # the heat map's path stays float32 (98% here)
+    # the deforming bag, frame 0 against frames 60 and 120: 1,003 verified matches in float32, 987 in int8
+    def verified(method):
+        first, *others = [method.extract(frame) for frame in bag_frames]
+        return sum(match_evidence(first, other).verified for other in others)
+    assert verified(int8_extractor) >= 0.9 * verified(extractor)
 
 
 def test_int8_takes_any_image_size_and_masks(int8_extractor, photo):
@@ -73,9 +90,9 @@ def test_int8_without_openvino_says_what_to_install(weights_path, monkeypatch):
         load_dalf(weights_path, precision="int8")
 
 
-def test_auto_never_picks_int8(weights_path, tuning_file):
+def test_auto_picks_one_of_the_precisions_as_accurate_as_float32(weights_path, tuning_file):
     chosen = resolve_precision("auto")
-    assert chosen in PRECISIONS and chosen != "int8"
+    assert chosen in AUTO_PRECISIONS
     assert load_dalf(weights_path, precision="auto").precision == chosen
 
 
@@ -88,7 +105,7 @@ def test_int8_hardnet_keeps_float32s_keypoints_and_nearly_its_descriptors(int8_h
     assert len(same) > 0.97 * len(exact)
     cosine = (exact.descriptors[same[:, 0]] * fast.descriptors[same[:, 1]]).sum(axis=1)
     assert np.median(cosine) > 0.99  # only the HardNet's half of each descriptor is quantised
-    # the Kanagawa pair (flat print, its keypoints partly other ties): 179 verified matches against 215 here
+    # the Kanagawa pair (flat print, its keypoints partly other ties): 180 verified matches against 215 here
     verified_exact = match_evidence(*(extractor.extract(image) for image in kanagawa)).verified
     assert match_evidence(*(int8_hardnet_extractor.extract(image) for image in kanagawa)).verified >= 0.6 * verified_exact
 
@@ -111,12 +128,32 @@ def test_int8_extracts_in_several_threads_at_once(int8_extractor, kanagawa):
     assert all(np.array_equal(t, alone[i % 2]) for i, t in enumerate(together))
 
 
-def test_the_int8_hardnet_keeps_its_first_and_radial_convolutions_in_float32(int8_hardnet_extractor):
+def _cached_ir(precision: str, network: str):
     import openvino as ov
 
     (kept,) = [p for p in (Path(os.environ["DALF_CACHE_DIR"]) / "openvino").iterdir() if not p.name.startswith(".")]
-    model = ov.Core().read_model(kept / "int8-hardnet" / "hardnet.xml")
-    convolutions = [op for op in model.get_ordered_ops() if op.get_type_name() == "Convolution"]
-    weights = [op.input_value(1).get_node() for op in convolutions]  # int8 ones: an i8 constant, converted and scaled
-    quantised = [w.get_type_name() == "Multiply" and "int8" in str(w.input_value(0).get_node().input_value(0).get_element_type()) for w in weights]
-    assert quantised == [False] + [True] * 5 + [False] * 4  # the first and the four after the angle pooling stay float32
+    return ov.Core().read_model(kept / precision / f"{network}.xml")
+
+
+def _int8_convolutions(model) -> list[bool]:
+    """Per convolution in order, whether its weights are int8 (an i8 constant, converted and scaled)."""
+    weights = [op.input_value(1).get_node() for op in model.get_ordered_ops() if op.get_type_name() == "Convolution"]
+    return [w.get_type_name() == "Multiply" and "int8" in str(w.input_value(0).get_node().input_value(0).get_element_type()) for w in weights]
+
+
+def _quantised_inputs_of(model) -> set[str]:
+    """The kinds of operation that read a quantised (FakeQuantize) tensor."""
+    return {target.get_node().get_type_name() for op in model.get_ordered_ops() if op.get_type_name() == "FakeQuantize"
+            for target in op.output(0).get_target_inputs()}
+
+
+def test_the_int8_hardnet_keeps_its_first_and_radial_convolutions_in_float32(int8_hardnet_extractor):
+    model = _cached_ir("int8-hardnet", "hardnet")
+    assert _int8_convolutions(model) == [False] + [True] * 5 + [False] * 4  # the first and the four after the angle pooling stay float32
+    assert _quantised_inputs_of(model) <= {"Convolution", "Concat"}  # the patches and the pooled features are not rounded to int8
+
+
+def test_the_int8_backbone_keeps_the_heat_maps_path_in_float32(int8_extractor):
+    model = _cached_ir("int8", "dense")
+    assert _int8_convolutions(model) == [False] + [True] * 13 + [False] * 2  # the first and the heat map's head stay float32
+    assert _quantised_inputs_of(model) <= {"Convolution", "Concat", "MaxPool"}  # the image and the upsamplings are not rounded to int8

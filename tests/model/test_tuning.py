@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import pytest
 
-from dalf_model import tuning
+from dalf_model import openvino_runtime, timing, tuning
 from dalf_model.extractor import resolve_precision
 from dalf_model.tuning import HardNetPlan, Tuning
 
@@ -30,7 +31,7 @@ def test_measure_finds_a_plan_per_native_precision_and_times_openvino_where_inst
     for name, plan in measured.plans.items():
         assert plan.precision == name and plan.patch_batch in tuning.PATCH_BATCHES and plan.seconds_per_1024 > 0
     assert measured.backbone_seconds > 0
-    assert set(measured.openvino_seconds) == ({"float32-openvino", "int8-hardnet"} if tuning.openvino_available() else set())
+    assert set(measured.openvino_seconds) == (set(openvino_runtime.NETWORKS_OF) if tuning.openvino_available() else set())
     assert all(seconds > 0 for seconds in measured.network_seconds().values())
 
 
@@ -39,7 +40,8 @@ def test_measure_finds_a_plan_per_native_precision_and_times_openvino_where_inst
     (None, {"float32-openvino": 0.4}, "float32-openvino"), (None, {"float32-openvino": 0.6}, "float32"),
     (0.1, {"float32-openvino": 0.4}, "bfloat16"),  # 0.2 + 0.1 for bfloat16's backbone and HardNet
     (None, {"int8-hardnet": 0.3, "float32-openvino": 0.4}, "int8-hardnet"),
-    (None, {"int8": 0.1, "int8-hardnet": 0.6, "float32-openvino": 0.6}, "float32"),  # all-int8 is never auto's
+    (None, {"int8": 0.25, "int8-hardnet": 0.3, "float32-openvino": 0.4}, "int8"),
+    (None, {"int8": 0.6, "int8-hardnet": 0.6, "float32-openvino": 0.6}, "float32"),
 ])
 def test_auto_precision_is_the_fastest_accurate_one(monkeypatch, bf16_seconds, openvino, expected):
     monkeypatch.setattr(tuning, "machine_tuning", lambda: fake_tuning(0.3, bf16_seconds, openvino))
@@ -95,5 +97,15 @@ def test_auto_picks_on_openvino_open_as_float32_without_openvino(monkeypatch):
     assert runnable_precision("float32-openvino") == "float32-openvino"
     monkeypatch.setattr("dalf_model.extractor.openvino_available", lambda: False)
     assert runnable_precision("float32-openvino") == "float32"  # an index built with it still opens
-    assert runnable_precision("int8-hardnet") == "float32"  # auto's pick too: float32's keypoints, descriptors near
-    assert runnable_precision("int8") == "int8"  # other keypoints: the error says what to install
+    assert runnable_precision("int8-hardnet") == "float32"  # auto's picks too: float32's keypoints, descriptors near
+    assert runnable_precision("int8") == "float32"  # nearly float32's keypoints, descriptors near
+
+
+def test_fastest_seconds_warms_up_once_then_keeps_each_candidates_minimum(monkeypatch):
+    clock = iter([0.0, 5.0, 10.0, 13.0, 20.0, 21.0, 30.0, 32.0, 40.0, 44.0, 50.0, 51.5])
+    monkeypatch.setattr(timing, "time", SimpleNamespace(perf_counter=lambda: next(clock)))
+    calls = []
+    seconds = timing.fastest_seconds({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, rounds=2)
+    # round 0 (a 5 s, b 3 s) only warms up; then a takes 1 and 4 s, b 2 and 1.5 s
+    assert calls == ["a", "b"] * 3
+    assert seconds == {"a": 1.0, "b": 1.5}
