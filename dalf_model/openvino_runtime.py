@@ -101,17 +101,21 @@ class _Dense(nn.Module):
 class CompiledNetworks:
     """The backbone and the HardNet of one network, compiled for this CPU. An OpenVINO
     inference request serves one call at a time, so each thread gets its own (the service
-    extracts on several)."""
+    extracts on several), and the calls take turns: each already runs on every thread it was
+    compiled for, and two at once on the same cores were slower (the service with two query
+    workers answered 1.92 queries/s without turns, 2.05-2.09 with them)."""
 
     def __init__(self, dense, hardnet) -> None:
         self._models = {"dense": dense, "hardnet": hardnet}
         self._local = threading.local()
+        self._turn = threading.Lock()
 
     def _run(self, which: str, inputs: np.ndarray) -> list[np.ndarray]:
         requests = self._local.__dict__.setdefault("requests", {})
         if which not in requests:
             requests[which] = self._models[which].create_infer_request()
-        return list(requests[which].infer(inputs).values())
+        with self._turn:
+            return list(requests[which].infer(inputs).values())
 
     def dense(self, gray: torch.Tensor) -> DenseOutput:
         """``DALF.dense`` of a 1 x 1 x H x W float32 gray image."""
@@ -221,8 +225,8 @@ def _float_hardnet_parts(hardnet):
     instance norm and the angle pooling (NNCF would quantise their inputs, the patches and
     the pooled features, although no int8 convolution reads them). Together under 2% of its
     arithmetic. Quantised, they moved the most matches for the least time: the mutual
-    nearest neighbours float32 finds between views of the hard preset kept 88% with every
-    convolution int8 but these, 90% with the two operations too (docs/speed.md)."""
+    nearest neighbours float32 finds between views of the hard preset kept 88% with these
+    five convolutions in float32, 90% with the two operations too (docs/speed.md)."""
     import nncf
 
     convolutions = _convolutions(hardnet)
@@ -234,8 +238,8 @@ def _float_backbone_parts(dense):
     head (the two full-resolution convolutions that make the logits), the instance norm and
     the upsamplings (NNCF would quantise their inputs, the image and the decoder's maps, on
     the heat map's path). The keypoints then move about as much as under one gray level of
-    noise: 98% of float32's stay within 1.5 pixels (95% with every operation int8), and
-    about 1.6 of the 2.2x its full int8 gains remain (docs/speed.md)."""
+    noise: 98% of float32's stay within 1.5 pixels (95% with every operation int8), while
+    83% of the backbone's multiply-adds are still int8 (docs/speed.md)."""
     import nncf
 
     convolutions = _convolutions(dense)

@@ -151,11 +151,12 @@ def run_load(port: int, photos: list[tuple[str, bytes]], clients: int, queries: 
     return report
 
 
-def bench_serve(index_dir: Path | None, clients: int = 8, queries: int = 200, workers: int = 2, k: int = 20,
+def bench_serve(index_dir: Path | None, clients: int = 8, queries: int = 200, workers: int | None = None, k: int = 20,
                 rerank: int = DEFAULT_SHORTLIST, timeout: float = 600.0, weights: Path | None = None,
                 status: Callable[[str], None] | None = None) -> LoadReport:
-    """Start the server on 127.0.0.1 on ``index_dir`` (default: a temporary sample index),
-    warm it with one query, then run the load and stop it."""
+    """Start the server on 127.0.0.1 on ``index_dir`` (default: a temporary sample index)
+    with ``workers`` query workers (default: the server's choice for the index), warm it with
+    one query, then run the load and stop it."""
     from ..server.run import ServerThread
     from ..server.service import RetrievalService
     from ..server.settings import ServerSettings
@@ -179,7 +180,8 @@ def bench_serve(index_dir: Path | None, clients: int = 8, queries: int = 200, wo
             say(f"{queries} queries from {clients} clients...")
             report = run_load(server.port, photos, clients, queries, k, rerank, timeout,
                               lambda done, total: say(f"{done}/{total} queries answered"))
-    report.workers, report.images = workers, images
+            report.workers = server.service.settings.workers
+    report.images = images
     sizes = sorted({len(data) for _, data in photos})
     report.query_photos = f"{len(photos)} indexed photos ({sizes[0] // 1024}-{sizes[-1] // 1024} KiB files)"
     return report
@@ -191,7 +193,7 @@ def format_report(report: LoadReport, k: int, rerank: int) -> str:
     errors = ", ".join(f"{count} {kind}" for kind, count in report.errors.most_common()) or "none"
     lines = [
         cpu_info().summary(),
-        f"server: 127.0.0.1, {report.workers} query workers; index of {report.images:,} images; "
+        f"server: 127.0.0.1, {report.workers} query worker{'s' if report.workers != 1 else ''}; index of {report.images:,} images; "
         f"k={k}, rerank={rerank}; queries: {report.query_photos}",
         f"{report.sent} sent by {report.clients} client{'s' if report.clients != 1 else ''}, {answered} answered, errors: {errors}",
     ]

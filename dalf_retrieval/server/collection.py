@@ -43,6 +43,7 @@ class CollectionService:
         self.settings = settings = settings.with_defaults()
         self.owned = collection is None
         self.collection = collection or Collection(settings.shards, settings.ray_address, settings.weights, feature_method=method)
+        self.settings = settings = settings.with_workers_for(getattr(self.collection.method, "precision", ""))
         self.queue = QueryQueue(settings.max_pending, settings.max_queued_bytes)
         self.executor = ThreadPoolExecutor(settings.workers, thread_name_prefix="dalf-query")
 

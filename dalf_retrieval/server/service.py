@@ -172,6 +172,7 @@ class RetrievalService:
         settings.validate()
         self.settings = settings = settings.with_defaults()
         self.directory = settings.index_dir
+        self.settings = settings = settings.with_workers_for(resolve_precision(self.index_config().precision))
         self._lock = threading.Lock()  # held while a model loads
         self._dalf: dict[tuple[str, int], DALFMethod] = {}
         self._local = threading.local()  # per-thread OpenCV methods

@@ -29,6 +29,16 @@ def is_loopback(host: str) -> bool:
         return False  # another name: it may resolve to anything
 
 
+def query_workers(precision: str) -> int:
+    """Query threads for an index extracted in ``precision``. Two overlap one query's search
+    and re-ranking with another's extraction in PyTorch (25% more throughput on two cores);
+    on OpenVINO, whose networks take every core, one answered more (2.26 against 2.05
+    queries/s with 8 clients on two cores, docs/service.md)."""
+    from dalf_model.extractor import OPENVINO_PRECISIONS
+
+    return 1 if precision in OPENVINO_PRECISIONS else 2
+
+
 @dataclass(frozen=True)
 class ServerSettings:
     """One service's configuration; ``validate`` refuses unsafe or impossible ones."""
@@ -39,7 +49,7 @@ class ServerSettings:
     port: int = 8000
     token: str | None = None  # required by write endpoints when set
     read_only: bool = False  # no write endpoint at all
-    workers: int = 2  # threads that extract and search queries, each with its own read-only engine
+    workers: int | None = None  # threads that extract and search queries, each with its own read-only engine (None: ``query_workers``)
     io_workers: int = 4  # threads for thumbnails, listings, summaries and match views
     weights: Path | None = None  # DALF checkpoint (default: the usual resolution)
     max_upload_bytes: int = 32 << 20  # one request's body
@@ -58,7 +68,7 @@ class ServerSettings:
         if not 0 <= self.port <= 65535:
             raise RetrievalError(f"port must be 0..65535, got {self.port}")
         for name in ("workers", "io_workers", "max_upload_bytes", "max_pixels", "max_pending", "max_queued_bytes", "query_cache"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise RetrievalError(f"{name.replace('_', ' ')} must be at least 1, got {getattr(self, name)}")
         if self.token is not None and not self.token.strip():
             raise RetrievalError("the write token is blank")
@@ -82,6 +92,10 @@ class ServerSettings:
         if self.read_only or self.shards:
             return "off"
         return "token" if self.token else "open"
+
+    def with_workers_for(self, precision: str) -> ServerSettings:
+        """These settings with ``workers`` chosen for an index of ``precision`` if not given."""
+        return self if self.workers is not None else replace(self, workers=query_workers(precision))
 
     def with_defaults(self) -> ServerSettings:
         """Absolute folders, so that a later change of working directory changes nothing."""

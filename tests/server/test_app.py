@@ -594,3 +594,19 @@ def test_a_waiting_query_holds_only_its_upload_and_a_full_queue_is_503(shared_in
     refused(busy, 503, "busy")
     assert busy.headers["retry-after"] == "2"
     client.app.state.service.queue.pending = 0
+
+
+def test_query_workers_default_to_one_on_openvino_and_two_otherwise(shared_index, method, tmp_path):
+    from dalf_retrieval.server.settings import query_workers
+
+    assert query_workers("int8") == query_workers("int8-hardnet") == query_workers("float32-openvino") == 1
+    assert query_workers("float32") == query_workers("bfloat16") == query_workers("") == 2
+    _, index_dir = shared_index
+    chosen = RetrievalService(ServerSettings(index_dir, thumbnail_dir=tmp_path / "thumbnails"), method)
+    given = RetrievalService(ServerSettings(index_dir, workers=3, thumbnail_dir=tmp_path / "thumbnails"), method)
+    try:
+        assert chosen.settings.workers == query_workers(chosen.index_config().precision)
+        assert given.settings.workers == 3
+    finally:
+        chosen.close()
+        given.close()
