@@ -18,17 +18,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
-from .engine import RetrievalEngine
 from .index import vectors
 from .index.directory import DB_FILE, FEATURES_DB, VECTORS_FILE
 from .index.rows import ImageRow
+from .index.parts import IndexParts
 from .index.store import decode_words
+
+if TYPE_CHECKING:
+    from .engine import RetrievalEngine
 
 SHOWN = 3  # names quoted per finding
 
@@ -46,12 +50,12 @@ def _names(items: list[str]) -> str:
     return ", ".join(items[:SHOWN]) + more
 
 
-def _broken_features(engine: RetrievalEngine, rows: list[ImageRow]) -> dict[int, str]:
+def _broken_features(engine: RetrievalEngine, parts: IndexParts, rows: list[ImageRow]) -> dict[int, str]:
     """Row id -> what is wrong with its stored features."""
     broken = {}
     for row in rows:
         try:
-            features, extracted = engine.features.load_counted(row["sha256"], (row["height"], row["width"]))
+            features, extracted = parts.features.load_counted(row["sha256"], (row["height"], row["width"]))
         except FileNotFoundError:
             broken[row["id"]] = "missing"
         except (OSError, ValueError, KeyError) as err:
@@ -62,9 +66,9 @@ def _broken_features(engine: RetrievalEngine, rows: list[ImageRow]) -> dict[int,
     return broken
 
 
-def _vocabulary_problem(engine: RetrievalEngine, rows: list[ImageRow]) -> str | None:
+def _vocabulary_problem(engine: RetrievalEngine, parts: IndexParts, rows: list[ImageRow]) -> str | None:
     """What is wrong with the recorded vocabulary file, or None."""
-    name = engine.store.info().get("vocabulary_file")
+    name = parts.store.info().get("vocabulary_file")
     if not name:
         return "none trained yet" if rows else None
     path = engine.directory / name
@@ -79,7 +83,7 @@ def _vocabulary_problem(engine: RetrievalEngine, rows: list[ImageRow]) -> str | 
     for row in rows:  # the first row with keypoints tells the descriptors' size
         if row["n_keypoints"]:
             try:
-                size = engine.features.descriptors(row["sha256"]).shape[1]
+                size = parts.features.descriptors(row["sha256"]).shape[1]
             except (OSError, ValueError, KeyError):
                 continue
             if size != centroids.shape[1]:
@@ -88,9 +92,9 @@ def _vocabulary_problem(engine: RetrievalEngine, rows: list[ImageRow]) -> str | 
     return None
 
 
-def _bad_histograms(engine: RetrievalEngine, rows: list[ImageRow], words: int) -> list[ImageRow]:
+def _bad_histograms(engine: RetrievalEngine, parts: IndexParts, rows: list[ImageRow], words: int) -> list[ImageRow]:
     """Rows without a histogram, or with one that does not fit the vocabulary."""
-    raw = engine.store.encoded_words()
+    raw = parts.store.encoded_words()
     bad = []
     for row in rows:
         blob = raw.get(row["id"])
@@ -102,31 +106,32 @@ def _bad_histograms(engine: RetrievalEngine, rows: list[ImageRow], words: int) -
     return bad
 
 
-def _orphans(engine: RetrievalEngine, rows: list[ImageRow]) -> tuple[list[str], list[Path]]:
+def _orphans(engine: RetrievalEngine, parts: IndexParts, rows: list[ImageRow]) -> tuple[list[str], list[Path]]:
     """The sha256s of stored features no row uses, and the files nothing uses."""
-    unused, files = engine.features.unused({r["sha256"] for r in rows})
-    current = engine.store.info().get("vocabulary_file")
+    unused, files = parts.features.unused({r["sha256"] for r in rows})
+    current = parts.store.info().get("vocabulary_file")
     files += [p for p in engine.directory.glob("vocabulary-*.npy") if p.name != current]
     files += [p for p in engine.directory.glob(".*.tmp*") if p.is_file()]
-    info = engine.store.info()
+    info = parts.store.info()
     checkpoint = vectors.files(engine.directory, int(info["vectors_checkpoint"])) if "vectors_checkpoint" in info else ()
     files += [p for p in [*engine.directory.glob("vectors-*"), engine.directory / VECTORS_FILE] if p.is_file() and p not in checkpoint]
     return unused, sorted(files)
 
 
-def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
-    """The findings, in the order of the module docstring; with ``repair`` (``engine`` open
-    for writing) each also says what was rebuilt."""
+def check_index(engine: RetrievalEngine, parts: IndexParts, repair: bool = False) -> list[Finding]:
+    """The findings on ``engine``'s index (whose ``parts`` it repairs), in the order of the
+    module docstring; with ``repair`` (``engine`` open for writing) each also says what was
+    rebuilt. ``RetrievalEngine.check`` is the way in."""
     findings = []
-    integrity = {DB_FILE: engine.store.integrity(), FEATURES_DB: engine.features.integrity()}
+    integrity = {DB_FILE: parts.store.integrity(), FEATURES_DB: parts.features.integrity()}
     damaged = {name: lines for name, lines in integrity.items() if lines != ["ok"]}
     findings.append(Finding("database", not damaged, "; ".join(f"{name}: {'; '.join(lines[:SHOWN])}" for name, lines in damaged.items())
                             or f"{DB_FILE} and {FEATURES_DB} intact"))
     if damaged:
         return findings  # nothing else can be trusted; SQLite damage is not ours to rewrite
-    rows = engine.store.images()
+    rows = parts.store.images()
 
-    broken = _broken_features(engine, rows)
+    broken = _broken_features(engine, parts, rows)
     finding = Finding("features", not broken, f"{len(rows)} images, all readable" if not broken else
                       f"{len(broken)} of {len(rows)} images: " + _names([f"{r['path']} ({broken[r['id']]})" for r in rows if r["id"] in broken]))
     if repair and broken:
@@ -139,16 +144,16 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
                 unchanged = False
             if unchanged:
                 mask = Path(row["root"], row["mask_path"]) if row["mask_path"] else None
-                engine.features.save(row["sha256"], engine.extract(load_image(path), mask))
+                parts.features.save(row["sha256"], engine.extract(load_image(path), mask))
                 finding.repaired.append(f"re-extracted {row['path']}")
             else:
                 lost.append(row)
         for name in engine.forget(lost):
             finding.repaired.append(f"removed {name}: its features were lost and its file is gone or changed")
-        rows = engine.store.images()
+        rows = parts.store.images()
     findings.append(finding)
 
-    problem = _vocabulary_problem(engine, rows)
+    problem = _vocabulary_problem(engine, parts, rows)
     finding = Finding("vocabulary", problem is None, problem or (f"{engine.quantiser.size} words" if engine.quantiser else "none (no images)"))
     if repair and problem and rows:
         engine.rebuild_vocabulary()
@@ -156,39 +161,39 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
     findings.append(finding)
 
     if finding.repaired:
-        problem = _vocabulary_problem(engine, rows)
+        problem = _vocabulary_problem(engine, parts, rows)
     quantiser = engine.quantiser if problem is None else None
     unusable = problem is not None and bool(rows)  # histograms and vectors cannot be checked against it
-    bad = _bad_histograms(engine, rows, quantiser.size) if quantiser else []
+    bad = _bad_histograms(engine, parts, rows, quantiser.size) if quantiser else []
     finding = Finding("histograms", not bad and not unusable, f"{len(rows) - len(bad)} of {len(rows)} current" if quantiser else
                       "not checked: the vocabulary is unusable (repair retrains it, then recomputes them)" if unusable else "none (no images)")
     if repair and bad:
-        engine.store.set_words({r["id"]: quantiser.counts(engine.features.descriptors(r["sha256"])) for r in bad})
+        parts.store.set_words({r["id"]: quantiser.counts(parts.features.descriptors(r["sha256"])) for r in bad})
         finding.repaired.append(f"recomputed {len(bad)} from the stored features")
     findings.append(finding)
 
     if quantiser is not None:
-        vectors_problem = _vectors_problem(engine)
+        vectors_problem = _vectors_problem(engine, parts)
     elif unusable:  # only the files can be looked at; repair rebuilds them with the vocabulary
-        vectors_problem = _checkpoint_files_problem(engine) or "not checked: the vocabulary is unusable (repair rebuilds them with it)"
+        vectors_problem = _checkpoint_files_problem(engine, parts) or "not checked: the vocabulary is unusable (repair rebuilds them with it)"
     else:
         vectors_problem = None
     finding = Finding("vectors", vectors_problem is None, vectors_problem or ("current" if rows else "none (no images)"))
     derived_changed = any(f.repaired for f in findings)
     if repair and (vectors_problem or derived_changed) and quantiser is not None:
-        engine.first_stage.rebuild()
+        parts.first_stage.rebuild()
         finding.repaired.append("rebuilt from the histograms")
     findings.append(finding)
 
-    findings.append(_links(engine, len(rows), repair and quantiser is not None))
+    findings.append(_links(engine, parts, len(rows), repair and quantiser is not None))
 
-    unused, files = _orphans(engine, engine.store.images())
+    unused, files = _orphans(engine, parts, parts.store.images())
     names = [f"{FEATURES_DB} row {sha}" for sha in unused] + [p.relative_to(engine.directory).as_posix() for p in files]
     finding = Finding("orphans", not names, "none" if not names else
                       f"{len(unused)} feature rows, {len(files)} files: " + _names(names))
     if repair and names:
         for sha in unused:
-            engine.features.remove(sha)
+            parts.features.remove(sha)
         for path in files:
             path.unlink(missing_ok=True)
         finding.repaired.append(f"deleted {len(unused)} feature rows and {len(files)} files")
@@ -196,35 +201,35 @@ def check_index(engine: RetrievalEngine, repair: bool = False) -> list[Finding]:
     return findings
 
 
-def _links(engine: RetrievalEngine, images: int, repair: bool) -> Finding:
+def _links(engine: RetrievalEngine, parts: IndexParts, images: int, repair: bool) -> Finding:
     """The links between views (``rerank.links``): made for every image, unless the index has none."""
     if not engine.config.links:
         return Finding("links", True, "none (the index was built without links)")
-    pending = len(engine.store.unlinked_ids())
-    finding = Finding("links", not pending, f"{engine.store.link_count()} between views" if not pending else
+    pending = len(parts.store.unlinked_ids())
+    finding = Finding("links", not pending, f"{parts.store.link_count()} between views" if not pending else
                       f"{pending} of {images} images not linked yet (an update was cut short)")
     if repair and pending:
-        engine.linker.link_pending()
+        parts.linker.link_pending()
         finding.repaired.append(f"linked {pending} images to their views")
     return finding
 
 
-def _checkpoint_files_problem(engine: RetrievalEngine) -> str | None:
+def _checkpoint_files_problem(engine: RetrievalEngine, parts: IndexParts) -> str | None:
     """Whether the recorded vector checkpoint's files are there (their contents unchecked)."""
-    info = engine.store.info()
+    info = parts.store.info()
     if "vectors_checkpoint" not in info:
-        return "no vector checkpoint (an update was cut short)" if engine.store.histogrammed() else None
+        return "no vector checkpoint (an update was cut short)" if parts.store.histogrammed() else None
     missing = [p.name for p in vectors.files(engine.directory, int(info["vectors_checkpoint"])) if not p.is_file()]
     return f"the vector checkpoint {info['vectors_checkpoint']} is missing ({', '.join(missing)})" if missing else None
 
 
-def _vectors_problem(engine: RetrievalEngine) -> str | None:
-    with_words = engine.store.histogrammed()
-    if not engine.first_stage.checkpoint_current():
+def _vectors_problem(engine: RetrievalEngine, parts: IndexParts) -> str | None:
+    with_words = parts.store.histogrammed()
+    if not parts.first_stage.checkpoint_current():
         return "no vector checkpoint for the current vocabulary (an update was cut short)" if with_words else None
-    info = engine.store.info()
+    info = parts.store.info()
     try:
-        loaded = vectors.load(engine.directory, engine.store, engine.quantiser.size, engine.config.encoding, info["vocabulary_file"])
+        loaded = vectors.load(engine.directory, parts.store, engine.quantiser.size, engine.config.encoding, info["vocabulary_file"])
     except (OSError, ValueError, KeyError, RuntimeError) as err:  # FAISS reports an unreadable file as RuntimeError
         return f"the vector checkpoint {info['vectors_checkpoint']} is unreadable ({str(err).splitlines()[0][:80]})"
     if loaded is None:

@@ -1,19 +1,23 @@
 """``IndexConfig``: how an index is built, written once in ``index_info`` and checked when
-the index is opened, with its validation (errors name the setting, not a command's flag)."""
+the index is opened; ``QueryConfig``: what one query asks for. Both validated here (errors
+name the setting, not a command's flag); the CLI and the HTTP API map their options onto
+them and take their defaults from them."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 
-from dalf_model.extractor import resolve_precision
-
 from .errors import RetrievalError
-from .index.bovw import ENCODINGS
-from .index.codec import COMPACT, FULL, CodecSpec
-from .index.vector_index import SEARCH_KINDS
-from .index.vocabulary import SAMPLES_PER_WORD
-from .methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE, ENGINE_METHODS
-from .rerank.links import DEFAULT_LINK_CANDIDATES
+
+# the defaults, written once; the modules that use them import them from here (and this
+# module imports nothing heavy, so that the command line's options take them without
+# loading the network)
+DEFAULT_SHORTLIST = 100  # candidates re-scored per query (0: the plain first stage)
+DEFAULT_MAX_SIDE = 1600  # pixels; DALF takes about 2 s and under 1 GB at 1600 x 1200
+DEFAULT_BORDER_MARGIN = 16  # pixels; DALF's training border, measured best of 0 / 8 / 16 / 32 (docs/how-it-works.md)
+DEFAULT_LINK_CANDIDATES = 20  # first-stage candidates verified per new image (docs/how-it-works.md: linked views)
+ENCODINGS = ("paper", "tfidf", "sqrt-tfidf")  # the histogram encodings (``index.bovw``)
+MATCH_LINES = 120  # lines a match picture draws by default, as the page's match view: more are a wall of colour
 
 
 @dataclass(frozen=True)
@@ -32,11 +36,11 @@ class IndexConfig:
     max_side: int = DEFAULT_MAX_SIDE  # extract from images downscaled to this longer side (0: full size)
     border_margin: int = DEFAULT_BORDER_MARGIN  # drop keypoints this many pixels from the image border (0: keep them)
     links: int = DEFAULT_LINK_CANDIDATES  # candidates verified per new image to link it to its views (0: no links)
-    stored_features: str = COMPACT  # what re-ranking reads per image: "compact" (~13 KB, ``index.codec``) or "full" (~270 KB)
+    stored_features: str = "compact"  # what re-ranking reads per image: "compact" (~13 KB, ``index.codec``) or "full" (~270 KB)
 
 
 # what an index made before a setting was recorded did: DALF at full size, border keypoints kept, no links, full features
-LEGACY_DEFAULTS = IndexConfig(max_side=0, border_margin=0, links=0, stored_features=FULL)
+LEGACY_DEFAULTS = IndexConfig(max_side=0, border_margin=0, links=0, stored_features="full")
 
 # index_info values are text; these are numbers (the configuration's, by its fields' types)
 NUMERIC_INFO = {"format_version", "last_image_id", "vectors_checkpoint"} | {
@@ -58,6 +62,13 @@ def config_from_info(info: dict) -> IndexConfig:
 def validate(config: IndexConfig, given_method: str | None = None) -> None:
     """Reject configurations that cannot work, naming the setting to change. ``method`` is
     one the engine makes, or the name of a feature method given as an object (``given_method``)."""
+    from dalf_model.precisions import check_precision
+
+    from .index.codec import CodecSpec
+    from .index.vector_index import SEARCH_KINDS
+    from .index.vocabulary import SAMPLES_PER_WORD
+    from .methods import ENGINE_METHODS
+
     if config.method not in ENGINE_METHODS and config.method != given_method:
         raise RetrievalError(f"unknown method {config.method!r}; choose one of {', '.join(ENGINE_METHODS)}")
     if config.encoding not in ENCODINGS:
@@ -73,7 +84,7 @@ def validate(config: IndexConfig, given_method: str | None = None) -> None:
         raise RetrievalError(f"max_side must be 0 (no limit) or at least 64 pixels, got {config.max_side}")
     if config.search not in SEARCH_KINDS:
         raise RetrievalError(f"unknown search {config.search!r}; choose one of {', '.join(SEARCH_KINDS)}")
-    resolve_precision(config.precision)  # raises on an unknown name
+    check_precision(config.precision)
     for name in ("mask_margin", "border_margin", "links"):
         if getattr(config, name) < 0:
             raise RetrievalError(f"{name} must be >= 0, got {getattr(config, name)}")
@@ -83,3 +94,30 @@ def validate(config: IndexConfig, given_method: str | None = None) -> None:
         CodecSpec.parse(config.stored_features)
     except ValueError as err:
         raise RetrievalError(str(err)) from None
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """What a query asks for, the same whichever interface asks (``RetrievalEngine.query``)."""
+
+    k: int = 20  # hits returned (fewer if the index holds fewer)
+    rerank: int = DEFAULT_SHORTLIST  # first-stage candidates re-scored by verified matches (0: the paper's plain BoVW ranking)
+    expand: bool = False  # query expansion from the best verified hits (needs rerank)
+    refine: bool = True  # a photo without a mask: a second pass on its best hit's region, or on the photo enlarged
+    exclude_self: bool = False  # leave out the indexed copies of the query's own file (same bytes)
+    confident_only: bool = False  # only the hits verified beyond what unrelated images reach (needs rerank)
+    keypoints: int | None = None  # keypoints extracted from the query (None: the index's top_k)
+
+    def validate(self) -> QueryConfig:
+        """This configuration, refused with the setting to change when it cannot be answered."""
+        if self.k <= 0:
+            raise RetrievalError(f"k must be positive, got {self.k}")
+        if self.rerank < 0:
+            raise RetrievalError(f"rerank must be >= 0, got {self.rerank}")
+        if self.expand and self.rerank == 0:
+            raise RetrievalError("query expansion uses verified hits: expand needs rerank > 0")
+        if self.confident_only and self.rerank == 0:
+            raise RetrievalError("confident hits are verified ones: confident_only needs rerank > 0")
+        if self.keypoints is not None and self.keypoints < 1:
+            raise RetrievalError(f"a query needs at least one keypoint, got keypoints={self.keypoints}")
+        return self

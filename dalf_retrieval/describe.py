@@ -22,6 +22,7 @@ def summary(directory: Path, store: Store, quantiser: Quantiser | None, stored: 
         "vocabulary": quantiser.size if quantiser else None,
         "link_pairs": store.link_count(),
         "disk_bytes": size,
+        "stored_bytes": stored[1],
         "stored_bytes_per_image": stored[1] // max(stored[0], 1),
         **{k: int(v) if k in NUMERIC_INFO else v for k, v in info.items() if k not in ("generation", "vectors_generation")},
     }

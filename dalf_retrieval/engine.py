@@ -1,16 +1,16 @@
 """``RetrievalEngine``: build, update and query a Bag-of-Visual-Words index of local
 features (DALF by default, or any method of ``methods``). A facade: each operation is one
-call into the module that owns it.
-
-An index directory holds ``index.sqlite`` (metadata, histograms, links, the change log:
-``index.store``), ``vocabulary-<hash>.npy`` and ``vectors-<seq>.faiss``/``.npz``
-(``index.first_stage``), ``features.sqlite`` (``index.features_store``) and ``index.lock``
-(held by the one process allowed to write: ``index.directory``). Images come in through ``ingest`` and go through ``removal``; queries run
-through ``search``; ``check`` inspects and repairs through the public methods here."""
+call into the module that owns it, and its parts stay its own (``parts()`` hands them only
+to ``check`` and the scale benchmark). An index directory holds ``index.sqlite``
+(``index.store``), ``vocabulary-<hash>.npy`` and ``vectors-<seq>.*`` (``index.first_stage``),
+``features.sqlite`` (``index.features_store``) and the writer's ``index.lock``
+(``index.directory``). Images come in through ``ingest`` and go through ``removal``; every
+interface's queries run through ``query`` (``search``)."""
 
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import replace
 from collections.abc import Collection, Iterable, Iterator, Sequence
 from pathlib import Path
@@ -20,40 +20,41 @@ import numpy as np
 from dalf_model import Features
 
 from . import describe, removal
-from .config import IndexConfig
-from .errors import IncompatibleIndexError, RetrievalError, VocabularyError
-from .index.directory import index_exists, writer_active
+from .config import IndexConfig, QueryConfig
+from .errors import IncompatibleIndexError, RetrievalError
+from .index.directory import index_exists
 from .index.features_store import FeatureStore
+from .check import Finding, check_index
 from .index.compaction import Compaction
+from .index.parts import IndexParts
 from .index.first_stage import FirstStage
 from .index.rows import ImageRow
 from .index.vocabulary import Quantiser
 from .ingest import Ingest
 from .linking import Linker
 from .methods import FeatureMethod, bounded_features
-from .opening import MethodSource, Opened, check_options, create_index, load_method, open_index
-from .rerank import DEFAULT_SHORTLIST
+from .opening import MethodSource, Opened, built_with, check_options, create_index, load_method, open_index
 from .results import AddReport, FolderScan, Hit, IndexedImage, Progress, RemovedImage
-from .scan import ImageEntry, entry_for, row_file, row_label
+from .scan import ImageEntry, row_file, row_label
 from .search import QueryRequest, QueryResult, Search, query_input
 
-__all__ = ["AddReport", "FolderScan", "Hit", "IndexConfig", "IndexedImage", "RemovedImage", "RetrievalEngine"]
+__all__ = ["AddReport", "FolderScan", "Hit", "IndexConfig", "IndexedImage", "QueryConfig", "QueryResult", "RemovedImage", "RetrievalEngine"]
 
 
 class RetrievalEngine:
     """An index directory and the operations on it."""
 
     def __init__(self, opened: Opened, weights: str | os.PathLike | None = None):
-        self.directory, self.store, self.config, self.read_only = opened.directory, opened.store, opened.config, opened.read_only
+        self.directory, self._store, self.config, self.read_only = opened.directory, opened.store, opened.config, opened.read_only
         self.weights = weights  # the DALF checkpoint the method is loaded from (None: resolved as load_dalf does)
         self._method = opened.method
         self._lock = opened.lock
-        self.features = FeatureStore(self.directory, self.read_only)
-        self.first_stage = FirstStage(self.directory, self.store, self.features, self.config, self.read_only)
-        self.compaction = Compaction(self.directory, self.store, self.features, self.first_stage, self.config, self.read_only)
-        self.linker = Linker(self.store, self.first_stage, self.features.of_row, self.features.of_row_or_empty, self.config.links)
-        self._ingest = Ingest(self.directory, self.store, self.features, self.first_stage, self.compaction, self.linker, self.extract)
-        self._search = Search(self.store, self.first_stage, self.features.of_row_or_empty, self.extract, bool(self.config.links),
+        self._features = FeatureStore(self.directory, self.read_only)
+        self._first_stage = FirstStage(self.directory, self._store, self._features, self.config, self.read_only)
+        self._compaction = Compaction(self.directory, self._store, self._features, self._first_stage, self.config, self.read_only)
+        self._linker = Linker(self._store, self._first_stage, self._features.of_row, self._features.of_row_or_empty, self.config.links)
+        self._ingest = Ingest(self.directory, self._store, self._features, self._first_stage, self._compaction, self._linker, self.extract)
+        self._search = Search(self._store, self._first_stage, self._features.of_row_or_empty, self.extract, bool(self.config.links),
                               self.config.max_side, self.config.method)
 
     @classmethod
@@ -97,7 +98,7 @@ class RetrievalEngine:
     def method(self) -> FeatureMethod:
         """The feature method, loaded on first use and checked against the index's."""
         if self._method is None:
-            self._method = load_method(self.config, self.store, self.directory, self.weights)
+            self._method = load_method(self.config, self._store, self.directory, self.weights)
         return self._method
 
     def extract(self, pixels: np.ndarray, mask: str | os.PathLike | np.ndarray | None, top_k: int | None = None) -> Features:
@@ -111,17 +112,17 @@ class RetrievalEngine:
     @property
     def quantiser(self) -> Quantiser | None:
         """The vocabulary the stored histograms were made with (None before the first)."""
-        return self.first_stage.quantiser
+        return self._first_stage.quantiser
 
     def rebuild_vocabulary(self, progress: Progress | None = None) -> None:
         """Train the vocabulary from the stored features and re-histogram every image."""
         self._writable()
-        self.first_stage.retrain(progress)
+        self._first_stage.retrain(progress)
 
     def compact(self, stored_features: str = "compact", progress: Progress | None = None) -> int:
         """Make the stored features compact re-ranking data (``index.compaction``); images rewritten."""
         self._writable()
-        rewritten = self.compaction.convert(stored_features, progress)
+        rewritten = self._compaction.convert(stored_features, progress)
         self.config = replace(self.config, stored_features=stored_features)
         return rewritten
 
@@ -131,11 +132,7 @@ class RetrievalEngine:
         files are skipped, changed ones re-indexed. Keys are relative to ``root`` (default:
         the common folder of the files)."""
         self._writable()
-        files = [Path(os.path.abspath(p)) for p in paths]
-        if not files:
-            return AddReport.empty()
-        base = Path(os.path.abspath(root)) if root is not None else Path(os.path.commonpath([f.parent for f in files]))
-        return self._ingest.add_entries([entry_for(f, base) for f in files], base, progress)
+        return self._ingest.add_files(paths, root, progress)
 
     def index_folder(
         self, folder: str | os.PathLike, prune: bool = True, progress: Progress | None = None,
@@ -166,9 +163,6 @@ class RetrievalEngine:
         settings (``features`` by entry key): the benchmark's cached features, Ray's batches.
         An update made of several calls passes ``finish=False`` and ends with ``finish``."""
         self._writable()
-        missing = [e.key for e in entries if e.key not in features]
-        if missing:
-            raise RetrievalError(f"no features given for {', '.join(missing[:3])}")
         return self._ingest.add_entries(entries, Path(os.path.abspath(root)), progress, features, finish)
 
     def finish(self, progress: Progress | None = None) -> None:
@@ -190,7 +184,7 @@ class RetrievalEngine:
         """Forget images, given as file paths or keys. ``keep_out`` records the removal: indexing
         their folder leaves them out until ``restore`` or an ``add`` by name brings them back."""
         self._writable()
-        return removal.remove(self.store, self._ingest, paths, keep_out)
+        return removal.remove(self._store, self._ingest, paths, keep_out)
 
     def forget(self, rows: list[ImageRow]) -> list[str]:
         """Forget indexed images by their rows, unrecorded, leaving the vectors to the next
@@ -201,79 +195,96 @@ class RetrievalEngine:
     def restore(self, paths: Iterable[str | os.PathLike], progress: Progress | None = None) -> AddReport:
         """Undo ``remove`` for files given as paths or keys: index them again (gone ones are skipped)."""
         self._writable()
-        return removal.restore(self.store, self._ingest, paths, progress)
+        return removal.restore(self._store, self._ingest, paths, progress)
 
     def removed(self) -> list[RemovedImage]:
         """The files removed on purpose, by root and key."""
-        return [RemovedImage(r["path"], row_file(r), r["at"]) for r in self.store.exclusions()]
+        return [RemovedImage(r["path"], row_file(r), r["at"]) for r in self._store.exclusions()]
 
     # querying (``search``) -----------------------------------------------------------------
     def query(
-        self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None,
-        rerank: int = DEFAULT_SHORTLIST, expand: bool = False, exclude: Collection[int] = (), refine: bool = True,
-        keypoints: int | None = None,
-    ) -> list[Hit]:
-        """The ``k`` most similar indexed images (fewer if the index holds fewer): ``search``'s hits."""
-        return self.search(image, k, mask, rerank, expand, exclude, refine, keypoints).hits
-
-    def search(
-        self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None,
-        rerank: int = DEFAULT_SHORTLIST, expand: bool = False, exclude: Collection[int] = (), refine: bool = True,
-        keypoints: int | None = None,
+        self, image: str | os.PathLike | np.ndarray | Features, config: QueryConfig | None = None, *,
+        mask: str | os.PathLike | np.ndarray | None = None, exclude: Collection[int] = (),
+        itself: str | os.PathLike | bytes | None = None, **settings: object,
     ) -> QueryResult:
-        """A query and what it found: the ``k`` best hits, none of the ids in ``exclude`` (e.g.
-        ``identical(image)``), and their verified matches. A query file's ``<stem>.mask.png`` is
-        its mask unless ``mask`` is given; ``rerank``, ``expand`` and ``refine`` (a second pass of
-        a photo without a mask, ``rerank.region``) as in ``search``; ``keypoints``: ``query_keypoints``."""
-        request = self._request(k, rerank, expand, exclude, keypoints)
-        pixels, mask = query_input(image, mask)
+        """The one query entry point of every interface: ``image`` (a file, RGB pixels, or
+        features extracted already, e.g. by a collection's coordinator) searched as ``config``
+        asks (``settings``: ``QueryConfig`` fields overriding it, ``k=5``). A query file's
+        ``<stem>.mask.png`` is its mask unless ``mask`` is given; ``exclude``: ids left out;
+        ``itself``: the query's file or bytes when ``image`` is not a file, whose indexed copies
+        ``exclude_self`` leaves out. Features given get no second pass (it needs the pixels).
+        The result is the hits, best first, with the query-side features each was verified with."""
+        config = replace(config or QueryConfig(), **settings).validate()
+        top_k = self.config.top_k if config.keypoints is None else config.keypoints
+        if config.exclude_self:
+            exclude = set(exclude) | removal.identical_to_query(self._store, image, itself)
+        request = QueryRequest(config.k, config.rerank, config.expand, frozenset(exclude), top_k)
+        self._search.check_ready(self.directory, writing=self._lock is not None)
+        start = time.perf_counter()
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
-        refine_from = pixels if refine and mask is None else None
-        return self._search.run(self.extract(pixels, mask, request.top_k), request, name, refine_from)
-
-    def query_features(
-        self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST, expand: bool = False,
-        exclude: Collection[int] = (), refine_from: np.ndarray | None = None, keypoints: int | None = None,
-    ) -> list[Hit]:
-        """The query path after extraction, as ``query`` (``refine_from``: the pixels of a
-        whole-photo query, for its second pass); ``name`` prefixes the no-features error."""
-        return self._search.run(features, self._request(k, rerank, expand, exclude, keypoints), name, refine_from).hits
-
-    def query_image_features(
-        self, image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None = None, keypoints: int | None = None,
-    ) -> Features:
-        """The features ``query`` extracts from a query image (its mask as ``query`` finds it)."""
-        return self.extract(*query_input(image, mask), self.query_keypoints(keypoints))
-
-    def query_keypoints(self, keypoints: int | None = None) -> int:
-        """Keypoints extracted from a query: ``keypoints``, else the index's ``top_k`` (twice
-        as many measured no better on whole photos, and made chance matches confident)."""
-        return self.config.top_k if keypoints is None else keypoints
+        if isinstance(image, Features):
+            features, refine_from = image, None
+        else:
+            pixels, mask = query_input(image, mask)
+            features, refine_from = self.extract(pixels, mask, top_k), (pixels if config.refine and mask is None else None)
+        extracted = time.perf_counter()
+        result = self._search.run(features, request, name, refine_from)
+        if config.confident_only:
+            result = replace(result, hits=[h for h in result.hits if h.confident])
+        return replace(result, extract_seconds=extracted - start, search_seconds=time.perf_counter() - extracted)
 
     def identical(self, image: str | os.PathLike | bytes) -> set[int]:
         """The ids of the indexed images that are ``image`` itself (``removal.identical_ids``)."""
-        return removal.identical_ids(self.store, image)
+        return removal.identical_ids(self._store, image)
 
     def stored(self, image_id: int) -> tuple[Path, Features]:
         """An indexed image's file and the features stored for it."""
-        row = self.store.images_by_id([image_id]).get(image_id)
+        row = self._store.images_by_id([image_id]).get(image_id)
         if row is None:
             raise RetrievalError(f"{self.directory}: no image with id {image_id}")
-        return Path(row["root"], row["path"]), self.features.of_row(row)
+        return Path(row["root"], row["path"]), self._features.of_row(row)
+
+    def image(self, image_id: int) -> ImageRow | None:  # None: no such image
+        return self._store.images_by_id([image_id]).get(image_id)
+
+    def image_at(self, root: str | os.PathLike, key: str) -> ImageRow | None:  # the row of ``key`` under ``root``
+        return self._store.image(str(root), key)
+
+    def page(self, after: int, limit: int, label: str | None = None, containing: str | None = None) -> tuple[list[ImageRow], int]:
+        """Rows by id after ``after`` and how many match in all (``Store.page_images``)."""
+        return self._store.page_images(after, limit, label, containing)
+
+    def roots(self, most: int) -> list[str]:  # up to ``most`` of the folders images are indexed under
+        return self._store.roots(most)
+
+    def generation(self) -> int:  # increased by every committed change
+        return self._store.generation()
+
+    def built_with(self) -> str:  # the identity of the feature method the index was built with
+        return built_with(self._store)
+
+    def check(self, repair: bool = False) -> list[Finding]:
+        """Verify the index, and with ``repair`` (opened for writing) rebuild what is derived (``check``)."""
+        return check_index(self, self.parts(), repair)
+
+    def parts(self) -> IndexParts:
+        """The index's parts, for code that keeps their invariants itself: ``check``'s repairs
+        and the scale benchmark's bulk loading (the layout test allows no other caller)."""
+        return IndexParts(self._store, self._features, self._first_stage, self._linker)
 
     # describing --------------------------------------------------------------------------
     def summary(self) -> dict:
         """What is in the index, for ``dalf-retrieve info`` (``describe.summary``)."""
-        return describe.summary(self.directory, self.store, self.quantiser, self.features.stored_bytes())
+        return describe.summary(self.directory, self._store, self.quantiser, self._features.stored_bytes())
 
     def images(self) -> Iterator[IndexedImage]:
         """Every indexed image, by id, read page by page (memory does not grow with the index)."""
-        for r in self.store.iter_images():
+        for r in self._store.iter_images():
             yield IndexedImage(r["id"], r["path"], row_file(r), row_label(r), r["n_keypoints"], r["width"], r["height"], r["indexed_at"])
 
     def close(self) -> None:
-        self.store.close()
-        self.features.close()
+        self._store.close()
+        self._features.close()
         if self._lock is not None:
             self._lock.close()
             self._lock = None
@@ -287,14 +298,3 @@ class RetrievalEngine:
     def _writable(self) -> None:
         if self.read_only:
             raise RetrievalError(f"{self.directory}: opened read-only")
-
-    def _request(self, k: int, rerank: int, expand: bool, exclude: Collection[int], keypoints: int | None) -> QueryRequest:
-        """A query's request, refused before any work when it cannot be answered; other
-        writers' changes picked up."""
-        request = QueryRequest.checked(k, rerank, expand, exclude, self.query_keypoints(keypoints))
-        self.first_stage.refresh()
-        if self.quantiser is None and self._lock is None and writer_active(self.directory):  # another engine is writing
-            raise VocabularyError(f"{self.directory}: the index is being built (its first images are being indexed); try again when that has finished")
-        if self.quantiser is None:
-            raise VocabularyError(f"{self.directory}: the index has no vocabulary yet; indexing its folder again finishes it", remedy="index")
-        return request

@@ -56,6 +56,16 @@ def identical_ids(store: Store, image: str | os.PathLike | bytes) -> set[int]:
         return ids
 
 
+def identical_to_query(store: Store, image: object, itself: str | os.PathLike | bytes | None) -> set[int]:
+    """What a query's ``exclude_self`` leaves out: the indexed copies of its own file, given
+    as ``itself`` (a path or bytes), else as ``image`` when that is a file's path."""
+    if itself is None and isinstance(image, (str, os.PathLike)):
+        itself = image
+    if itself is None:
+        raise RetrievalError("exclude_self needs the query's file or its bytes, not only its pixels")
+    return identical_ids(store, itself)
+
+
 def removals_named(store: Store, name: str | os.PathLike) -> list[RemovalRow]:
     """The recorded removals that ``name`` (a file path or a key) names."""
     return named(name, lambda root, key: store.exclusions(root, key), lambda key: store.exclusions(path=key))

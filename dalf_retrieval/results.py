@@ -78,3 +78,24 @@ class Hit:
     absolute_path: str = ""  # the indexed file: its collection root joined with ``path``
     significance: float | None = None  # -log10 of the verified count's chance level (``rerank.confidence``)
     confident: bool | None = None  # beyond what unrelated images reach (None: not re-ranked)
+    shard: str | None = None  # a collection's hit: its shard's index directory (``id`` is unique within it)
+
+    def as_json(self) -> dict:
+        """The hit as every interface shows it (the CLI's ``--json``, the HTTP API)."""
+        out = {"rank": self.rank, "id": self.id, "score": round(self.score, 6), "verified": self.verified,
+               "significance": self.significance, "confident": self.confident,
+               "path": self.path, "absolute_path": self.absolute_path, "label": self.label}
+        if self.shard is not None:
+            out["shard"] = self.shard
+        return out
+
+
+@dataclass(frozen=True)
+class ShardStatus:
+    """How a shard of a collection fared on one query: whether it answered, and if not, why."""
+
+    directory: str
+    node: str | None  # the address of the Ray node its actor runs on (None: it never started)
+    answered: bool
+    error: str | None = None
+    seconds: float | None = None  # its search time (both passes of a whole photo)

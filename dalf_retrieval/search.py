@@ -9,8 +9,8 @@ matching found for each, which ``explain.explain_hits`` draws without matching a
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Collection
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -19,7 +19,8 @@ import numpy as np
 from dalf_model import Features
 from dalf_model.image_io import load_image
 
-from .errors import NoFeaturesError, RetrievalError
+from .errors import NoFeaturesError, VocabularyError
+from .index.directory import writer_active
 from .index.first_stage import FirstStage
 from .index.rows import ImageRow
 from .index.store import Store
@@ -28,7 +29,7 @@ from .rerank import expansion
 from .rerank import links as view_links
 from .rerank import region as object_region
 from .rerank import rerank as shortlist_rerank
-from .results import Hit
+from .results import Hit, ShardStatus
 from .scan import mask_for, row_file, row_label
 from .threads import map_candidates
 
@@ -37,26 +38,14 @@ Extract = Callable[[np.ndarray, object, int], Features]  # (pixels, mask, top_k)
 
 @dataclass(frozen=True)
 class QueryRequest:
-    """What a query asks for, checked by the engine before any work."""
+    """A checked ``QueryConfig`` as the search runs it: the ids left out and the keypoints
+    resolved against the index."""
 
     k: int
     rerank: int
     expand: bool
     exclude: frozenset[int]
     top_k: int  # keypoints the query's extractions keep (the second pass's too)
-
-    @classmethod
-    def checked(cls, k: int, rerank: int, expand: bool, exclude: Collection[int], top_k: int) -> QueryRequest:
-        """A request, refused with the setting to change when it cannot be answered."""
-        if k <= 0:
-            raise RetrievalError(f"k must be positive, got {k}")
-        if rerank < 0:
-            raise RetrievalError(f"rerank must be >= 0, got {rerank}")
-        if expand and rerank == 0:
-            raise RetrievalError("query expansion uses verified results: it needs re-ranking (rerank > 0)")
-        if top_k < 1:
-            raise RetrievalError(f"a query needs at least one keypoint, got {top_k}")
-        return cls(k, rerank, expand, frozenset(exclude), top_k)
 
 
 @dataclass(frozen=True)
@@ -70,22 +59,53 @@ class Ranking:
     rows: dict[int, ImageRow]
 
 
-@dataclass(frozen=True)
-class QueryResult:
-    """A query's hits and, per re-ranked hit, its verified correspondences: (query point,
-    stored keypoint row) pairs, as ``matches_of`` gives them."""
+@dataclass(frozen=True, eq=False)
+class QueryResult(Sequence[Hit]):
+    """A query's answer, whichever interface asked: the hits best first (the result is that
+    sequence) and, per re-ranked hit, the verified correspondences and the query-side
+    features of the pass that found them (a whole photo's second pass extracts again), so
+    that every view of a hit (``--explain``, the page's match view) shows what ranked it. A
+    collection's answer has no evidence (its shards keep it) and says how each shard fared."""
 
     hits: list[Hit]
     features: Features  # the query's first extraction
-    evidence: dict[int, Evidence]
-    query_side: dict[int, Features]
+    evidence: dict[int, Evidence] = field(default_factory=dict)
+    query_side: dict[int, Features] = field(default_factory=dict)
+    extract_seconds: float = 0.0
+    search_seconds: float = 0.0
+    shards: list[ShardStatus] | None = None  # a collection's: each shard's status
 
-    def matches_of(self, hit: Hit, stored: Features) -> tuple[np.ndarray, np.ndarray]:
-        """K x 2 pixel (x, y) of the verified matches in the query and in the hit (whose
-        stored features are ``stored``); verified now for a hit that was not re-ranked."""
-        seen, side = self.evidence.get(hit.id), self.query_side.get(hit.id, self.features)
+    def __getitem__(self, index):  # type: ignore[override]
+        return self.hits[index]
+
+    def __len__(self) -> int:
+        return len(self.hits)
+
+    @property
+    def confident(self) -> bool:
+        """Whether any hit is confident."""
+        return any(h.confident for h in self.hits)
+
+    @property
+    def missing(self) -> list[ShardStatus]:
+        """The shards of a collection that did not answer: their hits are not in ``hits``."""
+        return [s for s in self.shards or [] if not s.answered]
+
+    def matches_for(self, image_id: int, stored: Features) -> tuple[np.ndarray, np.ndarray]:
+        """K x 2 pixel (x, y) of the verified matches in the query and in the indexed image
+        ``image_id`` (whose stored features are ``stored``): those its pass verified, or,
+        for an image this query did not re-rank, verified now with the first extraction."""
+        seen, side = self.evidence.get(image_id), self.query_side.get(image_id, self.features)
         pairs = (seen if seen is not None else match_evidence(self.features, stored)).pairs
         return side.keypoints[pairs[:, 0]], stored.keypoints[pairs[:, 1]]
+
+    def best_points(self) -> np.ndarray | None:
+        """The query points of the first hit's verified matches when it is confident (where a
+        collection places a whole photo's second pass), else None."""
+        if not self.hits or not self.hits[0].confident:
+            return None
+        first = self.hits[0].id
+        return self.query_side.get(first, self.features).keypoints[self.evidence[first].pairs[:, 0]]
 
 
 def query_input(
@@ -106,6 +126,15 @@ class Search:
     ):
         self.store, self.first_stage, self.load, self.extract = store, first_stage, load, extract
         self.links, self.max_side, self.method = links, max_side, method
+
+    def check_ready(self, directory: Path, writing: bool) -> None:
+        """Other writers' changes picked up; refused before any work when the index cannot
+        answer (``writing``: this process holds the writer lock)."""
+        self.first_stage.refresh()
+        if self.first_stage.quantiser is None and not writing and writer_active(directory):  # another engine is writing
+            raise VocabularyError(f"{directory}: the index is being built (its first images are being indexed); try again when that has finished")
+        if self.first_stage.quantiser is None:
+            raise VocabularyError(f"{directory}: the index has no vocabulary yet; indexing its folder again finishes it", remedy="index")
 
     def run(self, features: Features, request: QueryRequest, name: str = "", refine_from: np.ndarray | None = None) -> QueryResult:
         """First stage, re-ranking (and expansion, links), the second pass of a whole photo

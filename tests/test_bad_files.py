@@ -64,7 +64,7 @@ def test_every_bad_file_ends_indexed_or_skipped_with_a_reason(corpus, extractor,
     assert "decompression bomb" in skipped["bad/bomb.png"]
     assert "mask" in skipped["bad/wrong_mask.png"] and "10 x 10" in skipped["bad/wrong_mask.png"]
     assert len(skipped) == 7 and len(report.added) == len(good) + 3  # the link loop added nothing twice, nor hung
-    assert {r["path"] for r in engine.store.skipped()} == set(skipped)
+    assert {r["path"] for r in engine.parts().store.skipped()} == set(skipped)
     hits = engine.query(corpus / "good" / "flower_0" / "view0.png", k=3)
     assert hits[0].path == "good/flower_0/view0.png"
     engine.close()

@@ -9,7 +9,6 @@ import cv2
 import pytest
 from typer.testing import CliRunner
 
-from dalf_retrieval.check import check_index
 from dalf_retrieval.cli import app
 from dalf_retrieval.index.directory import FEATURES_DB
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
@@ -73,7 +72,7 @@ def test_links_cut_short_are_found_and_made(built):
 def test_damage_is_found_and_repaired(built):
     root, directory = built
     engine = RetrievalEngine.open(directory)
-    rows = {r["path"]: r for r in engine.store.images()}
+    rows = {r["path"]: r for r in engine.parts().store.images()}
     engine.close()
     lost, garbled, changed = rows["flower_0/view0.png"], rows["flower_0/view1.png"], rows["china_0/view0.png"]
     change_features(directory, "delete from features where sha256 in (?, ?)", lost["sha256"], changed["sha256"])
@@ -108,7 +107,7 @@ def test_damage_is_found_and_repaired(built):
     code, findings = status(directory)
     assert code == 0 and all(f["ok"] for f in findings.values())
     engine = RetrievalEngine.open(directory)
-    assert len(engine.store.images()) == 7
+    assert len(engine.parts().store.images()) == 7
     assert engine.query(root / "flower_0" / "view0.png", k=1)[0].path == "flower_0/view0.png"
     engine.close()
 
@@ -124,7 +123,7 @@ def test_a_vocabulary_deleted_behind_the_index_is_retrained(built):
     code, findings = status(directory, "--repair")
     assert code == 0 and findings["vocabulary"]["repaired"][0].startswith("retrained from the stored features")
     engine = RetrievalEngine.open(directory)
-    assert all(f.ok for f in check_index(engine))
+    assert all(f.ok for f in engine.check())
     engine.close()
 
 
@@ -145,7 +144,7 @@ def test_a_damaged_vocabulary_does_not_hide_a_missing_vector_checkpoint(built):
 def test_a_deleted_feature_file_and_stale_vectors_are_both_named(built):
     _, directory = built
     engine = RetrievalEngine.open(directory)
-    row = engine.store.images()[0]
+    row = engine.parts().store.images()[0]
     engine.close()
     change_features(directory, "delete from features where sha256 = ?", row["sha256"])
     db = sqlite3.connect(directory / "index.sqlite")

@@ -113,14 +113,14 @@ def contents(directory: Path) -> dict:
     """What an index holds: rows (in id order), histograms, vocabulary, stored features."""
     engine = RetrievalEngine.open(directory)
     try:
-        rows = engine.store.images()
+        rows = engine.parts().store.images()
         return {
             "rows": [(r["id"], r["path"], r["label"], r["sha256"], r["width"], r["height"], r["mask_path"]) for r in rows],
             "n_keypoints": np.array([r["n_keypoints"] for r in rows]),
-            "words": engine.store.histograms_of([r["id"] for r in rows], engine.quantiser.size),  # (ids, counts)
+            "words": engine.parts().store.histograms_of([r["id"] for r in rows], engine.quantiser.size),  # (ids, counts)
             "vocabulary": engine.quantiser.centroids,
             "features": [engine.stored(r["id"])[1] for r in rows],
-            "skipped": engine.store.skipped(),
+            "skipped": engine.parts().store.skipped(),
         }
     finally:
         engine.close()
@@ -233,7 +233,7 @@ def test_a_killed_worker_loses_and_duplicates_nothing(ray_module, collection, pl
 
     engine = RetrievalEngine.create(tmp_path / "idx", CONFIG)
     report = index_folder_on_ray(engine, collection, workers=WORKERS, progress=kill_one_worker)
-    keys = [r["path"] for r in engine.store.images()]
+    keys = [r["path"] for r in engine.parts().store.images()]
     engine.close()
     assert killed and killed[0] not in survivors and len(survivors) == WORKERS  # Ray restarted it
     assert len(keys) == len(set(keys)) == 200 and sorted(report.added) == sorted(keys)
@@ -256,10 +256,10 @@ def test_a_worker_dead_for_good_stops_the_run_and_the_next_run_resumes(ray_modul
     with pytest.MonkeyPatch.context() as patch, pytest.raises(RetrievalError, match="died once more after 0 restarts"):
         patch.setattr(extraction, "MAX_RESTARTS", 0)
         index_folder_on_ray(engine, db, workers=WORKERS, progress=kill_every_worker)
-    committed = len(engine.store.images())
+    committed = len(engine.parts().store.images())
     assert 0 < committed < 40
     report = index_folder_on_ray(engine, db, workers=WORKERS)
-    keys = [r["path"] for r in engine.store.images()]
+    keys = [r["path"] for r in engine.parts().store.images()]
     engine.close()
     assert len(report.unchanged) == committed and len(report.added) == 40 - committed
     assert len(keys) == len(set(keys)) == 40
@@ -293,12 +293,12 @@ def test_failed_images_are_skipped_as_without_ray_and_a_rerun_resumes(ray_module
     assert sorted(report.added) == sorted(expected.added) == ["view00.png", "view01.png", "view02.png"]
     assert report.skipped == expected.skipped and set(report.skipped) == {"z_copy.png", "zero.png", "text.jpg", "one_pixel.png", "wrong_mask.png"}
     assert report.skipped["z_copy.png"] == "duplicate of view00.png"
-    assert {r["path"]: r["reason"] for r in engine.store.skipped()} == report.skipped
+    assert {r["path"]: r["reason"] for r in engine.parts().store.skipped()} == report.skipped
     again = index_folder_on_ray(engine, corpus, workers=1)
     assert again.added == [] and sorted(again.unchanged) == sorted(expected.added) and again.skipped == expected.skipped
     (corpus / "view02.png").unlink()
     pruned = index_folder_on_ray(engine, corpus, workers=1)
-    assert pruned.removed == ["view02.png"] and [r["path"] for r in engine.store.images()] == ["view00.png", "view01.png"]
+    assert pruned.removed == ["view02.png"] and [r["path"] for r in engine.parts().store.images()] == ["view00.png", "view01.png"]
     engine.close()
 
 

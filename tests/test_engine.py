@@ -73,9 +73,9 @@ def test_lost_vector_checkpoint_is_rebuilt(engine, collection):
         checkpoint.unlink()
     reader = RetrievalEngine.open(engine.directory, feature_method=engine.method)
     assert len(reader.query(collection / "china_0" / "view1.png", k=100)) == 18
-    engine.first_stage.forget_vectors()
+    engine.parts().first_stage.forget_vectors()
     engine.index_folder(collection)
-    assert engine.first_stage.checkpoint_current() and len(list(engine.directory.glob("vectors-*"))) == 2
+    assert engine.parts().first_stage.checkpoint_current() and len(list(engine.directory.glob("vectors-*"))) == 2
 
 
 def test_public_names():
@@ -110,7 +110,7 @@ def test_k_larger_than_index(engine):
 
 
 def _any_image(engine):
-    row = engine.store.images()[0]
+    row = engine.parts().store.images()[0]
     return f"{row['root']}/{row['path']}"
 
 
@@ -156,7 +156,7 @@ def test_images_are_committed_in_batches(engine, collection, tmp_path, monkeypat
     assert report.added == [f"shifted/{n}.png" for n in range(5)]
     assert report.skipped == {"shifted/0b.png": "duplicate of shifted/0.png"}
     assert [len(b) for b in batches] == [2, 2, 1]  # one features transaction a batch
-    rows = {r["path"]: r for r in engine.store.images()}
+    rows = {r["path"]: r for r in engine.parts().store.images()}
     assert [rows[f"shifted/{n}.png"]["sha256"] for n in range(5)] == [sha for b in batches for sha in b]
     assert engine.query(extra / "3.png", k=1)[0].path == "shifted/3.png"
 
@@ -192,7 +192,7 @@ def test_incremental_add_and_change(engine, collection, tmp_path):
     cv2.imwrite(str(extra / "a.png"), cv2.flip(image, 1))
     report = engine.add([extra / "a.png"], root=tmp_path / "extra")
     assert report.added == ["flower_9/a.png"]
-    before = {r["path"]: r["id"] for r in engine.store.images()}
+    before = {r["path"]: r["id"] for r in engine.parts().store.images()}
     again = engine.index_folder(collection)
     assert again.added == [] and len(again.unchanged) == 18
     assert engine.query(extra / "a.png", k=1)[0].path == "flower_9/a.png"
@@ -203,7 +203,7 @@ def test_incremental_add_and_change(engine, collection, tmp_path):
         cv2.imwrite(str(changed), cv2.GaussianBlur(cv2.imread(str(changed)), (3, 3), 0))
         report = engine.index_folder(collection)
         assert report.added == ["china_2/view2.png"]
-        after = {r["path"]: r["id"] for r in engine.store.images()}
+        after = {r["path"]: r["id"] for r in engine.parts().store.images()}
         assert after["china_2/view2.png"] != before["china_2/view2.png"]
         assert {k: v for k, v in after.items() if k != "china_2/view2.png"} == {
             k: v for k, v in before.items() if k != "china_2/view2.png"
@@ -213,13 +213,13 @@ def test_incremental_add_and_change(engine, collection, tmp_path):
 
 
 def test_remove_keeps_ids_and_idf(engine):
-    before = {r["path"]: r["id"] for r in engine.store.images()}
+    before = {r["path"]: r["id"] for r in engine.parts().store.images()}
     removed = engine.remove(["china_0/view0.png", "flower_1/view2.png"])
     assert sorted(removed) == ["china_0/view0.png", "flower_1/view2.png"]
-    after = {r["path"]: r["id"] for r in engine.store.images()}
+    after = {r["path"]: r["id"] for r in engine.parts().store.images()}
     assert after == {k: v for k, v in before.items() if k not in removed}
-    vectors = engine.first_stage.vectors()
-    ids, counts = engine.store.histograms_of(list(after.values()), 40)
+    vectors = engine.parts().first_stage.vectors()
+    ids, counts = engine.parts().store.histograms_of(list(after.values()), 40)
     np.testing.assert_allclose(vectors.idf, inverse_document_frequency(counts))  # 2 of 18: past the 10% refresh
     assert len(vectors.index) == 16 and set(ids.tolist()) == set(after.values())
     reopened = RetrievalEngine.open(engine.directory, feature_method=engine.method)
@@ -234,13 +234,13 @@ def test_rebuild_vocabulary_needs_no_extraction(engine, collection):
         def extract(self, *args, **kwargs):
             raise AssertionError("rebuild_vocabulary must not re-extract")
 
-    old_file = engine.store.info()["vocabulary_file"]
+    old_file = engine.parts().store.info()["vocabulary_file"]
     old = np.load(engine.directory / old_file)
-    engine.first_stage.config = replace(engine.first_stage.config, seed=1)
+    engine.parts().first_stage.config = replace(engine.parts().first_stage.config, seed=1)
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(engine_module, "bounded_features", NoExtraction().extract)  # the engine's one way to extract
         engine.rebuild_vocabulary()
-    new_file = engine.store.info()["vocabulary_file"]
+    new_file = engine.parts().store.info()["vocabulary_file"]
     assert new_file != old_file and not (engine.directory / old_file).exists()
     assert not np.allclose(np.load(engine.directory / new_file), old)
     assert engine.query(collection / "china_1" / "view1.png", k=1)[0].path == "china_1/view1.png"
@@ -254,11 +254,11 @@ def test_zero_keypoint_image_and_featureless_query(engine, tmp_path):
     cv2.imwrite(str(flat / "gray.mask.png"), mask)
     report = engine.add([flat / "gray.png"], root=tmp_path / "flat")
     assert report.added == ["blank/gray.png"]
-    row = engine.store.image(str((tmp_path / "flat").resolve()), "blank/gray.png")
+    row = engine.parts().store.image(str((tmp_path / "flat").resolve()), "blank/gray.png")
     assert row["n_keypoints"] == 0 and row["mask_path"] == "blank/gray.mask.png"
     assert not decode_words(row["words"], engine.quantiser.size).any()
-    index = engine.first_stage.vectors().index
-    vectors = np.stack([index.index.reconstruct(r["id"]) for r in engine.store.images()])
+    index = engine.parts().first_stage.vectors().index
+    vectors = np.stack([index.index.reconstruct(r["id"]) for r in engine.parts().store.images()])
     assert np.isfinite(vectors).all() and not index.index.reconstruct(row["id"]).any()
     with pytest.raises(NoFeaturesError, match="gray.png: no DALF keypoints"):
         engine.query(flat / "gray.png", mask=flat / "gray.mask.png")
@@ -285,7 +285,7 @@ def test_unreadable_files_are_skipped_and_recorded(engine, tmp_path):
     report = engine.add(sorted(folder.iterdir()), root=tmp_path / "bad")
     assert report.skipped["x/broken.jpg"] == "not a readable image"
     assert "too small" in report.skipped["x/tiny.png"]
-    assert {r["path"] for r in engine.store.skipped()} == {"x/broken.jpg", "x/tiny.png"}
+    assert {r["path"] for r in engine.parts().store.skipped()} == {"x/broken.jpg", "x/tiny.png"}
 
 
 def test_vocabulary_grows_with_the_collection(extractor, collection, tmp_path):
@@ -294,11 +294,11 @@ def test_vocabulary_grows_with_the_collection(extractor, collection, tmp_path):
         engine.query(collection / "china_0" / "view0.png")
     engine.add([collection / "china_0" / "view0.png"], root=collection)
     first = engine.quantiser.size
-    assert first == engine.first_stage.vocabulary_size() == engine.store.images()[0]["n_keypoints"] // SAMPLES_PER_WORD
+    assert first == engine.parts().first_stage.vocabulary_size() == engine.parts().store.images()[0]["n_keypoints"] // SAMPLES_PER_WORD
     for path in sorted(collection.rglob("view*.png"))[1:]:
         before = engine.quantiser.size
         engine.add([path], root=collection)
-        supported = engine.first_stage.vocabulary_size()  # retrained once twice as large or full: O(log) retrains
+        supported = engine.parts().first_stage.vocabulary_size()  # retrained once twice as large or full: O(log) retrains
         grown = supported >= VOCABULARY_GROWTH * before or supported == 200
         assert engine.quantiser.size == (supported if grown else before)
     assert engine.quantiser.size == 200  # the collection supports the full size
@@ -322,7 +322,7 @@ def test_sparse_histograms_and_format_1_rows():
 def test_format_1_index_reads_and_is_upgraded_on_write(engine, extractor, collection):
     query = collection / "flower_0" / "view1.png"
     expected = [(h.path, h.verified) for h in engine.query(query, k=5)]
-    rows, size, directory = engine.store.images(), engine.quantiser.size, engine.directory
+    rows, size, directory = engine.parts().store.images(), engine.quantiser.size, engine.directory
     engine.close()
     files = to_legacy_layout(directory, np.float32)  # format 1 stored float32 descriptors, one file per image
     db = sqlite3.connect(directory / "index.sqlite")
@@ -333,13 +333,13 @@ def test_format_1_index_reads_and_is_upgraded_on_write(engine, extractor, collec
     db.close()
     reader = RetrievalEngine.open(directory, feature_method=extractor)
     assert [(h.path, h.verified) for h in reader.query(query, k=5)] == expected
-    assert reader.features.descriptors(rows[0]["sha256"]).dtype == np.float32
+    assert reader.parts().features.descriptors(rows[0]["sha256"]).dtype == np.float32
     reader.close()
     writer = RetrievalEngine.open(directory, feature_method=extractor, read_only=False)
-    assert writer.store.info()["format_version"] == "3"
+    assert writer.parts().store.info()["format_version"] == "3"
     writer.remove([collection / "flower_0" / "view0.png"])
     removed = next(r["sha256"] for r in rows if r["path"] == "flower_0/view0.png")
-    assert not writer.features.legacy_path(removed).exists() and len([f for f in files if f.exists()]) == len(rows) - 1
+    assert not writer.parts().features.legacy_path(removed).exists() and len([f for f in files if f.exists()]) == len(rows) - 1
     remaining = [h.path for h in writer.query(query, k=4)]
     assert "flower_0/view0.png" not in remaining and remaining[0] == "flower_0/view1.png"
     writer.close()
@@ -411,7 +411,7 @@ def test_mask_margin_keeps_keypoints_off_the_mask_border(extractor, collection, 
     for margin in (0, 20):
         engine = RetrievalEngine.create(tmp_path / f"idx{margin}", replace(CONFIG, vocab_size=5, sample=50, mask_margin=margin), extractor)
         engine.index_folder(tmp_path / "masked")
-        counts[margin] = engine.store.images()[0]["n_keypoints"]
+        counts[margin] = engine.parts().store.images()[0]["n_keypoints"]
         engine.close()
     inner = np.zeros_like(mask)
     inner[60:130, 80:180] = 255
@@ -492,7 +492,7 @@ def test_an_index_from_before_methods_opens_as_dalf(built, extractor, collection
 
 
 def test_precomputed_features_give_the_same_index(built, extractor, collection, tmp_path):
-    """add_features / query_features (the benchmark's way in) against index_folder / query."""
+    """add_features / query of features (the benchmark's way in) against index_folder / query of a file."""
     from dalf_model.image_io import load_image
     from dalf_retrieval.scan import scan_images
 
@@ -506,9 +506,9 @@ def test_precomputed_features_give_the_same_index(built, extractor, collection, 
     assert len(report.added) == len(entries) == reference.summary()["images"]
     query = entries[3]
     expected = [(h.path, round(h.score, 5)) for h in reference.query(query.path, k=5, refine=False)]
-    assert [(h.path, round(h.score, 5)) for h in engine.query_features(features[query.key], k=5)] == expected
-    with pytest.raises(NoFeaturesError, match="q.png: no DALF keypoints"):
-        engine.query_features(features[query.key].empty(features[query.key].image_size), k=5, name="q.png: ")
+    assert [(h.path, round(h.score, 5)) for h in engine.query(features[query.key], k=5)] == expected
+    with pytest.raises(NoFeaturesError, match="no DALF keypoints"):
+        engine.query(features[query.key].empty(features[query.key].image_size), k=5)
 
 
 # files removed on purpose, exclusion patterns, exclude-self, listing, labels, typed summary ---------------------------
@@ -534,7 +534,7 @@ def test_a_removed_file_stays_out_until_asked_for(small):
     assert engine.removed()[1].absolute_path == str(root.resolve() / "loose.png") and engine.removed()[1].removed_at
     again = engine.index_folder(root)
     assert again.added == [] and again.excluded == ["china_0/view1.png", "loose.png"] and len(again.unchanged) == 7
-    assert "loose.png" not in {r["path"] for r in engine.store.images()}
+    assert "loose.png" not in {r["path"] for r in engine.parts().store.images()}
     restored = engine.restore(["loose.png"])  # by key, or by path as below
     assert restored.added == ["loose.png"] and [r.path for r in engine.removed()] == ["china_0/view1.png"]
     with pytest.raises(RetrievalError, match="not removed from the index: loose.png"):
@@ -637,7 +637,7 @@ def test_listing_reads_page_by_page(small, monkeypatch):
         return rows_where(table, *args, **kwargs)
 
     monkeypatch.setattr(sqlite_utils.db.Table, "rows_where", counted)
-    listed = list(engine.store.iter_images(chunk=4))
+    listed = list(engine.parts().store.iter_images(chunk=4))
     assert [r["id"] for r in listed] == list(range(1, 10)) and pages == [4, 4, 4] and "words" not in listed[0]
     images = list(engine.images())
     loose = next(i for i in images if i.path == "loose.png")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import cv2
 import pytest
 
-from dalf_retrieval.check import check_index
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import IncompatibleIndexError, RetrievalError
 from dalf_retrieval.samples import make_sample_collection
@@ -39,7 +38,7 @@ def test_index_query_update_remove_and_restore(indexed):
     assert engine.index_folder(root).excluded == ["china_0/view1.png"]  # a removal sticks
     assert engine.restore([query]).added == ["china_0/view1.png"]
     assert engine.query(query, k=1)[0].path == "china_0/view1.png"
-    assert all(f.ok for f in check_index(engine))
+    assert all(f.ok for f in engine.check())
 
 
 def test_a_reader_needs_the_method_the_index_was_built_with(indexed):

@@ -99,7 +99,7 @@ def test_a_creation_cut_short_is_detected_and_redone(tmp_path, collection):
     engine = RetrievalEngine.open_or_create(directory, method="sift", vocab_size=10, sample=1000)
     assert not (directory / CREATING_FILE).exists() and index_state(directory) == "ready"
     engine.index_folder(collection)
-    assert len(engine.store.images()) == 8
+    assert len(engine.parts().store.images()) == 8
     engine.close()
 
 
@@ -201,7 +201,7 @@ def test_a_full_disk_mid_update_keeps_what_was_committed(built, collection, tmp_
         return save_many(self, items)
 
     engine = RetrievalEngine.open(built, read_only=False)
-    before = len(engine.store.images())
+    before = len(engine.parts().store.images())
     monkeypatch.setattr(ingest, "COMMIT_IMAGES", 1)  # one commit an image: the count below is exact
     monkeypatch.setattr(FeatureStore, "save_many", fills_up)
     with pytest.raises(RetrievalError, match="the disk is full; the 2 images indexed before are kept"):
@@ -209,13 +209,13 @@ def test_a_full_disk_mid_update_keeps_what_was_committed(built, collection, tmp_
     engine.close()
     monkeypatch.setattr(FeatureStore, "save_many", save_many)
     reader = RetrievalEngine.open(built)
-    assert len(reader.store.images()) == before + 2
+    assert len(reader.parts().store.images()) == before + 2
     assert reader.query(collection / "flower_0" / "view0.png", k=1)[0].path == "flower_0/view0.png"
     reader.close()
     assert not list(built.rglob(".*.tmp*"))  # no half-written file left behind
     writer = RetrievalEngine.open(built, read_only=False)
     writer.index_folder(more, prune=False)  # room again: it goes on
-    rows = [(r["root"], r["path"]) for r in writer.store.images()]
+    rows = [(r["root"], r["path"]) for r in writer.parts().store.images()]
     assert len(rows) == len(set(rows)) == before + 12  # every new image once
     writer.close()
 

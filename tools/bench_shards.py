@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from dalf_model.extractor import resolve_precision
+from dalf_model.precisions import resolve_precision
 from dalf_model.image_io import load_image
 from dalf_retrieval.benchmark.dataset import load_dataset
 from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset
@@ -74,16 +74,16 @@ def main() -> None:
     times: dict[str, list[float]] = {name: [] for name in ("one", "collection", "one_after", "collection_after", "one_whole", "collection_whole")}
     with RetrievalEngine.open(directories["one"], feature_method=method) as one, collection:
         paths = [data.entries[k].path for k in data.queries]
-        one.search(paths[0]), collection.search(paths[0])  # warm
+        one.query(paths[0]), collection.query(paths[0])  # warm
         for path in paths:
-            times["one"].append(timed(lambda: one.search(path, k=20))[0])
-            times["collection"].append(timed(lambda: collection.search(path, k=20))[0])
-            query = one.query_image_features(path)
-            times["one_after"].append(timed(lambda: one.query_features(query, 20))[0])
-            times["collection_after"].append(timed(lambda: collection.search_features(query, 20))[0])
+            times["one"].append(timed(lambda: one.query(path, k=20))[0])
+            times["collection"].append(timed(lambda: collection.query(path, k=20))[0])
+            query = one.query(path).features
+            times["one_after"].append(timed(lambda: one.query(query))[0])
+            times["collection_after"].append(timed(lambda: collection.query(query))[0])
             pixels = load_image(path)
-            times["one_whole"].append(timed(lambda: one.search(pixels, k=20))[0])
-            times["collection_whole"].append(timed(lambda: collection.search(pixels, k=20))[0])
+            times["one_whole"].append(timed(lambda: one.query(pixels, k=20))[0])
+            times["collection_whole"].append(timed(lambda: collection.query(pixels, k=20))[0])
     for what, single, sharded in (("masked, extraction included", "one", "collection"), ("after extraction", "one_after", "collection_after"),
                                   ("whole photos (second pass), extraction included", "one_whole", "collection_whole")):
         a, b = statistics.median(times[single]) * 1000, statistics.median(times[sharded]) * 1000

@@ -80,13 +80,13 @@ def bench_defaults(
                 pixels = load_image(dataset.entries[key].path)
                 for name, engine in engines.items():
                     start = time.perf_counter()
-                    hits = engine.query(pixels, 20, refine=refine[name])
+                    hits = engine.query(pixels, refine=refine[name])
                     query_ms[name].append(1000 * (time.perf_counter() - start))
                     confident[name] += bool(hits and hits[0].confident)
                     done += 1
                     if progress:
                         progress(done, total, f"{name}: {key}")
-            links = {name: engine.store.link_count() for name, engine in engines.items()}
+            links = {name: engine.summary()["link_pairs"] for name, engine in engines.items()}
         finally:
             for engine in engines.values():
                 engine.close()

@@ -23,6 +23,7 @@ import numpy as np
 
 from dalf_model import Features
 from dalf_model.image_io import load_image
+from dalf_model.precisions import resolve_precision
 from dalf_model.weights import cache_dir
 
 from ..atomic import save_npz, write_atomically
@@ -143,7 +144,7 @@ def evaluate(
         try:
             engine.add_features([dataset.entries[k] for k in dataset.database], features, dataset.root)
             words = engine.quantiser.size if engine.quantiser else 0
-            stored_rows, stored_bytes = engine.features.stored_bytes()
+            stored_per_image = engine.summary()["stored_bytes_per_image"]
             if exact_vocabulary and words != config.vocab_size:  # the engine sizes it by the descriptors it has
                 available = sum(len(features[k]) for k in dataset.database)
                 raise RetrievalError(
@@ -157,7 +158,7 @@ def evaluate(
                 mask = entry.mask if query_masks else None
                 start, replayed = time.perf_counter(), replayed_seconds(method)
                 try:
-                    hits = engine.query(pixels, K_MAX, mask, rerank, expand, refine=refine, keypoints=query_keypoints)
+                    hits = engine.query(pixels, mask=mask, k=K_MAX, rerank=rerank, expand=expand, refine=refine, keypoints=query_keypoints)
                 except NoFeaturesError:
                     hits = []  # no features: no ranking
                 # an extraction shared with an earlier row counts as long as it took there
@@ -173,7 +174,7 @@ def evaluate(
     return EncodingResult(
         [round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings,
         round(mean_average_precision(hits, relevant), 4), query_ms, words, confidence_counts(dataset, rankings, confident),
-        stored_bytes // max(stored_rows, 1),
+        stored_per_image,
     )
 
 
@@ -309,7 +310,7 @@ def run_benchmark(
     sample = IndexConfig.sample if config.sample is None else config.sample
     if not method_names:
         raise RetrievalError("no methods given")
-    methods = [make_method(name, config.top_k, weights=weights) for name in method_names]  # fail early on a bad name
+    methods = [make_method(name, config.top_k, resolve_precision(config.precision), weights) for name in method_names]  # fail early on a bad name
     links = config.links if config.rerank else 0  # only re-ranking follows links
     results = []
     for method in methods:
@@ -333,9 +334,10 @@ def run_benchmark(
                     dataset, querying, features, index_config, config.rerank, exact_vocabulary, config.expand,
                     config.query_masks, config.refine, config.query_keypoints,
                 )
-            results.append(MethodResult(f"{method.name}, {stored}" if several else method.name, per_image, cached, rows))
+            label = method.name if method.precision == "float32" or method.engine_name != "dalf" else f"{method.name} {method.precision}"
+            results.append(MethodResult(f"{label}, {stored}" if several else label, per_image, cached, rows))
     settings = {
-        "vocab_size": vocab_size, "sample": sample, "top_k": config.top_k, "seed": config.seed,
+        "vocab_size": vocab_size, "sample": sample, "top_k": config.top_k, "precision": config.precision, "seed": config.seed,
         "mask_margin": config.mask_margin, "max_side": config.max_side, "border_margin": config.border_margin,
         "rerank": config.rerank, "expand": config.expand, "refine": config.refine,
         "query_keypoints": config.query_keypoints or config.top_k, "links": links, "stored_features": list(config.stored_features),

@@ -132,7 +132,7 @@ def _bulk_insert(engine: RetrievalEngine, collection: Collection, images: int, r
     for first in range(0, images, BULK_BATCH):
         numbers = np.arange(first, min(first + BULK_BATCH, images))
         counts = collection.histograms(numbers)
-        engine.store.add_images([
+        engine.parts().store.add_images([
             {"path": f"bulk/{n}.png", "root": str(root), "label": f"object_{n // VIEWS}", "width": 640, "height": 480,
              "n_keypoints": KEYPOINTS, "sha256": f"bulk-{n}", "indexed_at": now(), "words": encode_words(c), "linked": 1}
             for n, c in zip(numbers, counts)
@@ -142,10 +142,10 @@ def _bulk_insert(engine: RetrievalEngine, collection: Collection, images: int, r
 
 def _exact_top(engine: RetrievalEngine, queries: np.ndarray, k: int) -> list[set[int]]:
     """The exact top-k ids of each encoded query, by brute force over every histogram."""
-    vectors = engine.first_stage.vectors()
+    vectors = engine.parts().first_stage.vectors()
     best_scores = np.full((len(queries), 0), -np.inf, np.float32)
     best_ids = np.zeros((len(queries), 0), np.int64)
-    for ids, counts in engine.store.histograms(engine.quantiser.size, chunk=20_000):
+    for ids, counts in engine.parts().store.histograms(engine.quantiser.size, chunk=20_000):
         scores = queries @ encode(counts, engine.config.encoding, vectors.idf).T
         best_scores = np.concatenate([best_scores, scores], axis=1)
         best_ids = np.concatenate([best_ids, np.broadcast_to(ids, scores.shape)], axis=1)
@@ -167,7 +167,7 @@ def _reader_rss(index_dir: Path, query: Features, workdir: Path, rerank: int = 0
         "engine = RetrievalEngine.open(sys.argv[1])\n"
         "with np.load(sys.argv[2]) as q:\n"
         "    features = Features(q['keypoints'], q['scores'], q['descriptors'], (480, 640))\n"
-        f"engine.query_features(features, k={max(RECALL_AT, RERANK_K)}, rerank={rerank})\n"
+        f"engine.query(features, k={max(RECALL_AT, RERANK_K)}, rerank={rerank})\n"
         "print(next(l for l in open('/proc/self/status') if l.startswith('VmHWM')).split()[1])\n"
     )
     done = subprocess.run([sys.executable, "-c", script, str(index_dir), str(query_file)], check=True, capture_output=True, text=True)
@@ -188,7 +188,7 @@ def _index_one_image(index_dir: Path, folder: Path) -> float:
 def _bulk_rerank_data(engine: RetrievalEngine, data: RerankData, images: int, progress: Progress) -> None:
     """Re-ranking data for every bulk image, as a compact index stores it."""
     for first in range(0, images, BULK_BATCH):
-        engine.features.save_blobs(data.blobs(np.arange(first, min(first + BULK_BATCH, images))))
+        engine.parts().features.save_blobs(data.blobs(np.arange(first, min(first + BULK_BATCH, images))))
         progress(f"stored re-ranking data of {min(first + BULK_BATCH, images):,} of {images:,} images")
 
 
@@ -196,11 +196,11 @@ def _rerank_latency(engine: RetrievalEngine, data: RerankData, picks: np.ndarray
     """Milliseconds of each accurate-mode query (``query_features``: the first stage, the
     shortlist's data read and decoded, 100 candidates matched and verified)."""
     queries = [data.query(int(p), f) for p, f in zip(picks, first_stage)]
-    engine.query_features(queries[0], k=RERANK_K, rerank=RERANK_SHORTLIST)  # warm
+    engine.query(queries[0], k=RERANK_K, rerank=RERANK_SHORTLIST)  # warm
     times = []
     for features in queries:
         began = time.perf_counter()
-        engine.query_features(features, k=RERANK_K, rerank=RERANK_SHORTLIST)
+        engine.query(features, k=RERANK_K, rerank=RERANK_SHORTLIST)
         times.append(1000 * (time.perf_counter() - began))
     return times
 
@@ -221,18 +221,18 @@ def bench_scale(
         _bulk_insert(engine, collection, images, root, progress)
         data = None
         if rerank:
-            if engine.features.codec is None:
+            if engine.parts().features.codec is None:
                 raise RuntimeError("the index trained no codec for its stored features from the bootstrap images")
-            data = RerankData(engine.features.codec, centroids.shape[1], VIEWS, KEYPOINTS)
+            data = RerankData(engine.parts().features.codec, centroids.shape[1], VIEWS, KEYPOINTS)
             _bulk_rerank_data(engine, data, images, progress)
         progress("building the vectors")
         start = time.perf_counter()
-        engine.first_stage.rebuild()
+        engine.parts().first_stage.rebuild()
         build = time.perf_counter() - start
-        kind = engine.first_stage.vectors().index.kind
+        kind = engine.parts().first_stage.vectors().index.kind
 
         added = max(1, images // 100)
-        start, updating_before = time.perf_counter(), engine.first_stage.update_seconds
+        start, updating_before = time.perf_counter(), engine.parts().first_stage.update_seconds
         for first in range(images, images + added, ADD_BATCH):
             numbers = np.arange(first, min(first + ADD_BATCH, images + added))
             word_ids = collection.word_ids(numbers, seed=1)
@@ -241,7 +241,7 @@ def bench_scale(
             engine.add_features(entries, given, root)
             progress(f"added {numbers[-1] + 1 - images:,} of {added:,} images")
         add = time.perf_counter() - start
-        vector_seconds = engine.first_stage.update_seconds - updating_before
+        vector_seconds = engine.parts().first_stage.update_seconds - updating_before
 
         removed = [f"bulk/{n}.png" for n in rng.choice(images, min(100, images // 2), replace=False)]
         start = time.perf_counter()
@@ -251,17 +251,17 @@ def bench_scale(
         progress("querying")
         picks = rng.choice(images, queries, replace=False)
         query_features = [features_for(w, centroids, rng) for w in collection.word_ids(picks, seed=2)]  # other views
-        engine.query_features(query_features[0], k=RECALL_AT, rerank=0)  # warm
+        engine.query(query_features[0], k=RECALL_AT, rerank=0)  # warm
         whole, times, found = [], [], []
         for features in query_features:
             began = time.perf_counter()
-            engine.query_features(features, k=RECALL_AT, rerank=0)
+            engine.query(features, k=RECALL_AT, rerank=0)
             whole.append(1000 * (time.perf_counter() - began))
-        idf = engine.first_stage.vectors().idf
+        idf = engine.parts().first_stage.vectors().idf
         encoded = np.concatenate([encode(engine.quantiser.counts(f.descriptors)[None], engine.config.encoding, idf) for f in query_features])
         for vector in encoded:  # the stage query_features runs once the query is quantised
             began = time.perf_counter()
-            hits = engine.first_stage.search(vector[None], RECALL_AT, {})
+            hits = engine.parts().first_stage.search(vector[None], RECALL_AT, {})
             times.append(1000 * (time.perf_counter() - began))
             found.append({image_id for image_id, _ in hits})
         rerank_times = []
@@ -272,7 +272,7 @@ def bench_scale(
         exact = _exact_top(engine, encoded, RECALL_AT)
         recall = float(np.mean([len(f & e) / len(e) for f, e in zip(found, exact)]))
 
-        stored_rows, stored_bytes = engine.features.stored_bytes()
+        stored_rows, stored_bytes = engine.parts().features.stored_bytes()
         engine.close()
         progress("indexing one more image with the CLI")
         one_image = _index_one_image(index_dir, Path(tmp) / "one")

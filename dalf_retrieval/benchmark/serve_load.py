@@ -27,7 +27,6 @@ from ..engine import IndexConfig, RetrievalEngine
 from ..errors import RetrievalError
 from ..rerank import DEFAULT_SHORTLIST
 from ..samples import make_sample_collection
-from ..scan import row_file
 
 HOST = "127.0.0.1"  # never anything else: the load goes to this machine only
 SAMPLE_SIZE = (640, 480)
@@ -74,22 +73,22 @@ def query_photos(index_dir: Path, most: int = 32) -> tuple[list[tuple[str, bytes
     number of images in the index."""
     engine = RetrievalEngine.open(index_dir)
     try:
-        rows = engine.store.images()
+        images = list(engine.images())
     finally:
         engine.close()
-    if not rows:
+    if not images:
         raise RetrievalError(f"{index_dir}: the index has no images to query with")
-    chosen = rows[:: max(1, len(rows) // most)][:most]
+    chosen = images[:: max(1, len(images) // most)][:most]
     photos = []
-    for row in chosen:
-        path = Path(row_file(row))
+    for image in chosen:
+        path = Path(image.absolute_path)
         try:
             photos.append((path.name, path.read_bytes()))
         except OSError:
             continue
     if not photos:
         raise RetrievalError(f"{index_dir}: none of the indexed files can be read to query with")
-    return photos, len(rows)
+    return photos, len(images)
 
 
 def _multipart(name: str, data: bytes) -> tuple[bytes, str]:

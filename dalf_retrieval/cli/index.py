@@ -13,11 +13,9 @@ from rich.markup import escape
 
 from dalf_model import DALFError, ImageError, MaskError
 from dalf_retrieval.errors import NoFeaturesError
-from dalf_retrieval.methods.bounded import DEFAULT_BORDER_MARGIN
-from dalf_retrieval.rerank import DEFAULT_SHORTLIST
-from dalf_retrieval.rerank.draw import MAX_LINES
+from dalf_retrieval.config import DEFAULT_BORDER_MARGIN, MATCH_LINES, QueryConfig
 
-from .app import INDEX_DIR, WEIGHTS, app, cli_errors, console, progress_bar, query_error_message, report_query_error
+from .app import INDEX_DIR, PRECISION_HELP, WEIGHTS, app, cli_errors, console, progress_bar, query_error_message, report_query_error
 from .shards import RAY_ADDRESS_HELP, SHARDS_HELP
 
 
@@ -31,7 +29,7 @@ def index(
     sample: Optional[int] = typer.Option(None, metavar="N", help="Descriptors sampled evenly over the images to train it (new index: 100000)."),
     encoding: Optional[str] = typer.Option(None, metavar="NAME", help="Histogram encoding: sqrt-tfidf, tfidf or paper (new index: sqrt-tfidf)."),
     search: Optional[str] = typer.Option(None, metavar="KIND", help="exact, compressed (IVF-PQ, for millions of images) or auto (new index: auto = compressed from 50,000 images)."),
-    precision: Optional[str] = typer.Option(None, metavar="NAME", help="DALF precision: float32, bfloat16, float32-openvino, int8-hardnet, int8 (the last three on OpenVINO) or auto (new index: the fastest on this CPU of them all)."),
+    precision: Optional[str] = typer.Option(None, metavar="NAME", help=PRECISION_HELP + " New index: auto."),
     mask_margin: Optional[int] = typer.Option(None, metavar="PX", help="Keep keypoints this many pixels inside their mask (new index: 0)."),
     max_side: Optional[int] = typer.Option(None, metavar="PX", help="Extract from images downscaled to this longer side, keypoints in original pixels (new index: 1600; 0: full size)."),
     border_margin: Optional[int] = typer.Option(None, metavar="PX", help="Drop keypoints this many pixels from the image border, before the top-k cut (new index: 16; 0: keep them)."),
@@ -101,27 +99,21 @@ def query_files(arguments: list[Path]) -> list[tuple[Path, str | None]]:
     return queries
 
 
-def hit_json(hit) -> dict:
-    return {"rank": hit.rank, "id": hit.id, "score": round(hit.score, 6), "verified": hit.verified,
-            "significance": hit.significance, "confident": hit.confident,
-            "path": hit.path, "absolute_path": hit.absolute_path, "label": hit.label}
-
-
 @app.command()
 @cli_errors
 def query(
     images: list[Path] = typer.Argument(..., metavar="IMAGE", help="Query images, or folders searched recursively for them (*.mask.png files are masks, not queries)."),
-    k: int = typer.Option(20, "-k", metavar="N", help="How many results per query."),
+    k: int = typer.Option(QueryConfig.k, "-k", metavar="N", help="How many results per query."),
     mask: Optional[Path] = typer.Option(None, metavar="PATH", help="Object mask of the query image (one query only; otherwise the <stem>.mask.png beside each is used)."),
     index_dir: Path = INDEX_DIR,
-    rerank: int = typer.Option(DEFAULT_SHORTLIST, metavar="N", help="Re-score this many first-stage candidates by verified local matches (0: the paper's plain BoVW ranking)."),
+    rerank: int = typer.Option(QueryConfig.rerank, metavar="N", help="Re-score this many first-stage candidates by verified local matches (0: the paper's plain BoVW ranking)."),
     expand: bool = typer.Option(False, "--expand", help="Query expansion from verified results: a second search with the best verified hits added to the query (slower, finds more views)."),
     exclude_self: bool = typer.Option(False, "--exclude-self", help="Leave each query's own image out of its results: the same file, or a byte-identical copy, indexed; still K results."),
     explain: Optional[Path] = typer.Option(None, metavar="DIR", help="Write a picture of the verified matches with each hit into this folder (a subfolder per query when there are several)."),
-    refine: bool = typer.Option(True, "--refine/--no-refine", help="Query a photo without a mask a second time: the region its confident best hit's matches cover, else the photo enlarged (finds more views of a small object)."),
+    refine: bool = typer.Option(QueryConfig.refine, "--refine/--no-refine", help="Query a photo without a mask a second time: the region its confident best hit's matches cover, else the photo enlarged (finds more views of a small object)."),
     confident_only: bool = typer.Option(False, "--confident-only", help="Show only confident hits: verified matches beyond what unrelated images reach."),
     weights: Optional[Path] = WEIGHTS,
-    as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "hits": [...]}, or {"query": IMAGE, "error": why}; on a collection, each hit with its "shard" and the "shards" that answered or not.'),
+    as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "confident": true|false, "hits": [...]}, or {"query": IMAGE, "error": why}; on a collection, each hit with its "shard" and the "shards" that answered or not.'),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown on stderr for several queries)."),
     shards: Optional[list[Path]] = typer.Option(None, "--shards", metavar="PATH", help=SHARDS_HELP),
     collection: Optional[Path] = typer.Option(None, "--collection", metavar="FILE", help="Search the collection of shards this file lists: one index directory per line (relative to the file), optionally followed by the address of the Ray node that holds it; # starts a comment."),
@@ -134,81 +126,95 @@ def query(
     On a collection of shards (--shards, --collection) the hits of all shards are merged by score, each naming its shard; a shard that does not answer is named on stderr (and in --json) and the others' hits still come, exit code 0; --explain is not available there."""
     from dalf_retrieval.engine import RetrievalEngine
 
-    if k <= 0:
-        raise DALFError(f"-k must be positive, got {k}")
-    if rerank < 0:
-        raise DALFError(f"--rerank must be >= 0, got {rerank}")
-    if expand and rerank == 0:
-        raise DALFError("--expand needs re-ranking; drop --rerank 0")
-    if confident_only and rerank == 0:
-        raise DALFError("--confident-only needs re-ranking, which finds the verified matches; drop --rerank 0")
+    config = QueryConfig(k=k, rerank=rerank, expand=expand, refine=refine, exclude_self=exclude_self,
+                         confident_only=confident_only).validate()
     queries = query_files(images)
     several = len(queries) > 1 or any(image.is_dir() for image in images)
     if mask is not None and several:
         raise DALFError("--mask goes with one query image; with several, each uses the <stem>.mask.png beside it")
     if shards or collection:
-        from .shards import open_collection, query_collection, refuse_with_shards, shard_specs
+        from .shards import open_collection, refuse_with_shards, shard_specs
 
         refuse_with_shards(**{"--explain": explain})
         with open_collection(shard_specs(shards, collection), ray_address, weights) as searched:
-            failed = query_collection(searched, queries, k, mask, rerank, expand, exclude_self, refine, confident_only, as_json, quiet, hit_json)
-        if failed and several:
-            console.print(f"{failed} of {len(queries)} queries failed", highlight=False)
-        if failed:
-            raise typer.Exit(1)
-        return
-    failed = 0
+            failed = run_queries(searched, queries, config, mask, as_json, quiet)
+    else:
+        with RetrievalEngine.open(index_dir, weights=weights) as engine:
+            failed = run_queries(engine, queries, config, mask, as_json, quiet, explain)
+    if failed and several:
+        console.print(f"{failed} of {len(queries)} queries failed", highlight=False)
+    if failed:
+        raise typer.Exit(1)
+
+
+def run_queries(searched, queries: list[tuple[Path, str | None]], config, mask: Optional[Path], as_json: bool, quiet: bool,
+                explain: Optional[Path] = None) -> int:
+    """``query``'s loop, on an index or a collection of shards (``searched``: either, with
+    its ``query``): each query answered or its error reported, the others going on; the
+    number of queries that failed."""
+    from dalf_retrieval.distributed.shards import ShardsDownError
+
+    failed, several = 0, len(queries) > 1
     bar, update = progress_bar("querying", quiet or len(queries) < 2)
-    with RetrievalEngine.open(index_dir, weights=weights) as engine, bar:
+    with bar:
         for done, (image, problem) in enumerate(queries, 1):
             message = None if problem is None else f"{image}: {problem}"
             try:
                 if message is None:
-                    exclude = engine.identical(image) if exclude_self else ()
-                    result = engine.search(image, k=k, mask=mask, rerank=rerank, expand=expand, exclude=exclude, refine=refine)
-                    hits = result.hits
-                    if confident_only:
-                        hits = [h for h in hits if h.confident]
-            except (ImageError, MaskError, NoFeaturesError) as err:  # this query's own: the others go on
+                    result = searched.query(image, config, mask=mask)
+            except (ImageError, MaskError, NoFeaturesError, ShardsDownError) as err:  # this query's own: the others go on
                 message = query_error_message(image, err)
             if message is not None:
                 failed += 1
                 report_query_error(image, message, as_json)
             else:
-                _print_hits(engine, image, result, hits, explain, as_json, several, first=done == 1)
+                if explain is not None:
+                    _explain(searched, image, result, explain, several)
+                print_result(image, result, as_json, several, first=done == 1)
             update(done, len(queries), str(image))
-    if failed:
-        if several:
-            console.print(f"{failed} of {len(queries)} queries failed", highlight=False)
-        raise typer.Exit(1)
+    return failed
 
 
-def _print_hits(engine, image: Path, result, hits: list, explain: Optional[Path], as_json: bool, several: bool, first: bool) -> None:
-    """One query's results: a JSON line, or a text line per hit (under a header when there
-    are several queries); with ``explain``, the match pictures of ``result`` (a subfolder per query)."""
-    if explain is not None:
-        from dalf_model.image_io import load_image
-        from dalf_retrieval.explain import explain_hits
+def _explain(engine, image: Path, result, explain: Path, several: bool) -> None:
+    """The match pictures of ``result``'s hits, in ``explain`` (a subfolder per query when there are several)."""
+    from dalf_model.image_io import load_image
+    from dalf_retrieval.explain import explain_hits
 
-        folder = explain / image.with_suffix("").as_posix().strip("/").replace("/", "_") if several else explain
-        written = explain_hits(result, load_image(image), image.name, hits, engine.stored, folder)
-        console.print(f"{len(written)} match picture{'' if len(written) == 1 else 's'} -> {folder}", highlight=False)
+    folder = explain / image.with_suffix("").as_posix().strip("/").replace("/", "_") if several else explain
+    written = explain_hits(result, load_image(image), image.name, engine.stored, folder)
+    console.print(f"{len(written)} match picture{'' if len(written) == 1 else 's'} -> {folder}", highlight=False)
+
+
+def print_result(image: Path, result, as_json: bool, several: bool, first: bool) -> None:
+    """One query's answer: a JSON line, or a text line per hit (under a header when there
+    are several queries); on a collection, each hit's shard, and a warning on stderr for
+    each shard that did not answer."""
+    numbers = {s.directory: n for n, s in enumerate(result.shards or [], 1)}
+    for status in result.missing:
+        console.print(f"[yellow]warning:[/yellow] {escape(str(image))}: shard {escape(status.directory)} did not answer "
+                      f"({escape(status.error or '')}); its images are not in the answer", highlight=False, soft_wrap=True)
     if as_json:
-        typer.echo(json.dumps({"query": str(image), "hits": [hit_json(h) for h in hits]}))
+        answer = {"query": str(image), "confident": result.confident, "hits": [h.as_json() for h in result]}
+        if result.shards is not None:
+            answer["shards"] = [vars(s) for s in result.shards]
+        typer.echo(json.dumps(answer))
         return
     if several:
         typer.echo(("" if first else "\n") + f"==> {image} <==")
-    reranked = any(h.verified is not None for h in hits)
-    if reranked and not any(h.confident for h in hits):
-        typer.echo("no confident match: nothing indexed shares more verified matches with this image than unrelated images do"
-                   + ("; the closest:" if hits else ""))
-    if hits:
-        typer.echo(f"{'rank':>4}  {'score':>9}" + (f"  {'verified':>8}  {'sig':>6}  {'hit':<9}" if reranked else "") + "  path  [label]")
-    for h in hits:
+    reranked = any(h.verified is not None for h in result) or not result.hits  # none: none confident (confident_only)
+    if reranked and not result.confident:
+        where = "in the shards that answered " if result.shards is not None else "indexed "
+        typer.echo(f"no confident match: nothing {where}shares more verified matches with this image than unrelated images do"
+                   + ("; the closest:" if result.hits else ""))
+    if result.hits:
+        typer.echo(f"{'rank':>4}  {'score':>9}" + (f"  {'verified':>8}  {'sig':>6}  {'hit':<9}" if reranked else "")
+                   + ("  shard" if numbers else "") + "  path  [label]")
+    for h in result:
         verified = "" if h.verified is None else (
             f"  {h.verified:>8}  {h.significance:>6.1f}  {'confident' if h.confident else 'weak':<9}"
         )
-        typer.echo(f"{h.rank:>4}  {h.score:>9.4f}{verified}  {h.path}  [{h.label}]")
+        shard = f"  {numbers[h.shard]:>5}" if numbers else ""
+        typer.echo(f"{h.rank:>4}  {h.score:>9.4f}{verified}{shard}  {h.path}  [{h.label}]")
 
 
 @app.command()
@@ -217,11 +223,12 @@ def match(
     image_a: Path = typer.Argument(..., metavar="IMAGE_A", help="First image."),
     image_b: Path = typer.Argument(..., metavar="IMAGE_B", help="Second image."),
     out: Optional[Path] = typer.Option(None, metavar="PATH", help="Write the two images side by side with the verified matches (PNG)."),
-    method: str = typer.Option("dalf", metavar="NAME", help="Local features: dalf, dalf-fast (bfloat16), dalf-openvino, dalf-int8-hardnet, dalf-int8 (OpenVINO), sift, orb or akaze."),
+    method: str = typer.Option("dalf", metavar="NAME", help="Local features: dalf, sift, orb or akaze."),
+    precision: str = typer.Option("float32", metavar="NAME", help=PRECISION_HELP),
     mask_a: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the first image (default: <stem>.mask.png beside it)."),
     mask_b: Optional[Path] = typer.Option(None, metavar="PATH", help="Mask of the second image (default: <stem>.mask.png beside it)."),
     border_margin: int = typer.Option(DEFAULT_BORDER_MARGIN, metavar="PX", help="Drop keypoints this many pixels from the image border, as new indexes do (0: keep them)."),
-    lines: int = typer.Option(MAX_LINES, metavar="N", help="With --out: lines drawn, evenly spread over the matches (0: all; every match is marked)."),
+    lines: int = typer.Option(MATCH_LINES, metavar="N", help="With --out: lines drawn, evenly spread over the matches (0: all; every match is marked)."),
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
@@ -232,7 +239,7 @@ def match(
 
     if lines < 0:
         raise DALFError(f"--lines must be >= 0, got {lines}")
-    result = match_pair(make_method(method, weights=weights), image_a, image_b, mask_a, mask_b, border_margin)
+    result = match_pair(make_method(method, precision=precision, weights=weights), image_a, image_b, mask_a, mask_b, border_margin)
     if out is not None:
         draw_matches(result.image_a, result.image_b, *result.points, out, (image_a.name, image_b.name), lines)
     summary = {"a": str(image_a), "b": str(image_b), "keypoints_a": len(result.features_a),
@@ -273,11 +280,11 @@ def compact(
 
     start = time.perf_counter()
     with RetrievalEngine.open(index_dir, read_only=False) as engine:
-        before = engine.features.stored_bytes()[1]
+        before = engine.summary()["stored_bytes"]
         bar, update = progress_bar("compacting", quiet)
         with bar:
             rewritten = engine.compact(stored_features, update)
-        after = engine.features.stored_bytes()[1]
+        after = engine.summary()["stored_bytes"]
     typer.echo(f"{rewritten} images rewritten, stored features {before / 1e6:.1f} MB -> {after / 1e6:.1f} MB "
                f"in {time.perf_counter() - start:.1f} s -> {index_dir}")
 
@@ -348,13 +355,12 @@ def check(
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """Verify an index: database integrity, stored features, vocabulary, histograms, vectors, orphan files."""
-    from dalf_retrieval.check import check_index
     from dalf_retrieval.engine import RetrievalEngine
 
     engine = RetrievalEngine.open(index_dir, read_only=not repair, weights=weights)
     try:
-        findings = check_index(engine, repair=repair)
-        after = check_index(engine) if repair else findings
+        findings = engine.check(repair=repair)
+        after = engine.check() if repair else findings
     finally:
         engine.close()
     if as_json:

@@ -4,11 +4,11 @@ index shards queried together, one Ray actor per shard (``shards``; the actor's 
 for both."""
 
 from .extraction import BATCH_SIZE, Extractor, index_folder_on_ray
-from .merge import CollectionHit
 from .session import INSTALL_HINT, import_ray
-from .shards import Collection, CollectionResult, ShardsDownError, ShardSpec, ShardStatus, read_collection_file
+from ..results import ShardStatus
+from .shards import Collection, ShardError, ShardsDownError, ShardSpec, read_collection_file
 
 __all__ = [
-    "BATCH_SIZE", "INSTALL_HINT", "Collection", "CollectionHit", "CollectionResult", "Extractor",
+    "BATCH_SIZE", "INSTALL_HINT", "Collection", "Extractor", "ShardError",
     "ShardSpec", "ShardStatus", "ShardsDownError", "import_ray", "index_folder_on_ray", "read_collection_file",
 ]

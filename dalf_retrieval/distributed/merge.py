@@ -17,17 +17,9 @@ score: ``rerank.confidence``) are properties of the pair too and are kept as the
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 
 from ..results import Hit
-
-
-@dataclass(frozen=True)
-class CollectionHit(Hit):
-    """A hit of a collection: ``id`` is unique within its shard only."""
-
-    shard: str = ""  # the shard's index directory
-    shard_index: int = 0  # its position in the collection
 
 
 def _verified(hit: Hit) -> int:
@@ -50,7 +42,7 @@ def better_of_passes(first: Sequence[Hit], second: Sequence[Hit]) -> list[Hit]:
     return sorted(merged.values(), key=lambda hit: -hit.score)
 
 
-def merged(answers: Sequence[tuple[str, Sequence[Hit]]], k: int) -> list[CollectionHit]:
+def merged(answers: Sequence[tuple[str, Sequence[Hit]]], k: int) -> list[Hit]:
     """The ``k`` best of the shards' hits, by fused score (the shard's order, then the
     shard's position in the collection, on equal scores); ``answers``: (shard directory,
     its hits best first) by position, None for a shard that did not answer."""
@@ -58,5 +50,4 @@ def merged(answers: Sequence[tuple[str, Sequence[Hit]]], k: int) -> list[Collect
             for index, (directory, hits) in enumerate(answers) if hits is not None
             for rank, hit in enumerate(hits)]
     pool.sort(key=lambda entry: entry[:3])
-    return [CollectionHit(**{**asdict(hit), "rank": rank}, shard=directory, shard_index=index)
-            for rank, (_, index, _, hit, directory) in enumerate(pool[:k], 1)]
+    return [replace(hit, rank=rank, shard=directory) for rank, (_, _, _, hit, directory) in enumerate(pool[:k], 1)]

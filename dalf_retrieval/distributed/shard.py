@@ -2,7 +2,7 @@
 where the directory is, answering queries whose features were extracted elsewhere.
 
 ``ShardActor`` never extracts (the caller sends the query's features, so the actor loads no
-model): it runs the engine's own query path after extraction, ``query_features`` (first
+model): it runs the engine's own query, ``RetrievalEngine.query`` on features (first
 stage, re-ranking of its shortlist against the features stored beside it, expansion, its
 links). ``FeatureSettings`` is what a query's features depend on, as an index records it:
 the shards of a collection must agree on all of it, since one extraction serves them all.
@@ -18,15 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from dalf_model import Features
-from dalf_model.extractor import WITHOUT_OPENVINO, runnable_precision, same_features
+from dalf_model.precisions import WITHOUT_OPENVINO, runnable_precision, same_features
 
-from ..config import IndexConfig
+from ..config import IndexConfig, QueryConfig
 from ..engine import RetrievalEngine
 from ..errors import IncompatibleIndexError, RetrievalError
 from ..index.directory import index_state
 from ..methods import FeatureMethod, bounded_features, make_method
-from ..opening import built_with
-from ..rerank import match_evidence
 from ..results import Hit
 
 
@@ -135,22 +133,18 @@ class ShardActor:
         node = ray.util.get_node_ip_address()
         if self.engine is None:
             return ShardInfo(node, None, 0, self.failure, self.absent)
-        images = self.engine.store.totals()[0]
-        return ShardInfo(node, FeatureSettings.of(self.engine.config, built_with(self.engine.store)), images)
+        return ShardInfo(node, FeatureSettings.of(self.engine.config, self.engine.built_with()), self.engine.summary()["images"])
 
-    def query(self, features: Features, k: int, rerank: int, expand: bool, itself: str | bytes | None, with_best: bool) -> ShardAnswer:
-        """The engine's ``query_features`` on this shard: the ``k`` best hits, leaving out the
-        images that are ``itself`` (the query's file, or its bytes: ``RetrievalEngine.identical``);
-        with ``with_best``, the top hit's verified query points when it is confident."""
+    def query(self, features: Features, config: QueryConfig, itself: bytes | None, with_best: bool) -> ShardAnswer:
+        """The engine's query of these features on this shard, leaving out the images that
+        are ``itself`` (the query's bytes); with ``with_best``, the top hit's verified query
+        points when it is confident. An index changing under it (rebuilt, no vocabulary yet)
+        is an answer's ``failure``; any other error is raised, for the collection to report."""
         start = time.perf_counter()
         if self.engine is None:
             return ShardAnswer([], None, 0.0, self.failure)
         try:
-            left_out = self.engine.identical(itself) if itself is not None else ()
-            hits = self.engine.query_features(features, k, rerank=rerank, expand=expand, exclude=left_out)
-            best = None
-            if with_best and hits and hits[0].confident:  # its matches again: ``query_features`` gives hits only
-                best = features.keypoints[match_evidence(features, self.engine.stored(hits[0].id)[1]).pairs[:, 0]]
-        except OPENING_ERRORS as err:  # the index changed under it (rebuilt, damaged, no vocabulary yet)
+            result = self.engine.query(features, config, itself=itself)
+        except RetrievalError as err:
             return ShardAnswer([], None, time.perf_counter() - start, str(err))
-        return ShardAnswer(hits, best, time.perf_counter() - start)
+        return ShardAnswer(list(result), result.best_points() if with_best else None, time.perf_counter() - start)

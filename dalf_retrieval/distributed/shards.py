@@ -8,9 +8,9 @@ with the shards' common feature method (shards whose features would differ are r
 its features go to every actor, which runs the engine's query path after extraction where
 its data lives, and the answers are merged by fused score (``merge``). A whole photo's
 second pass is placed, as the engine places it, on the merged best hit's verified matches,
-extracted here and sent again. A shard that is down (its index unopenable, its actor dead,
-an error, no answer in time) is named in the answer, which the others still give; a query
-no shard answers is an error.
+extracted here and sent again. A shard that is down (its index unopenable or changing under
+it, its actor dead, no answer in time) is named in the answer, which the others still give; a
+query no shard answers is an error, and so is a shard whose query raised (``ShardError``).
 """
 
 from __future__ import annotations
@@ -19,8 +19,9 @@ import contextlib
 import os
 import shlex
 import threading
+import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,10 +31,11 @@ from dalf_model import Features
 from ..errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError, RetrievalError
 from ..index.directory import index_state
 from ..methods import FeatureMethod
-from ..rerank import DEFAULT_SHORTLIST
 from ..rerank import region as object_region
-from ..search import QueryRequest, query_input
-from .merge import CollectionHit, better_of_passes, merged
+from ..config import QueryConfig
+from ..results import ShardStatus
+from ..search import QueryResult, query_input
+from .merge import better_of_passes, merged
 from .session import first_line, import_ray, start_ray
 from .shard import FeatureSettings, ShardActor, ShardAnswer, ShardInfo
 
@@ -46,6 +48,10 @@ class ShardsDownError(RetrievalError):
     """No shard of a collection could answer."""
 
 
+class ShardError(RetrievalError):
+    """A shard's query failed with an error (a fault to report, not a shard that is down)."""
+
+
 @dataclass(frozen=True)
 class ShardSpec:
     """A shard: its index directory (absolute, as the node its actor runs on sees it), and
@@ -53,31 +59,6 @@ class ShardSpec:
 
     directory: str
     node: str | None = None
-
-
-@dataclass(frozen=True)
-class ShardStatus:
-    """How a shard fared: whether it answered, and if not, why."""
-
-    directory: str
-    node: str | None  # the address of the Ray node its actor runs on (None: it never started)
-    answered: bool
-    error: str | None = None
-    seconds: float | None = None  # its search time (both passes of a whole photo)
-
-
-@dataclass(frozen=True)
-class CollectionResult:
-    """A collection's answer: the merged hits, each shard's status, the query's features."""
-
-    hits: list[CollectionHit]
-    shards: list[ShardStatus]
-    features: Features
-
-    @property
-    def missing(self) -> list[ShardStatus]:
-        """The shards that did not answer: their hits are not in ``hits``."""
-        return [s for s in self.shards if not s.answered]
 
 
 @dataclass
@@ -201,13 +182,16 @@ class Collection:
         return reference.settings
 
     def _reply(self, ref, ready: list, timeout: float, what: str) -> ShardInfo | ShardAnswer | str:
-        """What an actor's call returned, or why it returned nothing."""
+        """What an actor's call returned, or why it returned nothing (its actor gone, or too
+        slow); a call that raised raises ``ShardError``: a fault, not a shard that is down."""
         if ref not in ready:
             return f"no answer within {timeout:g} s" + (f" {what}" if what else "")
         try:
             return self.ray.get(ref)
         except self.ray.exceptions.RayActorError as err:
             return f"its Ray actor is gone ({first_line(err)[:200]})"
+        except self.ray.exceptions.RayTaskError as err:
+            raise ShardError(f"its query failed: {first_line(err)[:300]}") from None
         except self.ray.exceptions.RayError as err:
             return f"Ray: {first_line(err)[:200]}"
 
@@ -218,59 +202,70 @@ class Collection:
         with lock:
             return self.settings.extract(self.method, pixels, mask, self.settings.top_k if top_k is None else top_k)
 
-    def search(
-        self, image: str | os.PathLike | np.ndarray, k: int = 20, mask: str | os.PathLike | np.ndarray | None = None,
-        rerank: int = DEFAULT_SHORTLIST, expand: bool = False, exclude_self: bool = False, refine: bool = True,
-        keypoints: int | None = None,
-    ) -> CollectionResult:
-        """``RetrievalEngine.search`` over the collection: the ``k`` best hits of all shards
-        (``exclude_self``: without byte-identical copies of the query file), each shard's status.
-        A query file's ``<stem>.mask.png`` is its mask unless ``mask`` is given; without a
-        mask, ``refine`` gives the engine's second pass."""
-        pixels, mask = query_input(image, mask)
-        features = self.extract(pixels, mask, self.settings.top_k if keypoints is None else keypoints)
+    def query(
+        self, image: str | os.PathLike | np.ndarray | Features, config: QueryConfig | None = None, *,
+        mask: str | os.PathLike | np.ndarray | None = None, itself: str | os.PathLike | bytes | None = None, **settings: object,
+    ) -> QueryResult:
+        """``RetrievalEngine.query`` over the collection: the ``k`` best hits of all shards,
+        each naming its shard, and each shard's status (``itself``: the query's file or bytes
+        when ``image`` is its pixels, for ``exclude_self``). The query is extracted here once;
+        a whole photo's second pass is placed on the confident best hit of all shards (features
+        given, extracted already, get none)."""
+        config = replace(config or QueryConfig(), **settings).validate()
+        top_k = self.settings.top_k if config.keypoints is None else config.keypoints
         named = isinstance(image, (str, os.PathLike))
-        itself = Path(image).read_bytes() if exclude_self and named else None  # its bytes: the shards' nodes may not see the file
-        return self.search_features(features, k, f"{image}: " if named else "", rerank, expand,
-                                    pixels if refine and mask is None else None, itself, keypoints)
-
-    def search_features(
-        self, features: Features, k: int = 20, name: str = "", rerank: int = DEFAULT_SHORTLIST, expand: bool = False,
-        refine_from: np.ndarray | None = None, itself: str | bytes | None = None, keypoints: int | None = None,
-    ) -> CollectionResult:
-        """The query after extraction, on every shard (``refine_from``: a whole photo's pixels,
-        for its second pass; ``itself``: the query's file or bytes, whose indexed copies are
-        left out); ``name`` prefixes the no-features error."""
-        request = QueryRequest.checked(k, rerank, expand, (), self.settings.top_k if keypoints is None else keypoints)
+        name = f"{image}: " if named else ""
+        if config.exclude_self and itself is None and not named:
+            raise RetrievalError("exclude_self needs the query's file or its bytes, not only its pixels")
+        if config.exclude_self:  # its bytes: the shards' nodes may not see the file
+            itself = Path(itself if itself is not None else image).read_bytes() if not isinstance(itself, bytes) else itself
+        else:
+            itself = None
+        start = time.perf_counter()
+        if isinstance(image, Features):
+            pixels, features = None, image
+        else:
+            pixels, mask = query_input(image, mask)
+            features = self.extract(pixels, mask, top_k)
+        extracted = time.perf_counter()
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.settings.method.upper()} keypoints found (inside the mask); cannot query")
-        refining = refine_from is not None and request.rerank > 0
-        count = max(request.k, request.rerank) if refining else request.k  # what the engine merges its two passes from
-        answers = self._ask(features, request, count, itself, refining)
+        refining = pixels is not None and config.refine and mask is None and config.rerank > 0
+        asked = replace(config, k=max(config.k, config.rerank) if refining else config.k, refine=False,
+                        exclude_self=False, confident_only=False, keypoints=top_k)  # what the engine merges its two passes from
+        answers = self._ask(features, asked, itself, refining)
         if refining:
             best = merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], 1)
-            points = answers[best[0].shard_index].best_points if best and best[0].confident else None
-            inside = object_region.second_pass(refine_from, features.image_size, points, self.settings.max_side,
-                                               lambda crop: self.extract(crop, None, request.top_k))
+            points = answers[self._position(best[0].shard)].best_points if best and best[0].confident else None
+            inside = object_region.second_pass(pixels, features.image_size, points, self.settings.max_side,
+                                               lambda crop: self.extract(crop, None, top_k))
             if inside is not None:
-                second = self._ask(inside, request, count, itself, False)
+                second = self._ask(inside, asked, itself, False)
                 answers = [_both(a, b) for a, b in zip(answers, second)]
         statuses = [ShardStatus(s.spec.directory, s.node, isinstance(a, ShardAnswer), None if isinstance(a, ShardAnswer) else a,
                                 a.seconds if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)]
         if not any(s.answered for s in statuses):
             raise ShardsDownError(f"{name}no shard answered: " + "; ".join(f"{s.directory}: {s.error}" for s in statuses))
-        hits = merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], k)
-        return CollectionResult(hits, statuses, features)
+        hits = merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], config.k)
+        if config.confident_only:
+            hits = [h for h in hits if h.confident]
+        return QueryResult(hits, features, extract_seconds=extracted - start, search_seconds=time.perf_counter() - extracted,
+                           shards=statuses)
 
-    def _ask(self, features: Features, request: QueryRequest, count: int, itself: str | bytes | None, with_best: bool) -> list[ShardAnswer | str]:
+    def _position(self, directory: str) -> int:
+        return next(i for i, s in enumerate(self.shards) if s.spec.directory == directory)
+
+    def _ask(self, features: Features, config: QueryConfig, itself: bytes | None, with_best: bool) -> list[ShardAnswer | str]:
         """Each shard's answer to one pass, or why it has none; the features sent once to Ray's object store."""
         sent = self.ray.put(features)
-        calls = {s.actor.query.remote(sent, count, request.rerank, request.expand, itself, with_best): i
-                 for i, s in enumerate(self.shards) if s.failure is None}
+        calls = {s.actor.query.remote(sent, config, itself, with_best): i for i, s in enumerate(self.shards) if s.failure is None}
         ready, _ = self.ray.wait(list(calls), num_returns=len(calls), timeout=self.timeout) if calls else ([], [])
         answers: list[ShardAnswer | str] = [s.failure or "" for s in self.shards]
         for ref, i in calls.items():
-            reply = self._reply(ref, ready, self.timeout, "")
+            try:
+                reply = self._reply(ref, ready, self.timeout, "")
+            except ShardError as err:
+                raise ShardError(f"shard {self.shards[i].spec.directory}: {err}") from None
             answers[i] = reply.failure if isinstance(reply, ShardAnswer) and reply.failure else reply
         return answers
 

@@ -23,13 +23,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from dalf_model import DALFError, ImageError, MaskError
 
 from .. import __version__
-from ..distributed import CollectionHit
 from ..errors import (DamagedIndexError, IncompatibleIndexError, IndexLockedError, IndexNotFoundError, NoFeaturesError,
                       VocabularyError)
-from ..rerank import DEFAULT_SHORTLIST
+from ..config import QueryConfig
 from ..results import Hit
 from . import schemas
-from .collection import CollectionQueryResult, CollectionService
+from .collection import CollectionService
 from .errors import ServiceError
 from .limits import BodyLimit, check_declared_type, decode_image, decode_mask, image_header
 from .security import HostGuard, safe_filename, write_refusal
@@ -104,13 +103,9 @@ def service_for(settings: ServerSettings) -> RetrievalService | CollectionServic
 
 
 def hit_out(hit: Hit) -> dict:
-    """A hit as the API shows it; a collection's hit names its shard (its ids are the shard's)."""
-    out = {"rank": hit.rank, "id": hit.id, "score": round(hit.score, 6), "verified": hit.verified,
-           "significance": hit.significance, "confident": hit.confident, "path": hit.path,
-           "absolute_path": hit.absolute_path, "label": hit.label, "thumbnail": f"/api/images/{hit.id}/thumbnail"}
-    if isinstance(hit, CollectionHit):
-        out.update(shard=hit.shard, thumbnail=None)
-    return out
+    """A hit as the API shows it (``Hit.as_json``) with its thumbnail; a collection's hit
+    names its shard instead (its ids are the shard's)."""
+    return {**hit.as_json(), "thumbnail": None if hit.shard is not None else f"/api/images/{hit.id}/thumbnail"}
 
 
 def create_app(settings: ServerSettings, service: RetrievalService | CollectionService | None = None) -> FastAPI:
@@ -156,7 +151,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
             "server": {
                 "version": __version__, "writes": settings.writes, "collection": str(settings.collection or "") or None,
                 "workers": settings.workers, "max_upload_bytes": settings.max_upload_bytes, "max_pixels": settings.max_pixels,
-                "thumbnail_sizes": list(SIZES), "max_k": MAX_K, "default_rerank": DEFAULT_SHORTLIST,
+                "thumbnail_sizes": list(SIZES), "max_k": MAX_K, "default_rerank": QueryConfig.rerank,
             },
         }
 
@@ -165,17 +160,15 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
     async def query(
         image: UploadFile = File(..., description="The query photo (PNG, JPEG, WebP, BMP or TIFF)."),
         mask: UploadFile = File(None, description="Optional mask of the query's object, same size; non-zero = object."),
-        k: int = Query(20, ge=1, le=MAX_K, description="How many hits."),
-        rerank: int = Query(DEFAULT_SHORTLIST, ge=0, le=MAX_RERANK, description="First-stage candidates re-scored by verified matches (0: none)."),
-        expand: bool = Query(False, description="Query expansion from verified hits (needs rerank > 0)."),
-        exclude_self: bool = Query(False, description="Leave out indexed images byte-identical to the uploaded file."),
-        refine: bool = Query(True, description="Without a mask: a second pass on the region the confident best hit's matches cover, else on the photo enlarged."),
-        confident_only: bool = Query(False, description="Only confident hits (needs rerank > 0)."),
+        k: int = Query(QueryConfig.k, ge=1, le=MAX_K, description="How many hits."),
+        rerank: int = Query(QueryConfig.rerank, ge=0, le=MAX_RERANK, description="First-stage candidates re-scored by verified matches (0: none)."),
+        expand: bool = Query(QueryConfig.expand, description="Query expansion from verified hits (needs rerank > 0)."),
+        exclude_self: bool = Query(QueryConfig.exclude_self, description="Leave out indexed images byte-identical to the uploaded file."),
+        refine: bool = Query(QueryConfig.refine, description="Without a mask: a second pass on the region the confident best hit's matches cover, else on the photo enlarged."),
+        confident_only: bool = Query(QueryConfig.confident_only, description="Only confident hits (needs rerank > 0)."),
     ) -> dict:
-        if expand and rerank == 0:
-            raise ServiceError(400, "query expansion uses verified hits: it needs rerank > 0")
-        if confident_only and rerank == 0:
-            raise ServiceError(400, "confident hits are verified ones: confident_only needs rerank > 0")
+        config = QueryConfig(k=k, rerank=rerank, expand=expand, refine=refine, exclude_self=exclude_self,
+                             confident_only=confident_only).validate()
         name, data = await read_upload(image, "image")
         image_header(data, name, settings.max_pixels)  # refused now, from the header; decoded when a worker takes it
         mask_name, mask_data = (None, b"")
@@ -187,15 +180,14 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
             pixels = decode_image(data, name, settings.max_pixels)
             return pixels, (decode_mask(mask_data, mask_name, settings.max_pixels) if mask_name else None)
 
-        result = await service.query(decode, k, rerank, expand, data if exclude_self else None, refine, len(data) + len(mask_data))
-        hits = [h for h in result.hits if h.confident] if confident_only else result.hits
-        height, width = result.image_size
+        query_id, result = await service.query(decode, config, data if exclude_self else None, len(data) + len(mask_data))
+        height, width = result.features.image_size
         return {
-            "query_id": result.query_id, "keypoints": result.keypoints, "width": width, "height": height,
+            "query_id": query_id, "keypoints": len(result.features), "width": width, "height": height,
             "seconds": {"extract": round(result.extract_seconds, 4), "search": round(result.search_seconds, 4),
                         "total": round(result.extract_seconds + result.search_seconds, 4)},
-            "confident": any(h.confident for h in result.hits), "hits": [hit_out(h) for h in hits],
-            **({"shards": [asdict(s) for s in result.shards]} if isinstance(result, CollectionQueryResult) else {}),
+            "confident": result.confident, "hits": [hit_out(h) for h in result],
+            **({"shards": [asdict(s) for s in result.shards]} if result.shards is not None else {}),
         }
 
     if settings.shards:  # a collection: no page (it lists and matches one index), no listings, no writes

@@ -7,31 +7,16 @@ shards answered. The queue is bounded as the single index's service bounds it.""
 from __future__ import annotations
 
 import asyncio
-import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
-
 import numpy as np
 
-from ..distributed import Collection, CollectionHit, ShardStatus
+from ..config import QueryConfig
+from ..distributed import Collection
 from ..methods import FeatureMethod
+from ..search import QueryResult
 from .limits import QueryQueue
 from .settings import ServerSettings
-
-
-@dataclass(frozen=True)
-class CollectionQueryResult:
-    """One answered query on a collection, with each shard's status; no ``query_id``: the
-    match view of a single index is not served for collections."""
-
-    hits: list[CollectionHit]
-    shards: list[ShardStatus]
-    keypoints: int
-    image_size: tuple[int, int]  # height, width
-    extract_seconds: float
-    search_seconds: float
-    query_id: str | None = None
 
 
 class CollectionService:
@@ -61,22 +46,17 @@ class CollectionService:
         return {"state": self.index_state(), "shards": shards, "images": sum(s["images"] for s in shards)}
 
     async def query(
-        self, decode: Callable[[], tuple[np.ndarray, np.ndarray | None]], k: int, rerank: int, expand: bool,
-        itself: bytes | None = None, refine: bool = True, held_bytes: int = 0,
-    ) -> CollectionQueryResult:
+        self, decode: Callable[[], tuple[np.ndarray, np.ndarray | None]], config: QueryConfig, itself: bytes | None = None,
+        held_bytes: int = 0,
+    ) -> tuple[None, QueryResult]:
         """As ``RetrievalService.query``, on every shard (``itself``: the uploaded file, whose
-        byte-identical copies in any shard are left out)."""
+        byte-identical copies in any shard are left out); no query id: the match view of a
+        single index is not served for collections."""
+        config.validate()
         with self.queue.admitted(held_bytes):
-            def job() -> CollectionQueryResult:
+            def job() -> tuple[None, QueryResult]:
                 pixels, mask = decode()
-                start = time.perf_counter()
-                features = self.collection.extract(pixels, mask)
-                extracted = time.perf_counter()
-                result = self.collection.search_features(
-                    features, k, rerank=rerank, expand=expand, refine_from=pixels if mask is None and refine else None, itself=itself,
-                )
-                return CollectionQueryResult(result.hits, result.shards, len(features), features.image_size,
-                                             extracted - start, time.perf_counter() - extracted)
+                return None, self.collection.query(pixels, config, mask=mask, itself=itself)
 
             return await asyncio.wrap_future(self.executor.submit(job))
 

@@ -20,7 +20,6 @@ import asyncio
 import errno
 import os
 import threading
-import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Callable
@@ -31,15 +30,16 @@ from typing import TypeVar
 
 import numpy as np
 
-from dalf_model import Features, load_dalf
-from dalf_model.extractor import resolve_precision
+from dalf_model import load_dalf
+from dalf_model.precisions import resolve_precision
 from dalf_model.weights import cache_dir
 
-from ..engine import Hit, IndexConfig, RetrievalEngine
+from ..config import IndexConfig, QueryConfig
+from ..engine import RetrievalEngine
+from ..search import QueryResult
 from ..index.directory import DB_FILE, index_exists, index_state
 from ..index.rows import ImageRow
 from ..methods import DALFMethod, FeatureMethod, make_method
-from ..rerank import verified_matches
 from ..scan import IMAGE_SUFFIXES, is_mask, row_file, row_label, scan_images
 from .errors import ServiceError
 from .limits import QueryQueue
@@ -52,18 +52,6 @@ MAX_PAGE = 200  # images per listing page
 
 
 @dataclass(frozen=True)
-class QueryResult:
-    """One answered query; ``query_id`` names its features for the match view."""
-
-    query_id: str
-    hits: list[Hit]
-    keypoints: int
-    image_size: tuple[int, int]  # height, width
-    extract_seconds: float
-    search_seconds: float
-
-
-@dataclass(frozen=True)
 class Upload:
     """One uploaded file, checked: its safe name and bytes."""
 
@@ -72,29 +60,30 @@ class Upload:
 
 
 class QueryCache:
-    """The features of the last ``capacity`` queries, by query id (least recent first out)."""
+    """The last ``capacity`` answered queries, by query id (least recent first out): the
+    match view draws what each hit's own pass verified."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = capacity
-        self._entries: OrderedDict[str, Features] = OrderedDict()
+        self._entries: OrderedDict[str, QueryResult] = OrderedDict()
         self._lock = threading.Lock()
 
-    def put(self, features: Features) -> str:
+    def put(self, result: QueryResult) -> str:
         query_id = uuid.uuid4().hex
         with self._lock:
-            self._entries[query_id] = features
+            self._entries[query_id] = result
             while len(self._entries) > self.capacity:
                 self._entries.popitem(last=False)
         return query_id
 
-    def get(self, query_id: str) -> Features:
+    def get(self, query_id: str) -> QueryResult:
         with self._lock:
-            features = self._entries.get(query_id)
-            if features is not None:
+            result = self._entries.get(query_id)
+            if result is not None:
                 self._entries.move_to_end(query_id)
-        if features is None:
+        if result is None:
             raise ServiceError(404, f"query {query_id} is no longer kept; run the query again")
-        return features
+        return result
 
 
 def _identity(directory: Path) -> tuple[int, int] | None:
@@ -239,52 +228,41 @@ class RetrievalService:
 
     # reading -------------------------------------------------------------------------------
     async def query(
-        self, decode: Callable[[], tuple[np.ndarray, np.ndarray | None]], k: int, rerank: int, expand: bool,
-        itself: bytes | None = None, refine: bool = True, held_bytes: int = 0,
-    ) -> QueryResult:
-        """The ``k`` best hits for the image (RGB array) and optional mask (bool array) that
-        ``decode`` gives; it runs when a worker takes the query, so that a waiting query holds
-        only its ``held_bytes`` of upload, and a full queue (``max_pending`` queries, or
-        ``max_queued_bytes`` of uploads) is refused with 503 and Retry-After. ``itself``: the
-        uploaded file, whose byte-identical indexed copies are left out; ``refine``: the second
-        pass of a query without a mask."""
+        self, decode: Callable[[], tuple[np.ndarray, np.ndarray | None]], config: QueryConfig, itself: bytes | None = None,
+        held_bytes: int = 0,
+    ) -> tuple[str, QueryResult]:
+        """The engine's answer to the image (RGB array) and optional mask (bool array) that
+        ``decode`` gives, with the id the match view knows it by; ``decode`` runs when a worker
+        takes the query, so that a waiting query holds only its ``held_bytes`` of upload, and
+        a full queue (``max_pending`` queries, or ``max_queued_bytes`` of uploads) is refused
+        with 503 and Retry-After. ``itself``: the uploaded file (``exclude_self``)."""
+        config.validate()
         with self.queue.admitted(held_bytes):
-            def job(engine: RetrievalEngine) -> QueryResult:
+            def job(engine: RetrievalEngine) -> tuple[str, QueryResult]:
                 pixels, mask = decode()
-                return self._query(engine, pixels, mask, k, rerank, expand, itself, refine)
+                result = engine.query(pixels, config, mask=mask, itself=itself)
+                return self._queries.put(result), result
 
             return await self._search.run(job)
 
-    def _query(
-        self, engine: RetrievalEngine, pixels: np.ndarray, mask: np.ndarray | None, k: int, rerank: int, expand: bool,
-        itself: bytes | None, refine: bool,
-    ) -> QueryResult:
-        start = time.perf_counter()
-        features = engine.query_image_features(pixels, mask)
-        extracted = time.perf_counter()
-        exclude = engine.identical(itself) if itself is not None else ()
-        whole_photo = pixels if mask is None and refine else None
-        hits = engine.query_features(features, k, rerank=rerank, expand=expand, exclude=exclude, refine_from=whole_photo)
-        searched = time.perf_counter()
-        return QueryResult(self._queries.put(features), hits, len(features), features.image_size,
-                           extracted - start, searched - extracted)
-
     async def matches(self, query_id: str, image_id: int) -> dict:
-        """The correspondences re-ranking verifies between a recent query and an indexed image."""
-        query = self._queries.get(query_id)
+        """The correspondences between a recent query and an indexed image: for a hit, those
+        its own pass verified (the same count as the hit's ``verified``), else verified now."""
+        result = self._queries.get(query_id)
 
         def job(engine: RetrievalEngine) -> dict:
             row = self._row(engine, image_id)
             try:
                 _, stored = engine.stored(image_id)
-            except OSError:
+            except FileNotFoundError:
                 raise ServiceError(404, f"{row['path']}: no stored features (checking the index tells why)") from None
-            pairs = verified_matches(query, stored)
-            points = np.concatenate([query.keypoints[pairs[:, 0]], stored.keypoints[pairs[:, 1]]], axis=1)
+            in_query, in_image = result.matches_for(image_id, stored)
+            points = np.concatenate([in_query, in_image], axis=1)
             return {
-                "query_id": query_id, "image_id": image_id, "path": row["path"], "verified": len(pairs),
-                "query_size": [query.image_size[1], query.image_size[0]], "image_size": [row["width"], row["height"]],
-                "query_keypoints": len(query), "image_keypoints": len(stored),
+                "query_id": query_id, "image_id": image_id, "path": row["path"], "verified": len(points),
+                "query_size": [result.features.image_size[1], result.features.image_size[0]],
+                "image_size": [row["width"], row["height"]],
+                "query_keypoints": len(result.features), "image_keypoints": len(stored),
                 "matches": np.round(points, 2).tolist(),
             }
 
@@ -292,7 +270,7 @@ class RetrievalService:
 
     @staticmethod
     def _row(engine: RetrievalEngine, image_id: int) -> dict:
-        row = engine.store.images_by_id([image_id]).get(image_id)
+        row = engine.image(image_id)
         if row is None:
             raise ServiceError(404, f"no indexed image with id {image_id}")
         return row
@@ -307,7 +285,7 @@ class RetrievalService:
         limit = max(1, min(limit, MAX_PAGE))
 
         def job(engine: RetrievalEngine) -> dict:
-            rows, total = engine.store.page_images(after, limit + 1, label, search)
+            rows, total = engine.page(after, limit + 1, label, search)
             page = [_described(r) for r in rows[:limit]]
             return {"images": page, "next": page[-1]["id"] if len(rows) > limit else None, "total": total}
 
@@ -332,10 +310,10 @@ class RetrievalService:
             return {"directory": str(self.directory), "state": state}
 
         def job(engine: RetrievalEngine) -> dict:
-            key = (_identity(self.directory), engine.store.generation())
+            key = (_identity(self.directory), engine.generation())
             cached = self._summary
             if cached is None or cached[0] != key:
-                summary = {"state": "ready", **engine.summary(), "roots": engine.store.roots(2)}
+                summary = {"state": "ready", **engine.summary(), "roots": engine.roots(2)}
                 self._summary = cached = (key, summary)
             return cached[1]
 
@@ -345,7 +323,7 @@ class RetrievalService:
         """The folder uploads go to: the configured one, else the index's only root."""
         if self.settings.collection is not None:
             return self.settings.collection
-        roots = engine.store.roots(2) if engine is not None else []
+        roots = engine.roots(2) if engine is not None else []
         if len(roots) != 1:
             why = "the index has images under several folders" if roots else "the index has no images yet"
             raise ServiceError(409, f"no collection folder to add to: {why}, and the server was started without one")
@@ -459,7 +437,7 @@ def _described(row: ImageRow) -> dict:
 
 def _add_summary(engine: RetrievalEngine, root: Path, report) -> dict:
     """What an add did, with the ids of the images added."""
-    added = [engine.store.image(str(root), key) for key in report.added]
+    added = [engine.image_at(root, key) for key in report.added]
     return {
         "added": [_described(row) for row in added if row is not None],
         "unchanged": report.unchanged,

@@ -34,7 +34,7 @@ def query_workers(precision: str) -> int:
     and re-ranking with another's extraction in PyTorch (25% more throughput on two cores);
     on OpenVINO, whose networks take every core, one answered more (2.26 against 2.05
     queries/s with 8 clients on two cores, docs/service.md)."""
-    from dalf_model.extractor import OPENVINO_PRECISIONS
+    from dalf_model.precisions import OPENVINO_PRECISIONS
 
     return 1 if precision in OPENVINO_PRECISIONS else 2
 

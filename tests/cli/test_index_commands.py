@@ -43,7 +43,7 @@ def test_query_says_when_nothing_is_confident(indexed, tmp_path):
     hits = json.loads(found.stdout)["hits"]
     assert hits and all(h["confident"] for h in hits) and hits[0]["path"] == "flower_1/view0.png"
     refused = runner.invoke(app, ["query", str(tmp_path / "noise.png"), "--confident-only", "--rerank", "0", "--index-dir", str(index_dir)])
-    assert refused.exit_code != 0 and "--confident-only needs re-ranking" in refused.output
+    assert refused.exit_code != 0 and "confident_only needs rerank > 0" in refused.output
 
 
 def test_a_too_small_query_in_a_batch_is_named(indexed, tmp_path):
@@ -105,11 +105,11 @@ def test_info(indexed):
     [
         (["query", "{db}/flower_1/view0.png", "--index-dir", "{tmp}/none"], "no index here"),
         (["query", "{tmp}/missing.png", "--index-dir", "{index}"], "missing.png: no such file"),
-        (["query", "{db}/flower_1/view0.png", "-k", "0", "--index-dir", "{index}"], "-k must be positive"),
+        (["query", "{db}/flower_1/view0.png", "-k", "0", "--index-dir", "{index}"], "k must be positive"),
         (["index", "{tmp}/nothing", "--index-dir", "{tmp}/new"], "nothing: not a directory"),
         (["index", "{db}", "--index-dir", "{index}", "--vocab-size", "12"], "built with vocab_size=30"),
         (["remove", "nope.png", "--index-dir", "{index}"], "not in the index: nope.png"),
-        (["query", "{db}/flower_1/view0.png", "--expand", "--rerank", "0", "--index-dir", "{index}"], "--expand needs re-ranking"),
+        (["query", "{db}/flower_1/view0.png", "--expand", "--rerank", "0", "--index-dir", "{index}"], "expand needs rerank > 0"),
     ],
 )
 def test_errors_are_one_line(indexed, tmp_path, args, message):

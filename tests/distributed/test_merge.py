@@ -25,7 +25,6 @@ def test_hits_merge_by_fused_score_and_keep_their_shard():
     b = [hit(1, 55.1, 55, True), hit(7, 12.9, 12), hit(8, 3.2, 3)]
     top = merged([("/a", a), ("/b", b), ("/c", None)], 4)
     assert [(h.shard, h.id, h.rank) for h in top] == [("/b", 1, 1), ("/a", 1, 2), ("/a", 2, 3), ("/b", 7, 4)]  # equal scores: shard order
-    assert [h.shard_index for h in top] == [1, 0, 0, 1]
     assert top[0].verified == 55 and top[0].confident and top[0].significance == 55.0 and top[0].path == "img1.png"
     assert merged([("/a", a)], 10) == merged([("/a", a)], 3) and len(merged([("/a", a)], 10)) == 3
 

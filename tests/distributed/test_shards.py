@@ -154,11 +154,11 @@ def test_two_shards_answer_as_one_index_of_both_halves(ray_module, exact, datase
         for key in dataset.queries:
             path = dataset.entries[key].path
             for image in (path, load_image(path)):  # the file (its mask beside it), the whole photo
-                full = one.search(image, k=len(dataset.database)).hits  # every image, re-ranked
+                full = one.query(image, k=len(dataset.database)).hits  # every image, re-ranked
                 tied = sum(h.verified == full[0].verified for h in full) > 1 and full[0].confident
                 if isinstance(image, np.ndarray) and tied:
                     continue
-                result = collection.search(image, k=K)
+                result = collection.query(image, k=K)
                 assert all(s.answered and s.error is None for s in result.shards) and not result.missing
                 assert [h.rank for h in result.hits] == list(range(1, K + 1))
                 assert all(h.shard == str(a if shard_of(h, dataset) == "shard_a" else b) for h in result.hits)
@@ -177,9 +177,9 @@ def test_with_links_every_confident_hit_of_one_index_is_found(ray_module, linked
     with RetrievalEngine.open(one_dir) as one, Collection([a, b]) as collection:
         for key in dataset.queries:
             path = dataset.entries[key].path
-            features = one.query_image_features(path)
-            expected = {h.path: h for h in one.query_features(features, K) if h.confident}
-            got = {h.path: h for h in collection.search_features(features, K).hits}
+            features = one.query(path).features
+            expected = {h.path: h for h in one.query(features, k=K) if h.confident}
+            got = {h.path: h for h in collection.query(features, k=K).hits}
             assert set(expected) <= set(got)
             for name, h in expected.items():
                 assert (got[name].verified, got[name].significance, got[name].confident) == (h.verified, h.significance, True)
@@ -192,11 +192,11 @@ def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(ray_m
     query = dataset.entries[dataset.queries[0]].path
     own = dataset.database[-1]  # an indexed image as the query: itself first, unless left out
     with Collection([a, b]) as collection:
-        assert collection.search(dataset.entries[own].path, k=3).hits[0].path == own
-        assert own not in [h.path for h in collection.search(dataset.entries[own].path, k=K, exclude_self=True).hits]
-        whole = collection.search(query, k=K)
+        assert collection.query(dataset.entries[own].path, k=3).hits[0].path == own
+        assert own not in [h.path for h in collection.query(dataset.entries[own].path, k=K, exclude_self=True).hits]
+        whole = collection.query(query, k=K)
         ray_module.kill(collection.shards[1].actor)
-        partial = collection.search(query, k=K)
+        partial = collection.query(query, k=K)
         status = {s.directory: s for s in partial.shards}
         assert status[str(a)].answered and not status[str(b)].answered and "its Ray actor is gone" in status[str(b)].error
         assert [s.directory for s in partial.missing] == [str(b)]
@@ -204,7 +204,7 @@ def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(ray_m
         assert [h.path for h in partial.hits][: len(kept)] == kept and all(h.shard == str(a) for h in partial.hits)
         collection.timeout = 1e-4  # as if the other did not answer in time
         with pytest.raises(ShardsDownError, match="no shard answered") as down:
-            collection.search(query, k=K)
+            collection.query(query, k=K)
         assert f"{a}: no answer within 0.0001 s" in str(down.value) and f"{b}: " in str(down.value)
 
 
@@ -220,7 +220,7 @@ def test_a_shard_unopenable_or_off_its_node_is_down_from_the_start(ray_module, e
         assert described[0]["node"] == here and described[0]["error"] is None  # placed on its node
         assert "damaged or not an SQLite database" in described[1]["error"]
         assert described[2]["error"] == "no live Ray node at 203.0.113.9"
-        result = collection.search(dataset.entries[dataset.queries[0]].path, k=5)
+        result = collection.query(dataset.entries[dataset.queries[0]].path, k=5)
         assert [s.answered for s in result.shards] == [True, False, False] and all(h.shard == str(a) for h in result.hits)
         assert result.shards[2].error == "no live Ray node at 203.0.113.9"
 
@@ -254,7 +254,7 @@ def test_query_command_on_a_collection(ray_module, exact, dataset, tmp_path):
         for line, query in zip(lines, queries):
             assert line["query"] == query and [s["answered"] for s in line["shards"]] == [True, True]
             assert [s["directory"] for s in line["shards"]] == [str(a), str(b)] and all(s["error"] is None for s in line["shards"])
-            expected = one.search(query, k=5).hits
+            expected = one.query(query, k=5).hits
             assert [h["verified"] for h in line["hits"]] == [h.verified for h in expected]
             assert {h["shard"] for h in line["hits"]} <= {str(a), str(b)} and line["hits"][0]["confident"]
     assert "2 of 2 shards up, 22 images" in result.stderr

@@ -9,7 +9,6 @@ from dataclasses import replace
 import pytest
 from typer.testing import CliRunner
 
-from dalf_retrieval.check import check_index
 from dalf_retrieval.cli import app
 from dalf_retrieval.config import config_from_info
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
@@ -33,7 +32,7 @@ def collection(tmp_path, monkeypatch):
 
 def layouts(engine: RetrievalEngine) -> list[int | None]:
     """Per stored image: the codec ident of its compact blob, None for a full one."""
-    return [blob_codec(engine.features.blob(r["sha256"])) for r in engine.store.images()]
+    return [blob_codec(engine.parts().features.blob(r["sha256"])) for r in engine.parts().store.images()]
 
 
 def top(engine: RetrievalEngine, query) -> list[str]:
@@ -44,27 +43,27 @@ def test_an_index_turns_compact_once_it_holds_enough_keypoints(tmp_path, collect
     query = collection / "china_0" / "view1.png"
     engine = RetrievalEngine.create(tmp_path / "idx", CONFIG, FakeMethod())
     engine.add([collection / "china_0" / "view0.png"])  # a few hundred keypoints: stored in full
-    assert layouts(engine) == [None] and "codec_file" not in engine.store.info()
+    assert layouts(engine) == [None] and "codec_file" not in engine.parts().store.info()
     engine.index_folder(collection)
-    info = engine.store.info()
-    assert info["codec_file"] == engine.features.codec.file_name and info["features_compacted"] == "1"
-    assert layouts(engine) == [engine.features.codec.ident] * 8
-    for row in engine.store.images():  # the best keypoints stored, as many recorded as extracted
-        stored, extracted = engine.features.load_counted(row["sha256"], (row["height"], row["width"]))
-        assert extracted == row["n_keypoints"] and len(stored) == min(extracted, engine.features.codec.keypoints)
-    assert all(finding.ok for finding in check_index(engine))
+    info = engine.parts().store.info()
+    assert info["codec_file"] == engine.parts().features.codec.file_name and info["features_compacted"] == "1"
+    assert layouts(engine) == [engine.parts().features.codec.ident] * 8
+    for row in engine.parts().store.images():  # the best keypoints stored, as many recorded as extracted
+        stored, extracted = engine.parts().features.load_counted(row["sha256"], (row["height"], row["width"]))
+        assert extracted == row["n_keypoints"] and len(stored) == min(extracted, engine.parts().features.codec.keypoints)
+    assert all(finding.ok for finding in engine.check())
 
     full = RetrievalEngine.create(tmp_path / "full", replace(CONFIG, stored_features="full"), FakeMethod())
     full.index_folder(collection)
     assert layouts(full) == [None] * 8 and top(engine, query)[0] == top(full, query)[0] == "china_0/view1.png"
-    rows, compact_bytes = engine.features.stored_bytes()
-    assert compact_bytes < 0.5 * full.features.stored_bytes()[1] and engine.summary()["stored_bytes_per_image"] == compact_bytes // rows
+    rows, compact_bytes = engine.parts().features.stored_bytes()
+    assert compact_bytes < 0.5 * full.parts().features.stored_bytes()[1] and engine.summary()["stored_bytes_per_image"] == compact_bytes // rows
     full.close()
 
     (collection / "more").mkdir()  # an image added later is stored compact when committed
     (collection / "more" / "copy.png").write_bytes(query.read_bytes()[:-1] + b"\0")
     engine.index_folder(collection)
-    assert layouts(engine) == [engine.features.codec.ident] * 9
+    assert layouts(engine) == [engine.parts().features.codec.ident] * 9
     reader = RetrievalEngine.open(tmp_path / "idx", FakeMethod())  # a reader decodes with the codec file
     assert top(reader, query) == top(engine, query)
     reader.close()
@@ -83,13 +82,13 @@ def test_a_rewrite_cut_short_reads_and_is_finished_by_the_next_update(tmp_path, 
         with pytest.raises(KeyboardInterrupt):
             engine.index_folder(collection, progress=interrupt)
     with RetrievalEngine.open(tmp_path / "idx", FakeMethod()) as reader:  # both layouts read
-        assert reader.store.info()["features_compacted"] == "0"
+        assert reader.parts().store.info()["features_compacted"] == "0"
         assert sum(layout is None for layout in layouts(reader)) == 5
         assert top(reader, query)[0] == "china_0/view1.png"
     with RetrievalEngine.open(tmp_path / "idx", FakeMethod(), read_only=False) as engine:
         assert engine.index_folder(collection).unchanged  # nothing new: the update finishes the rewrite
-        assert engine.store.info()["features_compacted"] == "1" and None not in layouts(engine)
-        assert all(finding.ok for finding in check_index(engine))
+        assert engine.parts().store.info()["features_compacted"] == "1" and None not in layouts(engine)
+        assert all(finding.ok for finding in engine.check())
 
 
 def test_a_full_index_is_converted_and_stays_compact(tmp_path, collection):

@@ -110,12 +110,12 @@ def test_an_engine_update_appends_and_open_readers_catch_up(tmp_path):
     make_sample_collection(db / "old", objects_per_photo=4, views=4, size=(256, 192))
     writer = RetrievalEngine.create(tmp_path / "idx", IndexConfig(method="sift", vocab_size=20, sample=2000))
     writer.index_folder(db)
-    idf, seq = writer.first_stage.vectors().idf.copy(), writer.first_stage.vectors().seq
+    idf, seq = writer.parts().first_stage.vectors().idf.copy(), writer.parts().first_stage.vectors().seq
     reader = RetrievalEngine.open(tmp_path / "idx")
     assert len(reader.query(db / "old" / "china_0" / "view0.png", k=100)) == 32
     new = make_sample_collection(db / "new", objects_per_photo=1, views=1, size=(320, 240))  # 2 of 34: under 10%
     writer.index_folder(db)
-    after = writer.first_stage.vectors()
+    after = writer.parts().first_stage.vectors()
     np.testing.assert_array_equal(after.idf, idf)  # appended with the idf in force
     assert after.seq == seq + 2 and len(after.index) == 34
     hits = reader.query(new[0], k=100)  # caught up from the log

@@ -64,9 +64,9 @@ def linked(collection, extractor, tmp_path):
 
 
 def test_indexing_links_views_of_one_object_and_nothing_else(linked):
-    rows = {r["id"]: r for r in linked.store.images()}
-    links = linked.store.links_of(rows)
-    assert linked.store.unlinked_ids() == []
+    rows = {r["id"]: r for r in linked.parts().store.images()}
+    links = linked.parts().store.links_of(rows)
+    assert linked.parts().store.unlinked_ids() == []
     pairs = {(i, other) for i, found in links.items() for other, _ in found}
     assert pairs and all((other, i) in pairs for i, other in pairs)  # both ways
     assert all(rows[i]["label"] == rows[other]["label"] for i, other in pairs)
@@ -82,22 +82,22 @@ def test_a_query_reaches_the_views_linked_to_its_confident_hit(linked, collectio
     assert [h.label for h in hits] == ["china_0"] * 3 and all(h.verified is not None for h in hits)
     with RetrievalEngine.create(tmp_path / "plain", IndexConfig(vocab_size=40, sample=2000, links=0), extractor) as plain:
         plain.index_folder(collection)
-        assert plain.store.link_count() == 0
+        assert plain.parts().store.link_count() == 0
         assert [h.verified is None for h in plain.query(query, k=3, rerank=1)] == [False, True, True]
 
 
 def test_a_new_image_is_linked_to_the_views_indexed_before(linked, collection, tmp_path):
     import cv2
 
-    before = linked.store.link_count()
+    before = linked.parts().store.link_count()
     extra = tmp_path / "more"
     extra.mkdir()
     image = cv2.imread(str(collection / "flower_1" / "view2.png"))
     cv2.imwrite(str(extra / "brighter.png"), cv2.convertScaleAbs(image, alpha=1.1, beta=8))
     linked.add([extra / "brighter.png"])
-    new_id = max(r["id"] for r in linked.store.images())
-    found = linked.store.links_of([new_id])[new_id]
-    labels = {r["id"]: r["label"] for r in linked.store.images()}
+    new_id = max(r["id"] for r in linked.parts().store.images())
+    found = linked.parts().store.links_of([new_id])[new_id]
+    labels = {r["id"]: r["label"] for r in linked.parts().store.images()}
     assert found and {labels[other] for other, _ in found} == {"flower_1"}
-    assert linked.store.link_count() == before + len(found)
-    assert all((new_id, verified) in linked.store.links_of([other])[other] for other, verified in found)
+    assert linked.parts().store.link_count() == before + len(found)
+    assert all((new_id, verified) in linked.parts().store.links_of([other])[other] for other, verified in found)

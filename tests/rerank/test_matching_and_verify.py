@@ -101,8 +101,8 @@ def test_reranking_lifts_a_true_match_the_shortlist_ranked_low(views, extractor,
     label = target.split("/")[0]
     decoys = [views[e.key] for e in database if e.label != label]
     query = decoy_query(views[f"{label}/view00.png"], decoys)
-    plain = [h.path for h in engine.query_features(query, k=len(database), rerank=0)]
-    reranked = engine.query_features(query, k=len(database))
+    plain = [h.path for h in engine.query(query, k=len(database), rerank=0)]
+    reranked = engine.query(query, k=len(database))
     assert plain.index(target) >= 2, "the construction should hide the true view from the first stage"
     assert reranked[0].label == label and reranked[0].verified > max(h.verified for h in reranked[1:])
 
@@ -135,10 +135,10 @@ def test_rerank_argument_and_a_vanished_candidate(views, extractor, tiny_dataset
     query = views[entries[1].key]
     with pytest.raises(RetrievalError, match="rerank must be >= 0"):
         engine.query(entries[1].path, rerank=-1)
-    for row in engine.store.images():  # a writer removed the files after the search
+    for row in engine.parts().store.images():  # a writer removed the files after the search
         if row["path"] != entries[1].key:
-            engine.features.remove(row["sha256"])
-    hits = engine.query_features(query, k=3)
+            engine.parts().features.remove(row["sha256"])
+    hits = engine.query(query, k=3)
     assert hits[0].path == entries[1].key and all(h.verified == 0 for h in hits[1:])
 
 
@@ -158,9 +158,9 @@ def test_query_expansion_in_the_engine(views, extractor, tiny_dataset, tmp_path)
     engine.add_features(database, views, tiny_dataset)
     label = sorted(e.label for e in database)[0]
     query = views[f"{label}/view00.png"]
-    plain = engine.query_features(query, k=len(database), rerank=1)
+    plain = engine.query(query, k=len(database), rerank=1)
     assert sum(h.verified is not None for h in plain) == 1
-    expanded = engine.query_features(query, k=len(database), rerank=1, expand=True)
+    expanded = engine.query(query, k=len(database), rerank=1, expand=True)
     assert expanded[0].label == label and expanded[0].verified >= MIN_VERIFIED
     assert sum(h.verified is not None for h in expanded) > 1  # the expanded search's shortlist was verified too
     assert sorted(h.path for h in expanded) == sorted(h.path for h in plain)  # nothing lost, nothing twice
@@ -168,11 +168,11 @@ def test_query_expansion_in_the_engine(views, extractor, tiny_dataset, tmp_path)
     noise = rng.normal(size=(300, 128)).astype(np.float32)
     unrelated = Features(rng.uniform(0, 200, (300, 2)).astype(np.float32), np.zeros(300, np.float32),
                          noise / np.linalg.norm(noise, axis=1, keepdims=True), (150, 200))
-    unexpanded = engine.query_features(unrelated, k=5, rerank=5)
+    unexpanded = engine.query(unrelated, k=5, rerank=5)
     assert max(h.verified for h in unexpanded) < MIN_VERIFIED  # nothing to trust: no expansion
-    assert engine.query_features(unrelated, k=5, rerank=5, expand=True) == unexpanded
-    with pytest.raises(RetrievalError, match="needs re-ranking"):
-        engine.query_features(query, rerank=0, expand=True)
+    assert engine.query(unrelated, k=5, rerank=5, expand=True).hits == unexpanded.hits
+    with pytest.raises(RetrievalError, match="expand needs rerank > 0"):
+        engine.query(query, rerank=0, expand=True)
 
 
 def test_match_pictures_have_names_a_divider_and_a_bounded_number_of_lines(tmp_path):

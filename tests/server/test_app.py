@@ -6,6 +6,7 @@ collection, bad parameters. Also: another writer's changes show up, queries over
 from __future__ import annotations
 
 import io
+import json
 import shutil
 import struct
 import threading
@@ -19,9 +20,8 @@ import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
-from dalf_retrieval.check import check_index
 from dalf_retrieval.cli import app as cli
-from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.engine import IndexConfig, QueryConfig, RetrievalEngine
 from dalf_retrieval.methods import DALFMethod
 from dalf_retrieval.samples import make_sample_collection
 from dalf_retrieval.server import RetrievalService, ServerSettings, create_app
@@ -164,6 +164,32 @@ def test_query_hits_thumbnails_and_match_view(shared_index, serve):
     others = query(client, photos / "flower_1" / "view1.png", k=3, exclude_self="true")  # the upload's own bytes left out
     assert [h["path"] for h in others["hits"]] == [h["path"] for h in result["hits"][1:]] + [others["hits"][2]["path"]]
     assert "flower_1/view1.png" not in {h["path"] for h in others["hits"]} and len(others["hits"]) == 3
+
+
+def test_every_view_of_a_second_pass_hit_shows_its_verified_count(shared_index, serve, method, tmp_path):
+    """A whole photo (no mask) whose hits come from the second pass (the photo enlarged, or
+    its best hit's region): the engine's result, the API's hits, the match view and the CLI's
+    JSON give each hit the same verified count, that of the pass that ranked it."""
+    photos, index_dir = shared_index
+    photo = tmp_path / "small.png"  # a view shrunk onto a plain background: the enlarged pass finds more
+    view = cv2.imread(str(photos / "flower_1" / "view1.png"))
+    canvas = np.full((300, 400, 3), 120, np.uint8)
+    canvas[60:156, 100:228] = cv2.resize(view, (128, 96), interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(photo), canvas)
+    with RetrievalEngine.open(index_dir, feature_method=method) as engine:
+        result = engine.query(photo, k=5)
+        second = [h for h in result if h.verified and result.query_side[h.id] is not result.features]
+        assert second, "no hit took the second pass: the test no longer looks at what it is about"
+        for hit in result:
+            assert len(result.matches_for(hit.id, engine.stored(hit.id)[1])[0]) == hit.verified  # what --explain draws
+    client = serve(index_dir)
+    answer = query(client, photo, k=5)
+    assert [(h["id"], h["verified"]) for h in answer["hits"]] == [(h.id, h.verified) for h in result]
+    for hit in answer["hits"]:
+        match = client.get("/api/match", params={"query_id": answer["query_id"], "image_id": hit["id"]}).json()
+        assert match["verified"] == hit["verified"] == len(match["matches"])
+    printed = CliRunner().invoke(cli, ["query", str(photo), "-k", "5", "--json", "--index-dir", str(index_dir)])
+    assert [(h["id"], h["verified"]) for h in json.loads(printed.stdout)["hits"]] == [(h.id, h.verified) for h in result]
 
 
 def test_query_mask(shared_index, serve):
@@ -501,21 +527,20 @@ def test_changes_by_another_writer_show_up(fresh_index, serve, method, tmp_path)
     assert client.get("/api/info").json()["images"] == 6
 
 
-def test_concurrent_queries_overlap(shared_index, serve):
+def test_concurrent_queries_overlap(shared_index, serve, monkeypatch):
     photos, index_dir = shared_index
-    spans = {}
+    spans, intervals = {}, []
+    original = RetrievalEngine.query
+
+    def timed(*args, **kwargs):
+        start = time.perf_counter()
+        result = original(*args, **kwargs)
+        intervals.append((start, time.perf_counter()))
+        return result
+
+    monkeypatch.setattr(RetrievalEngine, "query", timed)
     for workers in (1, 2):
         client = serve(index_dir, workers=workers)
-        service, intervals = client.app.state.service, []
-        original = service._query
-
-        def timed(*args, original=original, intervals=intervals):
-            start = time.perf_counter()
-            result = original(*args)
-            intervals.append((start, time.perf_counter()))
-            return result
-
-        service._query = timed
         query(client, photos / "china_0" / "view0.png")  # both threads' engines are opened below, this warms one
         intervals.clear()
         threads = [threading.Thread(target=query, args=(client, photos / f"{name}" / "view1.png")) for name in ("china_0", "flower_1")]
@@ -536,7 +561,7 @@ def test_thumbnails_are_bounded_and_outside_the_index(shared_index, serve, tmp_p
     stored = list((tmp_path / "thumbs").glob("*/*.jpg"))
     assert len(stored) == 8 and not list(index_dir.rglob("*.jpg"))
     engine = RetrievalEngine.open(index_dir)
-    assert all(f.ok for f in check_index(engine))  # nothing for 'dalf-retrieve check' to call an orphan
+    assert all(f.ok for f in engine.check())  # nothing for 'dalf-retrieve check' to call an orphan
     engine.close()
 
     budget = sum(p.stat().st_size for p in stored) // 3
@@ -576,16 +601,17 @@ def test_a_waiting_query_holds_only_its_upload_and_a_full_queue_is_503(shared_in
         return pixels, None
 
     async def scenario():
-        first = asyncio.ensure_future(service.query(held_in_decoding, 3, 10, False, held_bytes=800))
+        config = QueryConfig(k=3, rerank=10)
+        first = asyncio.ensure_future(service.query(held_in_decoding, config, held_bytes=800))
         await asyncio.sleep(0.5)
         with pytest.raises(ServiceError) as full:
-            await service.query(lambda: decoded.append("second") or (pixels, None), 3, 10, False, held_bytes=800)
+            await service.query(lambda: decoded.append("second") or (pixels, None), config, held_bytes=800)
         assert full.value.status == 503 and full.value.retry_after == 2 and "800 bytes of uploads" in str(full.value)
         release.set()
         return await first
 
     try:
-        assert asyncio.run(scenario()).hits and decoded == ["first"]  # the refused query was never decoded
+        assert asyncio.run(scenario())[1].hits and decoded == ["first"]  # the refused query was never decoded
     finally:
         service.close()
     client = serve(index_dir, max_pending=1)
