@@ -14,7 +14,7 @@ import logging
 import os
 import sqlite3
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -34,23 +34,59 @@ from .index.rows import ImageRow
 from .index.store import Store, encode_words, now
 from .linking import Linker
 from .results import AddReport, FolderScan, Progress
-from .scan import ImageEntry, check_patterns, matches_pattern, scan_images
+from .scan import ImageEntry, check_patterns, entry_for, matches_pattern, scan_images
 
 logger = logging.getLogger(__name__)
 
 COMMIT_IMAGES, COMMIT_SECONDS = 100, 0.25  # a batch of images committed together (``Batch``)
 
-# what reading or extracting one image may raise: the image is skipped with ``skip_reason``
-EXTRACTION_ERRORS = (ImageError, MaskError, MemoryError, RuntimeError, cv2.error)
+# what reading or extracting one image may raise: the image is skipped (``skipped``). The
+# image's own faults (unreadable, bad mask, too large for memory) are always its own; a
+# torch or OpenCV failure may be the image's or the machine's, and ``FAULTS_IN_A_ROW`` of
+# the same one in a row stop the update (``Faults``)
+IMAGE_ERRORS = (ImageError, MaskError, MemoryError)
+EXTRACTION_ERRORS = (*IMAGE_ERRORS, RuntimeError, cv2.error)
+FAULTS_IN_A_ROW = 3
 
 
-def skip_reason(err: BaseException, path: str | os.PathLike) -> str:
-    """Why the image at ``path`` is skipped after reading or extracting it raised ``err``
-    (one of ``EXTRACTION_ERRORS``): the same words wherever the extraction ran."""
+class ExtractionFault(RetrievalError):
+    """Extraction failed on several images in a row with the same error: a fault of the
+    extractor or the machine, not of the images."""
+
+
+def skipped(err: BaseException, path: str | os.PathLike) -> Skipped:
+    """The image at ``path`` skipped after reading or extracting it raised ``err`` (one of
+    ``EXTRACTION_ERRORS``): why, in the same words wherever the extraction ran, and for an
+    error that is not the image's own, that error (``Skipped.fault``)."""
     if isinstance(err, (ImageError, MaskError)):
-        return str(err).removeprefix(f"{path}: ")
+        return Skipped(str(err).removeprefix(f"{path}: "))
     detail = str(err).strip().splitlines()[0] if str(err).strip() else "no details"  # out of memory, a torch or OpenCV failure
-    return f"extraction failed ({type(err).__name__}: {detail[:200]})"
+    error = f"{type(err).__name__}: {detail[:200]}"
+    return Skipped(f"extraction failed ({error})", None if isinstance(err, IMAGE_ERRORS) else error)
+
+
+class Faults:
+    """Extraction failures that are not the images' own, in a row: ``FAULTS_IN_A_ROW`` with
+    the same error stop the update with ``ExtractionFault`` (a broken install or a failing
+    machine must not turn every image into "skipped")."""
+
+    def __init__(self) -> None:
+        self.error: str | None = None
+        self.count = 0
+
+    def extracted(self) -> None:
+        """An image extracted: the run of failures is broken."""
+        self.error, self.count = None, 0
+
+    def failed(self, skip: Skipped) -> None:
+        """An image skipped; raises when it makes ``FAULTS_IN_A_ROW`` of the same fault."""
+        if skip.fault is None:
+            return
+        self.count = self.count + 1 if skip.fault == self.error else 1
+        self.error = skip.fault
+        if self.count >= FAULTS_IN_A_ROW:
+            raise ExtractionFault(f"extraction failed on {self.count} images in a row with the same error, so it is not "
+                                  f"theirs: {self.error}")
 
 
 def disk_full(err: BaseException) -> bool:
@@ -69,9 +105,10 @@ class Outcome(Enum):
 
 @dataclass(frozen=True)
 class Skipped:
-    """An image that cannot be indexed, and why."""
+    """An image that cannot be indexed, and why; ``fault``: the error, when it is not the image's own."""
 
     reason: str
+    fault: str | None = None
 
 
 @dataclass(frozen=True)
@@ -191,6 +228,14 @@ class Ingest:
             self.store.record_skip(str(root), key, reason)
             logger.warning("%s: skipped: %s", root / key, reason)
 
+    def add_files(self, paths: Iterable[str | os.PathLike], root: str | os.PathLike | None, progress: Progress | None) -> AddReport:
+        """Index image files, keyed relative to ``root`` (default: their common folder)."""
+        files = [Path(os.path.abspath(p)) for p in paths]
+        if not files:
+            return AddReport.empty()
+        base = Path(os.path.abspath(root)) if root is not None else Path(os.path.commonpath([f.parent for f in files]))
+        return self.add_entries([entry_for(f, base) for f in files], base, progress)
+
     def add_entries(
         self, entries: list[ImageEntry], root: Path, progress: Progress | None, given: dict[str, Features] | None = None,
         finish: bool = True,
@@ -198,16 +243,26 @@ class Ingest:
         """Index ``entries`` under ``root`` batch by batch (features extracted, unless
         ``given`` by key), then ``finish`` unless told not to. A full disk keeps what was
         committed and says so."""
+        missing = [e.key for e in entries if given is not None and e.key not in given]
+        if missing:
+            raise RetrievalError(f"no features given for {', '.join(missing[:3])}")
         report = AddReport.empty()
-        batch = Batch()
+        batch, faults = Batch(), Faults()
         try:
             for done, entry in enumerate(entries, 1):
                 outcome = self.prepare(entry, str(root), batch, None if given is None else given[entry.key])
                 if outcome is Outcome.UNCHANGED:
                     report.unchanged.append(entry.key)
+                elif outcome is Outcome.BATCHED:
+                    faults.extracted()
                 elif isinstance(outcome, Skipped):
                     report.skipped[entry.key] = outcome.reason
                     self.record_skipped({entry.key: outcome.reason}, root)
+                    try:
+                        faults.failed(outcome)
+                    except ExtractionFault as err:
+                        added = len(report.added) + len(self.commit(batch, str(root)))
+                        raise ExtractionFault(f"{err}; the {added} images indexed before are kept") from None
                 if batch.full():
                     report.added += self.commit(batch, str(root))
                 if progress:
@@ -258,7 +313,7 @@ class Ingest:
             if features is None:
                 features = self.extract(load_image(entry.path), entry.mask)
         except EXTRACTION_ERRORS as err:
-            return Skipped(skip_reason(err, entry.path))
+            return skipped(err, entry.path)
         batch.add(Prepared(entry, sha, checked.stat, features, existing))
         return Outcome.BATCHED
 

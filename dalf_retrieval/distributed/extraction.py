@@ -26,9 +26,8 @@ from dalf_model.image_io import load_image
 
 from ..engine import RetrievalEngine
 from ..errors import IncompatibleIndexError, RetrievalError
-from ..ingest import EXTRACTION_ERRORS, Skipped, skip_reason
+from ..ingest import EXTRACTION_ERRORS, Faults, Skipped, skipped
 from ..methods import bounded_features, make_method
-from ..opening import built_with
 from ..results import AddReport, Progress
 from ..scan import ImageEntry
 from .session import first_line, import_ray, ray_session
@@ -70,7 +69,7 @@ class Extractor:
                     self.method, load_image(path), mask, self.mask_margin, self.max_side, self.border_margin,
                 ))
             except EXTRACTION_ERRORS as err:
-                results.append(Skipped(skip_reason(err, path)))
+                results.append(skipped(err, path))
         return results
 
 
@@ -150,7 +149,7 @@ def _workers(ray, engine: RetrievalEngine, count: int, threads: int) -> Iterator
         described = [ray.get(pool[0].describe.remote())]
         pool += [actor.remote(*args) for _ in range(count - 1)]
         described += ray.get([worker.describe.remote() for worker in pool[1:]])
-        expected = built_with(engine.store)
+        expected = engine.built_with()
         for node, identity, failure in described:
             if failure is not None:
                 raise RetrievalError(f"Ray worker on {node}: {failure}")
@@ -206,14 +205,19 @@ def _commit_all(
 ) -> None:
     """Commit batches as they come, each image on its own as the plain path does, leaving
     the vocabulary and vectors for the end of the run."""
-    done = len(report.unchanged)
+    done, faults = len(report.unchanged), Faults()
     for batch, results in extracted:
         features = {e.key: r for e, r in zip(batch, results) if isinstance(r, Features)}
-        skipped = {e.key: r.reason for e, r in zip(batch, results) if isinstance(r, Skipped)}
+        left_out = {e.key: r.reason for e, r in zip(batch, results) if isinstance(r, Skipped)}
         part = engine.add_features([e for e in batch if e.key in features], features, root, finish=False)
-        engine.record_skipped(skipped, root)
+        engine.record_skipped(left_out, root)
         report.extend(part)
-        report.skipped.update(skipped)
+        report.skipped.update(left_out)
+        for result in results:  # counted as the plain path counts them, in the images' order
+            if isinstance(result, Features):
+                faults.extracted()
+            else:
+                faults.failed(result)
         done += len(batch)
         if progress:
             progress(done, total, batch[-1].key)

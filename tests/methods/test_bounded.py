@@ -81,10 +81,48 @@ def test_a_failing_image_is_skipped_and_the_run_goes_on(tmp_path, monkeypatch):
     assert len(report.added) == len(paths) - 1 and len(report.skipped) == 1
     reason = next(iter(report.skipped.values()))
     assert reason.startswith("extraction failed (RuntimeError: DefaultCPUAllocator: can't allocate memory")
-    assert [r["reason"] for r in engine.store.skipped()] == [reason]
+    assert [r["reason"] for r in engine.parts().store.skipped()] == [reason]
     again = engine.index_folder(root)  # the next run tries it again and finishes
     assert len(again.added) == 1 and not again.skipped
     engine.close()
+
+
+def test_the_same_failure_on_image_after_image_stops_the_run_with_that_error(tmp_path, monkeypatch):
+    """A torch failure on every image is the extractor's, not the images': the update stops
+    with it (the CLI exits non-zero) instead of reporting every image as skipped; the images
+    extracted before are kept, and a run after the fault is mended indexes the rest."""
+    from typer.testing import CliRunner
+
+    from dalf_retrieval.cli import app
+    from dalf_retrieval.ingest import FAULTS_IN_A_ROW, ExtractionFault
+
+    root = tmp_path / "db"
+    paths = make_sample_collection(root, 3, 3)
+    method = make_method("sift")
+    extract = method.extract
+
+    def broken_after_two(image, mask):
+        broken_after_two.calls += 1
+        if broken_after_two.calls > 2:
+            raise RuntimeError("could not create a primitive descriptor for a convolution")
+        return extract(image, mask)
+
+    broken_after_two.calls = 0
+    monkeypatch.setattr(method, "extract", broken_after_two)
+    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(method="sift", vocab_size=10, sample=1000), method)
+    with pytest.raises(ExtractionFault, match=f"{FAULTS_IN_A_ROW} images in a row .* RuntimeError: could not create a primitive"):
+        engine.index_folder(root)
+    assert engine.parts().store.totals()[0] == 2  # the two extracted before are kept
+    monkeypatch.setattr(method, "extract", extract)
+    again = engine.index_folder(root)
+    assert len(again.added) == len(paths) - 2 and not again.skipped
+    engine.close()
+
+    monkeypatch.setattr("dalf_retrieval.methods.opencv.OpenCVMethod.extract", lambda self, image, mask: broken_after_two(image, mask))
+    broken_after_two.calls = 10
+    result = CliRunner().invoke(app, ["index", str(root), "--index-dir", str(tmp_path / "other"), "--method", "sift",
+                                      "--vocab-size", "10", "--sample", "1000", "-q"])
+    assert result.exit_code == 1 and "images in a row with the same error" in result.output, result.output
 
 
 def test_an_index_records_its_maximum_side(tmp_path):
@@ -92,11 +130,11 @@ def test_an_index_records_its_maximum_side(tmp_path):
     make_sample_collection(root, 1, 2, (640, 480))
     engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(method="sift", vocab_size=10, sample=1000, max_side=320))
     engine.index_folder(root)
-    rows = engine.store.images()
+    rows = engine.parts().store.images()
     assert {(r["width"], r["height"]) for r in rows} == {(640, 480)}  # the original's size
     _, stored = engine.stored(rows[0]["id"])
     assert stored.keypoints[:, 0].max() > 320  # keypoints in original pixels
-    assert engine.store.info()["max_side"] == "320"
+    assert engine.parts().store.info()["max_side"] == "320"
     engine.close()
     with pytest.raises(Exception, match="max_side must be 0"):
         RetrievalEngine.create(tmp_path / "other", IndexConfig(method="sift", max_side=10))
