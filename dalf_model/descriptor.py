@@ -7,7 +7,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-DESCRIPTOR_DIM = 128
+from .features import DESCRIPTOR_DIM  # noqa: F401  (re-exported)
+
 HALF_DIM = 64
 
 

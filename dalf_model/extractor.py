@@ -10,84 +10,25 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import torch
 
-from .descriptor import DESCRIPTOR_DIM
 from .errors import DALFError, ImageError
+from .features import Features
+from .precisions import OPENVINO_PRECISIONS, PRECISIONS, SAME_FEATURES, WITHOUT_OPENVINO, resolve_precision, runnable_precision, same_features  # noqa: F401  (re-exported)
 from .image_io import MIN_SIDE, ImageSource, fit_to_side, load_image, load_mask, to_gray_tensor, to_original
 from .inference import fold_batchnorm
 from .network import DALF, DETECTION_THRESHOLD, DenseOutput, SparseOutput, detect
-from .openvino_runtime import INSTALL_HINT, NETWORKS_OF, compile_networks, openvino_available
+from .openvino_runtime import compile_networks
 from .tuning import bfloat16_supported, machine_tuning
 from .warper import MAX_RADIUS
 from .weights import WEIGHTS_SHA256, file_sha256, load_state, resolve_weights
 
 logger = logging.getLogger(__name__)
 
-OPENVINO_PRECISIONS = tuple(NETWORKS_OF)  # "float32-openvino", "int8-hardnet", "int8"
-PRECISIONS = ("float32", "bfloat16", *OPENVINO_PRECISIONS)
 MaskSource = ImageSource
-
-
-@dataclass(frozen=True)
-class Features:
-    """Local features of one image, in original-image pixel coordinates."""
-
-    keypoints: np.ndarray  # float32 (N, 2) pixel (x, y), by descending score
-    scores: np.ndarray  # float32 (N,) raw heat-map logit at each keypoint
-    descriptors: np.ndarray  # float32 (N, 128), L2-normalised
-    image_size: tuple[int, int]  # (height, width) of the input image
-
-    def __len__(self) -> int:
-        return len(self.keypoints)
-
-    @classmethod
-    def empty(cls, image_size: tuple[int, int], descriptor_dim: int = DESCRIPTOR_DIM) -> Features:
-        return cls(
-            np.zeros((0, 2), np.float32),
-            np.zeros(0, np.float32),
-            np.zeros((0, descriptor_dim), np.float32),
-            image_size,
-        )
-
-
-def resolve_precision(precision: str) -> str:
-    """"auto" -> the fastest on this CPU of the precisions as accurate as float32
-    (``tuning.AUTO_PRECISIONS``): float32, bfloat16 where native, float32-openvino,
-    int8-hardnet and int8 where OpenVINO is installed (docs/speed.md). An explicit precision
-    is checked and returned."""
-    if precision == "auto":
-        return machine_tuning().fastest_precision()
-    if precision not in PRECISIONS:
-        raise DALFError(f"unknown precision {precision!r}; choose auto or one of {', '.join(PRECISIONS)}")
-    return precision
-
-
-SAME_FEATURES = {"float32-openvino": "float32"}  # precisions whose features are another's up to float rounding
-WITHOUT_OPENVINO = {**SAME_FEATURES, "int8-hardnet": "float32", "int8": "float32"}  # what an index of these is queried in where OpenVINO is missing
-
-
-def runnable_precision(precision: str) -> str:
-    """``precision``, or the nearest one that runs here: an index built on OpenVINO (what
-    ``auto`` picks where it is installed) opens, and is queried in float32, where OpenVINO is
-    not installed. int8-hardnet's keypoints are float32's, int8's within 1.5 pixels of them
-    for 98%, and their descriptors float32's at a median cosine of 0.999, so the index still
-    answers."""
-    if precision in WITHOUT_OPENVINO and not openvino_available():
-        if precision not in SAME_FEATURES:
-            logger.warning("OpenVINO is not installed: querying this %s index in float32 (keypoints and "
-                           "descriptors within int8's rounding; %s for its own)", precision, INSTALL_HINT)
-        return WITHOUT_OPENVINO[precision]
-    return precision
-
-
-def same_features(a: str, b: str) -> bool:
-    """Whether precisions ``a`` and ``b`` give the same features up to float rounding."""
-    return SAME_FEATURES.get(a, a) == SAME_FEATURES.get(b, b)
 
 
 class DALFExtractor:

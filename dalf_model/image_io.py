@@ -11,14 +11,16 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
-from typing import Union
+from typing import TYPE_CHECKING, Union
 
 import cv2
 import numpy as np
-import torch
 from PIL import Image
 
 from .errors import ImageError, MaskError
+
+if TYPE_CHECKING:
+    import torch
 
 ImageSource = Union[str, os.PathLike, np.ndarray]
 MIN_SIDE = 32  # the 1/8 feature map must keep a few cells after the warper's unpadded conv
@@ -93,6 +95,8 @@ def to_gray_tensor(image: np.ndarray) -> torch.Tensor:
             raise ImageError("image contains NaN or infinite values")
     else:
         raise ImageError(f"unsupported image dtype {image.dtype} (use uint8, uint16 or float in [0, 1])")
+    import torch  # here: reading images needs no PyTorch
+
     pixels = torch.from_numpy(np.require(image, requirements=["C", "W"])).permute(2, 0, 1)[None].float()
     return (pixels / scale).mean(dim=1, keepdim=True)
 

@@ -19,10 +19,12 @@ import tempfile
 import urllib.request
 from pathlib import Path
 
-import torch
-from torch import nn
+from typing import TYPE_CHECKING
 
 from .errors import WeightsError
+
+if TYPE_CHECKING:
+    from torch import nn
 
 logger = logging.getLogger(__name__)
 
@@ -114,6 +116,8 @@ def resolve_weights(
 def read_checkpoint(path: Path) -> dict:
     """The file's contents (``weights_only=True``): a plain state dict like the released
     weights, or a training checkpoint whose ``"model"`` is one."""
+    import torch  # here: resolving and checking a file needs no PyTorch
+
     return torch.load(path, map_location="cpu", weights_only=True)
 
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import os
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Union
 
-from dalf_model import DALFExtractor
-from dalf_model.extractor import resolve_precision, runnable_precision
+from dalf_model.precisions import resolve_precision, runnable_precision
 
 from . import __version__
 from .config import IndexConfig, config_from_info, validate
@@ -17,7 +17,10 @@ from .index.directory import CREATING_FILE, DB_FILE, index_state, refuse_unusabl
 from .index.store import FORMAT_VERSION, READABLE_FORMATS, Store, now
 from .methods import ENGINE_METHODS, DALFMethod, FeatureMethod, make_method
 
-MethodSource = FeatureMethod | DALFExtractor | None
+if TYPE_CHECKING:
+    from dalf_model import DALFExtractor
+
+MethodSource = Union[FeatureMethod, "DALFExtractor", None]
 
 
 @dataclass(frozen=True)
@@ -35,6 +38,8 @@ class Opened:
 
 def as_method(method: FeatureMethod | DALFExtractor, config: IndexConfig) -> FeatureMethod:
     """A feature method for ``config`` (a DALF extractor is wrapped as its DALF method)."""
+    from dalf_model.extractor import DALFExtractor  # loaded already when one is given
+
     if isinstance(method, DALFExtractor):
         method = DALFMethod(method, top_k=config.top_k)
     if method.top_k != config.top_k:

@@ -47,6 +47,35 @@ def test_no_module_reaches_into_another_objects_private_members():
     assert not found, found
 
 
+def test_the_engine_keeps_its_parts_and_has_one_query_entry_point_and_result_type():
+    """Callers use the engine's methods; its parts go out through ``parts()`` only to
+    ``check`` and the scale benchmark, which keep the parts' invariants themselves."""
+    from dalf_retrieval.engine import RetrievalEngine
+
+    for part in ("store", "features", "first_stage", "linker", "compaction"):
+        assert not hasattr(RetrievalEngine, part), part
+    assert not any(hasattr(RetrievalEngine, old) for old in ("search", "query_features", "query_image_features"))
+    callers = {p.relative_to(PACKAGE).as_posix() for p in modules() if ".parts()" in p.read_text()}
+    assert callers <= {"engine.py", "benchmark/scale.py"}, callers
+    results = {p.relative_to(PACKAGE).as_posix() for p in modules()
+               for node in ast.walk(ast.parse(p.read_text()))
+               if isinstance(node, ast.ClassDef) and node.name.endswith(("QueryResult", "CollectionResult", "Hit"))}
+    assert results == {"search.py", "results.py"}, results  # QueryResult, Hit
+
+
+def test_the_command_line_and_opening_an_index_import_no_network_runtime(tmp_path):
+    """``dalf-retrieve --help`` and ``info`` start fast: importing the CLI, opening an index and
+    summarising it import neither PyTorch nor OpenVINO nor scipy's slow parts."""
+    from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+
+    RetrievalEngine.create(tmp_path / "idx", IndexConfig(method="sift")).close()
+    script = ("import sys; import dalf_retrieval.cli; from dalf_retrieval.engine import RetrievalEngine; "
+              f"RetrievalEngine.open({str(tmp_path / 'idx')!r}).summary(); "
+              "print(sorted(m for m in ('torch', 'openvino', 'scipy.stats', 'scipy.spatial') if m in sys.modules))")
+    loaded = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.strip()
+    assert loaded == "[]", loaded
+
+
 def test_the_readme_is_a_front_door():
     assert len((REPO_ROOT / "README.md").read_text().splitlines()) <= MAX_README_LINES
 

@@ -6,6 +6,15 @@ the engine's query path (``runner``), plots, the deformable-object dataset gener
 ``scale``, ``defaults``, ``serve_load``)."""
 
 from .config import BenchmarkConfig, protocol
-from .runner import run_benchmark
+
+
+def __getattr__(name: str):
+    """``run_benchmark``, imported on first use: the runner imports the engine, which the
+    command line's options (``BenchmarkConfig``'s defaults) do not need."""
+    if name == "run_benchmark":
+        from .runner import run_benchmark
+
+        return run_benchmark
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = ["BenchmarkConfig", "protocol", "run_benchmark"]

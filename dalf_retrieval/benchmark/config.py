@@ -6,12 +6,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from dalf_model.precisions import check_precision
+
+from ..config import DEFAULT_BORDER_MARGIN, DEFAULT_LINK_CANDIDATES, DEFAULT_MAX_SIDE, DEFAULT_SHORTLIST, ENCODINGS, IndexConfig
 from ..errors import RetrievalError
-from ..index.bovw import ENCODINGS
-from ..index.codec import COMPACT, CodecSpec
-from ..methods import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE
-from ..rerank import DEFAULT_SHORTLIST
-from ..rerank.links import DEFAULT_LINK_CANDIDATES
 
 PAPER_VOCABULARY, PAPER_SAMPLE = 300, 10_000  # the DALF paper's retrieval protocol
 
@@ -22,7 +20,8 @@ class BenchmarkConfig:
 
     vocab_size: int | None = None  # None: the engine's, sized to the database as the engine sizes it; else exactly this
     sample: int | None = None  # descriptors sampled to train the vocabulary (None: the engine's)
-    top_k: int = 1024  # keypoints per image
+    top_k: int = IndexConfig.top_k  # keypoints per image
+    precision: str = "float32"  # DALF's (``dalf_model.precisions``; "auto": the fastest here); the other methods have none
     seed: int = 0  # sampling and K-Means seed
     mask_margin: int = 0  # keypoints this many pixels inside the masks (0: the paper's protocol)
     max_side: int = DEFAULT_MAX_SIDE
@@ -34,18 +33,21 @@ class BenchmarkConfig:
     query_keypoints: int | None = None  # keypoints per query (None: top_k, as ``query``)
     links: int = DEFAULT_LINK_CANDIDATES  # candidates verified per database image to link it to its views
     encodings: tuple[str, ...] = ENCODINGS  # the rows reported per method
-    stored_features: tuple[str, ...] = (COMPACT,)  # how the index stores re-ranking data: a row set per method each
+    stored_features: tuple[str, ...] = (IndexConfig.stored_features,)  # how the index stores re-ranking data: a row set per method each
 
     def checked(self) -> BenchmarkConfig:
         """This configuration, refused when it cannot run."""
         unknown = [e for e in self.encodings if e not in ENCODINGS]
         if unknown or not self.encodings:
             raise RetrievalError(f"unknown encoding {unknown[0] if unknown else ''!r}; choose from {', '.join(ENCODINGS)}")
+        from ..index.codec import CodecSpec
+
         for stored in self.stored_features or ("",):
             try:
                 CodecSpec.parse(stored)
             except ValueError as err:
                 raise RetrievalError(str(err)) from None
+        check_precision(self.precision)
         if self.expand and not self.rerank:
             raise RetrievalError("query expansion uses verified results: it needs re-ranking (rerank > 0)")
         return self

@@ -29,6 +29,8 @@ console = Console(stderr=True)
 REMEDIES = {"repair": "dalf-retrieve check --repair", "index": "dalf-retrieve index DB_DIR"}  # a library error's remedy, as a command
 VERBOSE = {"on": False}  # set by --verbose, read when an unexpected error is reported
 INDEX_DIR = typer.Option(Path("index_data"), "--index-dir", metavar="DIR", help="Index directory.")
+PRECISION_HELP = ("DALF precision: float32, bfloat16, float32-openvino, int8-hardnet, int8 (the last three on OpenVINO) "
+                  "or auto (the fastest on this CPU of those as accurate as float32).")
 WEIGHTS = typer.Option(None, "--weights", metavar="PATH", help="DALF checkpoint (default: $DALF_WEIGHTS, the cache, a checked download).")
 
 

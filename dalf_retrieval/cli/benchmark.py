@@ -9,11 +9,10 @@ from typing import Optional
 import typer
 
 from dalf_model import DALFError
-from dalf_retrieval.methods.bounded import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE
-from dalf_retrieval.rerank import DEFAULT_SHORTLIST
-from dalf_retrieval.rerank.links import DEFAULT_LINK_CANDIDATES
+from dalf_retrieval.benchmark.config import BenchmarkConfig
+from dalf_retrieval.config import DEFAULT_BORDER_MARGIN, DEFAULT_LINK_CANDIDATES, DEFAULT_MAX_SIDE, DEFAULT_SHORTLIST
 
-from .app import WEIGHTS, app, cli_errors, console, method_bars, progress_bar
+from .app import PRECISION_HELP, WEIGHTS, app, cli_errors, console, method_bars, progress_bar
 
 
 @app.command("bench-retrieval")
@@ -120,11 +119,12 @@ def make_dataset(
 @cli_errors
 def benchmark(
     dataset: Path = typer.Argument(..., metavar="DATASET", help="Dataset folder (one folder per object; see docs/benchmark.md)."),
-    methods: str = typer.Option("dalf,sift,orb", metavar="NAME,...", help="Comma-separated: dalf, dalf-fast (bfloat16), dalf-openvino (float32), dalf-int8-hardnet, dalf-int8 (OpenVINO), sift, orb, akaze."),
+    methods: str = typer.Option("dalf,sift,orb", metavar="NAME,...", help="Comma-separated feature methods: dalf, sift, orb, akaze."),
+    precision: str = typer.Option(BenchmarkConfig.precision, metavar="NAME", help=PRECISION_HELP + " The DALF rows are named with it unless float32."),
     out: Path = typer.Option(Path("benchmark_results"), metavar="DIR", help="Folder for results.json/.md and the plots."),
     vocab_size: Optional[int] = typer.Option(None, metavar="N", help="Visual words per method (default: the engine's, 2000; paper protocol: 300)."),
     sample: Optional[int] = typer.Option(None, metavar="N", help="Descriptors sampled evenly over the database images (default: the engine's, 100000; paper protocol: 10000)."),
-    top_k: int = typer.Option(1024, "--top-k", metavar="N", help="Keypoints per image."),
+    top_k: int = typer.Option(BenchmarkConfig.top_k, "--top-k", metavar="N", help="Keypoints per image."),
     seed: int = typer.Option(0, metavar="N", help="Sampling and K-Means seed."),
     cache: bool = typer.Option(True, help="Reuse features extracted by an earlier run on the same files."),
     mask_margin: int = typer.Option(0, metavar="PX", help="Keep keypoints this many pixels inside the masks (0: the paper's protocol)."),
@@ -138,19 +138,21 @@ def benchmark(
     encodings: str = typer.Option("paper,tfidf,sqrt-tfidf", metavar="NAME,...", help="Histogram encodings to report, a row each per method (the engine's is sqrt-tfidf)."),
     query_keypoints: Optional[int] = typer.Option(None, metavar="N", help="Keypoints extracted per query (default: --top-k, as 'query' does)."),
     links: int = typer.Option(DEFAULT_LINK_CANDIDATES, metavar="N", help="Candidates verified per database image to link it to its views, as new indexes do (0: no links)."),
-    stored_features: str = typer.Option("compact", metavar="KIND,...", help="What the index stores for re-ranking: compact, full or opq<bytes>x<keypoints>; several (e.g. full,compact): rows side by side, queried with the same features."),
+    stored_features: str = typer.Option(",".join(BenchmarkConfig.stored_features), metavar="KIND,...", help="What the index stores for re-ranking: compact, full or opq<bytes>x<keypoints>; several (e.g. full,compact): rows side by side, queried with the same features."),
     weights: Optional[Path] = WEIGHTS,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Accuracy@K and AUC of each method on DATASET, through the engine's query path."""
-    from dalf_retrieval.benchmark import BenchmarkConfig, protocol as named, run_benchmark
+    from dalf_retrieval.benchmark import protocol as named, run_benchmark
 
     if query_masks not in ("use", "none"):
         raise DALFError(f"unknown --query-masks {query_masks!r}; choose use or none")
     config = named(protocol, BenchmarkConfig(
-        vocab_size, sample, top_k, seed, mask_margin, max_side, border_margin, rerank, query_masks == "use", expand, refine,
-        query_keypoints, links, tuple(e.strip() for e in encodings.split(",") if e.strip()),
-        tuple(e.strip() for e in stored_features.split(",") if e.strip()),
+        vocab_size=vocab_size, sample=sample, top_k=top_k, precision=precision, seed=seed, mask_margin=mask_margin,
+        max_side=max_side, border_margin=border_margin, rerank=rerank, query_masks=query_masks == "use", expand=expand,
+        refine=refine, query_keypoints=query_keypoints, links=links,
+        encodings=tuple(e.strip() for e in encodings.split(",") if e.strip()),
+        stored_features=tuple(e.strip() for e in stored_features.split(",") if e.strip()),
     ))
     names = [m.strip() for m in methods.split(",") if m.strip()]
     start = time.perf_counter()

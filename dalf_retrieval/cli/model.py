@@ -13,10 +13,9 @@ import numpy as np
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from dalf_model import DALFError, load_dalf
-from dalf_model.bench import MODES
+from dalf_model import DALFError
 
-from .app import WEIGHTS, app, cli_errors, console
+from .app import PRECISION_HELP, WEIGHTS, app, cli_errors, console
 
 
 @app.command()
@@ -26,13 +25,15 @@ def extract(
     mask: Optional[Path] = typer.Option(None, metavar="PATH", help="Object mask (non-zero = object), same size as the image."),
     top_k: int = typer.Option(1024, "--top-k", "-k", metavar="N", help="Most keypoints to keep."),
     out: Optional[Path] = typer.Option(None, metavar="PATH", help="Write keypoints, scores and descriptors to this .npz file."),
-    fast: bool = typer.Option(False, help="bfloat16 fast mode (close to, not identical with, the reference)."),
+    precision: str = typer.Option("float32", metavar="NAME", help=PRECISION_HELP),
     max_side: Optional[int] = typer.Option(None, metavar="PX", help="Downscale images whose longer side exceeds this."),
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary instead of text."),
 ) -> None:
     """Extract DALF keypoints and descriptors from one image."""
-    extractor = load_dalf(weights, precision="bfloat16" if fast else "float32", max_side=max_side)
+    from dalf_model import load_dalf
+
+    extractor = load_dalf(weights, precision=precision, max_side=max_side)
     start = time.perf_counter()
     features = extractor.extract(image, mask=mask, top_k=top_k)
     seconds = time.perf_counter() - start
@@ -55,16 +56,16 @@ def validate(
     images_dir: Path = typer.Argument(..., metavar="IMAGES_DIR", help="Photos to make the validation pairs from (recursively)."),
     pairs: int = typer.Option(16, metavar="N", help="Synthetic pairs, at the hardest difficulty, the same on every run."),
     size: int = typer.Option(256, metavar="PX", help="Side of the square crops the pairs are made of."),
-    fast: bool = typer.Option(False, help="bfloat16 fast mode (close to, not identical with, the reference)."),
+    precision: str = typer.Option("float32", metavar="NAME", help=PRECISION_HELP),
     weights: Optional[Path] = WEIGHTS,
     against: Optional[str] = typer.Option(None, metavar="PATH", help="Also run this checkpoint ('released': the released weights) on the same pairs and print the change, pair by pair."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON object instead of text."),
 ) -> None:
     """Matching score and mean matching accuracy at 3 px of a DALF checkpoint on fixed synthetic pairs
     (photometric change, homography, thin-plate-spline warp) of IMAGES_DIR: the figure that tells whether training helps."""
+    from dalf_model import load_dalf
     from dalf_model.train.validation import evaluate, paired_change, validation_pairs
 
-    precision = "bfloat16" if fast else "float32"
     extractor = load_dalf(weights, precision=precision)
     start = time.perf_counter()
     chosen = validation_pairs(images_dir, pairs, (size, size))
@@ -215,12 +216,12 @@ def bench_extract(
     weights: Optional[Path] = WEIGHTS,
 ) -> None:
     """Time extraction in each mode on bundled photographs, on this CPU (described first)."""
-    from dalf_model import bench
+    from dalf_model import bench, load_dalf
 
     chosen = tuple(mode.strip() for mode in (modes or ",".join(bench.default_modes())).split(",") if mode.strip())
-    unknown = [mode for mode in chosen if mode not in MODES]
+    unknown = [mode for mode in chosen if mode not in bench.MODES]
     if unknown or not chosen:
-        raise DALFError(f"unknown mode {', '.join(unknown) or '(none given)'}; choose from {', '.join(MODES)}")
+        raise DALFError(f"unknown mode {', '.join(unknown) or '(none given)'}; choose from {', '.join(bench.MODES)}")
     with console.status("timing DALF extraction..."):
         results = bench.run(chosen, width=width, height=height, repeats=repeats, top_k=top_k, threads=threads, weights=weights)
     typer.echo(bench.format_report(results, width, height))

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.markup import escape
 
-from dalf_retrieval.rerank import DEFAULT_SHORTLIST
+from dalf_retrieval.config import DEFAULT_SHORTLIST
 
 from .app import INDEX_DIR, VERBOSE, app, cli_errors, console
 from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, shard_specs

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-ENCODINGS = ("paper", "tfidf", "sqrt-tfidf")
+from ..config import ENCODINGS  # noqa: F401  (re-exported)
+
 
 
 def inverse_document_frequency(counts: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ from dalf_model import Features
 
 
 class FeatureMethod(Protocol):
-    name: str  # "dalf", "dalf-fast", "sift", "orb", "akaze"
+    name: str  # "dalf", "sift", "orb", "akaze"
     engine_name: str  # the method an index records ("dalf" for both DALF precisions)
     precision: str  # DALF's precision; "float32" for the others
     top_k: int

@@ -20,10 +20,9 @@ import numpy as np
 from dalf_model import Features
 from dalf_model.image_io import fit_to_side, load_mask, shrink_mask, to_original
 
+from ..config import DEFAULT_BORDER_MARGIN, DEFAULT_MAX_SIDE  # noqa: F401  (re-exported)
 from .base import FeatureMethod
 
-DEFAULT_MAX_SIDE = 1600  # pixels; DALF takes about 2 s and under 1 GB at 1600 x 1200
-DEFAULT_BORDER_MARGIN = 16  # pixels; DALF's training border, measured best of 0 / 8 / 16 / 32 (docs/how-it-works.md)
 
 
 def inside_border(mask: np.ndarray | None, size: tuple[int, int], margin: int) -> np.ndarray | None:

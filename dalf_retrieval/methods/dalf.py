@@ -4,36 +4,43 @@ from __future__ import annotations
 
 import os
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from dalf_model import DALFExtractor, Features, load_dalf
-from dalf_model.descriptor import DESCRIPTOR_DIM
-from dalf_model.extractor import OPENVINO_PRECISIONS
-from dalf_model.openvino_runtime import model_version
+from dalf_model import Features
+from dalf_model.features import DESCRIPTOR_DIM
+from dalf_model.precisions import OPENVINO_PRECISIONS
 
-PRECISION_OF = {"dalf-fast": "bfloat16", "dalf-openvino": "float32-openvino", "dalf-int8": "int8", "dalf-int8-hardnet": "int8-hardnet"}  # the benchmark's names of DALF in another precision
+if TYPE_CHECKING:
+    from dalf_model import DALFExtractor
 
 
 class DALFMethod:
     """DALF keypoints and descriptors; pass ``extractor`` to reuse a loaded one, else the
     checkpoint at ``weights`` (default: resolved as ``load_dalf`` does) is loaded."""
 
-    engine_name = "dalf"
+    name = engine_name = "dalf"
     descriptor_dim = DESCRIPTOR_DIM
 
     def __init__(
         self, extractor: DALFExtractor | None = None, top_k: int = 1024, precision: str = "float32",
         weights: str | os.PathLike | None = None,
     ) -> None:
-        self.extractor = extractor or load_dalf(weights, precision=precision)
+        if extractor is None:
+            from dalf_model import load_dalf
+
+            extractor = load_dalf(weights, precision=precision)
+        self.extractor = extractor
         self.precision = self.extractor.precision
-        self.name = {precision: name for name, precision in PRECISION_OF.items()}.get(self.precision, "dalf")
         self.top_k = top_k
         self.identity = str(self.extractor.weights_sha256)
 
     @property
     def config(self) -> str:
         """What its features depend on; OpenVINO's models also on the runtime's versions."""
+        from dalf_model.openvino_runtime import model_version
+
         runtime = f"-{model_version()}" if self.precision in OPENVINO_PRECISIONS else ""
         return f"k{self.top_k}-{self.precision}{runtime}-{self.identity[:12]}"
 

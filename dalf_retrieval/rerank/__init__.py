@@ -18,12 +18,12 @@ import numpy as np
 
 from dalf_model import Features
 
+from ..config import DEFAULT_SHORTLIST  # noqa: F401  (re-exported: the shortlist re-ranked)
 from ..threads import map_candidates
 from .confidence import away_from_border, is_confident, significance
 from .matching import mutual_matches
 from .verify import consistent_matches
 
-DEFAULT_SHORTLIST = 100  # candidates re-scored per query (0: the plain first stage)
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,6 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from scipy.stats import binom, hypergeom
 
 from .verify import MIN_SHARED, NEIGHBOURS
 
@@ -37,6 +36,8 @@ def chance_pass_probability(matches: int, neighbours: int = NEIGHBOURS, min_shar
     if matches <= neighbours:
         return 0.0
     needed = math.ceil(min_shared + neighbours * neighbours / (matches - 1) - 1e-9)
+    from scipy.stats import hypergeom  # here: scipy.stats takes a second to import
+
     return float(hypergeom.sf(needed - 1, matches - 1, neighbours, neighbours))
 
 
@@ -48,6 +49,8 @@ def significance(verified: int, matches: int) -> float:
     p = chance_pass_probability(int(matches))
     if p <= 0.0:
         return MAX_SIGNIFICANCE
+    from scipy.stats import binom
+
     log_tail = binom.logsf(verified - 1, matches, p)
     return float(min(MAX_SIGNIFICANCE, max(0.0, -log_tail / math.log(10))))
 

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 
 from ..atomic import write_atomically
+from ..config import MATCH_LINES
 from ..errors import RetrievalError
 
-MAX_LINES = 120  # lines drawn by default, as the page's match view: more are a wall of colour
 DIVIDER = 6  # pixels between the two images, a gray rule in their middle
 CAPTION = 28  # pixels of the band holding the names and the count
 FONT, FONT_SCALE = cv2.FONT_HERSHEY_SIMPLEX, 0.5
@@ -40,7 +40,7 @@ def _fitted(text: str, width: int) -> str:
 
 def draw_matches(
     image_a: np.ndarray, image_b: np.ndarray, xy_a: np.ndarray, xy_b: np.ndarray, path: str | Path,
-    names: tuple[str, str] = ("", ""), max_lines: int = MAX_LINES,
+    names: tuple[str, str] = ("", ""), max_lines: int = MATCH_LINES,
 ) -> None:
     """Write ``image_a`` and ``image_b`` side by side (tops aligned, ``names`` above them) to a
     PNG at ``path``: every matched keypoint marked, a line from ``xy_a[i]`` to ``xy_b[i]`` for

@@ -18,11 +18,11 @@ from functools import partial
 
 from dalf_model import Features
 
+from ..config import DEFAULT_LINK_CANDIDATES  # noqa: F401  (re-exported)
 from ..threads import map_candidates
 from . import Scored, match_evidence
 from .expansion import TRANSITIVE_WEIGHT
 
-DEFAULT_LINK_CANDIDATES = 20  # first-stage candidates verified per new image (docs/how-it-works.md: linked views)
 LINK_ANCHORS = 5  # the best re-ranked hits, when confident, whose links a query follows
 
 Link = tuple[int, int]  # (other image id, verified matches)

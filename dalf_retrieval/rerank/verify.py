@@ -14,7 +14,6 @@ noise in every candidate). Cost: two 2-D k-NN searches of M points for M matches
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 NEIGHBOURS = 8
 MIN_SHARED = 2
@@ -23,6 +22,8 @@ MIN_SHARED = 2
 def _nearest(points: np.ndarray, k: int) -> np.ndarray:
     """M x k indices of each point's k nearest other points (exact, by a k-d tree: 2-3x
     faster than FAISS's brute force at 1,000 points in 2-D)."""
+    from scipy.spatial import cKDTree  # here: scipy.spatial takes most of a second to import
+
     _, ids = cKDTree(points).query(points, k + 1)
     mine = ids == np.arange(len(points))[:, None]  # drop the point itself (or a twin in its place)
     keep = np.where(mine.any(1, keepdims=True), ~mine, np.arange(k + 1)[None, :] < k)

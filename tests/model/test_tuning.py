@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 from dalf_model import openvino_runtime, timing, tuning
-from dalf_model.extractor import resolve_precision
+from dalf_model.precisions import resolve_precision
 from dalf_model.tuning import HardNetPlan, Tuning
 
 
@@ -45,7 +45,6 @@ def test_measure_finds_a_plan_per_native_precision_and_times_openvino_where_inst
 ])
 def test_auto_precision_is_the_fastest_accurate_one(monkeypatch, bf16_seconds, openvino, expected):
     monkeypatch.setattr(tuning, "machine_tuning", lambda: fake_tuning(0.3, bf16_seconds, openvino))
-    monkeypatch.setattr("dalf_model.extractor.machine_tuning", tuning.machine_tuning)
     assert resolve_precision("auto") == expected
 
 
@@ -90,12 +89,12 @@ def test_unwritable_cache_still_works(fresh_memo, monkeypatch, tmp_path, caplog)
 
 
 def test_auto_picks_on_openvino_open_as_float32_without_openvino(monkeypatch):
-    from dalf_model.extractor import runnable_precision, same_features
+    from dalf_model.precisions import runnable_precision, same_features
 
     assert same_features("float32-openvino", "float32") and not same_features("int8-hardnet", "float32")
-    monkeypatch.setattr("dalf_model.extractor.openvino_available", lambda: True)
+    monkeypatch.setattr("dalf_model.openvino_runtime.openvino_available", lambda: True)
     assert runnable_precision("float32-openvino") == "float32-openvino"
-    monkeypatch.setattr("dalf_model.extractor.openvino_available", lambda: False)
+    monkeypatch.setattr("dalf_model.openvino_runtime.openvino_available", lambda: False)
     assert runnable_precision("float32-openvino") == "float32"  # an index built with it still opens
     assert runnable_precision("int8-hardnet") == "float32"  # auto's picks too: float32's keypoints, descriptors near
     assert runnable_precision("int8") == "float32"  # nearly float32's keypoints, descriptors near
