@@ -5,8 +5,7 @@ One finding per check: the databases' integrity (SQLite's own check of ``index.s
 the vocabulary (present, readable, of the descriptors' size), the histograms (one per row
 once a vocabulary exists), the vectors file (current, one vector per histogram), the links
 between views (made for every image) and orphans
-(stored features no row uses, in the database or as files of an older index, old
-vocabularies, temporary files of writes cut short).
+(stored features no row uses, old vocabularies, temporary files of writes cut short).
 
 Repair rebuilds derived data only: histograms and vectors from the stored features, the
 vocabulary from them when it is lost, the links not made yet, and deletes orphans. A row whose features are lost is
@@ -26,7 +25,7 @@ from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
 from .index import vectors
-from .index.directory import DB_FILE, FEATURES_DB, VECTORS_FILE
+from .index.directory import DB_FILE, FEATURES_DB
 from .index.rows import ImageRow
 from .index.parts import IndexParts
 from .index.store import decode_words
@@ -108,13 +107,13 @@ def _bad_histograms(engine: RetrievalEngine, parts: IndexParts, rows: list[Image
 
 def _orphans(engine: RetrievalEngine, parts: IndexParts, rows: list[ImageRow]) -> tuple[list[str], list[Path]]:
     """The sha256s of stored features no row uses, and the files nothing uses."""
-    unused, files = parts.features.unused({r["sha256"] for r in rows})
+    unused, files = parts.features.unused({r["sha256"] for r in rows}), []
     current = parts.store.info().get("vocabulary_file")
     files += [p for p in engine.directory.glob("vocabulary-*.npy") if p.name != current]
     files += [p for p in engine.directory.glob(".*.tmp*") if p.is_file()]
     info = parts.store.info()
     checkpoint = vectors.files(engine.directory, int(info["vectors_checkpoint"])) if "vectors_checkpoint" in info else ()
-    files += [p for p in [*engine.directory.glob("vectors-*"), engine.directory / VECTORS_FILE] if p.is_file() and p not in checkpoint]
+    files += [p for p in engine.directory.glob("vectors-*") if p.is_file() and p not in checkpoint]
     return unused, sorted(files)
 
 

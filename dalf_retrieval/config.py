@@ -5,9 +5,9 @@ them and take their defaults from them."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 
-from .errors import RetrievalError
+from .errors import IncompatibleIndexError, RetrievalError
 
 # the defaults, written once; the modules that use them import them from here (and this
 # module imports nothing heavy, so that the command line's options take them without
@@ -39,24 +39,18 @@ class IndexConfig:
     stored_features: str = "compact"  # what re-ranking reads per image: "compact" (~13 KB, ``index.codec``) or "full" (~270 KB)
 
 
-# what an index made before a setting was recorded did: DALF at full size, border keypoints kept, no links, full features
-LEGACY_DEFAULTS = IndexConfig(max_side=0, border_margin=0, links=0, stored_features="full")
-
 # index_info values are text; these are numbers (the configuration's, by its fields' types)
-NUMERIC_INFO = {"format_version", "last_image_id", "vectors_checkpoint"} | {
-    f.name for f in fields(IndexConfig) if isinstance(f.default, int)
-}
+NUMERIC_INFO = {"last_image_id", "vectors_checkpoint"} | {f.name for f in fields(IndexConfig) if isinstance(f.default, int)}
 
 
-def config_from_info(info: dict) -> IndexConfig:
-    """The configuration an index recorded; settings it predates take ``LEGACY_DEFAULTS``."""
-    config = IndexConfig(**{
-        f.name: type(getattr(LEGACY_DEFAULTS, f.name))(info.get(f.name, getattr(LEGACY_DEFAULTS, f.name)))
-        for f in fields(IndexConfig)
-    })
-    if config.search == "hnsw":  # the former approximate kind; the compressed index replaces it
-        return replace(config, search="compressed")
-    return config
+def config_from_info(info: dict, directory: object = "") -> IndexConfig:
+    """The configuration an index recorded (``directory`` names it in the error when a
+    setting is missing: an index made before that setting, by no release)."""
+    missing = [f.name for f in fields(IndexConfig) if f.name not in info]
+    if missing:
+        raise IncompatibleIndexError(f"{directory}: the index records no {', '.join(missing)}: it was made before the first "
+                                     "release; build the index again")
+    return IndexConfig(**{f.name: type(f.default)(info[f.name]) for f in fields(IndexConfig)})
 
 
 def validate(config: IndexConfig, given_method: str | None = None) -> None:

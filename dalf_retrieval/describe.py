@@ -21,6 +21,7 @@ def summary(directory: Path, store: Store, quantiser: Quantiser | None, stored: 
         "skipped": len(store.skipped()),
         "vocabulary": quantiser.size if quantiser else None,
         "link_pairs": store.link_count(),
+        "schema": store.schema(),
         "disk_bytes": size,
         "stored_bytes": stored[1],
         "stored_bytes_per_image": stored[1] // max(stored[0], 1),

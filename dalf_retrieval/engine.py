@@ -35,7 +35,7 @@ from .linking import Linker
 from .methods import FeatureMethod, bounded_features
 from .opening import MethodSource, Opened, built_with, check_options, create_index, load_method, open_index
 from .results import AddReport, FolderScan, Hit, IndexedImage, Progress, RemovedImage
-from .scan import ImageEntry, row_file, row_label
+from .scan import ImageEntry, row_file
 from .search import QueryRequest, QueryResult, Search, query_input
 
 __all__ = ["AddReport", "FolderScan", "Hit", "IndexConfig", "IndexedImage", "QueryConfig", "QueryResult", "RemovedImage", "RetrievalEngine"]
@@ -280,7 +280,7 @@ class RetrievalEngine:
     def images(self) -> Iterator[IndexedImage]:
         """Every indexed image, by id, read page by page (memory does not grow with the index)."""
         for r in self._store.iter_images():
-            yield IndexedImage(r["id"], r["path"], row_file(r), row_label(r), r["n_keypoints"], r["width"], r["height"], r["indexed_at"])
+            yield IndexedImage(r["id"], r["path"], row_file(r), r["label"], r["n_keypoints"], r["width"], r["height"], r["indexed_at"])
 
     def close(self) -> None:
         self._store.close()

@@ -167,7 +167,7 @@ def check_file(row: ImageRow | None, path: Path) -> FileCheck:
     date). OSError when the file cannot be read."""
     stat = path.stat()
     if row is None or (row.get("file_size") == stat.st_size and row.get("file_mtime_ns") == stat.st_mtime_ns):
-        return FileCheck(row is not None, stat, None)  # rows of older indexes recorded neither: their files are hashed
+        return FileCheck(row is not None, stat, None)  # a row that recorded neither (features given, no file read) is hashed
     sha = file_sha256(path)
     return FileCheck(sha == row["sha256"], stat, sha, stat_changed=sha == row["sha256"])
 

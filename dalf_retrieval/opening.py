@@ -14,7 +14,7 @@ from . import __version__
 from .config import IndexConfig, config_from_info, validate
 from .errors import IncompatibleIndexError, IndexNotFoundError, RetrievalError
 from .index.directory import CREATING_FILE, DB_FILE, index_state, refuse_unusable, writer_active, writer_lock
-from .index.store import FORMAT_VERSION, READABLE_FORMATS, Store, now
+from .index.store import Store, now
 from .methods import ENGINE_METHODS, DALFMethod, FeatureMethod, make_method
 
 if TYPE_CHECKING:
@@ -49,8 +49,7 @@ def as_method(method: FeatureMethod | DALFExtractor, config: IndexConfig) -> Fea
 
 def built_with(store: Store) -> str:
     """The identity of the feature method (a DALF checkpoint's sha256) the index was built with."""
-    info = store.info()
-    return str(info.get("method_identity") or info["weights_sha256"])
+    return str(store.info()["method_identity"])
 
 
 def check_method(method: FeatureMethod, config: IndexConfig, store: Store, directory: Path) -> FeatureMethod:
@@ -125,7 +124,6 @@ def create_index(
             (directory / leftover).unlink(missing_ok=True)
         store = Store(directory / DB_FILE)
         store.set_info(
-            format_version=FORMAT_VERSION,
             package_version=__version__,
             created_at=now(),
             method_identity=method.identity,
@@ -155,16 +153,8 @@ def open_index(directory: Path, feature_method: MethodSource, read_only: bool) -
     lock, store = None if read_only else writer_lock(directory), None  # a writer's first check: may it write?
     try:
         store = Store(directory / DB_FILE, read_only=read_only)
-        info = store.info()
-        version = int(info.get("format_version", -1))
-        if version not in READABLE_FORMATS:
-            raise IncompatibleIndexError(
-                f"{directory}: index format {version}, this version reads formats {', '.join(map(str, READABLE_FORMATS))}"
-            )
-        config = config_from_info(info)
+        config = config_from_info(store.info(), directory)
         method = None if feature_method is None else check_method(as_method(feature_method, config), config, store, directory)
-        if not read_only and version < FORMAT_VERSION:  # older rows still read; new ones are written in this format
-            store.set_info(format_version=FORMAT_VERSION)
     except BaseException:
         _release(store, lock)
         raise

@@ -38,15 +38,9 @@ def mask_for(image: Path) -> Path | None:
 
 def label_for(key: str) -> str:
     """The object an image shows: its folder relative to the root; an image directly under
-    the root is an object of its own, labelled by its file name (as the benchmark counts it).
-    Rows of older indexes recorded "" there; reading them goes through this too."""
+    the root is an object of its own, labelled by its file name (as the benchmark counts it)."""
     folder, _, name = key.rpartition("/")
     return folder or name
-
-
-def row_label(row: ImageRow) -> str:
-    """An indexed row's label: rows of images at the root of older indexes recorded ""."""
-    return row["label"] or label_for(row["path"])
 
 
 def row_file(row: ImageRow) -> str:

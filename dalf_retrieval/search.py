@@ -30,7 +30,7 @@ from .rerank import links as view_links
 from .rerank import region as object_region
 from .rerank import rerank as shortlist_rerank
 from .results import Hit, ShardStatus
-from .scan import mask_for, row_file, row_label
+from .scan import mask_for, row_file
 from .threads import map_candidates
 
 Extract = Callable[[np.ndarray, object, int], Features]  # (pixels, mask, top_k) -> the index's features of an image
@@ -198,7 +198,7 @@ class Search:
         for rank, (i, score) in enumerate(ranking.found[:k], 1):
             seen = evidence.get(i)
             hits.append(Hit(
-                i, rows[i]["path"], row_label(rows[i]), score, rank, None if seen is None else seen.verified, row_file(rows[i]),
+                i, rows[i]["path"], rows[i]["label"], score, rank, None if seen is None else seen.verified, row_file(rows[i]),
                 None if seen is None else round(seen.significance, 3), None if seen is None else seen.confident,
             ))
         return hits

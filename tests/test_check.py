@@ -14,7 +14,6 @@ from dalf_retrieval.index.directory import FEATURES_DB
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.samples import make_sample_collection
 
-from legacy_layout import to_legacy_layout
 
 runner = CliRunner()
 
@@ -82,8 +81,7 @@ def test_damage_is_found_and_repaired(built):
     cv2.imwrite(str(root / "china_0" / "view0.png"), cv2.flip(image, 0))  # its file changed since
     for checkpoint in directory.glob("vectors-*.faiss"):
         checkpoint.unlink()
-    (directory / "features" / "zz").mkdir(parents=True)  # a feature file of an older index no row uses
-    (directory / "features" / "zz" / "orphan.npz").write_bytes(b"x")
+    (directory / "vocabulary-0000dead.npy").write_bytes(b"x")  # a vocabulary the index no longer uses
     db = sqlite3.connect(directory / "index.sqlite")
     db.execute("update images set words = null where path = 'china_1/view1.png'")
     db.commit()
@@ -96,7 +94,7 @@ def test_damage_is_found_and_repaired(built):
     assert not findings["histograms"]["ok"] and "7 of 8 current" in findings["histograms"]["detail"]
     assert not findings["vectors"]["ok"] and "missing" in findings["vectors"]["detail"]
     assert not findings["orphans"]["ok"] and "1 feature rows, 1 files" in findings["orphans"]["detail"]
-    assert f"{FEATURES_DB} row {'f' * 64}" in findings["orphans"]["detail"] and "features/zz/orphan.npz" in findings["orphans"]["detail"]
+    assert f"{FEATURES_DB} row {'f' * 64}" in findings["orphans"]["detail"] and "vocabulary-0000dead.npy" in findings["orphans"]["detail"]
 
     code, findings = status(directory, "--repair")
     assert code == 0
@@ -155,26 +153,6 @@ def test_a_deleted_feature_file_and_stale_vectors_are_both_named(built):
     assert code == 1 and f"{row['path']} (missing)" in findings["features"]["detail"]
     assert "no vector checkpoint" in findings["vectors"]["detail"]
     assert status(directory, "--repair")[0] == 0 and status(directory)[0] == 0
-
-
-def test_an_index_with_the_feature_files_of_format_2(built):
-    """Per-image .npz files (formats 1 and 2) check as stored features; a lost one is
-    re-extracted into the database, and the file a row replaced is an orphan."""
-    root, directory = built
-    files = to_legacy_layout(directory)
-    assert status(directory)[0] == 0
-    files[0].unlink()
-    files[1].write_bytes(b"not an npz")
-    code, findings = status(directory)
-    assert code == 1 and "2 of 8 images" in findings["features"]["detail"]
-    assert "(missing)" in findings["features"]["detail"] and "(unreadable (ValueError))" in findings["features"]["detail"]
-    code, findings = status(directory, "--repair")
-    assert code == 0 and len(findings["features"]["repaired"]) == 2
-    assert findings["orphans"]["repaired"] == ["deleted 0 feature rows and 1 files"] and not files[1].exists()
-    assert status(directory)[0] == 0 and all(f.exists() for f in files[2:])
-    db = sqlite3.connect(directory / FEATURES_DB)
-    assert db.execute("select count(*) from features").fetchone() == (2,)
-    db.close()
 
 
 def test_a_damaged_features_database_is_reported_not_rewritten(built):

@@ -16,6 +16,7 @@ from dalf_retrieval.index.bovw import inverse_document_frequency
 from dalf_retrieval.index.directory import CREATING_FILE
 from dalf_retrieval import engine as engine_module
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.index.migrations import NAMES as MIGRATION_NAMES
 from dalf_retrieval.index.store import decode_words, encode_words
 from dalf_retrieval.index.vocabulary import SAMPLES_PER_WORD, VOCABULARY_GROWTH
 from dalf_retrieval.errors import (
@@ -27,7 +28,6 @@ from dalf_retrieval.errors import (
     VocabularyError,
 )
 
-from legacy_layout import to_legacy_layout
 
 CONFIG = IndexConfig(vocab_size=40, sample=2000)
 
@@ -129,7 +129,7 @@ def test_sqlite_contents(engine, collection):
     assert first["sha256"] == hashlib.sha256((collection / first["path"]).read_bytes()).hexdigest()
     assert first["mask_path"] is None and first["indexed_at"]
     info = dict(db.execute("select key, value from index_info").fetchall())
-    assert info["vocab_size"] == "40" and info["encoding"] == "sqrt-tfidf" and info["format_version"] == "3"
+    assert info["vocab_size"] == "40" and info["encoding"] == "sqrt-tfidf" and "format_version" not in info
     assert info["precision"] == "float32"  # the fixture's exact extractor
     assert len(info["weights_sha256"]) == 64 and info["package_version"]
 
@@ -310,39 +310,14 @@ def test_validation_names_the_setting(tmp_path):
         RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=5000, sample=5000))
 
 
-def test_sparse_histograms_and_format_1_rows():
+def test_sparse_histograms():
     counts = np.zeros(2000, np.uint32)
     counts[[3, 77, 1999]] = [5, 1, 2]
     blob = encode_words(counts)
     assert len(blob) == 4 + 3 * 8 and np.array_equal(decode_words(blob, 2000), counts)
-    assert np.array_equal(decode_words(counts.astype("<u4").tobytes(), 2000), counts)  # format 1: dense
+    with pytest.raises(ValueError, match="not a histogram blob"):
+        decode_words(counts.astype("<u4").tobytes(), 2000)  # a dense blob (before the first release): refused
     assert not decode_words(encode_words(np.zeros(10, np.uint32)), 10).any()
-
-
-def test_format_1_index_reads_and_is_upgraded_on_write(engine, extractor, collection):
-    query = collection / "flower_0" / "view1.png"
-    expected = [(h.path, h.verified) for h in engine.query(query, k=5)]
-    rows, size, directory = engine.parts().store.images(), engine.quantiser.size, engine.directory
-    engine.close()
-    files = to_legacy_layout(directory, np.float32)  # format 1 stored float32 descriptors, one file per image
-    db = sqlite3.connect(directory / "index.sqlite")
-    dense = [(decode_words(w, size).astype("<u4").tobytes(), i) for i, w in db.execute("select id, words from images")]
-    db.executemany("update images set words = ? where id = ?", dense)  # format 1 stored dense histograms
-    db.execute("update index_info set value = '1' where key = 'format_version'")
-    db.commit()
-    db.close()
-    reader = RetrievalEngine.open(directory, feature_method=extractor)
-    assert [(h.path, h.verified) for h in reader.query(query, k=5)] == expected
-    assert reader.parts().features.descriptors(rows[0]["sha256"]).dtype == np.float32
-    reader.close()
-    writer = RetrievalEngine.open(directory, feature_method=extractor, read_only=False)
-    assert writer.parts().store.info()["format_version"] == "3"
-    writer.remove([collection / "flower_0" / "view0.png"])
-    removed = next(r["sha256"] for r in rows if r["path"] == "flower_0/view0.png")
-    assert not writer.parts().features.legacy_path(removed).exists() and len([f for f in files if f.exists()]) == len(rows) - 1
-    remaining = [h.path for h in writer.query(query, k=4)]
-    assert "flower_0/view0.png" not in remaining and remaining[0] == "flower_0/view1.png"
-    writer.close()
 
 
 def test_open_errors(built, extractor, tmp_path):
@@ -363,12 +338,14 @@ def test_open_errors(built, extractor, tmp_path):
         RetrievalEngine.open_or_create(copy, feature_method=extractor, precision="bfloat16")
     reopened = RetrievalEngine.open_or_create(copy, feature_method=extractor, precision="float32")
     assert reopened.config == replace(CONFIG, precision="float32")
+    reopened.close()
     db = sqlite3.connect(copy / "index.sqlite")
-    db.execute("update index_info set value = '99' where key = 'format_version'")
+    db.execute("insert into migrations (name) values ('m099_from_the_future')")
     db.commit()
     db.close()
-    with pytest.raises(IncompatibleIndexError, match="index format 99"):
-        RetrievalEngine.open(copy)
+    for read_only in (True, False):
+        with pytest.raises(IncompatibleIndexError, match="m099_from_the_future.*a newer version made it"):
+            RetrievalEngine.open(copy, read_only=read_only)
 
 
 def _data_files(directory):
@@ -479,18 +456,6 @@ def test_an_index_refuses_another_method(built, tmp_path):
         RetrievalEngine.open_or_create(copy, method="sift")
 
 
-def test_an_index_from_before_methods_opens_as_dalf(built, extractor, collection, tmp_path):
-    copy = tmp_path / "idx"
-    shutil.copytree(built, copy)
-    db = sqlite3.connect(copy / "index.sqlite")
-    db.execute("delete from index_info where key in ('method', 'method_identity')")
-    db.commit()
-    db.close()
-    engine = RetrievalEngine.open(copy, feature_method=extractor)
-    assert engine.config.method == "dalf"
-    assert engine.query(collection / "china_1" / "view1.png", k=1)[0].path == "china_1/view1.png"
-
-
 def test_precomputed_features_give_the_same_index(built, extractor, collection, tmp_path):
     """add_features / query of features (the benchmark's way in) against index_folder / query of a file."""
     from dalf_model.image_io import load_image
@@ -585,26 +550,6 @@ def test_patterns_leave_files_out_and_keep_indexed_ones(small, tmp_path):
         engine.index_folder(root, exclude=[""])
 
 
-def test_an_index_from_before_the_exclusion_table(small):
-    engine, root = small
-    engine.remove(["loose.png"])
-    engine.close()
-    db = sqlite3.connect(engine.directory / "index.sqlite")
-    db.execute("drop table excluded")
-    db.commit()
-    db.close()
-    reader = RetrievalEngine.open(engine.directory)  # read-only: no table, no exclusions, nothing written
-    assert reader.removed() == [] and reader.summary()["removed"] == 0
-    reader.close()
-    assert "excluded" not in sqlite3.connect(engine.directory / "index.sqlite").execute(
-        "select group_concat(name) from sqlite_master where type = 'table'").fetchone()[0]
-    writer = RetrievalEngine.open(engine.directory, read_only=False)  # the first write creates it
-    assert writer.index_folder(root).added == ["loose.png"]
-    writer.remove(["loose.png"])
-    assert [r.path for r in writer.removed()] == ["loose.png"]
-    writer.close()
-
-
 def test_exclude_self_leaves_the_query_out_and_keeps_k(small, tmp_path):
     engine, root = small
     query = root / "china_0" / "view0.png"
@@ -646,16 +591,11 @@ def test_listing_reads_page_by_page(small, monkeypatch):
     assert images[0].label == "china_0"
 
 
-def test_images_at_the_root_are_labelled_by_name_in_new_and_older_indexes(small):
+def test_images_at_the_root_are_labelled_by_name(small):
     from dalf_retrieval.scan import label_for
 
     assert label_for("loose.png") == "loose.png" and label_for("a/b/c.png") == "a/b" and label_for("a/c.png") == "a"
     engine, root = small
-    assert engine.query(root / "loose.png", k=1)[0].label == "loose.png"
-    assert engine.summary()["labels"] == 5
-    with sqlite3.connect(engine.directory / "index.sqlite") as older:  # an older index recorded "" for them
-        older.execute("update images set label = '' where path = 'loose.png'")
-    older.close()
     assert engine.query(root / "loose.png", k=1)[0].label == "loose.png"
     assert engine.summary()["labels"] == 5 and {i.label for i in engine.images()} >= {"loose.png"}
 
@@ -663,10 +603,10 @@ def test_images_at_the_root_are_labelled_by_name_in_new_and_older_indexes(small)
 def test_summary_numbers_are_numbers(small):
     engine, _ = small
     summary = engine.summary()
-    for key in ("images", "labels", "keypoints", "removed", "skipped", "vocabulary", "disk_bytes", "format_version",
+    for key in ("images", "labels", "keypoints", "removed", "skipped", "vocabulary", "disk_bytes",
                 "vocab_size", "sample", "top_k", "seed", "mask_margin", "max_side", "last_image_id", "vectors_checkpoint"):
         assert type(summary[key]) is int, key
-    assert summary["format_version"] == 3 and summary["vocab_size"] == 20 and summary["images"] == 9
+    assert summary["schema"] == MIGRATION_NAMES[-1] and summary["vocab_size"] == 20 and summary["images"] == 9
     assert isinstance(summary["method_identity"], str) and isinstance(summary["created_at"], str)
 
 

@@ -222,7 +222,7 @@ def test_a_full_disk_mid_update_keeps_what_was_committed(built, collection, tmp_
 
 def test_a_full_tmpfs_gives_one_line(collection, read_only_storage):
     directory = read_only_storage / "idx"  # mounted, not yet read-only: small and writable
-    subprocess.run(["mount", "-o", "remount,size=160k", str(read_only_storage)], check=True)
+    subprocess.run(["mount", "-o", "remount,size=320k", str(read_only_storage)], check=True)
     result = cli("index", collection, "--index-dir", directory, "--method", "sift", "--vocab-size", "10",
                  "--sample", "1000", "-q")
     assert result.exit_code == 1 and "disk is full" in result.output

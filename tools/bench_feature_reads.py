@@ -22,6 +22,11 @@ from dalf_retrieval.atomic import save_npz
 from dalf_retrieval.index.features_store import FeatureStore
 
 
+def npz_path(root: Path, sha256: str) -> Path:
+    """Where the per-image layout kept an image's features (``features/<sha[:2]>/<sha>.npz``)."""
+    return root / "features" / sha256[:2] / f"{sha256}.npz"
+
+
 def evict(paths: list[Path]) -> None:
     """Drop ``paths`` from the OS page cache (their pages are clean once fsynced)."""
     for path in paths:
@@ -68,11 +73,11 @@ def run(root: Path, args: argparse.Namespace) -> None:
         store.save(sha, features)
         write_db += time.perf_counter() - start
         start = time.perf_counter()
-        save_npz(store.legacy_path(sha), keypoints=features.keypoints, scores=features.scores,
+        save_npz(npz_path(root, sha), keypoints=features.keypoints, scores=features.scores,
                  descriptors=features.descriptors.astype(np.float16))
         write_npz += time.perf_counter() - start
     store.close()
-    npz_files = [store.legacy_path(sha) for sha in shas]
+    npz_files = [npz_path(root, sha) for sha in shas]
     db_files = [p for p in root.iterdir() if p.name.startswith("features.sqlite")]
     print(f"{args.entries} entries of 1024 keypoints; write per entry: features.sqlite "
           f"{write_db / args.entries * 1e3:.2f} ms, npz {write_npz / args.entries * 1e3:.2f} ms; "
@@ -80,7 +85,7 @@ def run(root: Path, args: argparse.Namespace) -> None:
           f"npz {sum(p.stat().st_size for p in npz_files) / 2**20:.0f} MiB")
 
     def npz_read(sha: str) -> Features:  # what FeatureStore did before features.sqlite
-        with np.load(store.legacy_path(sha)) as stored:
+        with np.load(npz_path(root, sha)) as stored:
             return Features(stored["keypoints"], stored["scores"], stored["descriptors"].astype(np.float32), (480, 640))
 
     results: dict[str, dict[str, list[float]]] = {"features.sqlite": {"cold": [], "warm": []}, "npz files": {"cold": [], "warm": []}}

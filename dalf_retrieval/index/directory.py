@@ -15,9 +15,7 @@ from pathlib import Path
 from ..errors import DamagedIndexError, IndexLockedError, RetrievalError
 from .store import connect_read_only
 
-DB_FILE, VECTORS_FILE, FEATURES_DB, LOCK_FILE = "index.sqlite", "vectors.faiss", "features.sqlite", "index.lock"
-FEATURES_DIR = "features"  # the per-image .npz files of indexes of format 1 and 2 (features_store)
-# VECTORS_FILE: the vectors of formats 1 and 2, replaced by checkpoints (``vectors``)
+DB_FILE, FEATURES_DB, LOCK_FILE = "index.sqlite", "features.sqlite", "index.lock"
 LOCK_ATTEMPTS, LOCK_RETRY_SECONDS = 5, 0.02  # a writer's tries for the lock before it is refused
 CREATING_FILE = "index.creating"  # present from before the database exists until its description is written
 
@@ -37,12 +35,12 @@ def index_state(directory: Path) -> str:
         connection = connect_read_only(path)
         try:
             ours = connection.execute("select 1 from sqlite_master where type = 'table' and name = 'index_info'").fetchone()
-            found = ours and connection.execute("select 1 from index_info where key = 'format_version'").fetchone()
+            found = ours and connection.execute("select 1 from index_info where key = 'created_at'").fetchone()
         finally:
             connection.close()
     except sqlite3.Error as err:
         return f"{DB_FILE} is damaged or not an SQLite database ({err})"
-    return "ready" if found else f"{DB_FILE} is not a dalf-retrieval index (no format_version recorded)"
+    return "ready" if found else f"{DB_FILE} is not a dalf-retrieval index (it describes no index)"
 
 
 def index_exists(directory: Path) -> bool:

@@ -14,10 +14,6 @@ machine. It costs one fsync per batch of images the engine commits together.
 back to the file system (the file shrinks at the next checkpoint), instead of leaving them
 on a free list.
 
-Indexes of format 1 and 2 stored ``features/<sha[:2]>/<sha256>.npz`` files (format 1 with
-float32 descriptors). They are read where no row exists and deleted with their row; nothing
-is migrated.
-
 An index that stores compact re-ranking data (``codec``) writes layout 2 blobs: the best
 keypoints only, positions in 16 bits, descriptors as codes of the index's codec (the file
 ``codec-<ident>.npz`` beside the database, named in each blob's header) or as bits. Both
@@ -40,7 +36,7 @@ from ..atomic import write_atomically
 from ..errors import DamagedIndexError, RetrievalError
 from . import guarded_sqlite
 from .codec import Codec, codec_file_name
-from .directory import FEATURES_DB, FEATURES_DIR
+from .directory import FEATURES_DB
 from ..results import Progress
 from .rows import ImageRow
 from .store import connect_read_only
@@ -177,7 +173,6 @@ class FeatureStore:
 
     def __init__(self, directory: Path, read_only: bool = False) -> None:
         self.database = directory / FEATURES_DB
-        self.legacy_folder = directory / FEATURES_DIR
         self.read_only = read_only
         self.codec: Codec | None = None  # what new features are stored with (None: in full)
         self._codecs: dict[int, Codec] = {}
@@ -200,13 +195,9 @@ class FeatureStore:
                 raise DamagedIndexError(f"{path}: the codec of the stored features {problem}") from None
         return self._codecs[ident]
 
-    def legacy_path(self, sha256: str) -> Path:
-        """Where an index of format 1 or 2 kept an image's features."""
-        return self.legacy_folder / sha256[:2] / f"{sha256}.npz"
-
     def _connection(self, create: bool = False) -> sqlite3.Connection | None:
-        """The database, opened on first use; None while it does not exist (an older index
-        no writer has stored features in yet). ``create`` makes it, complete, under a
+        """The database, opened on first use; None while it does not exist (no writer has
+        stored features in the index yet). ``create`` makes it, complete, under a
         temporary name first, so that no reader ever sees a half-made one."""
         if self._db is None:
             if not self.database.exists():
@@ -282,22 +273,16 @@ class FeatureStore:
         return rewritten
 
     def _read(self, sha256: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-        """(keypoints, scores, float32 descriptors, keypoints extracted) of an image: its
-        row, else its legacy file; FileNotFoundError when neither exists (never stored, or
-        removed meanwhile)."""
+        """(keypoints, scores, float32 descriptors, keypoints extracted) of an image's row;
+        FileNotFoundError when there is none (never stored, or removed meanwhile)."""
         db = self._connection()
         rows = db.execute("select data from features where sha256 = ?", (sha256,)).fetchall() if db else []
-        if rows:
-            try:
-                return decode_features(rows[0][0], self.codec_for)
-            except ValueError as err:
-                raise ValueError(f"{self.database}: the features of {sha256} are damaged: {err}") from None
+        if not rows:
+            raise FileNotFoundError(errno.ENOENT, f"{self.database}: no features stored for {sha256}")
         try:
-            with np.load(self.legacy_path(sha256)) as stored:
-                descriptors = stored["descriptors"].astype(np.float32)
-                return stored["keypoints"], stored["scores"], descriptors, len(descriptors)
-        except FileNotFoundError:
-            raise FileNotFoundError(errno.ENOENT, f"{self.database}: no features stored for {sha256}") from None
+            return decode_features(rows[0][0], self.codec_for)
+        except ValueError as err:
+            raise ValueError(f"{self.database}: the features of {sha256} are damaged: {err}") from None
 
     def load(self, sha256: str, image_size: tuple[int, int]) -> Features:
         """The stored features of an image whose pixels were ``image_size`` (height, width)."""
@@ -324,23 +309,18 @@ class FeatureStore:
         return self._read(sha256)[2]
 
     def remove(self, sha256: str) -> None:
-        """Delete an image's features (row and legacy file) and give the space back."""
+        """Delete an image's features and give the space back."""
         db = self._connection()
         if db is not None:
             with db:
                 db.execute("delete from features where sha256 = ?", (sha256,))
                 _give_back_free_pages(db)
-        self.legacy_path(sha256).unlink(missing_ok=True)
 
-    def unused(self, used: set[str]) -> tuple[list[str], list[Path]]:
-        """What no image in ``used`` (sha256s) needs: the sha256s of the other rows, and the
-        files under ``features/`` other than the legacy files of used images without a row
-        (other images', temporary files of writes cut short, files a row has replaced)."""
+    def unused(self, used: set[str]) -> list[str]:
+        """The sha256s of the stored rows no image in ``used`` (sha256s) needs."""
         db = self._connection()
         stored = {sha for (sha,) in db.execute("select sha256 from features")} if db else set()
-        needed = {self.legacy_path(sha) for sha in used - stored}
-        files = [p for p in self.legacy_folder.rglob("*") if p.is_file() and p not in needed] if self.legacy_folder.is_dir() else []
-        return sorted(stored - used), sorted(files)
+        return sorted(stored - used)
 
     def blob(self, sha256: str) -> bytes | None:
         """An image's stored blob as it is (None: no row)."""
@@ -357,7 +337,7 @@ class FeatureStore:
             db.executemany("insert into features (sha256, data) values (?, ?) on conflict (sha256) do update set data = excluded.data", blobs)
 
     def stored_bytes(self) -> tuple[int, int]:
-        """(rows, bytes of their blobs) in the database (legacy files aside)."""
+        """(rows, bytes of their blobs) in the database."""
         db = self._connection()
         return tuple(db.execute("select count(*), coalesce(sum(length(data)), 0) from features").fetchone()) if db else (0, 0)
 

@@ -118,7 +118,7 @@ class FirstStage:
 
     def vectors(self) -> vectors.Vectors:
         """The vectors in force: the checkpoint caught up with the database, or, where there
-        is none (an older index, a new vocabulary), built in memory."""
+        is none (a new vocabulary, an update cut short), built in memory."""
         if self._vectors is None:
             generation = self.store.generation()
             vocabulary, words = self.store.info().get("vocabulary_file", ""), self.quantiser.size

@@ -1,11 +1,11 @@
 """The schema of ``index.sqlite`` as named migrations, applied in order by every writer.
 
-Each migration brings the database from the schema before it to the schema after it, and
-knows from the schema itself whether it has been applied (indexes made by earlier versions
-recorded no migration list), so applying them all is safe on a new database and on one of
-any older format. Readers never migrate: they read what is there and treat a table an older
-index lacks as empty (``Store``'s readers check ``has_table``). ``features.sqlite`` has one
-table and no migrations of its own (``features_store``)."""
+The list is the schema's one version: the ``migrations`` table records each applied name, a
+writer applies those the database lacks (a later release's new ones), and a reader opens
+only a database with every migration of this version applied (``schema_problem`` says why
+not). Nothing before the first release is read: its indexes recorded no list, and are
+refused with the advice to build the index again. ``features.sqlite`` has one table and no
+migrations of its own (``features_store``)."""
 
 from __future__ import annotations
 
@@ -13,15 +13,12 @@ from collections.abc import Callable
 
 import sqlite_utils
 
-Migration = tuple[str, Callable[[sqlite_utils.Database], bool], Callable[[sqlite_utils.Database], None]]  # name, applied?, apply
-
-
-def _has(table: str) -> Callable[[sqlite_utils.Database], bool]:
-    return lambda db: table in db.table_names()
+Migration = tuple[str, Callable[[sqlite_utils.Database], None]]  # name, apply
+APPLIED = "migrations"  # the table of applied migrations' names
 
 
 def m001_images(db: sqlite_utils.Database) -> None:
-    """One row per indexed image; ``id`` is the FAISS id (format 1)."""
+    """One row per indexed image; ``id`` is the FAISS id."""
     db["images"].create(
         {"id": int, "path": str, "root": str, "label": str, "width": int, "height": int, "n_keypoints": int,
          "sha256": str, "mask_path": str, "indexed_at": str, "words": bytes},
@@ -42,7 +39,7 @@ def m003_index_info(db: sqlite_utils.Database) -> None:
 
 
 def m004_vector_changes(db: sqlite_utils.Database) -> None:
-    """The change log the vector checkpoint catches up with (format 2)."""
+    """The change log the vector checkpoint catches up with."""
     db.execute("create table vector_changes (seq integer primary key autoincrement, image_id integer not null, change integer not null)")
 
 
@@ -64,10 +61,8 @@ FILE_COLUMNS = ("file_size", "file_mtime_ns", "linked")  # a quick check before 
 
 def m007_file_stat_and_linked(db: sqlite_utils.Database) -> None:
     """The file's size and time (re-indexing reads no unchanged file) and ``linked``."""
-    columns = db["images"].columns_dict
     for name in FILE_COLUMNS:
-        if name not in columns:
-            db.execute(f"alter table images add column {name} integer")
+        db.execute(f"alter table images add column {name} integer")
 
 
 def m008_path_and_label_indexes(db: sqlite_utils.Database) -> None:
@@ -77,23 +72,48 @@ def m008_path_and_label_indexes(db: sqlite_utils.Database) -> None:
 
 
 MIGRATIONS: list[Migration] = [
-    ("m001_images", _has("images"), m001_images),
-    ("m002_skipped", _has("skipped"), m002_skipped),
-    ("m003_index_info", _has("index_info"), m003_index_info),
-    ("m004_vector_changes", _has("vector_changes"), m004_vector_changes),
-    ("m005_excluded", _has("excluded"), m005_excluded),
-    ("m006_links", _has("links"), m006_links),
-    ("m007_file_stat_and_linked", lambda db: set(FILE_COLUMNS) <= set(db["images"].columns_dict), m007_file_stat_and_linked),
-    ("m008_path_and_label_indexes", lambda db: {"images_path", "images_label"} <= {i.name for i in db["images"].indexes},
-     m008_path_and_label_indexes),
+    (f.__name__, f) for f in (m001_images, m002_skipped, m003_index_info, m004_vector_changes, m005_excluded, m006_links,
+                              m007_file_stat_and_linked, m008_path_and_label_indexes)
 ]
+NAMES = [name for name, _ in MIGRATIONS]
+
+
+def applied(db: sqlite_utils.Database) -> list[str] | None:
+    """The names of the migrations applied, in order; None for a database that keeps no list
+    (a new one, or one made before the first release)."""
+    if APPLIED not in db.table_names():
+        return None
+    return [name for (name,) in db.execute(f"select name from {APPLIED} order by rowid")]
+
+
+def schema_problem(db: sqlite_utils.Database) -> str | None:
+    """Why this version cannot read the database's schema (None: it can)."""
+    done = applied(db)
+    if done is None:
+        return "it was made before the first release (it records no schema); build the index again" if db.table_names() \
+            else "it has no schema yet"
+    if done != NAMES[: len(done)]:
+        return f"its schema has migrations this version does not know ({', '.join(n for n in done if n not in NAMES)}): a newer version made it"
+    if len(done) < len(NAMES):
+        return f"its schema lacks {', '.join(NAMES[len(done):])}: an older version made it; any update (indexing its folder) brings it up to date"
+    return None
 
 
 def migrate(db: sqlite_utils.Database) -> list[str]:
-    """Apply, in order, the migrations the database lacks; their names."""
-    applied = []
-    for name, done, apply in MIGRATIONS:
-        if not done(db):
+    """Apply, in order, the migrations the database lacks, recording each as it is applied;
+    their names. A database this version cannot bring up to date raises ValueError (why)."""
+    done = applied(db)
+    if done is None:
+        if db.table_names():
+            raise ValueError(schema_problem(db))
+        db.execute(f"create table {APPLIED} (name text primary key, at text)")
+        done = []
+    if done != NAMES[: len(done)]:
+        raise ValueError(schema_problem(db))
+    new = []
+    for name, apply in MIGRATIONS[len(done):]:
+        with db.conn:
             apply(db)
-            applied.append(name)
-    return applied
+            db.execute(f"insert into {APPLIED} (name, at) values (?, datetime('now'))", [name])
+        new.append(name)
+    return new

@@ -1,5 +1,4 @@
-"""The rows of ``index.sqlite`` as the store returns them: plain dicts, typed by their columns
-(a column an older index lacks reads as None)."""
+"""The rows of ``index.sqlite`` as the store returns them: plain dicts, typed by their columns."""
 
 from __future__ import annotations
 
@@ -12,7 +11,7 @@ class ImageRow(TypedDict):
     id: int  # the FAISS id; never reused
     path: str  # the key: the file's path relative to ``root``
     root: str  # the absolute folder the key is relative to
-    label: str  # the folder the image is in ("" in older indexes for images at the root)
+    label: str  # the folder the image is in (``scan.label_for``)
     width: int
     height: int
     n_keypoints: int

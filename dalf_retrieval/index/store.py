@@ -3,19 +3,16 @@
 Tables:
 - ``images``: one row per indexed image; ``id`` is the FAISS id. ``words`` holds the
   visual-word histogram, sparse (``SPARSE_MAGIC``, then the uint32 little-endian ids of the
-  words that occur and their uint32 counts), or NULL until a vocabulary exists. Format 1
-  stored every word's count (dense); such rows still read.
+  words that occur and their uint32 counts), or NULL until a vocabulary exists.
 - ``skipped``: files that were not indexed and why (unreadable, duplicate, ...).
-- ``index_info``: key/value description of the index (format, vocabulary, encoding, model).
+- ``index_info``: key/value description of the index (configuration, vocabulary, model).
+- ``migrations``: the schema's migrations applied, in order (``migrations``: its version).
 - ``vector_changes``: the images added, removed or re-histogrammed, in order, since the
   vector checkpoint last written (``vectors.py`` replays them: O(changes), not O(images)).
 - ``excluded``: files removed on purpose (root, key, when), which indexing their folder
-  leaves out until they are added again by name. Added without a format change: older
-  versions ignore it, the first write of this version creates it in an older index, and a
-  read-only opener of an index without it reads no exclusions.
+  leaves out until they are added again by name.
 - ``links``: verified links between indexed images (``rerank.links``), one row each way
   (image, other, verified matches); ``images.linked`` is set once an image's links are made.
-  Added without a format change, as ``excluded`` was; an index without them has no links.
 
 Image ids are never reused (``last_image_id``), so a change log entry names one image.
 Commits use ``synchronous=NORMAL``: in WAL mode a process crash or kill loses nothing that
@@ -33,15 +30,13 @@ from pathlib import Path
 import numpy as np
 import sqlite_utils
 
-from ..errors import RetrievalError
+from ..errors import IncompatibleIndexError, RetrievalError
 from . import guarded_sqlite
-from .migrations import migrate
+from .migrations import applied, migrate, schema_problem
 from .rows import ImageRow, RemovalRow, SkipRow
 
-FORMAT_VERSION = 3  # 3: change log, vector checkpoints, feature database; 2: sparse histograms
-READABLE_FORMATS = (1, 2, 3)  # older indexes read, and are upgraded on the first write
 ADDED, REMOVED, CHANGED = 1, 0, 2  # vector_changes.change
-SPARSE_MAGIC = b"\x00SPW"  # as a dense format-1 blob, word 0's count would be 1.5e9: never confused
+SPARSE_MAGIC = b"\x00SPW"  # the header of a histogram's blob
 
 
 def connect_read_only(path: Path) -> sqlite3.Connection:
@@ -78,10 +73,17 @@ class Store:
         except sqlite3.Error as err:
             raise RetrievalError(f"{path}: cannot open the index database ({err})") from None
         self._db = sqlite_utils.Database(connection)
-        if not read_only:
-            self._db.enable_wal()
-            self._db.execute("pragma synchronous = normal")
-            migrate(self._db)  # a writer brings an older schema up to date (``migrations``)
+        try:
+            if not read_only:
+                self._db.enable_wal()
+                self._db.execute("pragma synchronous = normal")
+                migrate(self._db)  # a writer brings the schema up to date (``migrations``)
+            problem = schema_problem(self._db)
+        except ValueError as err:
+            problem = str(err)
+        if problem is not None:
+            connection.close()
+            raise IncompatibleIndexError(f"{path}: {problem}")
 
     def integrity(self) -> list[str]:
         """SQLite's integrity check of the database: ["ok"] when sound, else what is damaged
@@ -91,9 +93,9 @@ class Store:
         except guarded_sqlite.DamagedDatabaseError as err:
             return [err.reason]
 
-    def has_table(self, name: str) -> bool:
-        """Whether the database has this table (an older index read by a reader may lack one)."""
-        return name in self._db.table_names()
+    def schema(self) -> str:
+        """The schema's version: the last migration applied (``migrations``)."""
+        return (applied(self._db) or ["none"])[-1]
 
     # index description -------------------------------------------------------------
     def info(self) -> dict[str, str]:
@@ -181,10 +183,9 @@ class Store:
         return int(count), int(keypoints)
 
     def counts(self) -> dict[str, int]:
-        """images, labels, keypoints and images_without_keypoints, in one pass over the rows;
-        a root image of an older index, labelled "", counts as its own label (``scan.label_for``)."""
+        """images, labels, keypoints and images_without_keypoints, in one pass over the rows."""
         images, labels, keypoints, empty = self._db.execute(
-            "select count(*), count(distinct case when label = '' then path else label end),"
+            "select count(*), count(distinct label),"
             " coalesce(sum(n_keypoints), 0), coalesce(sum(n_keypoints = 0), 0) from images"
         ).fetchone()
         return {"images": images, "labels": labels, "keypoints": keypoints, "images_without_keypoints": empty}
@@ -232,11 +233,10 @@ class Store:
         at = now()
         with self._db.conn as conn:
             conn.executemany("delete from images where id = ?", [(i,) for i in ids])
-            if self.has_table("links"):  # both ways: its own rows, then its neighbours' rows to it
-                for i in ids:
-                    others = [row[0] for row in conn.execute("select other_id from links where image_id = ?", [i])]
-                    conn.executemany("delete from links where image_id = ? and other_id = ?", [(o, i) for o in others])
-                conn.executemany("delete from links where image_id = ?", [(i,) for i in ids])
+            for i in ids:  # links both ways: its own rows, then its neighbours' rows to it
+                others = [row[0] for row in conn.execute("select other_id from links where image_id = ?", [i])]
+                conn.executemany("delete from links where image_id = ? and other_id = ?", [(o, i) for o in others])
+            conn.executemany("delete from links where image_id = ?", [(i,) for i in ids])
             conn.executemany(
                 "insert into excluded (root, path, at) values (?, ?, ?) on conflict(root, path) do update set at = excluded.at",
                 [(root, path, at) for root, path in exclude],
@@ -262,7 +262,7 @@ class Store:
     def links_of(self, ids: Iterable[int]) -> dict[int, list[tuple[int, int]]]:
         """Image id -> its (other id, verified) links, for the given ids."""
         wanted = list(ids)
-        if not wanted or not self.has_table("links"):
+        if not wanted:
             return {}
         links: dict[int, list[tuple[int, int]]] = {}
         rows = self._db.execute(
@@ -274,8 +274,6 @@ class Store:
 
     def link_count(self) -> int:
         """Links stored, each counted once."""
-        if not self.has_table("links"):
-            return 0
         return self._db.execute("select count(*) from links").fetchone()[0] // 2
 
     def set_words(self, words: dict[int, np.ndarray], **info: object) -> None:
@@ -288,15 +286,11 @@ class Store:
 
     # the change log ----------------------------------------------------------------------
     def last_change(self) -> int:
-        """The newest change's sequence number (0: none; an index older than the log: 0)."""
-        if not self.has_table("vector_changes"):
-            return 0
+        """The newest change's sequence number (0: none)."""
         return int(self._db.execute("select coalesce(max(seq), 0) from vector_changes").fetchone()[0])
 
     def changes(self, after: int, upto: int) -> list[tuple[int, int]]:
         """(image id, change) of the changes after sequence number ``after`` up to ``upto``, in order."""
-        if not self.has_table("vector_changes"):
-            return []
         return self._db.execute(
             "select image_id, change from vector_changes where seq > ? and seq <= ? order by seq", [after, upto]
         ).fetchall()
@@ -330,9 +324,7 @@ class Store:
     # files removed on purpose ------------------------------------------------------------
     def exclusions(self, root: str | None = None, path: str | None = None) -> list[RemovalRow]:
         """The recorded exclusions (root, path, at), by root and key: all, or those under
-        ``root``, or keyed ``path``; none in an index opened read-only from before the table."""
-        if not self.has_table("excluded"):
-            return []
+        ``root``, or keyed ``path``."""
         given = {name: value for name, value in (("root", root), ("path", path)) if value is not None}
         where = " and ".join(f"{name} = ?" for name in given) or None
         return list(self._db["excluded"].rows_where(where, list(given.values()), order_by="root, path"))
@@ -398,9 +390,9 @@ def encode_words(counts: np.ndarray) -> bytes:
 
 
 def decode_words(blob: bytes, size: int) -> np.ndarray:
-    """The dense (size,) uint32 histogram of a sparse or format-1 blob."""
+    """The dense (size,) uint32 histogram of a blob (ValueError: not one)."""
     if not blob.startswith(SPARSE_MAGIC):
-        return np.frombuffer(blob, "<u4").astype(np.uint32)
+        raise ValueError(f"not a histogram blob (header {blob[:4].hex()})")
     pairs = np.frombuffer(blob[len(SPARSE_MAGIC):], "<u4").reshape(2, -1)
     counts = np.zeros(size, np.uint32)
     counts[pairs[0]] = pairs[1]

@@ -29,7 +29,6 @@ import numpy as np
 
 from ..atomic import save_npz
 from .bovw import encode, idf_from_frequency
-from .directory import VECTORS_FILE
 from .store import ADDED, REMOVED, Store
 from .vector_index import TRAINING_IMAGES, VectorIndex, resolve_kind
 
@@ -153,6 +152,6 @@ def save(vectors: Vectors, directory: Path, store: Store) -> None:
     store.set_info(vectors_checkpoint=vectors.seq, vectors_vocabulary=vectors.vocabulary)
     store.forget_changes(vectors.seq)
     vectors.checkpoint = vectors.seq
-    for old in [*directory.glob("vectors-*.faiss"), *directory.glob("vectors-*.npz"), directory / VECTORS_FILE]:
+    for old in [*directory.glob("vectors-*.faiss"), *directory.glob("vectors-*.npz")]:
         if old not in (faiss_file, state_file):
             old.unlink(missing_ok=True)

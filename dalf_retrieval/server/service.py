@@ -40,7 +40,7 @@ from ..search import QueryResult
 from ..index.directory import DB_FILE, index_exists, index_state
 from ..index.rows import ImageRow
 from ..methods import DALFMethod, FeatureMethod, make_method
-from ..scan import IMAGE_SUFFIXES, is_mask, row_file, row_label, scan_images
+from ..scan import IMAGE_SUFFIXES, is_mask, row_file, scan_images
 from .errors import ServiceError
 from .limits import QueryQueue
 from .security import inside, safe_folder
@@ -430,7 +430,7 @@ class RetrievalService:
 def _described(row: ImageRow) -> dict:
     """An image row as the API shows it."""
     return {
-        "id": row["id"], "path": row["path"], "absolute_path": row_file(row), "label": row_label(row),
+        "id": row["id"], "path": row["path"], "absolute_path": row_file(row), "label": row["label"],
         "width": row["width"], "height": row["height"], "keypoints": row["n_keypoints"], "indexed_at": row["indexed_at"],
     }
 

@@ -91,7 +91,7 @@ def test_info(indexed):
     result = runner.invoke(app, ["info", "--json", "--index-dir", str(index_dir)])
     summary = json.loads(result.stdout)
     assert summary["images"] == 8 and summary["labels"] == 4 and summary["vocabulary"] == 30 and summary["removed"] == 0
-    assert summary["vocab_size"] == 30 and summary["sample"] == 1500 and summary["format_version"] == 3  # numbers, not text
+    assert summary["vocab_size"] == 30 and summary["sample"] == 1500 and summary["top_k"] == 1024  # numbers, not text
     assert summary["encoding"] == "sqrt-tfidf" and summary["disk_bytes"] > 0
     from dalf_model.extractor import resolve_precision
 

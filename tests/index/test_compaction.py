@@ -10,7 +10,6 @@ import pytest
 from typer.testing import CliRunner
 
 from dalf_retrieval.cli import app
-from dalf_retrieval.config import config_from_info
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.index import codec, compaction, features_store
 from dalf_retrieval.index.features_store import blob_codec
@@ -107,7 +106,6 @@ def test_a_full_index_is_converted_and_stays_compact(tmp_path, collection):
             engine.compact("full")
     result = CliRunner().invoke(app, ["compact", "--index-dir", str(tmp_path / "idx"), "--stored-features", "opq8x10"])
     assert result.exit_code == 1 and "compact already" in result.output
-    assert config_from_info({}).stored_features == "full"  # an index older than the setting stores full features
 
 
 def test_stored_features_are_checked_before_an_index_is_made(tmp_path, collection):

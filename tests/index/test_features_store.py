@@ -17,7 +17,6 @@ from dalf_retrieval.index.directory import FEATURES_DB
 from dalf_retrieval.errors import DamagedIndexError
 from dalf_retrieval.index.features_store import HEADER, FeatureStore, decode_features, encode_features
 
-from legacy_layout import to_legacy_layout
 
 
 def sha(i: int) -> str:
@@ -99,7 +98,7 @@ def test_removal_gives_the_space_back(tmp_path):
     store.close()  # the last connection checkpoints the WAL: the file is cut to its pages
     assert (tmp_path / FEATURES_DB).stat().st_size < 0.2 * full
     reader = FeatureStore(tmp_path, read_only=True)
-    assert reader.integrity() == ["ok"] and reader.unused(set())[0] == [sha(i) for i in range(50, 60)]
+    assert reader.integrity() == ["ok"] and reader.unused(set()) == [sha(i) for i in range(50, 60)]
     assert_same(reader.load(sha(55), (480, 640)), as_stored(features(55)))
 
 
@@ -109,7 +108,7 @@ def test_a_reader_beside_the_writer(tmp_path):
     reader = FeatureStore(tmp_path, read_only=True)
     with pytest.raises(FileNotFoundError):
         reader.load(sha(0), (1, 1))
-    assert reader.integrity() == ["ok"] and reader.unused({sha(0)}) == ([], [])
+    assert reader.integrity() == ["ok"] and reader.unused({sha(0)}) == []
     assert not (tmp_path / FEATURES_DB).exists()  # reading never creates it
     writer = FeatureStore(tmp_path)
     stored = writer.save(sha(0), features(0))
@@ -119,31 +118,6 @@ def test_a_reader_beside_the_writer(tmp_path):
     with pytest.raises(FileNotFoundError):
         reader.load(sha(0), (480, 640))
     assert reader.descriptors(sha(1)).shape == (1024, 128)
-    reader.close()
-    writer.close()
-
-
-@pytest.mark.parametrize("descriptors", [np.float32, np.float16], ids=["format 1", "format 2"])
-def test_the_files_of_formats_1_and_2(tmp_path, descriptors):
-    """Read where no row exists, deleted with their image, never migrated; a row written
-    since is read first, and the file it replaced is unused."""
-    store = FeatureStore(tmp_path)
-    expected = {i: store.save(sha(i), features(i)) for i in range(3)}
-    store.close()
-    legacy = to_legacy_layout(tmp_path, descriptors)
-    reader = FeatureStore(tmp_path, read_only=True)
-    for i, stored in expected.items():
-        assert_same(reader.load(sha(i), (480, 640)), stored)
-    writer = FeatureStore(tmp_path)
-    writer.remove(sha(0))
-    assert not legacy[0].exists()
-    assert_same(writer.save(sha(1), features(7)), reader.load(sha(1), (480, 640)))  # the row, not the file
-    writer.save(sha(9), features(9))
-    stray = tmp_path / "features" / "zz" / ".x.npz.123.tmp"
-    stray.parent.mkdir()
-    stray.write_bytes(b"cut short")
-    assert writer.unused({sha(1), sha(2)}) == ([sha(9)], sorted([legacy[1], stray]))
-    assert legacy[2].exists() and not list(tmp_path.glob(".*"))
     reader.close()
     writer.close()
 
@@ -209,7 +183,7 @@ def test_sigkill_mid_write_loses_no_committed_row(tmp_path):
         uncertain.add(last - 1 if what == "saved" and last % 3 == 2 else last + (1 if what == "saved" else 2))
         reader = FeatureStore(tmp_path, read_only=True)
         assert reader.integrity() == ["ok"]
-        present = {int(s, 16) for s in reader.unused(set())[0]}
+        present = {int(s, 16) for s in reader.unused(set())}
         assert present - uncertain == saved - removed - uncertain, f"killed after {delay:.2f} s"
         for i in (present - uncertain) & set(range(start, start + 1000)):
             assert_same(reader.load(sha(i), (480, 640)), as_stored(features(i, 1024)))

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import asdict
 
 import faiss
 import numpy as np
 import pytest
 
 from dalf_retrieval.index.bovw import encode, inverse_document_frequency
-from dalf_retrieval.config import config_from_info
-from dalf_retrieval.errors import VocabularyError
+from dalf_retrieval.config import IndexConfig, config_from_info
+from dalf_retrieval.errors import IncompatibleIndexError, VocabularyError
 from dalf_retrieval.index.vector_index import VectorIndex, probed_lists, resolve_kind
 from dalf_retrieval.index.vocabulary import Quantiser, sample_evenly, train_vocabulary
 
@@ -120,7 +121,9 @@ def test_probed_lists_cover_enough_vectors():
 
 def test_auto_kind():
     assert resolve_kind("auto", 10) == "exact" and resolve_kind("auto", 10**6) == "compressed"
-    assert config_from_info({"search": "hnsw"}).search == "compressed"  # the former approximate kind, read once
+    with pytest.raises(IncompatibleIndexError, match="records no search.*before the first release"):
+        config_from_info({k: v for k, v in asdict(IndexConfig()).items() if k != "search"}, "idx")
+    assert config_from_info({k: str(v) for k, v in asdict(IndexConfig()).items()}) == IndexConfig()
     assert resolve_kind("compressed", 100) == "exact"  # too few to train it
     with pytest.raises(ValueError):
         resolve_kind("ivf", 10)
