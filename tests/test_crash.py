@@ -20,20 +20,81 @@ from dalf_retrieval.errors import VocabularyError
 pytestmark = pytest.mark.slow
 
 
-def index_command(db: Path, index_dir: Path) -> list[str]:
-    return [sys.executable, "-m", "dalf_retrieval", "index", str(db), "--index-dir", str(index_dir),
-            "--vocab-size", "40", "--sample", "2000", "--quiet"]
+# ``python -m dalf_retrieval`` with two test knobs (the indexing itself untouched): each image
+# read ``pace`` seconds slower, so that SIFT indexes at the pace of DALF on a laptop (a batch
+# an image or two, time to look and query in between); and SIGKILL at an exact moment: the
+# ``nth`` call of a step of an update (``KILL_POINTS``), whatever the machine's speed
+LAUNCHER = r"""
+import os, signal, sys, time
+from pathlib import Path
+
+import dalf_retrieval.ingest as ingest
+from dalf_retrieval.index.store import Store
+
+def kill_at(owner, name, nth, matches=lambda *args: True):
+    real, calls = getattr(owner, name), []
+    def hooked(*args, **kwargs):
+        if matches(*args):
+            calls.append(1)
+            if len(calls) == nth:
+                os.kill(os.getpid(), signal.SIGKILL)
+        return real(*args, **kwargs)
+    setattr(owner, name, hooked)
+
+pace, point, nth = float(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+if pace:
+    read = ingest.load_image
+    ingest.load_image = lambda path: (time.sleep(pace), read(path))[1]
+if point == "extraction":  # reading the nth new image, the batch before it not committed
+    kill_at(ingest, "load_image", nth)
+elif point == "rows":  # a batch's features stored, its rows not yet
+    kill_at(Store, "add_images", nth)
+elif point == "vocabulary":  # the new vocabulary's file written, the histograms not switched to it
+    kill_at(Store, "set_words", nth)
+elif point == "vectors":  # the checkpoint's FAISS file written, its state file complete but not renamed
+    kill_at(os, "replace", nth, lambda src, dst: Path(dst).name.startswith("vectors-") and str(dst).endswith(".npz"))
+elif point == "links":  # every image indexed and searchable, the new images' links verified but not stored
+    kill_at(Store, "add_links", nth)
+elif point != "none":
+    raise SystemExit(f"unknown kill point {point}")
+sys.argv = ["dalf-retrieve", *sys.argv[4:]]
+from dalf_retrieval.cli import app
+app()
+"""
+KILL_POINTS = [("extraction", 5), ("rows", 1), ("vocabulary", 1), ("vectors", 1), ("links", 1)]  # in the order an update meets them
+PACE = 0.3  # s an image: SIFT then commits a batch of an image or two, as DALF does
 
 
-def committed_images(index_dir: Path) -> int:
+def launched(*args: str, pace: float = 0, kill: tuple[str, int] = ("none", 0)) -> list[str]:
+    """The command line of ``dalf-retrieve args`` through ``LAUNCHER``."""
+    return [sys.executable, "-c", LAUNCHER, str(pace), kill[0], str(kill[1]), *args]
+
+
+def index_command(db: Path, index_dir: Path, pace: float = PACE) -> list[str]:
+    return launched("index", str(db), "--index-dir", str(index_dir), "--method", "sift",
+                    "--vocab-size", "40", "--sample", "2000", "--quiet", pace=pace)
+
+
+def indexed(index_dir: Path, columns: str = "path") -> list[tuple]:
+    """Columns of the committed image rows, read from the database as another process would."""
     try:
         db = sqlite3.connect(f"file:{index_dir / 'index.sqlite'}?mode=ro", uri=True, timeout=5)
         try:
-            return db.execute("select count(*) from images").fetchone()[0]
+            return db.execute(f"select {columns} from images order by id").fetchall()
         finally:
             db.close()
     except sqlite3.Error:
-        return 0
+        return []
+
+
+def committed_images(index_dir: Path) -> int:
+    return len(indexed(index_dir))
+
+
+def best(engine: RetrievalEngine, image: Path, k: int) -> list:
+    """The hits of a query, best first."""
+    result = engine.query(image, k=k)
+    return list(getattr(result, "hits", result))  # a QueryResult's, or the list an older engine returns
 
 
 def run_until(db: Path, index_dir: Path, images: int, sig: int, during=None) -> int:
@@ -58,14 +119,15 @@ def run_until(db: Path, index_dir: Path, images: int, sig: int, during=None) -> 
     return process.returncode
 
 
-def test_kill_during_update_then_query_and_resume(extractor, tmp_path):
+def test_kill_during_update_then_query_and_resume(tmp_path):
     db, index_dir = tmp_path / "db", tmp_path / "idx"
     make_collection(db)
     later = tmp_path / "later"
     later.mkdir()
     for folder in sorted(db.iterdir())[2:]:
         shutil.move(str(folder), later / folder.name)
-    assert subprocess.run(index_command(db, index_dir), capture_output=True).returncode == 0
+    first = subprocess.run(index_command(db, index_dir, pace=0), capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr
     for folder in sorted(later.iterdir()):
         shutil.move(str(folder), db / folder.name)
 
@@ -73,87 +135,81 @@ def test_kill_during_update_then_query_and_resume(extractor, tmp_path):
     answers = []
 
     def query_meanwhile():
-        if not answers or time.monotonic() - answers[-1][0] > 1.0:
-            engine = RetrievalEngine.open(index_dir, feature_method=extractor)
-            answers.append((time.monotonic(), engine.query(query, k=3)[0].path))
+        if not answers or time.monotonic() - answers[-1][0] > 0.2:
+            before = committed_images(index_dir)
+            engine = RetrievalEngine.open(index_dir)
+            answers.append((time.monotonic(), best(engine, query, 3)[0].path, {before, committed_images(index_dir)}))
             engine.close()
 
     code = run_until(db, index_dir, 9, signal.SIGKILL, during=query_meanwhile)
     assert code == -signal.SIGKILL
-    assert answers and all(path == "china_0/view1.png" for _, path in answers)
+    assert answers and all(path == "china_0/view1.png" for _, path, _ in answers)
+    assert len(set().union(*(seen for _, _, seen in answers))) > 1  # the queries ran while images were being committed
 
-    engine = RetrievalEngine.open(index_dir, feature_method=extractor)
-    present = len(engine.store.images())
+    engine = RetrievalEngine.open(index_dir)
+    present = committed_images(index_dir)
     assert 9 <= present < 18
-    hits = engine.query(query, k=50)
+    hits = best(engine, query, 50)
     assert hits[0].path == "china_0/view1.png" and len(hits) == present
     engine.close()
 
-    resumed = subprocess.run(index_command(db, index_dir), capture_output=True, text=True)
+    resumed = subprocess.run(index_command(db, index_dir, pace=0), capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
     assert f"{18 - present} indexed, {present} unchanged" in resumed.stdout
-    engine = RetrievalEngine.open(index_dir, feature_method=extractor)
-    assert len(engine.query(query, k=50)) == 18
+    engine = RetrievalEngine.open(index_dir)
+    assert len(best(engine, query, 50)) == 18
 
 
-def test_ctrl_c_during_first_build_then_resume(extractor, tmp_path):
+def test_ctrl_c_during_first_build_then_resume(tmp_path):
     db, index_dir = tmp_path / "db", tmp_path / "idx"
     make_collection(db)
     code = run_until(db, index_dir, 3, signal.SIGINT)
     assert code == 130
-    engine = RetrievalEngine.open(index_dir, feature_method=extractor)
-    assert 3 <= len(engine.store.images()) < 18
+    engine = RetrievalEngine.open(index_dir)
+    assert 3 <= committed_images(index_dir) < 18
     with pytest.raises(VocabularyError, match="no vocabulary yet"):
         engine.query(db / "china_0" / "view0.png")
     engine.close()
-    resumed = subprocess.run(index_command(db, index_dir), capture_output=True, text=True)
+    resumed = subprocess.run(index_command(db, index_dir, pace=0), capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
-    engine = RetrievalEngine.open(index_dir, feature_method=extractor)
-    assert engine.query(db / "china_0" / "view0.png", k=1)[0].path == "china_0/view0.png"
+    engine = RetrievalEngine.open(index_dir)
+    assert best(engine, db / "china_0" / "view0.png", 1)[0].path == "china_0/view0.png"
     assert not [p for p in index_dir.rglob("*.tmp*")]
 
 
-def test_sigkill_at_20_random_points_of_an_update(tmp_path):
-    """An update (8 new images onto an index of 8, SIFT) killed at 20 random moments, from
-    start-up to the last vector write: each time the index opens and answers, and the next
-    run completes it without a duplicate row."""
-    import numpy as np
-
+@pytest.mark.parametrize("point", KILL_POINTS, ids=[p for p, _ in KILL_POINTS])
+def test_sigkill_at_each_step_of_an_update(point, tmp_path):
+    """An update (8 new images onto an index of 8, SIFT) killed in each of its steps in turn:
+    extracting, committing a batch, retraining the vocabulary the collection outgrew,
+    writing the vectors' checkpoint, linking the new images. Each time the index opens and
+    answers, and the next run completes it without a duplicate row."""
     from dalf_retrieval.engine import IndexConfig
 
-    db, base = tmp_path / "db", tmp_path / "base"
+    db, index_dir = tmp_path / "db", tmp_path / "idx"
     make_collection(db / "old", objects_per_photo=2, views=2)
-    engine = RetrievalEngine.create(base, IndexConfig(method="sift", vocab_size=10, sample=1000))
+    # 878 keypoints support 87 words; the 2,161 after the update the full 200: the update retrains
+    engine = RetrievalEngine.create(index_dir, IndexConfig(method="sift", vocab_size=200, sample=2000))
     engine.index_folder(db)
+    vocabulary = engine.quantiser.size
     engine.close()
     make_collection(db / "new", objects_per_photo=2, views=2, size=(320, 240))
-    command = [sys.executable, "-m", "dalf_retrieval", "index", str(db), "--index-dir", "{index}", "--quiet"]
+    args = ["index", str(db), "--index-dir", str(index_dir), "--quiet"]
 
-    def run(index_dir: Path, kill_after: float | None = None) -> float:
-        args = [a.replace("{index}", str(index_dir)) for a in command]
-        start = time.monotonic()
-        process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        if kill_after is None:
-            assert process.wait(timeout=120) == 0, process.stderr.read().decode()
-        else:
-            time.sleep(kill_after)
-            process.send_signal(signal.SIGKILL)
-            process.wait(timeout=60)
-        return time.monotonic() - start
+    killed = subprocess.run(launched(*args, kill=point), capture_output=True, text=True, timeout=120)
+    assert killed.returncode == -signal.SIGKILL, f"not killed at {point}: {killed.stderr}"
+    engine = RetrievalEngine.open(index_dir)  # opens, whatever the moment
+    assert best(engine, db / "old" / "flower_0" / "view0.png", 1)[0].path == "old/flower_0/view0.png"
+    engine.close()
 
-    duration = run(shutil.copytree(base, tmp_path / "timed"))
-    query = db / "old" / "flower_0" / "view0.png"
-    for point, delay in enumerate(np.random.default_rng(0).uniform(0, duration, 20)):
-        index_dir = shutil.copytree(base, tmp_path / f"kill{point}")
-        run(index_dir, float(delay))
-        engine = RetrievalEngine.open(index_dir)  # opens, whatever the moment
-        assert engine.query(query, k=1)[0].path == "old/flower_0/view0.png"
-        engine.close()
-        run(index_dir)  # resumes
-        engine = RetrievalEngine.open(index_dir)
-        keys = [r["path"] for r in engine.store.images()]
-        assert len(keys) == len(set(keys)) == 16, f"killed after {delay:.2f} s of {duration:.2f}"
-        engine.close()
+    resumed = subprocess.run(launched(*args), capture_output=True, text=True, timeout=120)  # the next run
+    assert resumed.returncode == 0, resumed.stderr
+    engine = RetrievalEngine.open(index_dir)
+    keys = [path for path, in indexed(index_dir)]
+    assert len(keys) == len(set(keys)) == 16, f"killed at {point}"
+    assert engine.quantiser.size > vocabulary, f"killed at {point}: the vocabulary was not retrained"
+    assert all(linked for linked, in indexed(index_dir, "linked")), f"killed at {point}: images left unlinked"
+    assert best(engine, db / "new" / "flower_0" / "view0.png", 1)[0].path == "new/flower_0/view0.png"
+    engine.close()
 
 
 def test_an_8000x6000_photo_under_an_8_gb_address_space_limit(tmp_path, weights_path):
@@ -178,7 +234,6 @@ def test_an_8000x6000_photo_under_an_8_gb_address_space_limit(tmp_path, weights_
     )
     assert result.returncode == 0, result.stderr
     assert f"{len(paths) + 1} indexed, 0 unchanged, 0 skipped" in result.stdout
-    engine = RetrievalEngine.open(tmp_path / "idx")
-    row = next(r for r in engine.store.images() if r["path"] == "big/photo.jpg")
-    assert (row["width"], row["height"]) == (8000, 6000) and row["n_keypoints"] > 0
-    engine.close()
+    RetrievalEngine.open(tmp_path / "idx").close()
+    row = next(r[1:] for r in indexed(tmp_path / "idx", "path, width, height, n_keypoints") if r[0] == "big/photo.jpg")
+    assert row[:2] == (8000, 6000) and row[2] > 0

@@ -58,7 +58,8 @@ def test_cli_make_dataset(tmp_path):
 
 @pytest.mark.slow
 def test_demo(tmp_path, weights_path):
-    result = runner.invoke(app, ["demo", "--dir", str(tmp_path / "demo"), "--objects", "3", "--views", "3"])
+    # the smallest demo dataset: 2 objects (a query and a database view each) and 2 distractors
+    result = runner.invoke(app, ["demo", "--dir", str(tmp_path / "demo"), "--objects", "2", "--views", "2"])
     assert result.exit_code == 0, result.output
     assert "| dalf | tfidf |" in result.stdout and "| sift | tfidf |" in result.stdout
     for name in ("results.json", "accuracy_at_k.png", "retrievals.png"):

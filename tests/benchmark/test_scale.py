@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -20,8 +21,10 @@ from dalf_retrieval.cli import app
 KEYS = {"images", "build_s", "add_1pct_s", "remove_100_s", "query_p50_ms", "query_p95_ms", "recall_at_100", "rss_bytes", "disk_bytes_per_image"}
 
 
-@pytest.mark.slow  # 1,000 images
-def test_cli_prints_one_json_object_per_size(tmp_path):
+@pytest.mark.slow  # 1,000 images (the least the command takes)
+def test_cli_prints_one_json_object_per_size(tmp_path, monkeypatch):
+    # 20 queries of each kind rather than 200: percentiles, recall and memory all the same
+    monkeypatch.setattr(scale, "bench_scale", functools.partial(scale.bench_scale, queries=20))
     result = CliRunner().invoke(app, ["bench-retrieval", "--images", "1000", "--rerank", "--json", "--workdir", str(tmp_path)])
     assert result.exit_code == 0, result.output
     figures = json.loads(result.stdout.strip().splitlines()[-1])
