@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .synth import fold_height, tps_field
+from .warps import fold_height, tps_field
 
 # photographs of scenes (indoor, street, people) used only as backgrounds and clutter
 SCENE_PHOTOS = (

@@ -37,6 +37,7 @@ from .config import BenchmarkConfig
 from .dataset import Dataset
 from .metrics import K_MAX, accuracy_at_k, auc, mean_average_precision
 from .properties import missed_by_property
+from .remembered import trainings
 from .shared_extractions import SharedExtractions, replayed_seconds
 
 logger = logging.getLogger(__name__)
@@ -313,29 +314,30 @@ def run_benchmark(
     methods = [make_method(name, config.top_k, resolve_precision(config.precision), weights) for name in method_names]  # fail early on a bad name
     links = config.links if config.rerank else 0  # only re-ranking follows links
     results = []
-    for method in methods:
-        progress = progress_for(method.name) if progress_for else None
-        cache = features_cache_dir() if use_cache else None
-        features, per_image, cached = extract_all(
-            dataset, method, cache, progress, config.mask_margin, dataset.database, max_side=config.max_side,
-            border_margin=config.border_margin,
-        )
-        several = len(config.stored_features) > 1
-        querying = SharedExtractions(method)  # every row of one method queries with the same features, extracted once
-        for stored in config.stored_features:
-            rows = {}
-            for encoding in config.encodings:
-                index_config = IndexConfig(
-                    method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
-                    encoding=encoding, top_k=config.top_k, seed=config.seed, search="exact", mask_margin=config.mask_margin,
-                    max_side=config.max_side, border_margin=config.border_margin, links=links, stored_features=stored,
-                )
-                rows[encoding] = evaluate(
-                    dataset, querying, features, index_config, config.rerank, exact_vocabulary, config.expand,
-                    config.query_masks, config.refine, config.query_keypoints,
-                )
-            label = method.name if method.precision == "float32" or method.engine_name != "dalf" else f"{method.name} {method.precision}"
-            results.append(MethodResult(f"{label}, {stored}" if several else label, per_image, cached, rows))
+    with trainings():  # one vocabulary (and codec) per method's features, whatever the rows built from them
+        for method in methods:
+            progress = progress_for(method.name) if progress_for else None
+            cache = features_cache_dir() if use_cache else None
+            features, per_image, cached = extract_all(
+                dataset, method, cache, progress, config.mask_margin, dataset.database, max_side=config.max_side,
+                border_margin=config.border_margin,
+            )
+            several = len(config.stored_features) > 1
+            querying = SharedExtractions(method)  # every row of one method queries with the same features, extracted once
+            for stored in config.stored_features:
+                rows = {}
+                for encoding in config.encodings:
+                    index_config = IndexConfig(
+                        method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
+                        encoding=encoding, top_k=config.top_k, seed=config.seed, search="exact", mask_margin=config.mask_margin,
+                        max_side=config.max_side, border_margin=config.border_margin, links=links, stored_features=stored,
+                    )
+                    rows[encoding] = evaluate(
+                        dataset, querying, features, index_config, config.rerank, exact_vocabulary, config.expand,
+                        config.query_masks, config.refine, config.query_keypoints,
+                    )
+                label = method.name if method.precision == "float32" or method.engine_name != "dalf" else f"{method.name} {method.precision}"
+                results.append(MethodResult(f"{label}, {stored}" if several else label, per_image, cached, rows))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": config.top_k, "precision": config.precision, "seed": config.seed,
         "mask_margin": config.mask_margin, "max_side": config.max_side, "border_margin": config.border_margin,

@@ -126,6 +126,26 @@ def _file(root: Path, key: str, number: int) -> ImageEntry:
     return ImageEntry(path=path, key=key, label=key.split("/")[0], mask=None)
 
 
+class _Timer:
+    seconds = 0.0
+
+
+def _timed(part: object, method: str) -> _Timer:
+    """A timer of every call of ``part.method`` from now on (the part is the engine's, which
+    this white-box benchmark measures from inside)."""
+    timer, real = _Timer(), getattr(part, method)
+
+    def timed(*args, **kwargs):
+        began = time.perf_counter()
+        try:
+            return real(*args, **kwargs)
+        finally:
+            timer.seconds += time.perf_counter() - began
+
+    setattr(part, method, timed)
+    return timer
+
+
 def _bulk_insert(engine: RetrievalEngine, collection: Collection, images: int, root: Path, progress: Progress) -> None:
     """The bulk of the collection as rows with histograms (no features stored), their links
     made (none: a million images' linking is what the 1% added measures per image)."""
@@ -232,7 +252,8 @@ def bench_scale(
         kind = engine.parts().first_stage.vectors().index.kind
 
         added = max(1, images // 100)
-        start, updating_before = time.perf_counter(), engine.parts().first_stage.update_seconds
+        updating = _timed(engine.parts().first_stage, "update")  # the vectors' share of adding
+        start = time.perf_counter()
         for first in range(images, images + added, ADD_BATCH):
             numbers = np.arange(first, min(first + ADD_BATCH, images + added))
             word_ids = collection.word_ids(numbers, seed=1)
@@ -241,7 +262,7 @@ def bench_scale(
             engine.add_features(entries, given, root)
             progress(f"added {numbers[-1] + 1 - images:,} of {added:,} images")
         add = time.perf_counter() - start
-        vector_seconds = engine.parts().first_stage.update_seconds - updating_before
+        vector_seconds = updating.seconds
 
         removed = [f"bulk/{n}.png" for n in rng.choice(images, min(100, images // 2), replace=False)]
         start = time.perf_counter()

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from ..errors import RetrievalError
+from .warps import fold_height, tps_field
 
 logger = logging.getLogger(__name__)
 
@@ -108,39 +109,6 @@ def object_textures(
     return dealt[:count]
 
 
-def tps_field(controls: np.ndarray, offsets: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Thin-plate spline through ``controls`` (n x 2) with values ``offsets`` (n x 2),
-    evaluated at ``points`` (m x 2)."""
-    def kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        d2 = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
-        return np.where(d2 > 0, 0.5 * d2 * np.log(d2 + 1e-12), 0.0)
-
-    n = len(controls)
-    system = np.zeros((n + 3, n + 3))
-    system[:n, :n] = kernel(controls, controls)
-    system[:n, n] = 1
-    system[:n, n + 1 :] = controls
-    system[n, :n] = 1
-    system[n + 1 :, :n] = controls.T
-    rhs = np.zeros((n + 3, 2))
-    rhs[:n] = offsets
-    weights = np.linalg.solve(system, rhs)
-    affine = np.column_stack([np.ones(len(points)), points])
-    return kernel(points, controls) @ weights[:n] + affine @ weights[n:]
-
-
-def fold_height(u: np.ndarray, v: np.ndarray, rng: np.random.Generator, strength: float, scale: float) -> np.ndarray:
-    """A height field of a few soft creases across the sheet (sheet pixel units)."""
-    height = np.zeros_like(u)
-    for _ in range(rng.integers(1, 4)):
-        angle = rng.uniform(0, np.pi)
-        centre = rng.uniform(-0.3, 0.3) * scale
-        width = rng.uniform(0.08, 0.25) * scale
-        distance = np.cos(angle) * u + np.sin(angle) * v - centre
-        height += rng.choice([-1, 1]) * strength * scale * 0.06 * np.exp(-((distance / width) ** 2))
-    return height
-
-
 def render_view(texture: np.ndarray, background: np.ndarray, difficulty: float, rng: np.random.Generator, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """One view of ``texture`` as a deformed sheet over ``background``: (RGB, mask)."""
     width, height = size
@@ -195,19 +163,16 @@ def background_images(size: tuple[int, int]) -> list[np.ndarray]:
     return [read_packaged_photo(p, n) for p, n in BACKGROUND_PHOTOS]
 
 
-DEFAULT_REAL_FOLDER = Path("../shared/data/real")  # where a checkout of this project keeps the real sequences
-
-
-def real_folder(given: Path | None = None, use: bool = True) -> Path | None:
-    """The folder of real sequences to add: ``given`` (which must be a folder), else
-    ``DEFAULT_REAL_FOLDER`` where present; None when not ``use``d or not found."""
+def real_folder(given: Path | None, fallback: Path | None = None, use: bool = True) -> Path | None:
+    """The folder of real sequences to add: ``given`` (which must be a folder), else the
+    caller's ``fallback`` where it is a folder; None when not ``use``d or none is there."""
     if not use:
         return None
     if given is not None:
         if not given.is_dir():
             raise RetrievalError(f"{given}: not a directory")
         return given
-    return DEFAULT_REAL_FOLDER if DEFAULT_REAL_FOLDER.is_dir() else None
+    return fallback if fallback is not None and fallback.is_dir() else None
 
 
 def real_objects(folder: Path, views: int, size: tuple[int, int]) -> dict[str, list[np.ndarray]]:

@@ -14,6 +14,8 @@ from dalf_retrieval.config import DEFAULT_BORDER_MARGIN, DEFAULT_LINK_CANDIDATES
 
 from .app import PRECISION_HELP, WEIGHTS, app, cli_errors, console, method_bars, progress_bar
 
+SHARED_REAL = Path("../shared/data/real")  # where a checkout of this project keeps the real sequences: the default of --real
+
 
 @app.command("bench-retrieval")
 @cli_errors
@@ -106,7 +108,7 @@ def make_dataset(
     bar, update = progress_bar("rendering", quiet)
     with bar:
         try:
-            counts = generate(out, spec, real_folder(real, use_real), update)
+            counts = generate(out, spec, real_folder(real, SHARED_REAL, use_real), update)
         except ValueError as err:
             raise DALFError(str(err)) from None
     typer.echo(
@@ -176,9 +178,10 @@ def demo(
 ) -> None:
     """Make a small dataset of hard views (small deformed sheets in cluttered scenes, as users' photos are), index it, run a few queries and the DALF vs SIFT benchmark."""
     from dalf_retrieval.benchmark.demo import run_demo
+    from dalf_retrieval.benchmark.synth import real_folder
 
     start = time.perf_counter()
     with method_bars(quiet=False) as progress_for:
-        results, paths = run_demo(folder, objects, views, real, weights, typer.echo, lambda: progress_bar("indexing", False), progress_for)
+        results, paths = run_demo(folder, objects, views, real_folder(real, SHARED_REAL), weights, typer.echo, lambda: progress_bar("indexing", False), progress_for)
     typer.echo(paths["results.md"].read_text())
     typer.echo(f"done in {time.perf_counter() - start:.0f} s. Pictures: {paths['accuracy_at_k.png']} and {paths['retrievals.png']}")

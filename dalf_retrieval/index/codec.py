@@ -29,7 +29,7 @@ import numpy as np
 
 from ..atomic import write_atomically
 from ..threads import one_blas_thread
-from .remembered import Remembered, digest
+from .training import trained
 
 FULL, COMPACT = "full", "compact"
 COMPACT_SPEC = "opq32x384"  # what "compact" means: measured on the benchmarks (docs/how-it-works.md)
@@ -159,12 +159,9 @@ def train_codec(samples: np.ndarray, spec: CodecSpec, seed: int = 0) -> Codec:
         raise ValueError(f"{len(samples)} descriptors are too few to train a codec on (at least {MIN_TRAINING})")
     rng = np.random.default_rng(seed)
     samples = np.ascontiguousarray(samples[rng.permutation(len(samples))[:TRAINING_SAMPLE]], np.float32)
-    key = digest(samples, spec.code_bytes, seed, OPQ_ITERATIONS)
-    rotation, centroids = _trained.get(key, lambda: _train_float(samples, spec.code_bytes, seed))
+    rotation, centroids = trained("codec", samples, (spec.code_bytes, seed, OPQ_ITERATIONS),
+                                  lambda: _train_float(samples, spec.code_bytes, seed))
     return Codec(rotation, centroids, spec.keypoints)
-
-
-_trained: Remembered[tuple[np.ndarray, np.ndarray]] = Remembered(4, lambda arrays: tuple(a.copy() for a in arrays))
 
 
 def _train_float(samples: np.ndarray, code_bytes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

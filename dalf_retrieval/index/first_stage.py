@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +36,6 @@ class FirstStage:
         self._quantiser: Quantiser | None = None
         self._vectors: vectors.Vectors | None = None
         self._generation = -1  # of the database when the vectors were last caught up
-        self.update_seconds = 0.0  # spent in ``update`` so far (the scale benchmark reports it)
 
     # vocabulary ------------------------------------------------------------------------
     @property
@@ -144,7 +142,6 @@ class FirstStage:
         rebuild or write a checkpoint when the policy of ``vectors`` says so."""
         if self.quantiser is None:
             return
-        began = time.perf_counter()
         self.refresh()
         current = self.vectors()
         images = len(current.index)  # caught up: every image with a histogram (counting them in SQL reads every row)
@@ -152,7 +149,6 @@ class FirstStage:
             self.rebuild(previous=current)
         elif current.due_checkpoint(images):
             vectors.save(current, self.directory, self.store)
-        self.update_seconds += time.perf_counter() - began
 
     def rebuild(self, previous: vectors.Vectors | None = None) -> None:
         """Re-encode every histogram with a fresh idf and write the checkpoint (``previous``:

@@ -13,7 +13,7 @@ import faiss
 import numpy as np
 
 from ..errors import VocabularyError
-from .remembered import Remembered, digest
+from .training import trained
 
 logger = logging.getLogger(__name__)
 
@@ -47,14 +47,10 @@ def sample_evenly(
     return np.ascontiguousarray(np.concatenate(picks).astype(np.float32))
 
 
-_trained: Remembered[np.ndarray] = Remembered(4, np.copy)  # the last vocabularies trained (remembered.py says why)
-
-
 def train_vocabulary(samples: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
-    """K-Means centroids (size x 128, float32) of the sampled descriptors; the last few are
-    remembered by a digest of their inputs (``Remembered``)."""
+    """K-Means centroids (size x 128, float32) of the sampled descriptors (``training``)."""
     samples = np.ascontiguousarray(samples, np.float32)
-    return _trained.get(digest(samples, size, seed, KMEANS_ITERATIONS), lambda: _kmeans(samples, size, seed))
+    return trained("vocabulary", samples, (size, seed, KMEANS_ITERATIONS), lambda: _kmeans(samples, size, seed))
 
 
 def _kmeans(samples: np.ndarray, size: int, seed: int) -> np.ndarray:

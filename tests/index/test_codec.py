@@ -11,7 +11,7 @@ from dalf_retrieval.config import IndexConfig, validate
 from dalf_retrieval.errors import DamagedIndexError, RetrievalError
 from dalf_retrieval.index import codec as codec_module
 from dalf_retrieval.index.codec import COMPACT_SPEC, Codec, CodecSpec, train_codec
-from dalf_retrieval.index.remembered import Remembered
+from dalf_retrieval.benchmark.remembered import trainings
 from dalf_retrieval.index.features_store import COMPACT_HEADER, HEADER, POSITION_STEPS, FeatureStore
 
 
@@ -40,10 +40,9 @@ def test_stored_features_settings_are_parsed_and_checked():
     assert IndexConfig().stored_features == "compact"
 
 
-def fresh_memory(monkeypatch) -> list:
-    """Forget the codecs trained so far; returns the list each training appends to."""
+def counted_trainings(monkeypatch) -> list:
+    """The list each codec training appends to."""
     trained, real = [], codec_module._train_float
-    monkeypatch.setattr(codec_module, "_trained", Remembered(4, codec_module._trained.copy))
     monkeypatch.setattr(codec_module, "_train_float", lambda *args: trained.append(args[1:]) or real(*args))
     return trained
 
@@ -51,8 +50,8 @@ def fresh_memory(monkeypatch) -> list:
 def test_a_codec_is_deterministic_reconstructs_and_survives_its_file(tmp_path, small_training, monkeypatch):
     samples = clustered(4000)
     codec = train_codec(samples, CodecSpec(8, 100))
-    fresh_memory(monkeypatch)
-    assert codec.ident == train_codec(samples, CodecSpec(8, 100)).ident  # the same samples, the same codec
+    trained = counted_trainings(monkeypatch)
+    assert codec.ident == train_codec(samples, CodecSpec(8, 100)).ident and len(trained) == 1  # trained again: the same codec
     codes = codec.encode(samples[:500])
     assert codes.shape == (500, 8) and codes.dtype == np.uint8
     error = np.linalg.norm(codec.decode(codes) - samples[:500], axis=1).mean()
@@ -67,17 +66,20 @@ def test_a_codec_is_deterministic_reconstructs_and_survives_its_file(tmp_path, s
     assert bits.code_bytes == 0 and bits.keypoints == 100
 
 
-def test_a_codec_trained_on_the_same_samples_is_remembered(small_training, monkeypatch):
-    trained = fresh_memory(monkeypatch)
+def test_a_codec_trained_on_the_same_samples_is_remembered_within_a_benchmarks_trainings(small_training, monkeypatch):
+    trained = counted_trainings(monkeypatch)
     samples = clustered(3000, seed=5)
-    first = train_codec(samples, CodecSpec(8, 100))
-    first.rotation[:] = 0  # the caller's copy: the remembered one stays
-    again = train_codec(samples.copy(), CodecSpec(8, 100))
-    assert len(trained) == 1 and np.abs(again.rotation).sum() > 0 and again.ident == first.ident
-    assert train_codec(samples, CodecSpec(8, 50)).keypoints == 50 and len(trained) == 1  # the keypoints kept are not trained
-    train_codec(samples, CodecSpec(16, 100))
-    train_codec(samples, CodecSpec(8, 100), seed=1)
+    with trainings():
+        first = train_codec(samples, CodecSpec(8, 100))
+        first.rotation[:] = 0  # the caller's copy: the remembered one stays
+        again = train_codec(samples.copy(), CodecSpec(8, 100))
+        assert len(trained) == 1 and np.abs(again.rotation).sum() > 0 and again.ident == first.ident
+        assert train_codec(samples, CodecSpec(8, 50)).keypoints == 50 and len(trained) == 1  # the keypoints kept are not trained
+        train_codec(samples, CodecSpec(16, 100))
+        train_codec(samples, CodecSpec(8, 100), seed=1)
     assert [t[0] for t in trained] == [8, 16, 8]
+    train_codec(samples, CodecSpec(8, 100))  # outside: trained again
+    assert len(trained) == 4
 
 
 def test_compact_blobs_keep_the_best_keypoints_and_read_back(tmp_path, small_training):

@@ -37,20 +37,27 @@ def test_vocabulary_errors_and_warnings(caplog):
     assert centroids.shape == (30, 128) and "descriptors per visual word" in caplog.text
 
 
-def test_a_vocabulary_of_the_same_samples_is_trained_once(monkeypatch):
+def test_a_vocabulary_of_the_same_samples_is_trained_once_within_a_benchmarks_trainings(monkeypatch):
+    from dalf_retrieval.benchmark.remembered import trainings
     from dalf_retrieval.index import vocabulary
 
     trained = []
     real = vocabulary._kmeans
     monkeypatch.setattr(vocabulary, "_kmeans", lambda *args: trained.append(args[1:]) or real(*args))
-    samples = unit_rows(200) * 0.5  # no other test's samples
-    first = train_vocabulary(samples, 8, seed=3)
-    first[:] = 0  # the caller's copy: the remembered one stays
-    again = train_vocabulary(samples.copy(), 8, seed=3)
-    assert trained == [(8, 3)] and np.abs(again).sum() > 0
-    train_vocabulary(samples, 8, seed=4)
-    train_vocabulary(samples[:-1], 8, seed=3)
-    assert trained == [(8, 3), (8, 4), (8, 3)]
+    samples = unit_rows(200) * 0.5
+    train_vocabulary(samples, 8, seed=3)
+    train_vocabulary(samples, 8, seed=3)
+    assert trained == [(8, 3), (8, 3)]  # the engine keeps nothing across trainings
+    with trainings():
+        first = train_vocabulary(samples, 8, seed=3)
+        first[:] = 0  # the caller's copy: the remembered one stays
+        again = train_vocabulary(samples.copy(), 8, seed=3)
+        assert len(trained) == 3 and np.abs(again).sum() > 0
+        train_vocabulary(samples, 8, seed=4)
+        train_vocabulary(samples[:-1], 8, seed=3)
+    assert trained == [(8, 3)] * 3 + [(8, 4), (8, 3)]
+    train_vocabulary(samples, 8, seed=3)  # the block is over: trained again
+    assert len(trained) == 6
 
 
 def test_quantiser_assigns_nearest_word():
