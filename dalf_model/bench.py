@@ -23,7 +23,8 @@ import torch
 from torch import nn
 
 from .cpu import cpu_info
-from .extractor import OPENVINO_PRECISIONS, DALFExtractor, load_dalf, resolve_precision
+from .extractor import DALFExtractor, load_dalf
+from .precisions import OPENVINO_PRECISIONS, resolve_precision
 from .image_io import to_gray_tensor
 from .literal import literal_extract
 from .network import DALF, detect

@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 import torch
 
-from .errors import DALFError, ImageError
+from .errors import DALFError
 from .features import Features
-from .precisions import OPENVINO_PRECISIONS, PRECISIONS, SAME_FEATURES, WITHOUT_OPENVINO, resolve_precision, runnable_precision, same_features  # noqa: F401  (re-exported)
-from .image_io import MIN_SIDE, ImageSource, fit_to_side, load_image, load_mask, to_gray_tensor, to_original
+from .precisions import OPENVINO_PRECISIONS, resolve_precision
+from .image_io import ImageSource, load_image, load_mask, to_gray_tensor
 from .inference import fold_batchnorm
 from .network import DALF, DETECTION_THRESHOLD, DenseOutput, SparseOutput, detect
 from .openvino_runtime import compile_networks
@@ -47,8 +47,6 @@ class DALFExtractor:
             noise of float32 (docs/speed.md), so auto may pick them; "float32-openvino" runs
             both networks in float32 on OpenVINO: float32's features up to rounding, faster
             on some CPUs.
-        max_side: downscale images whose longer side exceeds this before extraction;
-            keypoints are still reported in original-image pixels. None keeps full size.
         threshold: minimum heat-map logit of a keypoint.
         device: torch device to run on.
         weights_sha256: the checkpoint's checksum, recorded by indexes built with it.
@@ -66,18 +64,14 @@ class DALFExtractor:
         network: DALF,
         *,
         precision: str = "float32",
-        max_side: int | None = None,
         threshold: float = DETECTION_THRESHOLD,
         device: str | torch.device = "cpu",
         weights_sha256: str | None = None,
         patch_batch: int | None = None,
     ) -> None:
         precision = resolve_precision(precision)
-        if max_side is not None and max_side < 32:
-            raise DALFError(f"max_side must be at least 32 pixels, got {max_side}")
         self.device = torch.device(device)
         self.precision = precision
-        self.max_side = max_side
         self.threshold = threshold
         self.weights_sha256 = weights_sha256
         self.network = network.eval().to(self.device)
@@ -122,7 +116,6 @@ class DALFExtractor:
         gray = to_gray_tensor(pixels)
         size = tuple(gray.shape[-2:])
         keep = None if mask is None else load_mask(mask, size)
-        gray, keep, scale = self._fit(gray, keep)
         gray = gray.to(self.device)
         dense = self.dense(gray)
         keep_tensor = None if keep is None else torch.from_numpy(keep).to(self.device)
@@ -131,7 +124,7 @@ class DALFExtractor:
             return Features.empty(size)
         sparse = self.describe(gray, dense, keypoints)
         return Features(
-            to_original(keypoints.cpu().numpy(), scale),
+            keypoints.cpu().numpy(),
             scores.float().cpu().numpy(),
             sparse.descriptors.cpu().numpy().astype(np.float32),
             size,
@@ -163,33 +156,12 @@ class DALFExtractor:
     ) -> tuple[list[cv2.KeyPoint], np.ndarray]:
         """OpenCV-style: a list of ``cv2.KeyPoint`` and an N x 128 float32 descriptor array."""
         features = self.extract(image, mask, top_k)
-        size = 2.0 * MAX_RADIUS * self._downscale_factor(*features.image_size)  # patch diameter
+        size = 2.0 * MAX_RADIUS  # patch diameter
         keypoints = [
             cv2.KeyPoint(float(x), float(y), size, -1.0, float(score))
             for (x, y), score in zip(features.keypoints, features.scores)
         ]
         return keypoints, features.descriptors
-
-    def _downscale_factor(self, height: int, width: int) -> float:
-        """How much ``max_side`` shrinks an image of this size (1.0 when it fits)."""
-        longer = max(height, width)
-        return longer / self.max_side if self.max_side and longer > self.max_side else 1.0
-
-    def _fit(
-        self, gray: torch.Tensor, mask: np.ndarray | None
-    ) -> tuple[torch.Tensor, np.ndarray | None, np.ndarray | None]:
-        """Downscale to ``max_side`` if needed (``fit_to_side``); returns the image, the mask
-        and the per-axis factors (x, y) back to the original (None: unchanged)."""
-        height, width = gray.shape[-2:]
-        small, mask, scale = fit_to_side(gray[0, 0].numpy(), mask, self.max_side)
-        if scale is None:
-            return gray, mask, None
-        if min(small.shape) < MIN_SIDE:
-            raise ImageError(
-                f"image of {width} x {height} pixels would be {small.shape[1]} x {small.shape[0]} at "
-                f"max_side={self.max_side}, too small for DALF"
-            )
-        return torch.from_numpy(small)[None, None], mask, scale
 
 
 def load_dalf(
@@ -197,7 +169,6 @@ def load_dalf(
     device: str | torch.device = "cpu",
     *,
     precision: str = "float32",
-    max_side: int | None = None,
     sha256: str | None = WEIGHTS_SHA256,
 ) -> DALFExtractor:
     """Build the network, load the released weights and wrap them in an extractor.
@@ -211,5 +182,5 @@ def load_dalf(
     load_state(network, path)
     checksum = file_sha256(path)  # the released one's or a trained one's: what indexes record
     return DALFExtractor(
-        network, precision=precision, max_side=max_side, device=device, weights_sha256=checksum
+        network, precision=precision, device=device, weights_sha256=checksum
     )

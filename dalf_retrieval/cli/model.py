@@ -26,16 +26,20 @@ def extract(
     top_k: int = typer.Option(1024, "--top-k", "-k", metavar="N", help="Most keypoints to keep."),
     out: Optional[Path] = typer.Option(None, metavar="PATH", help="Write keypoints, scores and descriptors to this .npz file."),
     precision: str = typer.Option("float32", metavar="NAME", help=PRECISION_HELP),
-    max_side: Optional[int] = typer.Option(None, metavar="PX", help="Downscale images whose longer side exceeds this."),
+    max_side: int = typer.Option(0, metavar="PX", help="Extract from the image downscaled to this longer side, keypoints in its original pixels (0: full size)."),
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary instead of text."),
 ) -> None:
     """Extract DALF keypoints and descriptors from one image."""
     from dalf_model import load_dalf
+    from dalf_model.image_io import load_image
+    from dalf_retrieval.methods import DALFMethod, bounded_features
 
-    extractor = load_dalf(weights, precision=precision, max_side=max_side)
+    if max_side and max_side < 64:
+        raise DALFError(f"--max-side must be 0 (no limit) or at least 64 pixels, got {max_side}")
+    method = DALFMethod(load_dalf(weights, precision=precision), top_k=top_k)
     start = time.perf_counter()
-    features = extractor.extract(image, mask=mask, top_k=top_k)
+    features = bounded_features(method, load_image(image), mask, max_side=max_side)  # the one resizer, as indexes use it
     seconds = time.perf_counter() - start
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)

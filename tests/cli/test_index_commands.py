@@ -93,7 +93,7 @@ def test_info(indexed):
     assert summary["images"] == 8 and summary["labels"] == 4 and summary["vocabulary"] == 30 and summary["removed"] == 0
     assert summary["vocab_size"] == 30 and summary["sample"] == 1500 and summary["top_k"] == 1024  # numbers, not text
     assert summary["encoding"] == "sqrt-tfidf" and summary["disk_bytes"] > 0
-    from dalf_model.extractor import resolve_precision
+    from dalf_model.precisions import resolve_precision
 
     assert summary["precision"] == resolve_precision("auto")  # resolved when the index is created
     text = runner.invoke(app, ["info", "--index-dir", str(index_dir)]).stdout

@@ -92,16 +92,16 @@ def test_path_and_array_agree_for_rgb(extractor, photo, tmp_path):
     np.testing.assert_allclose(a.descriptors, b.descriptors, atol=1e-6)
 
 
-def test_max_side_reports_original_coordinates(weights_path, photo):
-    from dalf_model import load_dalf
+def test_max_side_reports_original_coordinates(extractor, photo):
+    """The one resizer (``methods.bounded``) downscales for the extractor, which has none of its own."""
+    from dalf_retrieval.methods import DALFMethod, bounded_features
 
-    small = load_dalf(weights_path, max_side=320)
-    features = small.extract(photo, top_k=200)
+    features = bounded_features(DALFMethod(extractor, top_k=200), photo, max_side=320)
     height, width = photo.shape[:2]
     assert features.image_size == (height, width)
     assert features.keypoints[:, 0].max() > 320  # mapped back beyond the downscaled width
     assert (features.keypoints[:, 0] < width).all() and (features.keypoints[:, 1] < height).all()
-    keypoints, _ = small.detectAndCompute(photo, top_k=5)
+    keypoints, _ = extractor.detectAndCompute(photo, top_k=5)
     assert keypoints[0].size == pytest.approx(64 * 2.0)
 
 
@@ -149,8 +149,6 @@ def test_bad_inputs(extractor, photo, tmp_path):
 def test_bad_configuration(extractor):
     with pytest.raises(DALFError, match="precision"):
         DALFExtractor(extractor.network, precision="int4")
-    with pytest.raises(DALFError, match="max_side"):
-        DALFExtractor(extractor.network, max_side=8)
 
 
 def test_shrink_mask():

@@ -13,7 +13,7 @@ import pytest
 
 from dalf_model import DALFError, load_dalf
 from dalf_model import openvino_runtime
-from dalf_model.extractor import resolve_precision
+from dalf_model.precisions import resolve_precision
 from dalf_model.image_io import load_image
 from dalf_model.tuning import AUTO_PRECISIONS
 from dalf_retrieval.rerank import match_evidence
