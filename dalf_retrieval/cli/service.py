@@ -8,7 +8,8 @@ from typing import Optional
 import typer
 from rich.markup import escape
 
-from dalf_retrieval.config import DEFAULT_SHORTLIST
+from dalf_retrieval.config import QueryConfig
+from dalf_retrieval.server.settings import ServerSettings
 
 from .app import INDEX_DIR, VERBOSE, app, cli_errors, console
 from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, shard_specs
@@ -19,23 +20,22 @@ from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, shard_specs
 def serve(
     index_dir: Path = INDEX_DIR,
     collection: Optional[Path] = typer.Option(None, metavar="DIR", help="Folder uploads are written into and server-side paths must be in (default: the index's folder, when it has one)."),
-    host: str = typer.Option("127.0.0.1", metavar="ADDRESS", help="Address to listen on; beyond loopback, writes need --token (or use --read-only)."),
-    port: int = typer.Option(8000, metavar="PORT", help="Port to listen on (0: any free one)."),
+    host: str = typer.Option(ServerSettings.host, metavar="ADDRESS", help="Address to listen on; beyond loopback, writes need --token (or use --read-only)."),
+    port: int = typer.Option(ServerSettings.port, metavar="PORT", help="Port to listen on (0: any free one)."),
     token: Optional[str] = typer.Option(None, envvar="DALF_SERVE_TOKEN", show_envvar=True, metavar="TOKEN", help="Token that write requests must send as 'Authorization: Bearer TOKEN' (at least 8 characters)."),
     read_only: bool = typer.Option(False, "--read-only", help="Serve queries only: no uploads, adds or removals."),
     workers: Optional[int] = typer.Option(None, metavar="N", help="Queries extracted and searched at the same time (default: 1 for an index extracted on OpenVINO, whose networks take every core; else 2)."),
     weights: Optional[Path] = typer.Option(None, metavar="PATH", help="DALF checkpoint (default: $DALF_WEIGHTS, cache, download)."),
-    max_upload_mb: float = typer.Option(32.0, metavar="MB", help="Largest request body accepted."),
-    max_pixels: int = typer.Option(40_000_000, metavar="PIXELS", help="Largest uploaded image (width x height), read from its header before it is decoded."),
+    max_upload_mb: float = typer.Option(ServerSettings.max_upload_bytes / (1 << 20), metavar="MB", help="Largest request body accepted."),
+    max_pixels: int = typer.Option(ServerSettings.max_pixels, metavar="PIXELS", help="Largest uploaded image (width x height), read from its header before it is decoded."),
     thumbnail_dir: Optional[Path] = typer.Option(None, metavar="DIR", help="Thumbnail cache (default: thumbnails/ in the user cache)."),
-    thumbnail_cache_mb: int = typer.Option(512, metavar="MB", help="Most disk space the thumbnails take; the least recently used go first."),
+    thumbnail_cache_mb: int = typer.Option(ServerSettings.thumbnail_cache_bytes >> 20, metavar="MB", help="Most disk space the thumbnails take; the least recently used go first."),
     allowed_host: Optional[list[str]] = typer.Option(None, metavar="NAME", help="A host name the page may be reached by besides localhost, when listening on loopback (repeatable)."),
     shards: Optional[list[Path]] = typer.Option(None, "--shards", metavar="PATH", help=SHARDS_HELP + " Served read-only, the API without the page: health, info and queries, whose answers say which shards answered."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP),
 ) -> None:
     """Serve the search page and the HTTP API (OpenAPI schema at /openapi.json) on an index, or the query API on a collection of shards (--shards)."""
     from dalf_retrieval.server.run import serve as run_server
-    from dalf_retrieval.server.settings import ServerSettings
 
     specs = tuple(shard_specs(shards))
     settings = ServerSettings(
@@ -60,8 +60,8 @@ def bench_serve(
     clients: int = typer.Option(8, metavar="N", help="Concurrent clients, each on its own connection."),
     queries: int = typer.Option(200, metavar="N", help="Queries in all."),
     workers: Optional[int] = typer.Option(None, metavar="N", help="The server's query workers (default: the server's own choice for the index)."),
-    k: int = typer.Option(20, "-k", metavar="K", help="Hits per query."),
-    rerank: int = typer.Option(DEFAULT_SHORTLIST, metavar="N", help="First-stage candidates re-scored per query (0: none)."),
+    k: int = typer.Option(QueryConfig.k, "-k", metavar="K", help="Hits per query."),
+    rerank: int = typer.Option(QueryConfig.rerank, metavar="N", help="First-stage candidates re-scored per query (0: none)."),
     timeout: float = typer.Option(600.0, metavar="SECONDS", help="Stop sending after this long, whatever is left."),
     weights: Optional[Path] = typer.Option(None, metavar="PATH", help="DALF checkpoint (default: $DALF_WEIGHTS, cache, download)."),
 ) -> None:

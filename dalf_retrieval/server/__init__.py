@@ -7,9 +7,18 @@ on the engine, threads), ``collection`` (queries on a collection of shards, read
 JavaScript, no build step, nothing from a CDN).
 """
 
-from .app import create_app, service_for
-from .collection import CollectionService
-from .service import RetrievalService
 from .settings import TOKEN_ENV, ServerSettings
+
+_LAZY = {"create_app": "app", "service_for": "app", "CollectionService": "collection", "RetrievalService": "service"}
+
+
+def __getattr__(name: str):
+    """The service and its app, imported on first use: FastAPI and the engine are not needed
+    for the settings (the command line's options take their defaults from them)."""
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
 
 __all__ = ["CollectionService", "RetrievalService", "ServerSettings", "TOKEN_ENV", "create_app", "service_for"]
