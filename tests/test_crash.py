@@ -213,7 +213,9 @@ def test_sigkill_at_each_step_of_an_update(point, tmp_path):
 
 
 def test_an_8000x6000_photo_under_an_8_gb_address_space_limit(tmp_path, weights_path):
-    """The big photo is indexed downscaled (max_side), and every other image with it."""
+    """The big photo is indexed downscaled (max_side), and every other image with it (in
+    float32: 'auto' would quantise DALF for OpenVINO first, a minute and a half, which is not
+    what this test is about)."""
     import resource
 
     import cv2
@@ -229,7 +231,8 @@ def test_an_8000x6000_photo_under_an_8_gb_address_space_limit(tmp_path, weights_
         resource.setrlimit(resource.RLIMIT_AS, (8 << 30, 8 << 30))
 
     result = subprocess.run(
-        [sys.executable, "-m", "dalf_retrieval", "index", str(db), "--index-dir", str(tmp_path / "idx"), "--quiet"],
+        [sys.executable, "-m", "dalf_retrieval", "index", str(db), "--index-dir", str(tmp_path / "idx"), "--precision", "float32",
+         "--quiet"],
         capture_output=True, text=True, preexec_fn=limit, timeout=600,
     )
     assert result.returncode == 0, result.stderr
