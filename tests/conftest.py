@@ -135,3 +135,17 @@ def read_only_storage(tmp_path):
         pytest.skip("read-only storage needs permission to mount a tmpfs (root, privileged)")
     yield point
     subprocess.run(["umount", "-l", str(point)], capture_output=True)
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """One local Ray instance (2 CPUs) for the whole session, started by the first test that
+    needs it and shut down at the end. Distributed indexing and collections of shards use the
+    instance this process has initialised, so Ray starts once for tests/test_distributed.py
+    and tests/distributed/. Tests that kill Ray's workers or actors leave the instance up
+    (Ray restarts them, or the code under test stops them); a test that needs Ray started
+    afresh runs the command line in a subprocess, which starts its own."""
+    ray = pytest.importorskip("ray")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()

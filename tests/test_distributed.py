@@ -8,6 +8,13 @@ same number of torch threads (and the same CPU tuning, kept in a shared cache he
 other thread counts the network's float32 sums are split differently, which moves keypoints
 and descriptors by float rounding (see the README's Correctness): the test of the default
 settings (one thread per worker, the plain path on every core) allows that, as stated there.
+
+DALF runs where the features are the point: the Ray index equals the plain index (bit for
+bit at one thread, up to rounding on every core), and its failures are skipped for the plain
+path's reasons. Ray's own mechanics (a worker killed, a worker dead for good, exclusions, the
+command line) run on SIFT, whose features are as deterministic and far cheaper, on images
+large enough that the workers, not the writer, are the bottleneck: a killed worker then has
+a batch in hand. Ray: the session's instance (``local_ray`` in tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -35,29 +43,33 @@ from dalf_retrieval.index.vocabulary import Quantiser
 pytestmark = pytest.mark.slow  # Ray: a local instance, worker processes killed
 
 # float32 everywhere ("auto" may pick another precision at another thread count); a
-# vocabulary the 200 small images support in full
-CONFIG = IndexConfig(vocab_size=200, sample=4000, precision="float32")
-WORKERS = 2
-
-
-@pytest.fixture(scope="module")
-def ray_module():
-    """A local Ray instance for the module, which ``index_folder_on_ray`` uses as it finds it
-    (the CLI test starts its own, as the command does)."""
-    ray = pytest.importorskip("ray")
-    ray.init(address="local", num_cpus=WORKERS, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    yield ray
-    ray.shutdown()
+# vocabulary of few words, each trained on many samples (80), which rounding does not move
+CONFIG = IndexConfig(vocab_size=50, sample=4000, precision="float32")
+SIFT = IndexConfig(method="sift", vocab_size=100, sample=4000)
+WORKERS = 2  # the session's Ray instance has 2 CPUs
+IMAGES = 40  # in each collection: 10 batches, more than the writer keeps queued (8)
 
 
 @pytest.fixture(scope="module")
 def collection(tmp_path_factory) -> Path:
-    """200 generated images of 160 x 120 with masks: 48 objects x 4 views, 8 distractors."""
+    """40 generated images of 160 x 120 with masks: 9 objects x 4 views, 4 distractors."""
     from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset
 
     root = tmp_path_factory.mktemp("collection")
-    counts = make_dataset(root, DatasetSpec(objects=48, views=4, distractors=8, size=(160, 120), seed=3))
-    assert counts["images"] == 200
+    counts = make_dataset(root, DatasetSpec(objects=9, views=4, distractors=4, size=(160, 120), seed=3))
+    assert counts["images"] == IMAGES
+    return root
+
+
+@pytest.fixture(scope="module")
+def sift_collection(tmp_path_factory) -> Path:
+    """40 generated images of 320 x 240 with masks (10 objects x 4 views), for SIFT: a batch
+    takes a worker longer than the writer takes to commit one."""
+    from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset
+
+    root = tmp_path_factory.mktemp("sift_collection")
+    counts = make_dataset(root, DatasetSpec(objects=10, views=4, distractors=0, size=(320, 240), seed=4))
+    assert counts["images"] == IMAGES
     return root
 
 
@@ -86,13 +98,13 @@ def torch_threads(n: int):
         torch.set_num_threads(before)
 
 
-def plain_index(directory: Path, collection: Path, cache: Path, threads: int) -> Path:
+def plain_index(directory: Path, collection: Path, cache: Path, threads: int, config: IndexConfig = CONFIG) -> Path:
     with pytest.MonkeyPatch.context() as patch, torch_threads(threads):
         patch.setenv("DALF_CACHE_DIR", str(cache))
-        engine = RetrievalEngine.create(directory, CONFIG)
+        engine = RetrievalEngine.create(directory, config)
         report = engine.index_folder(collection)
         engine.close()
-    assert len(report.added) == 200 and not report.skipped
+    assert len(report.added) == IMAGES and not report.skipped
     return directory
 
 
@@ -100,6 +112,12 @@ def plain_index(directory: Path, collection: Path, cache: Path, threads: int) ->
 def plain_one_thread(collection, shared_cache, tmp_path_factory) -> Path:
     """The plain path's index at one torch thread, as each Ray worker runs by default."""
     return plain_index(tmp_path_factory.mktemp("plain1") / "idx", collection, shared_cache, 1)
+
+
+@pytest.fixture(scope="module")
+def plain_sift(sift_collection, tmp_path_factory) -> Path:
+    """The plain path's SIFT index of the SIFT collection."""
+    return plain_index(tmp_path_factory.mktemp("plain_sift") / "idx", sift_collection, tmp_path_factory.mktemp("sift_cache"), 1, SIFT)
 
 
 @pytest.fixture
@@ -195,8 +213,18 @@ def extractor_pids() -> list[int]:
     return sorted(pid for pid, (_, cmdline) in parents.items() if cmdline.startswith(b"ray::Extractor") and ours(pid))
 
 
+def no_extractors_left() -> None:
+    """Wait for the workers of earlier runs on the session's instance to be gone (they are
+    stopped as a run ends), so that the workers a test finds are its run's."""
+    for _ in range(300):
+        if not extractor_pids():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"Ray's extraction workers of an earlier run are still there: {extractor_pids()}")
+
+
 @pytest.fixture(scope="module")
-def ray_index(ray_module, collection, shared_cache, tmp_path_factory) -> tuple[Path, object, list]:
+def ray_index(local_ray, collection, shared_cache, tmp_path_factory) -> tuple[Path, object, list]:
     """The collection indexed on a local Ray instance: 2 workers of one thread (the default)."""
     directory, seen = tmp_path_factory.mktemp("ray") / "idx", []
     with pytest.MonkeyPatch.context() as patch:
@@ -209,8 +237,8 @@ def ray_index(ray_module, collection, shared_cache, tmp_path_factory) -> tuple[P
 
 def test_ray_index_equals_the_plain_index_at_the_same_thread_count(ray_index, plain_one_thread):
     directory, report, seen = ray_index
-    assert len(report.added) == 200 and not report.skipped and not report.unchanged
-    assert seen[-1] == (200, 200) and len(seen) == 200 // BATCH_SIZE  # progress after every batch
+    assert len(report.added) == IMAGES and not report.skipped and not report.unchanged
+    assert seen[-1] == (IMAGES, IMAGES) and len(seen) == IMAGES // BATCH_SIZE  # progress after every batch
     assert_same_index(plain_one_thread, directory)
 
 
@@ -220,8 +248,9 @@ def test_ray_index_equals_the_plain_index_on_every_core_up_to_rounding(ray_index
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="finds Ray's worker processes in /proc")
-def test_a_killed_worker_loses_and_duplicates_nothing(ray_module, collection, plain_one_thread, in_shared_cache, tmp_path):
+def test_a_killed_worker_loses_and_duplicates_nothing(local_ray, sift_collection, plain_sift, tmp_path):
     killed, survivors = [], []
+    no_extractors_left()
 
     def kill_one_worker(done: int, total: int, key: str) -> None:
         if not killed and done >= 2 * BATCH_SIZE:  # the first batches are committed
@@ -231,28 +260,29 @@ def test_a_killed_worker_loses_and_duplicates_nothing(ray_module, collection, pl
         if done == total:
             survivors.extend(extractor_pids())
 
-    engine = RetrievalEngine.create(tmp_path / "idx", CONFIG)
-    report = index_folder_on_ray(engine, collection, workers=WORKERS, progress=kill_one_worker)
+    engine = RetrievalEngine.create(tmp_path / "idx", SIFT)
+    report = index_folder_on_ray(engine, sift_collection, workers=WORKERS, progress=kill_one_worker)
     keys = [r["path"] for r in engine.parts().store.images()]
     engine.close()
     assert killed and killed[0] not in survivors and len(survivors) == WORKERS  # Ray restarted it
-    assert len(keys) == len(set(keys)) == 200 and sorted(report.added) == sorted(keys)
-    assert_same_index(plain_one_thread, tmp_path / "idx")
+    assert len(keys) == len(set(keys)) == IMAGES and sorted(report.added) == sorted(keys)
+    assert_same_index(plain_sift, tmp_path / "idx")
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="finds Ray's worker processes in /proc")
-def test_a_worker_dead_for_good_stops_the_run_and_the_next_run_resumes(ray_module, collection, in_shared_cache, tmp_path):
+def test_a_worker_dead_for_good_stops_the_run_and_the_next_run_resumes(local_ray, sift_collection, tmp_path):
     from dalf_retrieval.distributed import extraction
 
     db = tmp_path / "db"
-    for folder in sorted(collection.iterdir())[:10]:  # 40 images
+    for folder in sorted(sift_collection.iterdir())[:10]:  # 40 images
         shutil.copytree(folder, db / folder.name)
+    no_extractors_left()
 
     def kill_every_worker(done: int, total: int, key: str) -> None:
         for pid in extractor_pids():
             os.kill(pid, signal.SIGKILL)
 
-    engine = RetrievalEngine.create(tmp_path / "idx", CONFIG)
+    engine = RetrievalEngine.create(tmp_path / "idx", SIFT)
     with pytest.MonkeyPatch.context() as patch, pytest.raises(RetrievalError, match="died once more after 0 restarts"):
         patch.setattr(extraction, "MAX_RESTARTS", 0)
         index_folder_on_ray(engine, db, workers=WORKERS, progress=kill_every_worker)
@@ -283,7 +313,7 @@ def corpus(collection, tmp_path_factory) -> Path:
     return root
 
 
-def test_failed_images_are_skipped_as_without_ray_and_a_rerun_resumes(ray_module, corpus, in_shared_cache, tmp_path):
+def test_failed_images_are_skipped_as_without_ray_and_a_rerun_resumes(local_ray, corpus, in_shared_cache, tmp_path):
     corpus = shutil.copytree(corpus, tmp_path / "db")  # a file is removed below
     plain = RetrievalEngine.create(tmp_path / "plain", CONFIG)
     expected = plain.index_folder(corpus)
@@ -302,7 +332,7 @@ def test_failed_images_are_skipped_as_without_ray_and_a_rerun_resumes(ray_module
     engine.close()
 
 
-def test_removed_files_and_patterns_stay_out_as_without_ray(ray_module, corpus, tmp_path):
+def test_removed_files_and_patterns_stay_out_as_without_ray(local_ray, corpus, tmp_path):
     engine = RetrievalEngine.create(tmp_path / "ray", IndexConfig(method="sift", vocab_size=20, sample=200))
     first = index_folder_on_ray(engine, corpus, workers=1, exclude=["view01.png", "z_*", "*.jpg", "wrong_*", "zero.png"])
     assert sorted(first.added) == ["one_pixel.png", "view00.png", "view02.png"]  # SIFT finds keypoints in one pixel
@@ -315,15 +345,16 @@ def test_removed_files_and_patterns_stay_out_as_without_ray(ray_module, corpus, 
     engine.close()
 
 
-def test_cli_index_on_a_local_ray_instance(corpus, in_shared_cache, tmp_path):
+def test_cli_index_on_a_local_ray_instance(corpus, tmp_path):
     pytest.importorskip("ray")  # the command starts its own local instance
     command = [sys.executable, "-m", "dalf_retrieval", "index", str(corpus), "--index-dir", str(tmp_path / "idx"), "--ray",
-               "--vocab-size", "20", "--sample", "200", "--precision", "float32", "--quiet"]
+               "--method", "sift", "--vocab-size", "20", "--sample", "200", "--quiet"]  # SIFT: the command's Ray, not DALF, is tested
     first = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
-    assert first.stdout.splitlines()[-1].startswith("3 indexed, 0 unchanged, 5 skipped, 0 gone from disk in ")
+    # SIFT finds keypoints in one pixel: 4 indexed; the copy, the empty, the non-JPEG and the wrong mask skipped
+    assert first.stdout.splitlines()[-1].startswith("4 indexed, 0 unchanged, 4 skipped, 0 gone from disk in ")
     again = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0 and again.stdout.splitlines()[-1].startswith("0 indexed, 3 unchanged, 5 skipped, 0 gone from disk in ")
+    assert again.returncode == 0 and again.stdout.splitlines()[-1].startswith("0 indexed, 4 unchanged, 4 skipped, 0 gone from disk in ")
 
 
 def test_without_ray_one_line_says_how_to_install_it(corpus, monkeypatch, tmp_path):

@@ -1,4 +1,9 @@
-"""The retrieval engine: round trip, incremental updates, removal, vocabulary, edge cases."""
+"""The retrieval engine: round trip, incremental updates, removal, vocabulary, edge cases.
+
+The engine's behaviour is tested on OpenCV's SIFT, made by name and a few milliseconds an
+image (the views of the sample collection are rotated and scaled: SIFT finds them). The
+tests at the end run DALF, the product's method: one index end to end, and what only a DALF
+index has (its weights and precision recorded and checked, a loaded extractor given)."""
 
 from __future__ import annotations
 
@@ -29,7 +34,8 @@ from dalf_retrieval.errors import (
 )
 
 
-CONFIG = IndexConfig(vocab_size=40, sample=2000)
+CONFIG = IndexConfig(method="sift", vocab_size=40, sample=2000)
+DALF_CONFIG = replace(CONFIG, method="dalf")
 
 
 @pytest.fixture(scope="module")
@@ -40,30 +46,30 @@ def collection(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def built(collection, extractor, tmp_path_factory):
-    """An index of the whole collection, built once; tests get a copy."""
+def built(collection, tmp_path_factory):
+    """A SIFT index of the whole collection, built once; tests get a copy."""
     directory = tmp_path_factory.mktemp("index") / "idx"
-    engine = RetrievalEngine.create(directory, CONFIG, extractor)
+    engine = RetrievalEngine.create(directory, CONFIG)
     engine.index_folder(collection)
     engine.close()
     return directory
 
 
 @pytest.fixture
-def engine(built, extractor, tmp_path):
+def engine(built, tmp_path):
     directory = tmp_path / "idx"
     shutil.copytree(built, directory)
-    engine = RetrievalEngine.open(directory, feature_method=extractor, read_only=False)
+    engine = RetrievalEngine.open(directory, read_only=False)  # SIFT is made by name
     yield engine
     engine.close()
 
 
-def test_one_writer_at_a_time(engine, extractor):
+def test_one_writer_at_a_time(engine):
     with pytest.raises(RetrievalError, match="another process is writing"):
-        RetrievalEngine.open(engine.directory, feature_method=extractor, read_only=False)
-    RetrievalEngine.open(engine.directory, feature_method=extractor).close()  # readers are welcome
+        RetrievalEngine.open(engine.directory, read_only=False)
+    RetrievalEngine.open(engine.directory).close()  # readers are welcome
     engine.close()
-    RetrievalEngine.open(engine.directory, feature_method=extractor, read_only=False).close()
+    RetrievalEngine.open(engine.directory, read_only=False).close()
 
 
 def test_lost_vector_checkpoint_is_rebuilt(engine, collection):
@@ -130,8 +136,8 @@ def test_sqlite_contents(engine, collection):
     assert first["mask_path"] is None and first["indexed_at"]
     info = dict(db.execute("select key, value from index_info").fetchall())
     assert info["vocab_size"] == "40" and info["encoding"] == "sqrt-tfidf" and "format_version" not in info
-    assert info["precision"] == "float32"  # the fixture's exact extractor
-    assert len(info["weights_sha256"]) == 64 and info["package_version"]
+    assert info["method"] == "sift" and info["precision"] == "float32"  # SIFT has one precision
+    assert info["method_identity"] == f"opencv{cv2.__version__}" and "weights_sha256" not in info and info["package_version"]
 
 
 def test_images_are_committed_in_batches(engine, collection, tmp_path, monkeypatch):
@@ -260,7 +266,7 @@ def test_zero_keypoint_image_and_featureless_query(engine, tmp_path):
     index = engine.parts().first_stage.vectors().index
     vectors = np.stack([index.index.reconstruct(r["id"]) for r in engine.parts().store.images()])
     assert np.isfinite(vectors).all() and not index.index.reconstruct(row["id"]).any()
-    with pytest.raises(NoFeaturesError, match="gray.png: no DALF keypoints"):
+    with pytest.raises(NoFeaturesError, match="gray.png: no SIFT keypoints"):
         engine.query(flat / "gray.png", mask=flat / "gray.mask.png")
 
 
@@ -277,19 +283,8 @@ def test_query_uses_the_mask_beside_the_file(engine, collection, tmp_path):
     assert beside == explicit and beside.score < full.score
 
 
-def test_unreadable_files_are_skipped_and_recorded(engine, tmp_path):
-    folder = tmp_path / "bad" / "x"
-    folder.mkdir(parents=True)
-    (folder / "broken.jpg").write_bytes(b"not a jpeg")
-    cv2.imwrite(str(folder / "tiny.png"), np.zeros((10, 10, 3), np.uint8))
-    report = engine.add(sorted(folder.iterdir()), root=tmp_path / "bad")
-    assert report.skipped["x/broken.jpg"] == "not a readable image"
-    assert "too small" in report.skipped["x/tiny.png"]
-    assert {r["path"] for r in engine.parts().store.skipped()} == {"x/broken.jpg", "x/tiny.png"}
-
-
-def test_vocabulary_grows_with_the_collection(extractor, collection, tmp_path):
-    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(vocab_size=200, sample=2000), extractor)
+def test_vocabulary_grows_with_the_collection(collection, tmp_path):
+    engine = RetrievalEngine.create(tmp_path / "idx", replace(CONFIG, vocab_size=200))
     with pytest.raises(VocabularyError, match="no vocabulary yet"):
         engine.query(collection / "china_0" / "view0.png")
     engine.add([collection / "china_0" / "view0.png"], root=collection)
@@ -320,23 +315,23 @@ def test_sparse_histograms():
     assert not decode_words(encode_words(np.zeros(10, np.uint32)), 10).any()
 
 
-def test_open_errors(built, extractor, tmp_path):
+def test_open_errors(built, tmp_path):
     with pytest.raises(IndexNotFoundError, match="no index here"):
         RetrievalEngine.open(tmp_path / "none")
     copy = tmp_path / "idx"
     shutil.copytree(built, copy)
 
-    class OtherModel:
-        name = engine_name = "dalf"
-        identity, top_k = "0" * 64, CONFIG.top_k
+    class OtherBuild:  # SIFT of another OpenCV: the same name, other features
+        name = engine_name = "sift"
+        identity, top_k = "opencv0.0.0-other", CONFIG.top_k
 
-    with pytest.raises(IncompatibleIndexError, match="built with model weights"):
-        RetrievalEngine.open(copy, feature_method=OtherModel())
+    with pytest.raises(IncompatibleIndexError, match=r"built with sift from opencv.*, not opencv0\.0\.0"):
+        RetrievalEngine.open(copy, feature_method=OtherBuild())
     with pytest.raises(IncompatibleIndexError, match="vocab_size=40"):
-        RetrievalEngine.open_or_create(copy, feature_method=extractor, vocab_size=300)
+        RetrievalEngine.open_or_create(copy, vocab_size=300)
     with pytest.raises(IncompatibleIndexError, match="precision=float32"):
-        RetrievalEngine.open_or_create(copy, feature_method=extractor, precision="bfloat16")
-    reopened = RetrievalEngine.open_or_create(copy, feature_method=extractor, precision="float32")
+        RetrievalEngine.open_or_create(copy, precision="bfloat16")
+    reopened = RetrievalEngine.open_or_create(copy, precision="float32")
     assert reopened.config == replace(CONFIG, precision="float32")
     reopened.close()
     db = sqlite3.connect(copy / "index.sqlite")
@@ -357,16 +352,16 @@ def _data_files(directory):
     }
 
 
-def test_query_never_writes(built, extractor, collection, tmp_path):
+def test_query_never_writes(built, collection, tmp_path):
     copy = tmp_path / "idx"
     shutil.copytree(built, copy)
     before = _data_files(copy)
-    engine = RetrievalEngine.open(copy, feature_method=extractor)
-    engine.query(collection / "china_0" / "view1.png", k=5)
+    engine = RetrievalEngine.open(copy)
+    assert engine.query(collection / "china_0" / "view1.png", k=5)[0].path == "china_0/view1.png"
     engine.close()
     assert _data_files(copy) == before
     with pytest.raises(RetrievalError, match="read-only"):
-        RetrievalEngine.open(copy, feature_method=extractor).remove(["china_0/view0.png"])
+        RetrievalEngine.open(copy).remove(["china_0/view0.png"])
 
 
 def test_bad_query_arguments(engine):
@@ -376,7 +371,9 @@ def test_bad_query_arguments(engine):
         RetrievalEngine.create(engine.directory.parent / "x", IndexConfig(encoding="bm25"))
 
 
-def test_mask_margin_keeps_keypoints_off_the_mask_border(extractor, collection, tmp_path):
+def test_mask_margin_keeps_keypoints_off_the_mask_border(collection, tmp_path):
+    from dalf_retrieval.methods import make_method
+
     folder = tmp_path / "masked" / "obj"
     folder.mkdir(parents=True)
     image = cv2.imread(str(collection / "china_0" / "view0.png"))
@@ -386,13 +383,13 @@ def test_mask_margin_keeps_keypoints_off_the_mask_border(extractor, collection, 
     cv2.imwrite(str(folder / "a.mask.png"), mask)
     counts = {}
     for margin in (0, 20):
-        engine = RetrievalEngine.create(tmp_path / f"idx{margin}", replace(CONFIG, vocab_size=5, sample=50, mask_margin=margin), extractor)
+        engine = RetrievalEngine.create(tmp_path / f"idx{margin}", replace(CONFIG, vocab_size=5, sample=50, mask_margin=margin))
         engine.index_folder(tmp_path / "masked")
         counts[margin] = engine.parts().store.images()[0]["n_keypoints"]
         engine.close()
     inner = np.zeros_like(mask)
     inner[60:130, 80:180] = 255
-    expected = len(extractor.extract(image[:, :, ::-1], mask=inner))
+    expected = len(make_method("sift", top_k=CONFIG.top_k).extract(image[:, :, ::-1], inner > 0))
     assert counts[20] == expected < counts[0]
 
 
@@ -409,8 +406,8 @@ def test_links_and_files_outside_the_root(engine, collection, tmp_path):
         engine.add([target], root=tmp_path / "linked")
 
 
-def test_a_reader_sees_changes_made_by_a_writer(engine, extractor, collection):
-    reader = RetrievalEngine.open(engine.directory, feature_method=extractor)
+def test_a_reader_sees_changes_made_by_a_writer(engine, collection):
+    reader = RetrievalEngine.open(engine.directory, feature_method=engine.method)
     query = collection / "china_0" / "view1.png"
     assert len(reader.query(query, k=100)) == 18
     engine.remove(["china_0/view1.png"])
@@ -419,7 +416,7 @@ def test_a_reader_sees_changes_made_by_a_writer(engine, extractor, collection):
     reader.close()
 
 
-def test_interrupted_creation_is_not_an_index(extractor, tmp_path):
+def test_interrupted_creation_is_not_an_index(tmp_path):
     from dalf_retrieval.index.store import Store
 
     (tmp_path / "idx").mkdir()
@@ -429,8 +426,8 @@ def test_interrupted_creation_is_not_an_index(extractor, tmp_path):
     (tmp_path / "idx" / CREATING_FILE).touch()  # as create leaves it when cut short
     with pytest.raises(IndexNotFoundError, match="cut short"):
         RetrievalEngine.open(tmp_path / "idx")
-    RetrievalEngine.create(tmp_path / "idx", CONFIG, extractor).close()
-    RetrievalEngine.open(tmp_path / "idx", feature_method=extractor).close()
+    RetrievalEngine.create(tmp_path / "idx", CONFIG).close()
+    RetrievalEngine.open(tmp_path / "idx").close()
 
 
 @pytest.mark.parametrize("name", ["sift", "orb"])
@@ -450,19 +447,19 @@ def test_an_index_refuses_another_method(built, tmp_path):
 
     copy = tmp_path / "idx"
     shutil.copytree(built, copy)
-    with pytest.raises(IncompatibleIndexError, match="built with dalf features, not sift"):
-        RetrievalEngine.open(copy, feature_method=make_method("sift", top_k=CONFIG.top_k))
-    with pytest.raises(IncompatibleIndexError, match="method=dalf"):
-        RetrievalEngine.open_or_create(copy, method="sift")
+    with pytest.raises(IncompatibleIndexError, match="built with sift features, not orb"):
+        RetrievalEngine.open(copy, feature_method=make_method("orb", top_k=CONFIG.top_k))
+    with pytest.raises(IncompatibleIndexError, match="method=sift"):
+        RetrievalEngine.open_or_create(copy, method="orb")
 
 
-def test_precomputed_features_give_the_same_index(built, extractor, collection, tmp_path):
+def test_precomputed_features_give_the_same_index(built, collection, tmp_path):
     """add_features / query of features (the benchmark's way in) against index_folder / query of a file."""
     from dalf_model.image_io import load_image
     from dalf_retrieval.scan import scan_images
 
-    reference = RetrievalEngine.open(built, feature_method=extractor)
-    engine = RetrievalEngine.create(tmp_path / "idx", CONFIG, extractor)
+    reference = RetrievalEngine.open(built)
+    engine = RetrievalEngine.create(tmp_path / "idx", CONFIG)
     entries = scan_images(collection)
     features = {e.key: engine.extract(load_image(e.path), e.mask) for e in entries}
     with pytest.raises(RetrievalError, match="no features given for"):
@@ -472,7 +469,7 @@ def test_precomputed_features_give_the_same_index(built, extractor, collection, 
     query = entries[3]
     expected = [(h.path, round(h.score, 5)) for h in reference.query(query.path, k=5, refine=False)]
     assert [(h.path, round(h.score, 5)) for h in engine.query(features[query.key], k=5)] == expected
-    with pytest.raises(NoFeaturesError, match="no DALF keypoints"):
+    with pytest.raises(NoFeaturesError, match="no SIFT keypoints"):
         engine.query(features[query.key].empty(features[query.key].image_size), k=5)
 
 
@@ -610,13 +607,84 @@ def test_summary_numbers_are_numbers(small):
     assert isinstance(summary["method_identity"], str) and isinstance(summary["created_at"], str)
 
 
-def test_weights_are_loaded_from_the_given_checkpoint(built, weights_path, collection, tmp_path, monkeypatch):
+# DALF, the product's method: the only tests here that run the network ----------------------------------------------
+@pytest.fixture(scope="module")
+def dalf_built(tmp_path_factory, extractor):
+    """A DALF index (the session's float32 extractor given, as a loaded extractor) of a small
+    collection: 2 objects per photo, 2 views each; built once, never written to after."""
+    root = tmp_path_factory.mktemp("dalf-db")
+    make_collection(root, objects_per_photo=2, views=2)
+    directory = tmp_path_factory.mktemp("dalf-index") / "idx"
+    engine = RetrievalEngine.create(directory, DALF_CONFIG, extractor)
+    report = engine.index_folder(root)
+    engine.close()
+    return directory, root, report
+
+
+def test_dalf_end_to_end(dalf_built, extractor):
+    """Index with DALF, query: the right hit first and confident, the object's other view
+    next; the extractor's precision and weights recorded."""
+    directory, root, report = dalf_built
+    assert len(report.added) == 8 and not report.skipped
+    engine = RetrievalEngine.open(directory, feature_method=extractor)
+    info = engine.parts().store.info()
+    assert info["method"] == "dalf" and info["precision"] == "float32"  # the fixture's exact extractor
+    assert info["weights_sha256"] == info["method_identity"] == extractor.weights_sha256 and len(info["weights_sha256"]) == 64
+    assert all(0 < r["n_keypoints"] <= 1024 for r in engine.parts().store.images())
+    for query in (root / "china_0" / "view1.png", root / "flower_1" / "view0.png"):
+        hits = engine.query(query, k=3)
+        assert hits[0].path == query.relative_to(root).as_posix() and hits[0].confident
+        assert hits[0].verified > hits[1].verified and hits[1].label == query.parent.name  # the other view follows
+    engine.close()
+
+
+def test_a_dalf_index_checks_the_weights_and_precision(dalf_built, extractor, tmp_path):
+    from dalf_retrieval.methods import make_method
+
+    directory, _, _ = dalf_built
+    copy = tmp_path / "idx"
+    shutil.copytree(directory, copy)
+
+    class OtherModel:
+        name = engine_name = "dalf"
+        identity, top_k = "0" * 64, CONFIG.top_k
+
+    with pytest.raises(IncompatibleIndexError, match="built with model weights"):
+        RetrievalEngine.open(copy, feature_method=OtherModel())
+    with pytest.raises(IncompatibleIndexError, match="precision=float32"):
+        RetrievalEngine.open_or_create(copy, feature_method=extractor, precision="bfloat16")
+    reopened = RetrievalEngine.open_or_create(copy, feature_method=extractor, precision="float32")
+    assert reopened.config == replace(DALF_CONFIG, precision="float32")
+    reopened.close()
+    with pytest.raises(IncompatibleIndexError, match="built with dalf features, not sift"):
+        RetrievalEngine.open(copy, feature_method=make_method("sift", top_k=CONFIG.top_k))
+
+
+def test_weights_are_loaded_from_the_given_checkpoint(dalf_built, weights_path, tmp_path, monkeypatch):
     from dalf_model.errors import WeightsError
 
+    built, collection, _ = dalf_built
     monkeypatch.delenv("DALF_WEIGHTS", raising=False)
     reader = RetrievalEngine.open(built, weights=tmp_path / "missing.pth")
-    assert reader.summary()["images"] == 18  # no model needed
+    assert reader.summary()["images"] == 8  # no model needed
     with pytest.raises(WeightsError, match="missing.pth: weights file not found"):
         reader.query(collection / "china_0" / "view0.png")
     reader = RetrievalEngine.open(built, weights=weights_path)
     assert reader.query(collection / "china_0" / "view0.png", k=1)[0].path == "china_0/view0.png"
+
+
+def test_unreadable_files_are_skipped_and_recorded(dalf_built, extractor, tmp_path):
+    """DALF refuses images under 32 pixels a side (before running the network): the engine
+    skips them and records why, as it does files that are no image at all."""
+    directory, _, _ = dalf_built
+    shutil.copytree(directory, tmp_path / "idx")
+    engine = RetrievalEngine.open(tmp_path / "idx", feature_method=extractor, read_only=False)
+    folder = tmp_path / "bad" / "x"
+    folder.mkdir(parents=True)
+    (folder / "broken.jpg").write_bytes(b"not a jpeg")
+    cv2.imwrite(str(folder / "tiny.png"), np.zeros((10, 10, 3), np.uint8))
+    report = engine.add(sorted(folder.iterdir()), root=tmp_path / "bad")
+    assert report.skipped["x/broken.jpg"] == "not a readable image"
+    assert "too small" in report.skipped["x/tiny.png"]
+    assert {r["path"] for r in engine.parts().store.skipped()} == {"x/broken.jpg", "x/tiny.png"}
+    engine.close()

@@ -1,5 +1,5 @@
 """The engine's life cycle on a fake feature method: no weights, no network, a few seconds.
-The tests of test_engine.py run the same paths through DALF, the product's method."""
+test_engine.py runs the engine's paths on SIFT, and once end to end through DALF."""
 
 from __future__ import annotations
 

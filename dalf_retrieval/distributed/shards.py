@@ -232,7 +232,7 @@ class Collection:
             raise NoFeaturesError(f"{name}no {self.settings.method.upper()} keypoints found (inside the mask); cannot query")
         refining = pixels is not None and config.refine and mask is None and config.rerank > 0
         asked = replace(config, k=max(config.k, config.rerank) if refining else config.k, refine=False,
-                        exclude_self=False, confident_only=False, keypoints=top_k)  # what the engine merges its two passes from
+                        confident_only=False, keypoints=top_k)  # what the engine merges its two passes from; itself: the bytes
         answers = self._ask(features, asked, itself, refining)
         if refining:
             best = merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], 1)

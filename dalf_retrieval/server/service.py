@@ -161,7 +161,8 @@ class RetrievalService:
         settings.validate()
         self.settings = settings = settings.with_defaults()
         self.directory = settings.index_dir
-        self.settings = settings = settings.with_workers_for(resolve_precision(self.index_config().precision))
+        config = self.index_config()  # read once: the workers and the model both follow it
+        self.settings = settings = settings.with_workers_for(resolve_precision(config.precision))
         self._lock = threading.Lock()  # held while a model loads
         self._dalf: dict[tuple[str, int], DALFMethod] = {}
         self._local = threading.local()  # per-thread OpenCV methods
@@ -176,7 +177,7 @@ class RetrievalService:
         self._io = _EnginePool("dalf-io", settings.io_workers, lambda: RetrievalEngine.open(self.directory), self.directory)
         self._writer = ThreadPoolExecutor(1, thread_name_prefix="dalf-write")
         if index_exists(self.directory):  # load the model now: the first query is not slow, bad weights fail at start
-            self.method_for(self.index_config())
+            self.method_for(config)
 
     # health --------------------------------------------------------------------------------
     def note_damage(self, reason: str) -> None:
@@ -218,7 +219,10 @@ class RetrievalService:
             return self._dalf[key]
 
     def _open_for_queries(self) -> RetrievalEngine:
-        return RetrievalEngine.open(self.directory, feature_method=self.method_for(self.index_config()))
+        """A read-only engine with the shared method; where there is no index, opening says
+        so before any model is loaded (loading one would be for nothing, and minutes for int8)."""
+        method = self.method_for(self.index_config()) if index_exists(self.directory) else None
+        return RetrievalEngine.open(self.directory, feature_method=method)
 
     def close(self) -> None:
         """Stop the worker threads (jobs not started are dropped)."""

@@ -1,4 +1,8 @@
-"""index / query / info / remove through the command line."""
+"""index / query / info / remove through the command line.
+
+The commands are tested on SIFT and ORB indexes (the command line makes the index's method
+by name; a few milliseconds an image). DALF, the default method, runs in one index built
+once: the end-to-end test and the tests of what only DALF has (--weights, its size limit)."""
 
 from __future__ import annotations
 
@@ -18,14 +22,53 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def indexed(tmp_path_factory, weights_path):
+def collection(tmp_path_factory):
     db = tmp_path_factory.mktemp("db")
     make_collection(db, objects_per_photo=2, views=2)
+    return db
+
+
+@pytest.fixture(scope="module")
+def indexed(collection, tmp_path_factory):
+    """A SIFT index of the collection, built once through the command line."""
     index_dir = tmp_path_factory.mktemp("idx") / "index"
-    result = runner.invoke(app, ["index", str(db), "--index-dir", str(index_dir), "--vocab-size", "30", "--sample", "1500", "-q"])
+    result = runner.invoke(app, ["index", str(collection), "--index-dir", str(index_dir), "--method", "sift",
+                                 "--vocab-size", "30", "--sample", "1500", "-q"])
     assert result.exit_code == 0, result.output
     assert "8 indexed, 0 unchanged, 0 skipped, 0 gone from disk" in result.stdout
-    return db, index_dir
+    return collection, index_dir
+
+
+@pytest.fixture(scope="module")
+def dalf_indexed(collection, tmp_path_factory, weights_path, session_cache):
+    """A DALF index of the collection built as a user builds one: no --method, no --precision
+    (auto); once, with the session's tuning and int8 models."""
+    index_dir = tmp_path_factory.mktemp("dalf-idx") / "index"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("DALF_CACHE_DIR", str(session_cache))  # a module fixture is made before the test's private cache
+        result = runner.invoke(app, ["index", str(collection), "--index-dir", str(index_dir), "--vocab-size", "30", "--sample", "1500", "-q"])
+    assert result.exit_code == 0, result.output
+    assert "8 indexed, 0 unchanged, 0 skipped, 0 gone from disk" in result.stdout
+    return collection, index_dir
+
+
+def test_index_and_query_with_dalf_the_default(dalf_indexed, weights_path):
+    """End to end with the default method: the right hit first and confident; the index
+    records DALF, the precision auto resolved to when it was created, and the weights."""
+    from dalf_model.precisions import resolve_precision
+
+    db, index_dir = dalf_indexed
+    result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), "-k", "3", "--json", "--index-dir", str(index_dir)])
+    assert result.exit_code == 0, result.output
+    hits = json.loads(result.stdout)["hits"]
+    assert hits[0]["path"] == "flower_1/view0.png" and hits[0]["confident"] is True and hits[0]["significance"] > 8
+    assert hits[1]["label"] == "flower_1" and hits[0]["verified"] > hits[1]["verified"]  # the object's other view next
+    summary = json.loads(runner.invoke(app, ["info", "--json", "--index-dir", str(index_dir)]).stdout)
+    assert summary["method"] == "dalf" and summary["images"] == 8
+    assert summary["precision"] == resolve_precision("auto")  # resolved when the index is created
+    assert len(summary["weights_sha256"]) == 64 and summary["method_identity"] == summary["weights_sha256"]
+    text = runner.invoke(app, ["info", "--index-dir", str(index_dir)]).stdout
+    assert "weights_sha256" in text
 
 
 def test_query_says_when_nothing_is_confident(indexed, tmp_path):
@@ -46,8 +89,8 @@ def test_query_says_when_nothing_is_confident(indexed, tmp_path):
     assert refused.exit_code != 0 and "confident_only needs rerank > 0" in refused.output
 
 
-def test_a_too_small_query_in_a_batch_is_named(indexed, tmp_path):
-    db, index_dir = indexed
+def test_a_too_small_query_in_a_batch_is_named(dalf_indexed, tmp_path):
+    db, index_dir = dalf_indexed  # the limit is DALF's
     tiny = tmp_path / "tiny.png"
     cv2.imwrite(str(tiny), np.full((18, 24, 3), 128, np.uint8))
     result = runner.invoke(app, ["query", str(db / "flower_1" / "view0.png"), str(tiny), "-q", "--index-dir", str(index_dir)])
@@ -93,11 +136,9 @@ def test_info(indexed):
     assert summary["images"] == 8 and summary["labels"] == 4 and summary["vocabulary"] == 30 and summary["removed"] == 0
     assert summary["vocab_size"] == 30 and summary["sample"] == 1500 and summary["top_k"] == 1024  # numbers, not text
     assert summary["encoding"] == "sqrt-tfidf" and summary["disk_bytes"] > 0
-    from dalf_model.precisions import resolve_precision
-
-    assert summary["precision"] == resolve_precision("auto")  # resolved when the index is created
+    assert summary["method"] == "sift" and summary["precision"] == "float32" and "weights_sha256" not in summary
     text = runner.invoke(app, ["info", "--index-dir", str(index_dir)]).stdout
-    assert "images" in text and "weights_sha256" in text
+    assert "images" in text and "method_identity" in text
 
 
 @pytest.mark.parametrize(
@@ -133,7 +174,7 @@ def test_remove_then_query(indexed, tmp_path):
     assert "china_0/view0.png" not in [h["path"] for h in hits] and len(hits) == 7
 
 
-def test_exif_orientation_is_applied(weights_path, tmp_path, photo):
+def test_exif_orientation_is_applied(tmp_path, photo):
     """A JPEG whose EXIF says 'rotate 90' is indexed as displayed: its stored size is the
     rotated one, and querying with the upright pixels finds it."""
     db = tmp_path / "db" / "obj"
@@ -145,7 +186,8 @@ def test_exif_orientation_is_applied(weights_path, tmp_path, photo):
     Image.fromarray(stored).save(db / "rotated.jpg", quality=95, exif=exif)
     cv2.imwrite(str(db / "other.png"), cv2.cvtColor(photo[100:420, 240:640], cv2.COLOR_RGB2BGR))
     index_dir = tmp_path / "idx"
-    result = runner.invoke(app, ["index", str(tmp_path / "db"), "--index-dir", str(index_dir), "--vocab-size", "20", "--sample", "1000", "-q"])
+    result = runner.invoke(app, ["index", str(tmp_path / "db"), "--index-dir", str(index_dir), "--method", "sift",
+                                 "--vocab-size", "20", "--sample", "1000", "-q"])
     assert result.exit_code == 0, result.output
     import sqlite3
 
@@ -273,8 +315,8 @@ def test_remove_sticks_until_restored(orb_indexed):
     assert bad.exit_code == 1 and bad.output.strip() == "error: exclusion pattern '/' matches no name; give a glob such as '*.tif' or 'thumbs'"
 
 
-def test_weights_option_loads_that_checkpoint(indexed, weights_path, tmp_path, monkeypatch):
-    db, index_dir = indexed
+def test_weights_option_loads_that_checkpoint(dalf_indexed, weights_path, tmp_path, monkeypatch):
+    db, index_dir = dalf_indexed
     monkeypatch.delenv("DALF_WEIGHTS")  # and the private cache is empty: only --weights can find them
     query = db / "flower_1" / "view0.png"
     missing = runner.invoke(app, ["query", str(query), "--weights", str(tmp_path / "no.pth"), "--index-dir", str(index_dir)])

@@ -3,9 +3,11 @@ as one index holding both halves, a shard that is down makes a partial answer th
 (all down: an error), shards whose features differ are refused, a shard runs on the Ray node
 it names, and ``query --shards`` / ``serve --shards`` on the command line.
 
-One Ray instance (2 CPUs) for the module, as tests/test_distributed.py has; the command-line
-and service tests run in this process and use it too (a collection uses the Ray instance it
-finds), so that Ray starts once. Each collection starts an actor per shard (a few seconds).
+One Ray instance (2 CPUs) for the session, shared with tests/test_distributed.py (``local_ray``
+in tests/conftest.py); the command-line and service tests run in this process and use it too
+(a collection uses the Ray instance it finds), so that Ray starts once. Each collection starts
+an actor per shard (a few seconds). The collections made here are given the module's DALF
+method, loaded once (the command-line and service tests load it as the commands do).
 
 The data: a ``make-dataset`` dataset of 6 objects (4 views, 200 x 150) and 4 distractors: 6
 queries (each object's first view, with its mask) and 22 database images, split in halves by
@@ -42,14 +44,6 @@ EXACT = IndexConfig(vocab_size=64, sample=6000, precision="float32", links=0, st
 LINKED = IndexConfig(vocab_size=64, sample=6000, precision="float32", stored_features="full")  # the engine's default links
 K = 20
 runner = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def ray_module():
-    ray = pytest.importorskip("ray")
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    yield ray
-    ray.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +133,7 @@ def shard_of(collection_hit, dataset) -> str:
     return "shard_a" if collection_hit.path in a else "shard_b"
 
 
-def test_two_shards_answer_as_one_index_of_both_halves(ray_module, exact, dataset):
+def test_two_shards_answer_as_one_index_of_both_halves(local_ray, exact, dataset, method):
     """Every query, with its mask and as a whole photo (the engine's second pass, placed on
     the merged best hit's verified matches, extracted here); re-ranking 100 candidates, more
     than either index holds, so that the one index and each shard verify every image.
@@ -149,7 +143,7 @@ def test_two_shards_answer_as_one_index_of_both_halves(ray_module, exact, datase
     cosine's choice."""
     one_dir, a, b = exact
     compared = 0
-    with RetrievalEngine.open(one_dir) as one, Collection([a, b]) as collection:
+    with RetrievalEngine.open(one_dir, method) as one, Collection([a, b], feature_method=method) as collection:
         assert [s["images"] for s in collection.describe()] == [len(halves(dataset)[0]), len(halves(dataset)[1])]
         for key in dataset.queries:
             path = dataset.entries[key].path
@@ -167,14 +161,14 @@ def test_two_shards_answer_as_one_index_of_both_halves(ray_module, exact, datase
     assert compared >= 10
 
 
-def test_with_links_every_confident_hit_of_one_index_is_found(ray_module, linked, dataset):
+def test_with_links_every_confident_hit_of_one_index_is_found(local_ray, linked, dataset, method):
     """Links are made within a shard (a shard links its own images), so a view reached
     through a link in the one index is reached in the collection when its anchor is in its
     shard; every confident hit of the one index is found, with the same verified matches.
     Each query with its mask, extracted once for both (whole photos: the test above)."""
     one_dir, a, b = linked
     found = 0
-    with RetrievalEngine.open(one_dir) as one, Collection([a, b]) as collection:
+    with RetrievalEngine.open(one_dir, method) as one, Collection([a, b], feature_method=method) as collection:
         for key in dataset.queries:
             path = dataset.entries[key].path
             features = one.query(path).features
@@ -187,15 +181,15 @@ def test_with_links_every_confident_hit_of_one_index_is_found(ray_module, linked
     assert found >= 6  # the queries do find their views
 
 
-def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(ray_module, exact, dataset):
+def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(local_ray, exact, dataset, method):
     one_dir, a, b = exact
     query = dataset.entries[dataset.queries[0]].path
     own = dataset.database[-1]  # an indexed image as the query: itself first, unless left out
-    with Collection([a, b]) as collection:
+    with Collection([a, b], feature_method=method) as collection:
         assert collection.query(dataset.entries[own].path, k=3).hits[0].path == own
         assert own not in [h.path for h in collection.query(dataset.entries[own].path, k=K, exclude_self=True).hits]
         whole = collection.query(query, k=K)
-        ray_module.kill(collection.shards[1].actor)
+        local_ray.kill(collection.shards[1].actor)
         partial = collection.query(query, k=K)
         status = {s.directory: s for s in partial.shards}
         assert status[str(a)].answered and not status[str(b)].answered and "its Ray actor is gone" in status[str(b)].error
@@ -208,14 +202,14 @@ def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(ray_m
         assert f"{a}: no answer within 0.0001 s" in str(down.value) and f"{b}: " in str(down.value)
 
 
-def test_a_shard_unopenable_or_off_its_node_is_down_from_the_start(ray_module, exact, dataset, tmp_path):
+def test_a_shard_unopenable_or_off_its_node_is_down_from_the_start(local_ray, exact, dataset, method, tmp_path):
     one_dir, a, b = exact
     damaged = tmp_path / "damaged"
     damaged.mkdir()
     (damaged / "index.sqlite").write_bytes(b"this is not an SQLite database" * 100)
-    here = ray_module.util.get_node_ip_address()
+    here = local_ray.util.get_node_ip_address()
     shards = [ShardSpec(str(a), here), ShardSpec(str(damaged)), ShardSpec(str(b), "203.0.113.9")]
-    with Collection(shards) as collection:
+    with Collection(shards, feature_method=method) as collection:
         described = collection.describe()
         assert described[0]["node"] == here and described[0]["error"] is None  # placed on its node
         assert "damaged or not an SQLite database" in described[1]["error"]
@@ -225,7 +219,7 @@ def test_a_shard_unopenable_or_off_its_node_is_down_from_the_start(ray_module, e
         assert result.shards[2].error == "no live Ray node at 203.0.113.9"
 
 
-def test_shards_that_are_not_indexes_or_differ_in_features_are_refused(ray_module, exact, dataset, tmp_path):
+def test_shards_that_are_not_indexes_or_differ_in_features_are_refused(local_ray, exact, dataset, tmp_path):
     one_dir, a, b = exact
     with pytest.raises(IndexNotFoundError, match=f"shard {tmp_path}: no index here"):
         Collection([a, tmp_path])  # refused before any actor starts
@@ -242,15 +236,15 @@ def test_shards_that_are_not_indexes_or_differ_in_features_are_refused(ray_modul
         assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1 and message in result.output, result.output
 
 
-def test_query_command_on_a_collection(ray_module, exact, dataset, tmp_path):
+def test_query_command_on_a_collection(local_ray, exact, dataset, method, tmp_path):
     one_dir, a, b = exact
     listing = tmp_path / "collection.txt"
-    listing.write_text(f"# two halves\n{a} {ray_module.util.get_node_ip_address()}\n{os.path.relpath(b, tmp_path)}\n")
+    listing.write_text(f"# two halves\n{a} {local_ray.util.get_node_ip_address()}\n{os.path.relpath(b, tmp_path)}\n")
     queries = [str(dataset.entries[k].path) for k in dataset.queries[:2]]
     result = runner.invoke(cli, ["query", "--collection", str(listing), *queries, "--json", "-k", "5"])
     assert result.exit_code == 0, result.output
     lines = [json.loads(line) for line in result.stdout.splitlines()]
-    with RetrievalEngine.open(one_dir) as one:
+    with RetrievalEngine.open(one_dir, method) as one:
         for line, query in zip(lines, queries):
             assert line["query"] == query and [s["answered"] for s in line["shards"]] == [True, True]
             assert [s["directory"] for s in line["shards"]] == [str(a), str(b)] and all(s["error"] is None for s in line["shards"])
@@ -265,7 +259,7 @@ def test_query_command_on_a_collection(ray_module, exact, dataset, tmp_path):
     assert rows[0].split()[5] in ("1", "2") and rows[0].split()[6] == lines[0]["hits"][0]["path"]
 
 
-def test_serve_command_answers_queries_on_a_collection_over_http(ray_module, exact, dataset, monkeypatch):
+def test_serve_command_answers_queries_on_a_collection_over_http(local_ray, exact, dataset, monkeypatch):
     """``serve --shards``: the settings it makes serve the collection (the real server's
     loop replaced by FastAPI's TestClient), read-only, with each shard's status; with one
     shard's actor killed, the answer is partial and says so."""
@@ -282,7 +276,7 @@ def test_serve_command_answers_queries_on_a_collection_over_http(ray_module, exa
 
             answers.update(whole=ask(), health=client.get("/healthz"), info=client.get("/api/info"),
                            write=client.post("/api/images/paths", json={"paths": ["x"]}))
-            ray_module.kill(client.app.state.service.collection.shards[0].actor)
+            local_ray.kill(client.app.state.service.collection.shards[0].actor)
             answers["partial"] = ask()
 
     monkeypatch.setattr(run, "serve", serve_in_test)

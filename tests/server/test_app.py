@@ -1,7 +1,12 @@
 """The HTTP service in-process (FastAPI's TestClient): every endpoint, and every way a
 request can be refused: bad images, oversized bodies, decompression bombs, tokens,
 origins, host names, a missing index, another writer holding the lock, paths escaping the
-collection, bad parameters. Also: another writer's changes show up, queries overlap."""
+collection, bad parameters. Also: another writer's changes show up, queries overlap.
+
+The service runs on SIFT indexes (OpenCV, milliseconds an image): what it does with HTTP does
+not depend on the feature method. DALF is run only where the behaviour is DALF's: the end-to-end
+second pass. Where the service must see a DALF index (one recording an OpenVINO precision, a
+new index's default settings), a stand-in DALF method spares loading the network."""
 
 from __future__ import annotations
 
@@ -12,6 +17,7 @@ import struct
 import threading
 import time
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -22,23 +28,25 @@ from typer.testing import CliRunner
 
 from dalf_retrieval.cli import app as cli
 from dalf_retrieval.engine import IndexConfig, QueryConfig, RetrievalEngine
-from dalf_retrieval.methods import DALFMethod
+from dalf_retrieval.methods import DALFMethod, make_method
 from dalf_retrieval.samples import make_sample_collection
 from dalf_retrieval.server import RetrievalService, ServerSettings, create_app
 from dalf_retrieval.server.thumbnails import ThumbnailCache
 
 from damage import damage_a_data_page
+from fake_method import FakeMethod
 
-CONFIG = IndexConfig(vocab_size=30, sample=1500)
+CONFIG = IndexConfig(method="sift", vocab_size=30, sample=1500)
+DALF_CONFIG = IndexConfig(vocab_size=30, sample=1500)
 LOCAL = "http://127.0.0.1"
 TOKEN = "s3cret-token-for-tests"
 
 
-def build(root: Path, method, objects: int = 2, views: int = 2) -> tuple[Path, Path]:
+def build(root: Path, method, objects: int = 2, views: int = 2, config: IndexConfig = CONFIG) -> tuple[Path, Path]:
     """A collection of sample photos and its index: (collection, index directory)."""
     photos = root / "photos"
     make_sample_collection(photos, objects_per_photo=objects, views=views)
-    engine = RetrievalEngine.create(root / "index", CONFIG, method)
+    engine = RetrievalEngine.create(root / "index", config, method)
     engine.index_folder(photos)
     engine.close()
     return photos, root / "index"
@@ -51,8 +59,41 @@ def png(pixels: np.ndarray) -> bytes:
 
 
 @pytest.fixture(scope="session")
-def method(extractor):
-    return DALFMethod(extractor, top_k=CONFIG.top_k)
+def method():
+    """The method of the indexes the tests serve (the service makes its own by name)."""
+    return make_method(CONFIG.method, CONFIG.top_k)
+
+
+@pytest.fixture(scope="session")
+def dalf_method(extractor):
+    return DALFMethod(extractor, top_k=DALF_CONFIG.top_k)
+
+
+class DALFStandIn(FakeMethod):
+    """A DALF method as the service sees one (its name and precision), without the network:
+    the service uses a given DALF method for an index of its (precision, top_k) instead of
+    loading one, so tests of what the service does around DALF indexes need no weights."""
+
+    name = engine_name = "dalf"
+
+    def __init__(self, precision: str, top_k: int = IndexConfig().top_k) -> None:
+        super().__init__(top_k)
+        self.precision = precision
+
+
+@pytest.fixture
+def auto_dalf(tuning_file):
+    """A stand-in for the DALF method of a new index's default settings (precision "auto",
+    resolved by this machine's tuning): where there is no index yet, the service loads that."""
+    from dalf_model.precisions import resolve_precision
+
+    return DALFStandIn(resolve_precision(IndexConfig().precision))
+
+
+@pytest.fixture(scope="module")
+def dalf_index(tmp_path_factory, dalf_method):
+    """The shared index's 8 photos indexed with DALF, for the tests of DALF's own behaviour."""
+    return build(tmp_path_factory.mktemp("served-dalf"), dalf_method, config=DALF_CONFIG)
 
 
 @pytest.fixture(scope="module")
@@ -68,11 +109,12 @@ def fresh_index(tmp_path, method):
 
 
 @pytest.fixture
-def serve(method, tmp_path):
-    """serve(index_dir, **settings) -> a TestClient on a new service; all closed after."""
+def serve(tmp_path):
+    """serve(index_dir, **settings) -> a TestClient on a new service; all closed after.
+    ``method``: a loaded DALF method for it to use (else it makes the index's own)."""
     clients = []
 
-    def start(index_dir: Path, raise_errors: bool = True, **options) -> TestClient:
+    def start(index_dir: Path, raise_errors: bool = True, method=None, **options) -> TestClient:
         options.setdefault("thumbnail_dir", tmp_path / "thumbnails")
         settings = ServerSettings(index_dir, **options)
         client = TestClient(create_app(settings, RetrievalService(settings, method)), base_url=LOCAL,
@@ -108,7 +150,7 @@ def test_health_info_page_and_schema(shared_index, serve):
     client = serve(index_dir)
     assert client.get("/healthz").json() == {"status": "ok", "index": "ready", "version": "0.1.0"}
     info = client.get("/api/info").json()
-    assert info["images"] == 8 and info["labels"] == 4 and info["method"] == "dalf"
+    assert info["images"] == 8 and info["labels"] == 4 and info["method"] == "sift"
     assert info["server"]["writes"] == "open" and info["roots"] == [str(photos)]
     page = client.get("/")
     assert page.status_code == 200 and '<script src="/static/app.js"' in page.text
@@ -132,10 +174,10 @@ def test_query_hits_thumbnails_and_match_view(shared_index, serve):
     top = result["hits"][0]
     assert [h["rank"] for h in result["hits"]] == [1, 2, 3] and len(result["query_id"]) == 32
     assert (top["path"], top["label"]) == ("flower_1/view1.png", "flower_1")
-    assert top["absolute_path"] == str(photos / "flower_1" / "view1.png") and top["verified"] > 50
+    assert top["absolute_path"] == str(photos / "flower_1" / "view1.png") and top["verified"] > 20
     assert top["score"] == pytest.approx(top["verified"] + 1.0, abs=1e-3)
-    assert result["hits"][1]["label"] == "flower_1"  # the object's other view
-    assert (result["width"], result["height"]) == (256, 192) and result["keypoints"] > 50
+    assert result["hits"][1]["label"] == "flower_1" and result["hits"][1]["verified"] > 10  # the object's other view
+    assert (result["width"], result["height"]) == (256, 192) and top["verified"] <= result["keypoints"]
     assert set(result["seconds"]) == {"extract", "search", "total"}
 
     thumb = client.get(top["thumbnail"])
@@ -166,23 +208,24 @@ def test_query_hits_thumbnails_and_match_view(shared_index, serve):
     assert "flower_1/view1.png" not in {h["path"] for h in others["hits"]} and len(others["hits"]) == 3
 
 
-def test_every_view_of_a_second_pass_hit_shows_its_verified_count(shared_index, serve, method, tmp_path):
+def test_every_view_of_a_second_pass_hit_shows_its_verified_count(dalf_index, serve, dalf_method, tmp_path):
     """A whole photo (no mask) whose hits come from the second pass (the photo enlarged, or
     its best hit's region): the engine's result, the API's hits, the match view and the CLI's
-    JSON give each hit the same verified count, that of the pass that ranked it."""
-    photos, index_dir = shared_index
+    JSON give each hit the same verified count, that of the pass that ranked it. On DALF: the
+    service's one end-to-end test of the real network."""
+    photos, index_dir = dalf_index
     photo = tmp_path / "small.png"  # a view shrunk onto a plain background: the enlarged pass finds more
     view = cv2.imread(str(photos / "flower_1" / "view1.png"))
     canvas = np.full((300, 400, 3), 120, np.uint8)
     canvas[60:156, 100:228] = cv2.resize(view, (128, 96), interpolation=cv2.INTER_AREA)
     cv2.imwrite(str(photo), canvas)
-    with RetrievalEngine.open(index_dir, feature_method=method) as engine:
+    with RetrievalEngine.open(index_dir, feature_method=dalf_method) as engine:
         result = engine.query(photo, k=5)
         second = [h for h in result if h.verified and result.query_side[h.id] is not result.features]
         assert second, "no hit took the second pass: the test no longer looks at what it is about"
         for hit in result:
             assert len(result.matches_for(hit.id, engine.stored(hit.id)[1])[0]) == hit.verified  # what --explain draws
-    client = serve(index_dir)
+    client = serve(index_dir, method=dalf_method)
     answer = query(client, photo, k=5)
     assert [(h["id"], h["verified"]) for h in answer["hits"]] == [(h.id, h.verified) for h in result]
     for hit in answer["hits"]:
@@ -249,7 +292,7 @@ def test_bad_queries_get_one_line_errors(shared_index, serve):
     refused(post(png(np.zeros((10, 10, 3), np.uint8))), 400, "too small")
     nothing = client.post("/api/query", files={"image": ("q.png", good, "image/png"),
                                                "mask": ("m.png", png(np.zeros((192, 256), np.uint8)), "image/png")})
-    refused(nothing, 422, "no DALF keypoints found (inside the mask)")
+    refused(nothing, 422, "no SIFT keypoints found (inside the mask)")
     refused(post(good, k=0), 422, "k: Input should be greater than or equal to 1")
     refused(post(good, k="ten"), 422, "k: Input should be a valid integer")
     refused(post(good, k=5000), 422, "k: Input should be less than or equal to 1000")
@@ -313,8 +356,8 @@ def test_size_and_pixel_limits(shared_index, serve):
     assert query(client, photos / "china_0" / "view0.png")["hits"]
 
 
-def test_missing_index(tmp_path, serve):
-    client = serve(tmp_path / "nowhere")
+def test_missing_index(tmp_path, serve, auto_dalf):
+    client = serve(tmp_path / "nowhere", method=auto_dalf)  # a query loads a new index's method before it finds no index
     assert client.get("/healthz").json()["index"] == "absent"
     assert client.get("/api/info").json()["state"] == "absent"
     image = png(np.random.default_rng(1).integers(0, 255, (96, 128, 3), np.uint8))
@@ -335,16 +378,19 @@ def test_a_damaged_data_page_is_503_and_health_says_so(fresh_index, serve):
     refused(response, 503, "is damaged")
 
 
-def test_uploads_create_a_missing_index(tmp_path, serve):
-    """With a collection folder, the first upload creates the index (default settings)."""
+def test_uploads_create_a_missing_index(tmp_path, serve, auto_dalf):
+    """With a collection folder, the first upload creates the index (default settings: DALF,
+    its precision "auto" resolved here)."""
     make_sample_collection(tmp_path / "photos", objects_per_photo=1, views=2)
     (tmp_path / "collection").mkdir()
-    client = serve(tmp_path / "new_index", collection=tmp_path / "collection")
+    client = serve(tmp_path / "new_index", collection=tmp_path / "collection", method=auto_dalf)
     files = [("files", (f"view{i}.png", (tmp_path / "photos" / "china_0" / f"view{i}.png").read_bytes(), "image/png")) for i in (0, 1)]
     response = client.post("/api/images", files=files, data={"folder": "china"})
     assert response.status_code == 200, response.text
     assert len(response.json()["added"]) == 2 and client.get("/healthz").json()["index"] == "ready"
     assert query(client, tmp_path / "collection" / "china" / "view1.png", k=1)["hits"][0]["path"] == "china/view1.png"
+    with RetrievalEngine.open(tmp_path / "new_index") as engine:
+        assert (engine.config.method, engine.config.precision, engine.config.vocab_size) == ("dalf", auto_dalf.precision, IndexConfig().vocab_size)
 
 
 def test_unexpected_failure_is_one_line(shared_index, serve, monkeypatch):
@@ -622,17 +668,22 @@ def test_a_waiting_query_holds_only_its_upload_and_a_full_queue_is_503(shared_in
     client.app.state.service.queue.pending = 0
 
 
-def test_query_workers_default_to_one_on_openvino_and_two_otherwise(shared_index, method, tmp_path):
+def test_query_workers_default_to_one_on_openvino_and_two_otherwise(shared_index, tmp_path):
     from dalf_retrieval.server.settings import query_workers
 
     assert query_workers("int8") == query_workers("int8-hardnet") == query_workers("float32-openvino") == 1
     assert query_workers("float32") == query_workers("bfloat16") == query_workers("") == 2
-    _, index_dir = shared_index
-    chosen = RetrievalService(ServerSettings(index_dir, thumbnail_dir=tmp_path / "thumbnails"), method)
-    given = RetrievalService(ServerSettings(index_dir, workers=3, thumbnail_dir=tmp_path / "thumbnails"), method)
+    _, index_dir = shared_index  # recorded precision float32
+    stand_in = DALFStandIn("int8", DALF_CONFIG.top_k)  # what a DALF int8 index records, without the network
+    RetrievalEngine.create(tmp_path / "int8", replace(DALF_CONFIG, precision="int8"), stand_in).close()
+    chosen = RetrievalService(ServerSettings(index_dir, thumbnail_dir=tmp_path / "thumbnails"))
+    given = RetrievalService(ServerSettings(index_dir, workers=3, thumbnail_dir=tmp_path / "thumbnails"))
+    openvino = RetrievalService(ServerSettings(tmp_path / "int8", thumbnail_dir=tmp_path / "thumbnails"), stand_in)
     try:
-        assert chosen.settings.workers == query_workers(chosen.index_config().precision)
+        assert chosen.index_config().precision == "float32" and chosen.settings.workers == 2
         assert given.settings.workers == 3
+        assert openvino.index_config().precision == "int8" and openvino.settings.workers == 1
     finally:
         chosen.close()
         given.close()
+        openvino.close()

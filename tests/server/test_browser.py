@@ -1,7 +1,8 @@
 """The page in a real headless Chromium (Debian's chromium and chromium-driver, driven by
 selenium) against the real server on a free local port: search by photo, the grid's top
 hit, the match view, a drawn mask, the index tab. No browser is downloaded: without the
-Debian packages the tests skip and say so (``.ci/run`` installs them)."""
+Debian packages the tests skip and say so (``.ci/run`` installs them). The indexes are SIFT
+ones (OpenCV, milliseconds an image): the page does not depend on the feature method."""
 
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ from pathlib import Path
 import pytest
 
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
-from dalf_retrieval.methods import DALFMethod
 from dalf_retrieval.samples import make_sample_collection
 from dalf_retrieval.server import RetrievalService, ServerSettings
 from dalf_retrieval.server.run import ServerThread
@@ -49,21 +49,20 @@ def browser(tmp_path_factory):
     driver.quit()
 
 
-def serve_sample_photos(root: Path, extractor, views: int):
-    """The real server (uvicorn on a free port of 127.0.0.1) on an index of sample photos under ``root``."""
+def serve_sample_photos(root: Path, views: int):
+    """The real server (uvicorn on a free port of 127.0.0.1) on a SIFT index of sample photos under ``root``."""
     make_sample_collection(root / "photos", objects_per_photo=2, views=views)
-    method = DALFMethod(extractor)
-    with RetrievalEngine.create(root / "index", IndexConfig(vocab_size=30, sample=1500), method) as engine:
+    with RetrievalEngine.create(root / "index", IndexConfig(method="sift", vocab_size=30, sample=1500)) as engine:
         engine.index_folder(root / "photos")
     settings = ServerSettings(root / "index", host="127.0.0.1", port=0, thumbnail_dir=root / "thumbnails")
-    return ServerThread(settings, RetrievalService(settings, method))
+    return ServerThread(settings, RetrievalService(settings))
 
 
 @pytest.fixture(scope="module")
-def site(tmp_path_factory, extractor):
+def site(tmp_path_factory):
     """The server on an index of 8 photos, which tests only read."""
     root = tmp_path_factory.mktemp("site")
-    with serve_sample_photos(root, extractor, views=2) as server:
+    with serve_sample_photos(root, views=2) as server:
         yield server, root / "photos"
 
 
@@ -130,7 +129,7 @@ def test_index_tab(browser, site):
     server, _ = site
     wait = open_index_tab(browser, server.url, cards=8)
     table = browser.find_element(By.ID, "summary").text
-    assert "images 8" in table and "method dalf" in table and "server writes open" in table
+    assert "images 8" in table and "method sift" in table and "server writes open" in table
     assert "(8)" in browser.find_element(By.ID, "gallery-total").text
     browser.find_element(By.CSS_SELECTOR, "nav button[data-tab=api]").click()
     wait.until(lambda d: "POST /api/query" in d.find_element(By.ID, "endpoints").text)
@@ -138,9 +137,9 @@ def test_index_tab(browser, site):
 
 
 @pytest.fixture
-def writable_site(tmp_path, extractor):
+def writable_site(tmp_path):
     """A server of its own, on 4 photos, for a test that writes."""
-    with serve_sample_photos(tmp_path, extractor, views=1) as server:
+    with serve_sample_photos(tmp_path, views=1) as server:
         yield server, tmp_path
 
 
