@@ -102,7 +102,7 @@ def test_max_side_reports_original_coordinates(extractor, photo):
     assert features.keypoints[:, 0].max() > 320  # mapped back beyond the downscaled width
     assert (features.keypoints[:, 0] < width).all() and (features.keypoints[:, 1] < height).all()
     keypoints, _ = extractor.detectAndCompute(photo, top_k=5)
-    assert keypoints[0].size == pytest.approx(64 * 2.0)
+    assert keypoints[0].size == pytest.approx(64.0)  # the polar patch's diameter: the extractor resizes nothing
 
 
 def test_detect_and_compute_is_opencv_shaped(extractor, photo):
