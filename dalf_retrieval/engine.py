@@ -239,7 +239,7 @@ class RetrievalEngine:
 
     def stored(self, image_id: int) -> tuple[Path, Features]:
         """An indexed image's file and the features stored for it."""
-        row = self._store.images_by_id([image_id]).get(image_id)
+        row = self.image(image_id)
         if row is None:
             raise RetrievalError(f"{self.directory}: no image with id {image_id}")
         return Path(row["root"], row["path"]), self._features.of_row(row)

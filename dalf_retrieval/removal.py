@@ -56,14 +56,19 @@ def identical_ids(store: Store, image: str | os.PathLike | bytes) -> set[int]:
         return ids
 
 
-def identical_to_query(store: Store, image: object, itself: str | os.PathLike | bytes | None) -> set[int]:
-    """What a query's ``exclude_self`` leaves out: the indexed copies of its own file, given
-    as ``itself`` (a path or bytes), else as ``image`` when that is a file's path."""
+def query_itself(image: object, itself: str | os.PathLike | bytes | None) -> str | os.PathLike | bytes:
+    """A query's own file for ``exclude_self``: ``itself`` (a path or bytes), else ``image``
+    when that is a file's path; refused when the query is only pixels or features."""
     if itself is None and isinstance(image, (str, os.PathLike)):
         itself = image
     if itself is None:
         raise RetrievalError("exclude_self needs the query's file or its bytes, not only its pixels")
-    return identical_ids(store, itself)
+    return itself
+
+
+def identical_to_query(store: Store, image: object, itself: str | os.PathLike | bytes | None) -> set[int]:
+    """What a query's ``exclude_self`` leaves out: the indexed copies of its own file (``query_itself``)."""
+    return identical_ids(store, query_itself(image, itself))
 
 
 def removals_named(store: Store, name: str | os.PathLike) -> list[RemovalRow]:

@@ -33,6 +33,7 @@ from ..index.directory import index_state
 from ..methods import FeatureMethod
 from ..rerank import region as object_region
 from ..config import QueryConfig
+from ..removal import query_itself
 from ..results import ShardStatus
 from ..search import QueryResult, query_input
 from .merge import better_of_passes, merged
@@ -213,12 +214,10 @@ class Collection:
         given, extracted already, get none)."""
         config = replace(config or QueryConfig(), **settings).validate()
         top_k = self.settings.top_k if config.keypoints is None else config.keypoints
-        named = isinstance(image, (str, os.PathLike))
-        name = f"{image}: " if named else ""
-        if config.exclude_self and itself is None and not named:
-            raise RetrievalError("exclude_self needs the query's file or its bytes, not only its pixels")
+        name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
         if config.exclude_self:  # its bytes: the shards' nodes may not see the file
-            itself = Path(itself if itself is not None else image).read_bytes() if not isinstance(itself, bytes) else itself
+            own = query_itself(image, itself)
+            itself = own if isinstance(own, bytes) else Path(own).read_bytes()
         else:
             itself = None
         start = time.perf_counter()
