@@ -17,8 +17,9 @@ Which operations stay float32 was chosen by measurement (``_float_hardnet_parts`
 ``_float_backbone_parts``): quantising all of them moved the keypoints and lost 2-4 AUC on
 whole photos of small objects in clutter.
 
-The models are kept in the user cache as OpenVINO IR, keyed by the network's parameters,
-the library versions and the precision: quantising takes about a minute, once.
+The models are kept in the user cache as OpenVINO IR, one per network and precision,
+keyed by the network's parameters and the library versions: quantising takes under a
+minute per network, once (int8 and int8-hardnet share their HardNet).
 Everything between the networks (detection, sampling, the TPS warp, the fusion layer)
 stays in PyTorch.
 """
@@ -31,12 +32,13 @@ import importlib.util
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
 import threading
 import warnings
-from functools import partial
+from functools import cached_property, partial
 from importlib import metadata
 from pathlib import Path
 
@@ -199,24 +201,41 @@ def _converted(module: nn.Module, example: torch.Tensor, shape: tuple[int, ...])
         return ov.convert_model(module, example_input=example, input=[shape])
 
 
-def _made_models(network: DALF, precision: str) -> tuple:
-    """``precision``'s backbone and HardNet as OpenVINO models, quantised where it asks (only
-    then are the calibration photos run through the float32 network)."""
-    width, height = CALIBRATION_SIZE
-    dense, hardnet = _float_dense(network, torch.zeros(1, 1, height, width)), _float_hardnet(network, torch.zeros(8, 1, PATCH_SIZE, PATCH_SIZE))
-    dense_precision, hardnet_precision = NETWORKS_OF[precision]
-    if hardnet_precision == "int8":
-        import nncf
+class _Calibration:
+    """The calibration photos and the float32 network's polar patches of them, made when a
+    part to quantise first asks (a cached part never runs the network)."""
 
-        logger.warning("quantising DALF to %s for this machine's OpenVINO (once, about a minute)", precision)
-        photos = calibration_photos()
-        patches = _calibration_patches(network, photos)
-        if dense_precision == "int8":
-            dense = _quantised(dense, nncf.Dataset(photos), subset_size=len(photos), fast_bias_correction=False,
-                               ignored_scope=_float_backbone_parts(dense))
-        hardnet = _quantised(hardnet, nncf.Dataset(patches), subset_size=len(patches), fast_bias_correction=False,
-                             ignored_scope=_float_hardnet_parts(hardnet))
-    return dense, hardnet
+    def __init__(self, network: DALF) -> None:
+        self.network = network
+
+    @cached_property
+    def photos(self) -> list[np.ndarray]:
+        return calibration_photos()
+
+    @cached_property
+    def patches(self) -> list[np.ndarray]:
+        return _calibration_patches(self.network, self.photos)
+
+
+def _made_part(network: DALF, part: str, precision: str, calibration: _Calibration):
+    """One network (``part``: "dense", the backbone, or "hardnet") as an OpenVINO model in
+    ``precision`` ("float32", or "int8": quantised on ``calibration``)."""
+    if part == "dense":
+        width, height = CALIBRATION_SIZE
+        model = _float_dense(network, torch.zeros(1, 1, height, width))
+    else:
+        model = _float_hardnet(network, torch.zeros(8, 1, PATCH_SIZE, PATCH_SIZE))
+    if precision == "float32":
+        return model
+    import nncf
+
+    name = "backbone" if part == "dense" else "HardNet"
+    logger.warning("quantising DALF's %s to int8 for this machine's OpenVINO (once, under a minute)", name)
+    if part == "dense":
+        return _quantised(model, nncf.Dataset(calibration.photos), subset_size=len(calibration.photos),
+                          fast_bias_correction=False, ignored_scope=_float_backbone_parts(model))
+    return _quantised(model, nncf.Dataset(calibration.patches), subset_size=len(calibration.patches),
+                      fast_bias_correction=False, ignored_scope=_float_hardnet_parts(model))
 
 
 def _float_hardnet_parts(hardnet):
@@ -253,27 +272,40 @@ def _convolutions(model) -> list[str]:
 
 
 def _cached_models(network: DALF, precision: str, directory: Path) -> tuple:
-    """``precision``'s two OpenVINO models: read from ``directory``, else made now and
-    written there (atomically: a directory renamed into place)."""
+    """``precision``'s backbone and HardNet, each read from ``directory`` if an earlier
+    precision made it (int8 and int8-hardnet share their HardNet, float32-openvino and
+    int8-hardnet their backbone), else made now and kept there."""
     _without_telemetry()
+    calibration = _Calibration(network)
+    return tuple(_cached_part(directory / f"{part}-{part_precision}", partial(_made_part, network, part, part_precision, calibration))
+                 for part, part_precision in zip(("dense", "hardnet"), NETWORKS_OF[precision]))
+
+
+def _cached_part(directory: Path, make):
+    """The model kept in ``directory``, else ``make()``'s, written there atomically (a
+    directory renamed into place; a concurrent writer's copy is as good as ours)."""
     import openvino as ov
 
-    names = ("dense.xml", "hardnet.xml")
-    if all((directory / name).is_file() for name in names):
+    path = directory / "model.xml"
+    if path.is_file():
         try:
-            return tuple(ov.Core().read_model(directory / name) for name in names)
+            return ov.Core().read_model(path)
         except RuntimeError as err:
-            logger.warning("the cached OpenVINO models in %s cannot be read (%s); converting again", directory, err)
-    models = _made_models(network, precision)
+            logger.warning("the cached OpenVINO model %s cannot be read (%s); converting again", path, err)
+    model = make()
+    staging = None
     try:
         directory.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".staging-"))
-        for name, model in zip(names, models):
-            ov.save_model(model, staging / name, compress_to_fp16=False)
+        ov.save_model(model, staging / path.name, compress_to_fp16=False)
+        shutil.rmtree(directory, ignore_errors=True)  # an unreadable copy
         os.replace(staging, directory)
     except OSError as err:
-        logger.warning("could not keep the OpenVINO models in %s (%s); they will be converted again next time", directory, err)
-    return models
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+        if not path.is_file():
+            logger.warning("could not keep the OpenVINO model in %s (%s); it will be converted again next time", directory, err)
+    return model
 
 
 def _compile(dense, hardnet, threads: int) -> CompiledNetworks:
@@ -293,7 +325,7 @@ def compile_networks(network: DALF, precision: str, threads: int | None = None) 
         raise DALFError(f"{precision} runs on OpenVINO and NNCF, which are not installed ({INSTALL_HINT})")
     _without_telemetry()
     key = f"{parameters_digest(network)[:16]}-{model_version()}"
-    dense, hardnet = _cached_models(network, precision, cache_dir() / "openvino" / key / precision)
+    dense, hardnet = _cached_models(network, precision, cache_dir() / "openvino" / key)
     return _compile(dense, hardnet, threads or torch.get_num_threads())
 
 

@@ -20,6 +20,7 @@ a batch in hand. Ray: the session's instance (``local_ray`` in tests/conftest.py
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import shutil
 import signal
@@ -81,9 +82,11 @@ def shared_cache(tmp_path_factory, tuning_file, weights_path) -> Path:
 
     cache = tmp_path_factory.mktemp("shared_cache")
     shutil.copy(tuning_file, cache / tuning_file.name)
+    measured = tuning._load(tuning_file, tuning.cpu_info().fingerprint())
     with pytest.MonkeyPatch.context() as patch, torch_threads(1):
         patch.setenv("DALF_CACHE_DIR", str(cache))
-        tuning.machine_tuning()
+        one_thread = tuning.cpu_info().fingerprint()  # the same plans (measuring again takes half a minute)
+        tuning._save(tuning._cache_path(one_thread), dataclasses.replace(measured, fingerprint=one_thread))
     return cache
 
 
@@ -345,16 +348,16 @@ def test_removed_files_and_patterns_stay_out_as_without_ray(local_ray, corpus, t
     engine.close()
 
 
-def test_cli_index_on_a_local_ray_instance(corpus, tmp_path):
-    pytest.importorskip("ray")  # the command starts its own local instance
-    command = [sys.executable, "-m", "dalf_retrieval", "index", str(corpus), "--index-dir", str(tmp_path / "idx"), "--ray",
-               "--method", "sift", "--vocab-size", "20", "--sample", "200", "--quiet"]  # SIFT: the command's Ray, not DALF, is tested
-    first = subprocess.run(command, capture_output=True, text=True, timeout=300)
+def test_cli_index_on_a_local_ray_instance(corpus, tmp_path, local_ray):
+    arguments = ["index", str(corpus), "--index-dir", str(tmp_path / "idx"), "--ray",
+                 "--method", "sift", "--vocab-size", "20", "--sample", "200", "--quiet"]  # SIFT: the command's Ray, not DALF, is tested
+    # in a process of its own, the command starts its own local instance
+    first = subprocess.run([sys.executable, "-m", "dalf_retrieval", *arguments], capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
     # SIFT finds keypoints in one pixel: 4 indexed; the copy, the empty, the non-JPEG and the wrong mask skipped
     assert first.stdout.splitlines()[-1].startswith("4 indexed, 0 unchanged, 4 skipped, 0 gone from disk in ")
-    again = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0 and again.stdout.splitlines()[-1].startswith("0 indexed, 4 unchanged, 4 skipped, 0 gone from disk in ")
+    again = CliRunner().invoke(app, arguments)  # in this process, on the session's instance (starting one takes seconds)
+    assert again.exit_code == 0 and again.stdout.splitlines()[-1].startswith("0 indexed, 4 unchanged, 4 skipped, 0 gone from disk in ")
 
 
 def test_without_ray_one_line_says_how_to_install_it(corpus, monkeypatch, tmp_path):

@@ -74,7 +74,8 @@ def test_int8_takes_any_image_size_and_masks(int8_extractor, photo):
 def test_quantised_models_are_cached_and_read_back(int8_extractor, weights_path, monkeypatch, photo):
     assert os.environ.get("OPENVINO_TELEMETRY_OPTOUT") == "1"  # OpenVINO's usage reports stay off
     (kept,) = [p for p in (Path(os.environ["DALF_CACHE_DIR"]) / "openvino").iterdir() if not p.name.startswith(".")]
-    assert {p.name for p in (kept / "int8").iterdir()} == {"dense.xml", "dense.bin", "hardnet.xml", "hardnet.bin"}
+    assert {"dense-int8", "hardnet-int8"} <= {p.name for p in kept.iterdir()}  # one model per network and precision
+    assert {p.name for p in (kept / "hardnet-int8").iterdir()} == {"model.xml", "model.bin"}
 
     def refuse(*args, **kwargs):
         raise AssertionError("quantised again")
@@ -82,6 +83,7 @@ def test_quantised_models_are_cached_and_read_back(int8_extractor, weights_path,
     monkeypatch.setattr("nncf.quantize", refuse)
     again = load_dalf(weights_path, precision="int8")
     assert np.array_equal(int8_extractor.extract(photo).descriptors, again.extract(photo).descriptors)
+    load_dalf(weights_path, precision="int8-hardnet")  # int8's HardNet and the float32 backbone: nothing to quantise
 
 
 def test_int8_without_openvino_says_what_to_install(weights_path, monkeypatch):
@@ -132,7 +134,7 @@ def _cached_ir(precision: str, network: str):
     import openvino as ov
 
     (kept,) = [p for p in (Path(os.environ["DALF_CACHE_DIR"]) / "openvino").iterdir() if not p.name.startswith(".")]
-    return ov.Core().read_model(kept / precision / f"{network}.xml")
+    return ov.Core().read_model(kept / f"{network}-{precision}" / "model.xml")
 
 
 def _int8_convolutions(model) -> list[bool]:
@@ -148,7 +150,7 @@ def _quantised_inputs_of(model) -> set[str]:
 
 
 def test_the_int8_hardnet_keeps_its_first_and_radial_convolutions_in_float32(int8_hardnet_extractor):
-    model = _cached_ir("int8-hardnet", "hardnet")
+    model = _cached_ir("int8", "hardnet")
     assert _int8_convolutions(model) == [False] + [True] * 5 + [False] * 4  # the first and the four after the angle pooling stay float32
     assert _quantised_inputs_of(model) <= {"Convolution", "Concat"}  # the patches and the pooled features are not rounded to int8
 

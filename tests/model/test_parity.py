@@ -16,11 +16,17 @@ from dalf_model.literal import literal_extract
 from dalf_model.weights import load_state
 
 REFERENCES = ["astronaut_301x419", "bag_frame100", "kanagawa_1", "kanagawa_2"]
+ONE_REFERENCE = "astronaut_301x419"  # for the checks that do not depend on the image (and the broken networks)
 
 
 @pytest.fixture(scope="module", params=REFERENCES)
 def reference(request):
     return dict(np.load(require(REFERENCE_DIR / f"{request.param}.npz")))
+
+
+@pytest.fixture(scope="module")
+def one_reference():
+    return dict(np.load(require(REFERENCE_DIR / f"{ONE_REFERENCE}.npz")))
 
 
 @torch.inference_mode()
@@ -37,22 +43,15 @@ def test_polar_patches_and_descriptor_halves_match(extractor, reference):
     checks.check_described_at_reference_keypoints(extractor, reference)
 
 
-def test_fast_mode_stays_close(fast_extractor, reference):
+def test_fast_mode_stays_close(fast_extractor, one_reference):
     """bfloat16 HardNet: the same keypoints as float32 (the backbone is float32 in both
-    modes), descriptors at cosine > 0.995."""
-    checks.check_extraction(fast_extractor, reference, min_cos=0.995)
-    checks.check_described_at_reference_keypoints(fast_extractor, reference, min_cos=0.995, part_tol=0.1)
+    modes), descriptors at cosine > 0.995. On one image: bfloat16 computes nothing that
+    depends on the image's content, and without native kernels (AVX2) it takes 13 s an image."""
+    checks.check_extraction(fast_extractor, one_reference, min_cos=0.995)
+    checks.check_described_at_reference_keypoints(fast_extractor, one_reference, min_cos=0.995, part_tol=0.1)
 
 
 # --- A broken network must fail the checks above --------------------------------------
-
-BROKEN_REFERENCE = "astronaut_301x419"
-
-
-@pytest.fixture(scope="module")
-def broken_reference():
-    return dict(np.load(require(REFERENCE_DIR / f"{BROKEN_REFERENCE}.npz")))
-
 
 def loaded_network(weights_path) -> DALF:
     network = DALF()
@@ -89,11 +88,11 @@ def break_heatmap_padding(network: DALF) -> None:
     "breakage",
     [break_decoder_weights, break_hardnet_weights, break_batchnorm_eps, break_circular_padding, break_heatmap_padding],
 )
-def test_broken_network_fails(weights_path, broken_reference, breakage):
+def test_broken_network_fails(weights_path, one_reference, breakage):
     network = loaded_network(weights_path)
     breakage(network)
     with pytest.raises(AssertionError):
-        checks.check_all(DALFExtractor(network), broken_reference)
+        checks.check_all(DALFExtractor(network), one_reference)
 
 
 RIGHT_POLAR_OFFSETS = warper.polar_offsets
@@ -108,34 +107,34 @@ def polar_offsets_normalised_by_size_minus_one(width, height, dtype=torch.float3
 
 
 @pytest.mark.parametrize("wrong_grid", [polar_offsets_rotated_one_step, polar_offsets_normalised_by_size_minus_one])
-def test_wrong_polar_grid_fails(weights_path, broken_reference, wrong_grid, monkeypatch):
+def test_wrong_polar_grid_fails(weights_path, one_reference, wrong_grid, monkeypatch):
     monkeypatch.setattr(warper, "polar_offsets", wrong_grid)
     with pytest.raises(AssertionError):
-        checks.check_all(DALFExtractor(loaded_network(weights_path)), broken_reference)
+        checks.check_all(DALFExtractor(loaded_network(weights_path)), one_reference)
 
 
 @pytest.mark.parametrize("window, threshold", [(5, 25.0), (3, 20.0)], ids=["5x5-suppression", "low-threshold"])
-def test_wrong_detection_fails(broken_reference, window, threshold):
+def test_wrong_detection_fails(one_reference, window, threshold):
     """The keypoint check on its own, fed the reference heat map through a wrong detector."""
-    heatmap = torch.from_numpy(broken_reference["heatmap"])
+    heatmap = torch.from_numpy(one_reference["heatmap"])
     peaks = F.max_pool2d(heatmap[None, None], window, stride=1, padding=window // 2)[0, 0]
     ys, xs = torch.nonzero((heatmap == peaks) & (heatmap > threshold), as_tuple=True)
-    order = torch.argsort(heatmap[ys, xs], descending=True)[: int(broken_reference["top_k"])]
+    order = torch.argsort(heatmap[ys, xs], descending=True)[: int(one_reference["top_k"])]
     keypoints = torch.stack([xs[order], ys[order]], dim=1).float().numpy()
     with pytest.raises(AssertionError):
-        checks.check_keypoints(keypoints, heatmap[ys[order], xs[order]].numpy(), broken_reference)
+        checks.check_keypoints(keypoints, heatmap[ys[order], xs[order]].numpy(), one_reference)
 
 
-def test_reference_detection_passes(broken_reference):
+def test_reference_detection_passes(one_reference):
     """The same keypoint check accepts the reference's own keypoints (it is not vacuous)."""
-    xy = broken_reference["xy"].astype(np.float32)
-    checks.check_keypoints(xy, broken_reference["score"], broken_reference)
+    xy = one_reference["xy"].astype(np.float32)
+    checks.check_keypoints(xy, one_reference["score"], one_reference)
 
 
-def test_literal_specification_matches_reference(extractor, broken_reference):
+def test_literal_specification_matches_reference(extractor, one_reference):
     """The slow, literal path (bench-extract's baseline) computes the same network."""
-    keypoints, descriptors = literal_extract(extractor.network, to_gray_tensor(broken_reference["image"]))
-    scores = broken_reference["heatmap"][keypoints[:, 1].long(), keypoints[:, 0].long()]
-    checks.check_keypoints(keypoints.numpy(), scores, broken_reference)
-    ours, refs = checks.shared_rows(keypoints.numpy(), broken_reference)
-    assert checks.min_cosine(descriptors.numpy()[ours], broken_reference["desc"][refs]) > checks.DESCRIPTOR_MIN_COSINE
+    keypoints, descriptors = literal_extract(extractor.network, to_gray_tensor(one_reference["image"]))
+    scores = one_reference["heatmap"][keypoints[:, 1].long(), keypoints[:, 0].long()]
+    checks.check_keypoints(keypoints.numpy(), scores, one_reference)
+    ours, refs = checks.shared_rows(keypoints.numpy(), one_reference)
+    assert checks.min_cosine(descriptors.numpy()[ours], one_reference["desc"][refs]) > checks.DESCRIPTOR_MIN_COSINE

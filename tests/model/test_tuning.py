@@ -24,8 +24,11 @@ def fake_tuning(float32_seconds: float, bfloat16_seconds: float | None, openvino
     return Tuning(tuning.cpu_info().fingerprint(), plans, 0.2, openvino or {})
 
 
-def test_measure_finds_a_plan_per_native_precision_and_times_openvino_where_installed():
-    measured = tuning.measure()
+def test_measure_finds_a_plan_per_native_precision_and_times_openvino_where_installed(tuning_file):
+    """What ``measure`` found, as the session's ``tuning_file`` kept it (measuring takes half
+    a minute: the fixture does it once for every test that runs the network)."""
+    measured = tuning._load(tuning_file, tuning.cpu_info().fingerprint())
+    assert measured is not None
     expected = {"float32", "bfloat16"} if tuning.bfloat16_supported() else {"float32"}
     assert set(measured.plans) == expected
     for name, plan in measured.plans.items():
