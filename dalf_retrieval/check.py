@@ -25,7 +25,7 @@ from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
 from .index import vectors
-from .index.directory import DB_FILE, FEATURES_DB
+from .index.directory import DB_FILE, FEATURES_DB, UNREADABLE_ERRORS
 from .index.rows import ImageRow
 from .index.parts import IndexParts
 from .index.store import decode_words
@@ -75,7 +75,7 @@ def _vocabulary_problem(engine: RetrievalEngine, parts: IndexParts, rows: list[I
         centroids = np.load(path)
     except FileNotFoundError:
         return f"{name} is missing"
-    except (OSError, ValueError) as err:
+    except UNREADABLE_ERRORS as err:
         return f"{name} is unreadable ({type(err).__name__})"
     if centroids.ndim != 2 or len(centroids) < 2:
         return f"{name} has shape {centroids.shape}"
@@ -122,7 +122,8 @@ def check_index(engine: RetrievalEngine, parts: IndexParts, repair: bool = False
     module docstring; with ``repair`` (``engine`` open for writing) each also says what was
     rebuilt. ``RetrievalEngine.check`` is the way in."""
     findings = []
-    integrity = {DB_FILE: parts.store.integrity(), FEATURES_DB: parts.features.integrity()}
+    lost = parts.features.lost()  # deleted: re-extracted below, as features that are missing
+    integrity = {DB_FILE: parts.store.integrity(), FEATURES_DB: ["ok"] if lost else parts.features.integrity()}
     damaged = {name: lines for name, lines in integrity.items() if lines != ["ok"]}
     findings.append(Finding("database", not damaged, "; ".join(f"{name}: {'; '.join(lines[:SHOWN])}" for name, lines in damaged.items())
                             or f"{DB_FILE} and {FEATURES_DB} intact"))
@@ -130,9 +131,14 @@ def check_index(engine: RetrievalEngine, parts: IndexParts, repair: bool = False
         return findings  # nothing else can be trusted; SQLite damage is not ours to rewrite
     rows = parts.store.images()
 
-    broken = _broken_features(engine, parts, rows)
+    broken = {r["id"]: f"{FEATURES_DB} is missing" for r in rows} if lost else _broken_features(engine, parts, rows)
     finding = Finding("features", not broken, f"{len(rows)} images, all readable" if not broken else
                       f"{len(broken)} of {len(rows)} images: " + _names([f"{r['path']} ({broken[r['id']]})" for r in rows if r["id"] in broken]))
+    if lost and not repair:
+        findings.append(finding)
+        return findings  # nothing else can be checked without them
+    if lost:
+        parts.features.recreate()
     if repair and broken:
         lost = []
         for row in [r for r in rows if r["id"] in broken]:
@@ -229,7 +235,7 @@ def _vectors_problem(engine: RetrievalEngine, parts: IndexParts) -> str | None:
     info = parts.store.info()
     try:
         loaded = vectors.load(engine.directory, parts.store, engine.quantiser.size, engine.config.encoding, info["vocabulary_file"])
-    except (OSError, ValueError, KeyError, RuntimeError) as err:  # FAISS reports an unreadable file as RuntimeError
+    except UNREADABLE_ERRORS as err:
         return f"the vector checkpoint {info['vectors_checkpoint']} is unreadable ({str(err).splitlines()[0][:80]})"
     if loaded is None:
         return f"the vector checkpoint {info['vectors_checkpoint']} is missing or cannot be caught up"

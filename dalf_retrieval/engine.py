@@ -49,7 +49,7 @@ class RetrievalEngine:
         self.weights = weights  # the DALF checkpoint the method is loaded from (None: resolved as load_dalf does)
         self._method = opened.method
         self._lock = opened.lock
-        self._features = FeatureStore(self.directory, self.read_only)
+        self._features = FeatureStore(self.directory, self.read_only, lambda: self._store.totals()[0] > 0)
         self._first_stage = FirstStage(self.directory, self._store, self._features, self.config, self.read_only)
         self._compaction = Compaction(self.directory, self._store, self._features, self._first_stage, self.config, self.read_only)
         self._linker = Linker(self._store, self._first_stage, self._features.of_row, self._features.of_row_or_empty, self.config.links)

@@ -34,7 +34,7 @@ from .index.rows import ImageRow
 from .index.store import Store, encode_words, now
 from .linking import Linker
 from .results import AddReport, FolderScan, Progress
-from .scan import ImageEntry, check_patterns, entry_for, matches_pattern, scan_images
+from .scan import ImageEntry, check_patterns, entry_for, matches_pattern, scan_images, shown_name, valid_name
 
 logger = logging.getLogger(__name__)
 
@@ -187,9 +187,12 @@ class Ingest:
         ``exclude`` globs (``scan.matches_pattern``) and, unless ``include_removed``, those
         removed on purpose. Left out is not removed: an indexed file a pattern matches stays."""
         check_patterns(exclude)
+        self.features.require()  # lost or damaged: refused before an update that would report its images unchanged
         root = Path(os.path.abspath(folder))
         if not root.is_dir():
-            raise RetrievalError(f"{folder}: not a directory")
+            raise RetrievalError(f"{shown_name(str(folder))}: not a directory")
+        if not valid_name(str(root)):
+            raise RetrievalError(f"{shown_name(str(root))}: the folder's name is not valid UTF-8; rename it to index it")
         everything = scan_images(root)
         removed = set() if include_removed else {r["path"] for r in self.store.exclusions(str(root))}
         left_out = {e.key for e in everything if e.key in removed or matches_pattern(e.key, exclude)}
@@ -246,6 +249,7 @@ class Ingest:
         missing = [e.key for e in entries if given is not None and e.key not in given]
         if missing:
             raise RetrievalError(f"no features given for {', '.join(missing[:3])}")
+        self.features.require()
         report = AddReport.empty()
         batch, faults = Batch(), Faults()
         try:
@@ -256,8 +260,8 @@ class Ingest:
                 elif outcome is Outcome.BATCHED:
                     faults.extracted()
                 elif isinstance(outcome, Skipped):
-                    report.skipped[entry.key] = outcome.reason
-                    self.record_skipped({entry.key: outcome.reason}, root)
+                    report.skipped[shown_name(entry.key)] = outcome.reason
+                    self.record_skipped({shown_name(entry.key): outcome.reason}, root)
                     try:
                         faults.failed(outcome)
                     except ExtractionFault as err:
@@ -266,7 +270,7 @@ class Ingest:
                 if batch.full():
                     report.added += self.commit(batch, str(root))
                 if progress:
-                    progress(done, len(entries), entry.key)
+                    progress(done, len(entries), shown_name(entry.key))
             report.added += self.commit(batch, str(root))
             if finish:
                 self.finish(progress)
@@ -294,6 +298,8 @@ class Ingest:
 
     def prepare(self, entry: ImageEntry, root: str, batch: Batch, features: Features | None = None) -> Outcome | Skipped:
         """Read one file and extract its features (unless given) into ``batch``."""
+        if not valid_name(entry.key):
+            return Skipped("its name is not valid UTF-8; rename the file to index it")
         existing = self.store.image(root, entry.key)
         try:
             checked = check_file(existing, entry.path)

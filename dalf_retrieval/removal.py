@@ -16,7 +16,7 @@ from .index.rows import ImageRow, RemovalRow
 from .index.store import Store
 from .ingest import Ingest
 from .results import AddReport, Progress
-from .scan import entry_for
+from .scan import entry_for, shown_name, valid_name
 
 Row = TypeVar("Row", ImageRow, RemovalRow)
 
@@ -25,6 +25,8 @@ def named(name: str | os.PathLike, at: Callable[[str, str], list[Row]], keyed: C
     """The rows ``name`` names: as a file, those ``at`` (root, key) for each folder above it
     as the root (links not followed, as keys are made); else those ``keyed`` by it."""
     absolute = Path(os.path.abspath(name))
+    if not valid_name(str(absolute)):
+        return []  # never indexed: the index keeps only valid UTF-8 names
     found = [r for root in absolute.parents for r in at(str(root), absolute.relative_to(root).as_posix())]
     return found or keyed(str(name))
 
@@ -86,7 +88,7 @@ def remove(store: Store, ingest: Ingest, paths: Iterable[str | os.PathLike], kee
             missing.append(str(p))
         chosen.update((r["id"], r) for r in found)
     if missing:
-        told = [f"{p} (removed earlier; restore brings it back)" if removals_named(store, p) else p for p in missing]
+        told = [f"{p} (removed earlier; restore brings it back)" if removals_named(store, p) else shown_name(p) for p in missing]
         raise RetrievalError(f"not in the index: {', '.join(told)}")
     return ingest.forget(list(chosen.values()), keep_out=keep_out)
 
@@ -101,7 +103,7 @@ def restore(store: Store, ingest: Ingest, paths: Iterable[str | os.PathLike], pr
             missing.append(str(p))
         chosen.update(((r["root"], r["path"]), None) for r in found)
     if missing:
-        raise RetrievalError(f"not removed from the index: {', '.join(missing)}")
+        raise RetrievalError(f"not removed from the index: {', '.join(map(shown_name, missing))}")
     store.forget_exclusions(chosen)
     report = AddReport.empty()
     for root in sorted({root for root, _ in chosen}):

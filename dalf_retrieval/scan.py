@@ -43,6 +43,21 @@ def label_for(key: str) -> str:
     return folder or name
 
 
+def shown_name(name: str) -> str:
+    """``name`` as messages and records show it: a file name that is not valid UTF-8 (which
+    Python holds with surrogate escapes, and SQLite cannot store) with its odd bytes as \\xNN."""
+    try:
+        raw = name.encode("utf-8", "surrogateescape")
+    except UnicodeEncodeError:
+        raw = name.encode("utf-8", "backslashreplace")
+    return raw.decode("utf-8", "backslashreplace")
+
+
+def valid_name(name: str) -> bool:
+    """Whether ``name`` is valid UTF-8 (an index keeps only such names)."""
+    return shown_name(name) == name
+
+
 def row_file(row: ImageRow) -> str:
     """An indexed (or removed) row's file: its collection root joined with its key."""
     return os.path.join(row["root"], row["path"])

@@ -129,7 +129,8 @@ class Search:
 
     def check_ready(self, directory: Path, writing: bool) -> None:
         """Other writers' changes picked up; refused before any work when the index cannot
-        answer (``writing``: this process holds the writer lock)."""
+        answer (``writing``: this process holds the writer lock) or its stored features are lost."""
+        self.first_stage.features.require()
         self.first_stage.refresh()
         if self.first_stage.quantiser is None and not writing and writer_active(directory):  # another engine is writing
             raise VocabularyError(f"{directory}: the index is being built (its first images are being indexed); try again when that has finished")

@@ -70,9 +70,13 @@ def private_cache(request, tmp_path_factory, monkeypatch):
     with the session's HardNet tuning (measured once, a few seconds) and its int8 models, so
     that neither it nor its subprocesses measure or quantise again; the others never pay."""
     cache = tmp_path_factory.mktemp("cache")
-    if MODEL_FIXTURES & set(request.fixturenames):
+    runs_the_network = bool(MODEL_FIXTURES & set(request.fixturenames))
+    if runs_the_network:
         _fill_cache(cache, request.getfixturevalue("tuning_file"), request.getfixturevalue("openvino_models"))
     monkeypatch.setenv("DALF_CACHE_DIR", str(cache))
+    yield
+    measured = list(cache.glob("tuning-*.json")) if not runs_the_network else []
+    assert not measured, "this test ran the network (its tuning was measured, half a minute): ask for one of MODEL_FIXTURES, e.g. weights_path"
 
 
 @pytest.fixture(scope="session")

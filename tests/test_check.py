@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import struct
+import zipfile
 
 import cv2
 import pytest
@@ -165,3 +167,46 @@ def test_a_damaged_features_database_is_reported_not_rewritten(built):
         assert code == 1 and list(findings) == ["database"]
         assert f"{FEATURES_DB}: " in findings["database"]["detail"] and "damaged or not a features database" in findings["database"]["detail"]
     assert (directory / FEATURES_DB).read_bytes() == before
+
+
+@pytest.mark.parametrize("damage", ["truncated", "bit-flipped"])
+def test_a_damaged_vector_state_file_is_searched_around_and_repaired(built, damage):
+    root, directory = built
+    (state,) = directory.glob("vectors-*.npz")
+    content = bytearray(state.read_bytes())
+    if damage == "truncated":
+        state.write_bytes(content[: len(content) // 2])
+    else:  # the last byte of the first array's data (a zip member's local header: 30 bytes, its name, its extra field)
+        first = zipfile.ZipFile(state).infolist()[0]
+        name_length, extra_length = struct.unpack("<HH", content[first.header_offset + 26: first.header_offset + 30])
+        content[first.header_offset + 30 + name_length + extra_length + first.compress_size - 1] ^= 0xFF
+        state.write_bytes(bytes(content))
+    query = next(root.rglob("*.png"))
+    answered = runner.invoke(app, ["query", str(query), "--index-dir", str(directory), "-k", "1", "--json"])
+    assert answered.exit_code == 0 and json.loads(answered.stdout)["hits"][0]["path"] == query.relative_to(root).as_posix()
+    code, findings = status(directory)
+    assert code == 1 and "is unreadable" in findings["vectors"]["detail"] and "Traceback" not in findings["vectors"]["detail"]
+    assert runner.invoke(app, ["check", "--index-dir", str(directory), "--repair"]).exit_code == 0
+    code, findings = status(directory)
+    assert code == 0 and all(f["ok"] for f in findings.values())
+    assert runner.invoke(app, ["index", str(root), "--index-dir", str(directory), "-q"]).exit_code == 0
+
+
+def test_a_deleted_features_database_is_refused_then_re_extracted_by_repair(built):
+    root, directory = built
+    query = next(root.rglob("*.png"))
+    (directory / FEATURES_DB).unlink()
+    for command in (["query", str(query), "-k", "1"], ["index", str(root), "-q"]):
+        refused = runner.invoke(app, [*command, "--index-dir", str(directory)])
+        assert refused.exit_code == 1 and len(refused.output.strip().splitlines()) == 1, refused.output
+        assert f"{FEATURES_DB}: missing" in refused.output and "check --repair" in refused.output
+    assert not (directory / FEATURES_DB).exists()  # the refused update made no empty one
+    code, findings = status(directory)
+    assert code == 1 and f"{FEATURES_DB} is missing" in findings["features"]["detail"]
+    repaired = runner.invoke(app, ["check", "--index-dir", str(directory), "--repair"])
+    assert repaired.exit_code == 0 and "re-extracted" in repaired.output
+    code, findings = status(directory)
+    assert code == 0 and all(f["ok"] for f in findings.values())
+    answered = runner.invoke(app, ["query", str(query), "--index-dir", str(directory), "-k", "1", "--json"])
+    hit = json.loads(answered.stdout)["hits"][0]
+    assert hit["path"] == query.relative_to(root).as_posix() and hit["verified"] > 20

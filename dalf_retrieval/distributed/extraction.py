@@ -29,7 +29,7 @@ from ..errors import IncompatibleIndexError, RetrievalError
 from ..ingest import EXTRACTION_ERRORS, Faults, Skipped, skipped
 from ..methods import bounded_features, make_method
 from ..results import AddReport, Progress
-from ..scan import ImageEntry
+from ..scan import ImageEntry, shown_name
 from .session import first_line, import_ray, ray_session
 
 BATCH_SIZE = 4  # images per call to a worker: few round trips, little redone when one dies
@@ -208,7 +208,7 @@ def _commit_all(
     done, faults = len(report.unchanged), Faults()
     for batch, results in extracted:
         features = {e.key: r for e, r in zip(batch, results) if isinstance(r, Features)}
-        left_out = {e.key: r.reason for e, r in zip(batch, results) if isinstance(r, Skipped)}
+        left_out = {shown_name(e.key): r.reason for e, r in zip(batch, results) if isinstance(r, Skipped)}
         part = engine.add_features([e for e in batch if e.key in features], features, root, finish=False)
         engine.record_skipped(left_out, root)
         report.extend(part)
@@ -220,4 +220,4 @@ def _commit_all(
                 faults.failed(result)
         done += len(batch)
         if progress:
-            progress(done, total, batch[-1].key)
+            progress(done, total, shown_name(batch[-1].key))

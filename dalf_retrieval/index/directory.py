@@ -10,6 +10,8 @@ from __future__ import annotations
 import errno
 import sqlite3
 import time
+import zipfile
+import zlib
 from pathlib import Path
 
 from ..errors import DamagedIndexError, IndexLockedError, RetrievalError
@@ -18,6 +20,9 @@ from .store import connect_read_only
 DB_FILE, FEATURES_DB, LOCK_FILE = "index.sqlite", "features.sqlite", "index.lock"
 LOCK_ATTEMPTS, LOCK_RETRY_SECONDS = 5, 0.02  # a writer's tries for the lock before it is refused
 CREATING_FILE = "index.creating"  # present from before the database exists until its description is written
+# what reading a missing, truncated or damaged file of the index raises: numpy's .npz reader
+# raises zipfile's and zlib's own errors (a bad CRC, a cut archive), FAISS a RuntimeError
+UNREADABLE_ERRORS = (OSError, ValueError, KeyError, EOFError, RuntimeError, zipfile.BadZipFile, zlib.error)
 
 
 def index_state(directory: Path) -> str:

@@ -23,6 +23,8 @@ works.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import errno
 import sqlite3
 import struct
@@ -36,7 +38,7 @@ from ..atomic import write_atomically
 from ..errors import DamagedIndexError, RetrievalError
 from . import guarded_sqlite
 from .codec import Codec, codec_file_name
-from .directory import FEATURES_DB
+from .directory import FEATURES_DB, UNREADABLE_ERRORS
 from ..results import Progress
 from .rows import ImageRow
 from .store import connect_read_only
@@ -171,9 +173,11 @@ def _create(path: Path) -> None:
 class FeatureStore:
     """The stored features of the index in ``directory``; ``read_only`` never writes."""
 
-    def __init__(self, directory: Path, read_only: bool = False) -> None:
+    def __init__(self, directory: Path, read_only: bool = False, indexed: Callable[[], bool] = lambda: False) -> None:
         self.database = directory / FEATURES_DB
         self.read_only = read_only
+        self._indexed = indexed  # whether the index has images, so that this database must exist
+        self._recreating = False
         self.codec: Codec | None = None  # what new features are stored with (None: in full)
         self._codecs: dict[int, Codec] = {}
         self._db: sqlite3.Connection | None = None
@@ -190,7 +194,7 @@ class FeatureStore:
             path = self.database.with_name(codec_file_name(ident))
             try:
                 self._codecs[ident] = Codec.load(path)
-            except (OSError, ValueError, KeyError) as err:
+            except UNREADABLE_ERRORS as err:
                 problem = "is missing" if isinstance(err, FileNotFoundError) else f"is unreadable ({type(err).__name__})"
                 raise DamagedIndexError(f"{path}: the codec of the stored features {problem}") from None
         return self._codecs[ident]
@@ -201,6 +205,9 @@ class FeatureStore:
         temporary name first, so that no reader ever sees a half-made one."""
         if self._db is None:
             if not self.database.exists():
+                if self._indexed() and not self._recreating:
+                    raise DamagedIndexError(f"{self.database}: missing, and with it the stored features of the indexed images",
+                                            remedy="repair")
                 if not create:
                     return None
                 for stale in ("-wal", "-shm"):  # of a database deleted behind the index's back: never replayed onto this one
@@ -340,6 +347,19 @@ class FeatureStore:
         """(rows, bytes of their blobs) in the database."""
         db = self._connection()
         return tuple(db.execute("select count(*), coalesce(sum(length(data)), 0) from features").fetchone()) if db else (0, 0)
+
+    def require(self) -> None:
+        """Raise ``DamagedIndexError`` unless the database is sound or not made yet: what a
+        query or an update checks first, so that lost features never pass for none."""
+        self._connection()
+
+    def lost(self) -> bool:
+        """Whether the database is gone although the index has images (deleted behind its back)."""
+        return self._db is None and not self.database.exists() and self._indexed()
+
+    def recreate(self) -> None:
+        """Let a repair make the database anew after it was lost (``lost``)."""
+        self._recreating = True
 
     def integrity(self) -> list[str]:
         """SQLite's integrity check of the database: ["ok"] when sound (or not made yet)."""

@@ -19,6 +19,7 @@ from ..config import IndexConfig
 from ..errors import VocabularyError
 from ..results import Progress
 from . import vectors
+from .directory import UNREADABLE_ERRORS
 from .bovw import encode
 from .features_store import FeatureStore
 from .rows import ImageRow
@@ -46,7 +47,7 @@ class FirstStage:
             if name:
                 try:
                     centroids = np.load(self.directory / name)
-                except (OSError, ValueError) as err:
+                except UNREADABLE_ERRORS as err:
                     problem = "is missing" if isinstance(err, FileNotFoundError) else f"is unreadable ({type(err).__name__})"
                     raise VocabularyError(
                         f"{self.directory}: the vocabulary file {name} {problem}; repairing the index retrains it", remedy="repair",
@@ -122,7 +123,7 @@ class FirstStage:
             vocabulary, words = self.store.info().get("vocabulary_file", ""), self.quantiser.size
             try:
                 loaded = vectors.load(self.directory, self.store, words, self.config.encoding, vocabulary, self.read_only)
-            except (OSError, ValueError, KeyError, RuntimeError) as err:  # FAISS reports a damaged file as RuntimeError
+            except UNREADABLE_ERRORS as err:
                 logger.warning("%s: the vector checkpoint is unreadable (%s); searching without it; "
                                "repairing the index rewrites it", self.directory, type(err).__name__)
                 loaded = None

@@ -37,7 +37,7 @@ from dalf_model.weights import cache_dir
 from ..config import IndexConfig, QueryConfig
 from ..engine import RetrievalEngine
 from ..search import QueryResult
-from ..index.directory import DB_FILE, index_exists, index_state
+from ..index.directory import DB_FILE, FEATURES_DB, index_exists, index_state
 from ..index.rows import ImageRow
 from ..methods import DALFMethod, FeatureMethod, make_method
 from ..scan import IMAGE_SUFFIXES, is_mask, row_file, scan_images
@@ -115,13 +115,17 @@ def _write_new(path: Path, data: bytes) -> None:
         partial.unlink(missing_ok=True)
 
 
-def _version(directory: Path) -> tuple | None:
-    """The index database file's identity and modification time: a restored copy differs."""
-    try:
-        stat = (directory / DB_FILE).stat()
-    except OSError:
-        return None
-    return stat.st_dev, stat.st_ino, stat.st_mtime_ns, stat.st_size
+def _version(directory: Path) -> tuple:
+    """The index's two database files' identity and modification time (None where absent):
+    a restored or repaired copy differs."""
+    def identity(name: str) -> tuple | None:
+        try:
+            stat = (directory / name).stat()
+        except OSError:
+            return None
+        return stat.st_dev, stat.st_ino, stat.st_mtime_ns, stat.st_size
+
+    return identity(DB_FILE), identity(FEATURES_DB)
 
 
 class _EnginePool:
@@ -181,7 +185,7 @@ class RetrievalService:
 
     # health --------------------------------------------------------------------------------
     def note_damage(self, reason: str) -> None:
-        """A request found the index database damaged: health says so while that file stays."""
+        """A request found the index's databases damaged: health says so while those files stay."""
         self._damage = (_version(self.directory), reason)
 
     def index_state(self) -> str:

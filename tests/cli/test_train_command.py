@@ -68,8 +68,8 @@ def test_a_folder_without_photos(tmp_path):
     assert result.exit_code == 1 and "no images" in result.output and "found for training" in result.output
 
 
-def test_ctrl_c_saves_a_checkpoint_that_resume_takes_up(photos, tmp_path):
-    out, log = tmp_path / "run.pth", tmp_path / "stderr.txt"
+def test_ctrl_c_saves_a_checkpoint_that_resume_takes_up(photos, tmp_path, tuning_file):
+    out, log = tmp_path / "run.pth", tmp_path / "stderr.txt"  # tuning_file: the run's validation reads it, not measures it
     command = [sys.executable, "-m", "dalf_retrieval", "train", str(photos), "--out", str(out), "--steps", "1000",
                "--init", "scratch", "--checkpoint-every", "0", "--validate-every", "0", *TINY]
     with open(log, "wb") as stderr:

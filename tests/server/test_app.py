@@ -378,6 +378,20 @@ def test_a_damaged_data_page_is_503_and_health_says_so(fresh_index, serve):
     refused(response, 503, "is damaged")
 
 
+def test_a_deleted_features_database_is_503_and_health_says_so_until_repaired(fresh_index, serve):
+    photos, index_dir = fresh_index
+    client = serve(index_dir)
+    (index_dir / "features.sqlite").unlink()
+    photo = {"image": ("q.png", (photos / "flower_0" / "view0.png").read_bytes(), "image/png")}
+    refused(client.post("/api/query", files=photo), 503, "features.sqlite: missing")
+    assert "features.sqlite: missing" in client.get("/healthz").json()["index"]
+    engine = RetrievalEngine.open(index_dir, read_only=False)
+    engine.check(repair=True)  # re-extracts them: the damage noted is of files that are no longer there
+    engine.close()
+    assert client.get("/healthz").json()["index"] == "ready"
+    assert client.post("/api/query", files=photo).json()["hits"][0]["path"] == "flower_0/view0.png"
+
+
 def test_uploads_create_a_missing_index(tmp_path, serve, auto_dalf):
     """With a collection folder, the first upload creates the index (default settings: DALF,
     its precision "auto" resolved here)."""
