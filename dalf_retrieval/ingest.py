@@ -9,7 +9,6 @@ vectors, and the links of the new images."""
 
 from __future__ import annotations
 
-import errno
 import logging
 import os
 import sqlite3
@@ -23,10 +22,12 @@ import cv2
 import numpy as np
 
 from dalf_model import Features, ImageError, MaskError
+from dalf_model.atomic import out_of_room
 from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
 from .errors import RetrievalError
+from .index import guarded_sqlite
 from .index.compaction import Compaction
 from .index.features_store import FeatureStore
 from .index.first_stage import FirstStage
@@ -90,10 +91,8 @@ class Faults:
 
 
 def disk_full(err: BaseException) -> bool:
-    """Whether a write failed for want of space (the OS's error, or SQLite's)."""
-    if isinstance(err, sqlite3.OperationalError):
-        return "full" in str(err)
-    return isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)
+    """Whether a write failed for want of space (the OS's error, a short write, or SQLite's)."""
+    return out_of_room(err) or guarded_sqlite.is_full(err)
 
 
 class Outcome(Enum):

@@ -158,7 +158,7 @@ def test_a_deleted_feature_file_and_stale_vectors_are_both_named(built):
 
 
 def test_a_damaged_features_database_is_reported_not_rewritten(built):
-    _, directory = built
+    root, directory = built
     with open(directory / FEATURES_DB, "r+b") as db:
         db.write(b"\0" * 16)  # the SQLite header
     before = (directory / FEATURES_DB).read_bytes()
@@ -166,6 +166,8 @@ def test_a_damaged_features_database_is_reported_not_rewritten(built):
         code, findings = status(directory, *extra)
         assert code == 1 and list(findings) == ["database"]
         assert f"{FEATURES_DB}: " in findings["database"]["detail"] and "damaged or not a features database" in findings["database"]["detail"]
+    update = runner.invoke(app, ["index", str(root), "--index-dir", str(directory), "-q"])  # not "0 indexed, 8 unchanged"
+    assert update.exit_code == 1 and "damaged or not a features database" in update.output
     assert (directory / FEATURES_DB).read_bytes() == before
 
 

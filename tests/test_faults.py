@@ -220,15 +220,33 @@ def test_a_full_disk_mid_update_keeps_what_was_committed(built, collection, tmp_
     writer.close()
 
 
-def test_a_full_tmpfs_gives_one_line(collection, read_only_storage):
-    directory = read_only_storage / "idx"  # mounted, not yet read-only: small and writable
-    subprocess.run(["mount", "-o", "remount,size=320k", str(read_only_storage)], check=True)
-    result = cli("index", collection, "--index-dir", directory, "--method", "sift", "--vocab-size", "10",
-                 "--sample", "1000", "-q")
-    assert result.exit_code == 1 and "disk is full" in result.output
-    assert len(result.output.strip().splitlines()) == 1
-    engine = RetrievalEngine.open(directory)
-    engine.close()
+@pytest.mark.slow  # eight runs of index on a tmpfs remounted each time
+def test_a_disk_filled_at_any_point_of_index_gives_one_line_and_a_sound_index(collection, read_only_storage):
+    """From the first database page to the vectors and the links: wherever the disk fills
+    up, one line says so (no "unexpected", never "damaged"), and once there is room the
+    index opens, answers, and passes check after the next run of index finished it."""
+    command = ["--method", "sift", "--vocab-size", "10", "--sample", "1000", "-q"]
+    outcomes, committed = set(), set()
+    # the database made (8k: not even its shared-memory file), the features committed
+    # (~570k: the write-ahead log holds them twice), the vocabulary, vectors and links (~630k)
+    for level, size in enumerate(["8k", "200k", "440k", "560k", "580k", "600k", "620k", "1m"]):
+        directory = read_only_storage / f"idx{level}"  # mounted, not yet read-only: small and writable
+        subprocess.run(["mount", "-o", f"remount,size={size}", str(read_only_storage)], check=True)
+        result = cli("index", collection, "--index-dir", directory, *command)
+        outcomes.add(result.exit_code)
+        if result.exit_code:
+            assert "disk is full" in result.output and len(result.output.strip().splitlines()) == 1, (size, result.output)
+            committed.add("the 8 images indexed before are kept" in result.output)
+            for reading in (["info"], ["check"]):  # still full: refusals maybe, never a verdict of damage
+                told = cli(*reading, "--index-dir", directory)
+                assert "damaged" not in told.output and "unexpected" not in told.output, (size, told.output)
+        subprocess.run(["mount", "-o", "remount,size=32m", str(read_only_storage)], check=True)
+        if (directory / "index.sqlite").exists():
+            finished = cli("index", collection, "--index-dir", directory, *command)
+            assert finished.exit_code == 0, (size, finished.output)
+            assert cli("check", "--index-dir", directory).exit_code == 0, size
+        shutil.rmtree(directory)
+    assert outcomes == {0, 1} and committed == {False, True}  # full before the features were committed, and after
 
 
 def test_a_damaged_data_page_is_a_clear_refusal_and_a_check_problem(built, collection):

@@ -21,6 +21,8 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from dalf_model import DALFError
+from dalf_model.atomic import out_of_room
+from dalf_retrieval.index.guarded_sqlite import is_full
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-object retrieval with DALF features.")
 console = Console(stderr=True)
@@ -71,7 +73,12 @@ def cli_errors(command):
             raise typer.Exit(1) from None
         except (typer.Exit, typer.Abort, click.ClickException):
             raise
-        except Exception as err:  # a bug or an unforeseen fault: never a bare traceback
+        except Exception as err:  # a full disk, a bug or an unforeseen fault: never a bare traceback
+            if out_of_room(err) or is_full(err):
+                where = f" at {err.filename}" if getattr(err, "filename", None) else ""
+                console.print(f"[red]error:[/red] the disk is full{escape(where)}; what was written before is kept: "
+                              "free some space and run it again", highlight=False, soft_wrap=True)
+                raise typer.Exit(1) from None
             logged = _log_traceback(err)
             if VERBOSE["on"]:
                 traceback.print_exception(type(err), err, err.__traceback__)

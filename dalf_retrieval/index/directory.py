@@ -15,6 +15,7 @@ import zlib
 from pathlib import Path
 
 from ..errors import DamagedIndexError, IndexLockedError, RetrievalError
+from . import guarded_sqlite
 from .store import connect_read_only
 
 DB_FILE, FEATURES_DB, LOCK_FILE = "index.sqlite", "features.sqlite", "index.lock"
@@ -22,6 +23,7 @@ LOCK_ATTEMPTS, LOCK_RETRY_SECONDS = 5, 0.02  # a writer's tries for the lock bef
 CREATING_FILE = "index.creating"  # present from before the database exists until its description is written
 # what reading a missing, truncated or damaged file of the index raises: numpy's .npz reader
 # raises zipfile's and zlib's own errors (a bad CRC, a cut archive), FAISS a RuntimeError
+CANNOT_READ = "cannot be read now"  # an index_state that is not damage: the file may well be sound
 UNREADABLE_ERRORS = (OSError, ValueError, KeyError, EOFError, RuntimeError, zipfile.BadZipFile, zlib.error)
 
 
@@ -44,6 +46,8 @@ def index_state(directory: Path) -> str:
         finally:
             connection.close()
     except sqlite3.Error as err:
+        if not guarded_sqlite.is_damage(err):  # full (no room for the shared-memory file), busy, failing
+            return f"{DB_FILE} {CANNOT_READ} ({err}; on a full disk SQLite has no room for its shared-memory file)"
         return f"{DB_FILE} is damaged or not an SQLite database ({err})"
     return "ready" if found else f"{DB_FILE} is not a dalf-retrieval index (it describes no index)"
 
@@ -57,6 +61,8 @@ def refuse_unusable(directory: Path, state: str) -> None:
     """Raise for a state that is neither absent, nor cut short, nor ready."""
     if state == "not a directory":
         raise RetrievalError(f"{directory}: not a directory")
+    if state.startswith(f"{DB_FILE} {CANNOT_READ}"):
+        raise RetrievalError(f"{directory}: {state}; nothing was changed")
     if state not in ("absent", "creating", "ready"):
         raise DamagedIndexError(
             f"{directory}: {state}; it was left untouched: move it away, or use another index directory"

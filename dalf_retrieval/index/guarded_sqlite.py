@@ -35,6 +35,13 @@ def is_damage(err: BaseException) -> bool:
     return isinstance(err, sqlite3.DatabaseError) and ("malformed" in str(err) or "not a database" in str(err))
 
 
+def is_full(err: BaseException) -> bool:
+    """Whether SQLite's error says the disk has no room: for the database ("database or disk
+    is full"), or for the shared-memory file of its write-ahead log ("disk I/O error")."""
+    name = getattr(err, "sqlite_errorname", "") or ""
+    return name in ("SQLITE_FULL", "SQLITE_IOERR_SHMSIZE") or (isinstance(err, sqlite3.OperationalError) and "disk is full" in str(err))
+
+
 def _guarded(path: Path, call, *args):
     """``call(*args)``, with damage that SQLite reports raised as ``DamagedDatabaseError`` for ``path``."""
     try:

@@ -103,18 +103,19 @@ def min_cosine(a: np.ndarray, b: np.ndarray) -> float:
 
 @torch.inference_mode()
 def check_described_at_reference_keypoints(
-    extractor: DALFExtractor, reference: dict, min_cos: float = DESCRIPTOR_MIN_COSINE, part_tol: float = PART_TOL
+    extractor: DALFExtractor, reference: dict, min_cos: float = DESCRIPTOR_MIN_COSINE, part_tol: float = PART_TOL,
+    rows: int | None = None,
 ) -> None:
-    """The descriptor path on the reference's own keypoints, row by row: independent of
-    which near-tied keypoints detection kept on this CPU."""
+    """The descriptor path on the reference's own keypoints (the first ``rows``; None: all),
+    row by row: independent of which near-tied keypoints detection kept on this CPU."""
     gray = to_gray_tensor(reference["image"])
     dense = extractor.inference_network.dense(gray)
-    keypoints = torch.from_numpy(reference["xy"].astype(np.float32))
+    keypoints = torch.from_numpy(reference["xy"][:rows].astype(np.float32))
     sparse = extractor.inference_network.describe(gray, dense, keypoints, patch_batch=extractor.patch_batch)
     np.testing.assert_allclose(sparse.patches[:16].numpy(), reference["patches_first16"], atol=part_tol)
-    np.testing.assert_allclose(sparse.distinct.numpy(), reference["desc_distinct_raw"], atol=part_tol, rtol=part_tol)
-    np.testing.assert_allclose(sparse.invariant.numpy(), reference["desc_invariant_raw"], atol=part_tol, rtol=part_tol)
-    cosine = min_cosine(sparse.descriptors.numpy(), reference["desc"])
+    np.testing.assert_allclose(sparse.distinct.numpy(), reference["desc_distinct_raw"][:rows], atol=part_tol, rtol=part_tol)
+    np.testing.assert_allclose(sparse.invariant.numpy(), reference["desc_invariant_raw"][:rows], atol=part_tol, rtol=part_tol)
+    cosine = min_cosine(sparse.descriptors.numpy(), reference["desc"][:rows])
     assert cosine > min_cos, f"descriptor cosine {cosine:.6f} at the reference keypoints"
 
 

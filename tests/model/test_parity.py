@@ -43,12 +43,16 @@ def test_polar_patches_and_descriptor_halves_match(extractor, reference):
     checks.check_described_at_reference_keypoints(extractor, reference)
 
 
-def test_fast_mode_stays_close(fast_extractor, one_reference):
-    """bfloat16 HardNet: the same keypoints as float32 (the backbone is float32 in both
-    modes), descriptors at cosine > 0.995. On one image: bfloat16 computes nothing that
-    depends on the image's content, and without native kernels (AVX2) it takes 13 s an image."""
-    checks.check_extraction(fast_extractor, one_reference, min_cos=0.995)
-    checks.check_described_at_reference_keypoints(fast_extractor, one_reference, min_cos=0.995, part_tol=0.1)
+def test_fast_mode_stays_close(fast_extractor, extractor, one_reference):
+    """bfloat16 HardNet: float32's keypoints (the backbone is float32 in both modes: the
+    same heat map to the bit in one process), descriptors at cosine > 0.995, through
+    ``extract`` and at the reference's keypoints. On 128 keypoints of one image: bfloat16
+    computes nothing that depends on the image's content or on the keypoints' count, and
+    without native kernels (AVX2) 1,024 patches take it 20 s."""
+    exact, fast = extractor.extract(one_reference["image"], top_k=128), fast_extractor.extract(one_reference["image"], top_k=128)
+    assert np.array_equal(fast.keypoints, exact.keypoints) and np.array_equal(fast.scores, exact.scores)
+    assert checks.min_cosine(fast.descriptors, exact.descriptors) > 0.995
+    checks.check_described_at_reference_keypoints(fast_extractor, one_reference, min_cos=0.995, part_tol=0.1, rows=128)
 
 
 # --- A broken network must fail the checks above --------------------------------------
