@@ -288,9 +288,9 @@ class Ingest:
         stored features compact when it is time (``index.compaction``); then link the
         images that have no links yet."""
         if self.first_stage.outgrown():
-            self.first_stage.retrain()
+            self.first_stage.retrain(progress)
         else:
-            self.first_stage.update()
+            self.first_stage.update(progress)
         if self.compaction.due():
             self.compaction.run(progress)
         self.linker.link_pending(progress)

@@ -12,7 +12,7 @@ from .index.first_stage import FirstStage
 from .index.rows import ImageRow
 from .index.store import Store
 from .rerank import links as view_links
-from .results import Progress
+from .results import Progress, Stage
 
 LINK_BATCH = 100  # images linked per commit
 
@@ -34,10 +34,10 @@ class Linker:
         pending = self.store.unlinked_ids() if self.candidates and self.first_stage.quantiser is not None else []
         for start in range(0, len(pending), LINK_BATCH):
             found, rows = {}, self.store.images_by_id(pending[start : start + LINK_BATCH])
-            for image_id, path in [(i, row["path"]) for i, row in rows.items()]:  # rows gains the candidates' rows
+            for image_id in list(rows):  # rows gains the candidates' rows
                 found[image_id] = self.links_of(image_id, rows)
                 if progress:
-                    progress(start + len(found), len(pending), f"linking {path}")
+                    progress(start + len(found), len(pending), Stage("linking the views of each object"))
             self.store.add_links(found)
         return len(pending)
 

@@ -11,6 +11,12 @@ from .scan import ImageEntry
 Progress = Callable[[int, int, str], None]  # (done, total, what): long operations report through it
 
 
+class Stage(str):
+    """A ``Progress`` report's ``what`` when it names a stage of the work rather than an
+    image ("training the vocabulary"): a front end shows it as what is being done. A total
+    of 0: a stage whose steps are not counted."""
+
+
 @dataclass
 class AddReport:
     """What one ``add`` / ``index_folder`` call did."""

@@ -53,3 +53,28 @@ def test_a_reader_needs_the_method_the_index_was_built_with(indexed):
 def test_an_unknown_method_name_without_the_method_is_refused(tmp_path):
     with pytest.raises(RetrievalError, match="unknown method 'fake'"):
         RetrievalEngine.create(tmp_path / "idx", CONFIG)
+
+
+def test_each_stage_after_the_images_reports_its_name(tmp_path):
+    """The bar never sits at N/N with its clock stopped: the vocabulary, the words, the
+    vectors and the links each report their name (``Stage``), and the images their keys."""
+    from dalf_retrieval.results import Stage
+
+    root = tmp_path / "db"
+    make_sample_collection(root, objects_per_photo=2, views=2)
+    engine = RetrievalEngine.create(tmp_path / "idx", IndexConfig(method="fake", vocab_size=20, sample=2000), FakeMethod())
+    reports = []
+    engine.index_folder(root, progress=lambda done, total, what: reports.append((done, total, what)))
+    images = [r for r in reports if not isinstance(r[2], Stage)]
+    assert [done for done, _, _ in images] == list(range(1, 9)) and reports[: len(images)] == images
+    stages = [what for _, _, what in reports[len(images):]]
+    assert all(isinstance(what, Stage) for what in stages)
+    assert list(dict.fromkeys(stages)) == ["training the vocabulary", "counting each image's words", "building the vectors",
+                                           "linking the views of each object"]
+    assert ("counting each image's words" in stages) and reports[-1][:2] == (8, 8)  # the links of all 8 counted
+    (root / "flower_0" / "view0.png").unlink()
+    cv2.imwrite(str(root / "new.png"), cv2.imread(str(root / "flower_1" / "view0.png"))[::-1])
+    reports.clear()
+    engine.index_folder(root, progress=lambda done, total, what: reports.append((done, total, what)))
+    assert "updating the vectors" in [what for _, _, what in reports if isinstance(what, Stage)]
+    engine.close()

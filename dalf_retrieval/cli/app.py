@@ -23,6 +23,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from dalf_model import DALFError
 from dalf_model.atomic import out_of_room
 from dalf_retrieval.index.guarded_sqlite import is_full
+from dalf_retrieval.results import Stage
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-object retrieval with DALF features.")
 console = Console(stderr=True)
@@ -126,8 +127,14 @@ def progress_bar(description: str, quiet: bool):
     start = time.perf_counter()
 
     def update(done: int, total: int, key: str) -> None:
+        if isinstance(key, Stage):  # the work after the images: its name, its count (or a pulse), its own clock
+            if bar.tasks[0].description != key:
+                bar.reset(task, description=key, completed=done, rate="")
+            bar.update(task, completed=done, total=total or 1)
+            bar.tasks[0].total = total or None  # rich's update keeps the total it is given None for
+            return
         rate = done / max(time.perf_counter() - start, 1e-9)
-        bar.update(task, completed=done, total=total, rate=f"{rate:.2f} img/s")
+        bar.update(task, description=description, completed=done, total=total, rate=f"{rate:.2f} img/s")
 
     return bar, update
 

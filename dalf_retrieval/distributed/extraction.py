@@ -118,7 +118,7 @@ def index_folder_on_ray(
                 _commit_all(engine, root, _extracted(ray, pool, batches), report, progress, len(entries))
     # the vocabulary and vectors once, after the last image, as the plain path's one call does
     # (a run cut short leaves them to the next run, as the plain path does)
-    engine.finish()  # its own progress is the batches above, as it was
+    engine.finish(progress)
     return report
 
 

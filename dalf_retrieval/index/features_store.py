@@ -39,7 +39,7 @@ from ..errors import DamagedIndexError, RetrievalError
 from . import guarded_sqlite
 from .codec import Codec, codec_file_name
 from .directory import FEATURES_DB, UNREADABLE_ERRORS
-from ..results import Progress
+from ..results import Progress, Stage
 from .rows import ImageRow
 from .store import connect_read_only
 
@@ -274,7 +274,7 @@ class FeatureStore:
             rewritten += len(changed)
             done, last = done + len(rows), rows[-1][0]
             if progress:
-                progress(done, total, "compacting the stored features")
+                progress(done, total, Stage("compacting the stored features"))
         with db:
             _give_back_free_pages(db)
         return rewritten

@@ -17,7 +17,7 @@ import numpy as np
 from ..atomic import save_npy
 from ..config import IndexConfig
 from ..errors import VocabularyError
-from ..results import Progress
+from ..results import Progress, Stage
 from . import vectors
 from .directory import UNREADABLE_ERRORS
 from .bovw import encode
@@ -80,6 +80,8 @@ class FirstStage:
         damaged one), re-histogram every image and rebuild the vectors."""
         self._quantiser, self._vectors = None, None
         rows = self.store.images()
+        if progress:
+            progress(0, 0, Stage("training the vocabulary"))
         # two streaming passes over the stored features: all of them may not fit in memory
         stored = (self.features.descriptors(r["sha256"]) for r in rows)
         with_keypoints = sum(1 for r in rows if r["n_keypoints"])
@@ -94,13 +96,13 @@ class FirstStage:
         for done, row in enumerate(rows, 1):
             words[row["id"]] = quantiser.counts(self.features.descriptors(row["sha256"]))
             if progress:
-                progress(done, len(rows), row["path"])
+                progress(done, len(rows), Stage("counting each image's words"))
         previous = self.store.info().get("vocabulary_file")
         self.store.set_words(words, vocabulary_file=name)
         self._quantiser = quantiser
         if previous and previous != name:
             (self.directory / previous).unlink(missing_ok=True)
-        self.rebuild()
+        self.rebuild(progress=progress)
 
     # vectors ---------------------------------------------------------------------------
     def refresh(self) -> None:
@@ -138,22 +140,26 @@ class FirstStage:
         """Drop the cached vectors: the next search loads the checkpoint again."""
         self._vectors = None
 
-    def update(self) -> None:
+    def update(self, progress: Progress | None = None) -> None:
         """Bring the vectors up to date after a change, at a cost proportional to the change;
         rebuild or write a checkpoint when the policy of ``vectors`` says so."""
         if self.quantiser is None:
             return
+        if progress:
+            progress(0, 0, Stage("updating the vectors"))
         self.refresh()
         current = self.vectors()
         images = len(current.index)  # caught up: every image with a histogram (counting them in SQL reads every row)
         if current.stale(images, self.config.search):
-            self.rebuild(previous=current)
+            self.rebuild(previous=current, progress=progress)
         elif current.due_checkpoint(images):
             vectors.save(current, self.directory, self.store)
 
-    def rebuild(self, previous: vectors.Vectors | None = None) -> None:
+    def rebuild(self, previous: vectors.Vectors | None = None, progress: Progress | None = None) -> None:
         """Re-encode every histogram with a fresh idf and write the checkpoint (``previous``:
         vectors whose compressed index's training may be kept)."""
+        if progress:
+            progress(0, 0, Stage("building the vectors"))
         self._vectors = None
         vocabulary = self.store.info().get("vocabulary_file", "")
         built = vectors.build(self.store, self.quantiser.size, self.config.encoding, self.config.search, vocabulary, previous)

@@ -99,3 +99,17 @@ def test_bench_extract_reports_machine_modes_and_profile(weights_path):
 def test_bench_extract_unknown_mode_is_one_line_error():
     result = runner.invoke(app, ["bench-extract", "--modes", "float32,int4"])
     assert result.exit_code == 1 and "unknown mode int4" in result.output
+
+
+def test_the_progress_bar_names_each_stage_after_the_images():
+    from dalf_retrieval.cli.app import progress_bar
+    from dalf_retrieval.results import Stage
+
+    bar, update = progress_bar("indexing", quiet=True)
+    update(8, 8, "flower_0/view0.png")
+    (task,) = bar.tasks
+    assert (task.description, task.completed, task.total) == ("indexing", 8, 8) and "img/s" in task.fields["rate"]
+    update(0, 0, Stage("training the vocabulary"))  # not counted: a pulse, not 0 of 0
+    assert (task.description, task.total, task.fields["rate"]) == ("training the vocabulary", None, "")
+    update(3, 8, Stage("linking the views of each object"))
+    assert (task.description, task.completed, task.total) == ("linking the views of each object", 3, 8)
