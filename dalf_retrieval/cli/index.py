@@ -155,6 +155,7 @@ def run_queries(searched, queries: list[tuple[Path, str | None]], config, mask: 
     from dalf_retrieval.distributed.shards import ShardsDownError
 
     failed, several = 0, len(queries) > 1
+    folders = explain_folders([image for image, _ in queries]) if explain is not None and several else {}
     bar, update = progress_bar("querying", quiet or len(queries) < 2)
     with bar:
         for done, (image, problem) in enumerate(queries, 1):
@@ -169,18 +170,33 @@ def run_queries(searched, queries: list[tuple[Path, str | None]], config, mask: 
                 report_query_error(image, message, as_json)
             else:
                 if explain is not None:
-                    _explain(searched, image, result, explain, several)
+                    _explain(searched, image, result, explain / folders[image] if several else explain)
                 print_result(image, result, as_json, several, first=done == 1)
             update(done, len(queries), str(image))
     return failed
 
 
-def _explain(engine, image: Path, result, explain: Path, several: bool) -> None:
-    """The match pictures of ``result``'s hits, in ``explain`` (a subfolder per query when there are several)."""
+def explain_folders(images: list[Path]) -> dict[Path, str]:
+    """Each query's subfolder of the match pictures: its file's name without the suffix,
+    never hidden (no leading dot), made unique with -2, -3, ... in the queries' order."""
+    names: dict[Path, str] = {}
+    taken: set[str] = set()
+    for image in images:
+        base = image.stem.lstrip(".") or "query"
+        name, n = base, 1
+        while name in taken:
+            n += 1
+            name = f"{base}-{n}"
+        taken.add(name)
+        names[image] = name
+    return names
+
+
+def _explain(engine, image: Path, result, folder: Path) -> None:
+    """The match pictures of ``result``'s hits, in ``folder``."""
     from dalf_model.image_io import load_image
     from dalf_retrieval.explain import explain_hits
 
-    folder = explain / image.with_suffix("").as_posix().strip("/").replace("/", "_") if several else explain
     written = explain_hits(result, load_image(image), image.name, engine.stored, folder)
     console.print(f"{len(written)} match picture{'' if len(written) == 1 else 's'} -> {folder}", highlight=False)
 

@@ -7,6 +7,8 @@ once: the end-to-end test and the tests of what only DALF has (--weights, its si
 from __future__ import annotations
 
 import json
+import os
+import shutil
 
 import cv2
 import numpy as np
@@ -223,6 +225,19 @@ def test_query_explain_writes_match_pictures(indexed, tmp_path):
     pictures = sorted(p.name for p in out.glob("*.png"))
     assert pictures == ["01_flower_1_view0.png", "02_flower_1_view1.png", pictures[2]] and len(pictures) == 3
     assert cv2.imread(str(out / pictures[0])) is not None
+
+
+def test_explain_names_each_querys_folder_visibly_and_uniquely(indexed, tmp_path, monkeypatch):
+    db, index_dir = indexed
+    queries = tmp_path / "queries"
+    queries.mkdir()
+    shutil.copy(db / "flower_0" / "view0.png", queries / ".view0.png")  # a hidden file's folder is not hidden
+    monkeypatch.chdir(queries)  # relative paths up and down: "../db/..." once made a hidden ".._db_..." folder
+    images = [os.path.relpath(db / "flower_1" / "view0.png", queries), os.path.relpath(db / "flower_0" / "view0.png", queries), ".view0.png"]
+    result = runner.invoke(app, ["query", *images, "-k", "2", "--explain", str(tmp_path / "why"), "--index-dir", str(index_dir)])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (tmp_path / "why").iterdir()) == ["view0", "view0-2", "view0-3"]  # in the queries' order
+    assert sorted(p.name for p in (tmp_path / "why" / "view0").iterdir())[0] == "01_flower_1_view0.png"
 
 
 @pytest.fixture
