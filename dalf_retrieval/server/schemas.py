@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from pydantic import BaseModel, Field
+
+PATH_MAX = 4096  # Linux's longest path, in bytes: a longer one names no file
 
 
 class Error(BaseModel):
@@ -84,8 +88,8 @@ class AddOut(BaseModel):
 
 
 class PathsIn(BaseModel):
-    paths: list[str] = Field(min_length=1, max_length=10_000,
-                             description="Files or folders in the collection folder, relative to it or absolute.")
+    paths: list[Annotated[str, Field(min_length=1, max_length=PATH_MAX)]] = Field(
+        min_length=1, max_length=10_000, description="Files or folders in the collection folder, relative to it or absolute.")
 
 
 class RemoveOut(BaseModel):

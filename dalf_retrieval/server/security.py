@@ -63,10 +63,15 @@ def inside(root: Path, requested: str | os.PathLike) -> Path:
     text = os.fspath(requested)
     if "\x00" in text:
         raise ServiceError(400, "a path may not contain NUL characters")
+    shown = text if len(text) <= 120 else f"{text[:120]}..."
     candidate = Path(os.path.abspath(root / text))
-    real_root = root.resolve()
-    if not (candidate.is_relative_to(root) and candidate.resolve().is_relative_to(real_root)):
-        raise ServiceError(403, f"{text}: outside the collection folder")
+    try:
+        real_root, real = root.resolve(), candidate.resolve()
+        candidate.exists()  # a missing file is the caller's 404; a name too long raises here
+    except OSError as err:  # a name or path longer than the file system takes, a link loop
+        raise ServiceError(400, f"{shown}: not a usable path ({err.strerror or err})") from None
+    if not (candidate.is_relative_to(root) and real.is_relative_to(real_root)):
+        raise ServiceError(403, f"{shown}: outside the collection folder")
     return candidate
 
 

@@ -535,6 +535,8 @@ def test_add_server_paths(fresh_index, serve, tmp_path):
     refused(client.post("/api/images/paths", json={"paths": ["notes.txt"]}), 415, "not an image file")
     refused(client.post("/api/images/paths", json={"paths": []}), 422, "paths")
     refused(client.post("/api/images/paths", json={"paths": ["a\x00b"]}), 400, "NUL")
+    refused(client.post("/api/images/paths", json={"paths": ["a" * 300 + ".png"]}), 400, "not a usable path (File name too long)")
+    refused(client.post("/api/images/paths", json={"paths": ["a/" * 2500]}), 422, "paths")  # longer than any path
     assert client.get("/api/info").json()["images"] == 6
 
 
