@@ -25,7 +25,8 @@ from dalf_model.image_io import load_image
 from dalf_model.weights import file_sha256
 
 from .index import vectors
-from .index.directory import DB_FILE, FEATURES_DB, UNREADABLE_ERRORS
+from .errors import IndexLockedError
+from .index.directory import DB_FILE, FEATURES_DB, LOCK_FILE, UNREADABLE_ERRORS, writer_active
 from .index.rows import ImageRow
 from .index.parts import IndexParts
 from .index.store import decode_words
@@ -121,6 +122,9 @@ def check_index(engine: RetrievalEngine, parts: IndexParts, repair: bool = False
     """The findings on ``engine``'s index (whose ``parts`` it repairs), in the order of the
     module docstring; with ``repair`` (``engine`` open for writing) each also says what was
     rebuilt. ``RetrievalEngine.check`` is the way in."""
+    if engine.read_only and writer_active(engine.directory):
+        raise IndexLockedError(f"{engine.directory}: an update is running in another process (it holds {LOCK_FILE}); what it "
+                               "has not finished yet would look cut short, so check when it has finished")
     findings = []
     lost = parts.features.lost()  # deleted: re-extracted below, as features that are missing
     integrity = {DB_FILE: parts.store.integrity(), FEATURES_DB: ["ok"] if lost else parts.features.integrity()}

@@ -212,3 +212,15 @@ def test_a_deleted_features_database_is_refused_then_re_extracted_by_repair(buil
     answered = runner.invoke(app, ["query", str(query), "--index-dir", str(directory), "-k", "1", "--json"])
     hit = json.loads(answered.stdout)["hits"][0]
     assert hit["path"] == query.relative_to(root).as_posix() and hit["verified"] > 20
+
+
+def test_check_while_an_update_runs_says_so_rather_than_calling_it_cut_short(built):
+    root, directory = built
+    writer = RetrievalEngine.open(directory, read_only=False)  # holds the writer lock, as a running index does
+    try:
+        result = runner.invoke(app, ["check", "--index-dir", str(directory)])
+        assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+        assert "an update is running in another process" in result.output and "PROBLEM" not in result.output
+    finally:
+        writer.close()
+    assert runner.invoke(app, ["check", "--index-dir", str(directory)]).exit_code == 0
