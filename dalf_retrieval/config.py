@@ -17,6 +17,7 @@ DEFAULT_MAX_SIDE = 1600  # pixels; DALF takes about 2 s and under 1 GB at 1600 x
 DEFAULT_BORDER_MARGIN = 16  # pixels; DALF's training border, measured best of 0 / 8 / 16 / 32 (docs/how-it-works.md)
 DEFAULT_LINK_CANDIDATES = 20  # first-stage candidates verified per new image (docs/how-it-works.md: linked views)
 ENCODINGS = ("paper", "tfidf", "sqrt-tfidf")  # the histogram encodings (``index.bovw``)
+SHARD_START_SECONDS = 120.0  # a collection's start waits this long for its shards; a later one joins when it answers
 MATCH_LINES = 120  # lines a match picture draws by default, as the page's match view: more are a wall of colour
 
 

@@ -13,10 +13,10 @@ from rich.markup import escape
 
 from dalf_model import DALFError, ImageError, MaskError
 from dalf_retrieval.errors import NoFeaturesError
-from dalf_retrieval.config import DEFAULT_BORDER_MARGIN, MATCH_LINES, QueryConfig
+from dalf_retrieval.config import DEFAULT_BORDER_MARGIN, MATCH_LINES, SHARD_START_SECONDS, QueryConfig
 
 from .app import INDEX_DIR, PRECISION_HELP, WEIGHTS, app, cli_errors, console, progress_bar, query_error_message, report_query_error
-from .shards import RAY_ADDRESS_HELP, SHARDS_HELP
+from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, START_TIMEOUT_HELP
 
 
 @app.command()
@@ -118,6 +118,7 @@ def query(
     shards: Optional[list[Path]] = typer.Option(None, "--shards", metavar="PATH", help=SHARDS_HELP),
     collection: Optional[Path] = typer.Option(None, "--collection", metavar="FILE", help="Search the collection of shards this file lists: one index directory per line (relative to the file), optionally followed by the address of the Ray node that holds it; # starts a comment."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP),
+    start_timeout: float = typer.Option(SHARD_START_SECONDS, "--start-timeout", metavar="SECONDS", min=0.001, help=START_TIMEOUT_HELP),
 ) -> None:
     """The K indexed images most similar to each IMAGE, the model loaded once.
 
@@ -136,7 +137,7 @@ def query(
         from .shards import open_collection, refuse_with_shards, shard_specs
 
         refuse_with_shards(**{"--explain": explain})
-        with open_collection(shard_specs(shards, collection), ray_address, weights) as searched:
+        with open_collection(shard_specs(shards, collection), ray_address, weights, start_timeout) as searched:
             failed = run_queries(searched, queries, config, mask, as_json, quiet)
     else:
         with RetrievalEngine.open(index_dir, weights=weights) as engine:

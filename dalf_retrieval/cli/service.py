@@ -12,7 +12,7 @@ from dalf_retrieval.config import QueryConfig
 from dalf_retrieval.server.settings import ServerSettings
 
 from .app import INDEX_DIR, VERBOSE, app, cli_errors, console
-from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, shard_specs
+from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, START_TIMEOUT_HELP, shard_specs
 
 
 @app.command()
@@ -33,6 +33,7 @@ def serve(
     allowed_host: Optional[list[str]] = typer.Option(None, metavar="NAME", help="A host name the page may be reached by besides localhost, when listening on loopback (repeatable)."),
     shards: Optional[list[Path]] = typer.Option(None, "--shards", metavar="PATH", help=SHARDS_HELP + " Served read-only, the API without the page: health, info and queries, whose answers say which shards answered."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP),
+    start_timeout: float = typer.Option(ServerSettings.shard_start_seconds, "--start-timeout", metavar="SECONDS", min=0.001, help=START_TIMEOUT_HELP),
 ) -> None:
     """Serve the search page and the HTTP API (OpenAPI schema at /openapi.json) on an index, or the query API on a collection of shards (--shards)."""
     from dalf_retrieval.server.run import serve as run_server
@@ -42,6 +43,7 @@ def serve(
         index_dir, collection=collection, host=host, port=port, token=token or None, read_only=read_only, workers=workers,
         weights=weights, max_upload_bytes=int(max_upload_mb * (1 << 20)), max_pixels=max_pixels, thumbnail_dir=thumbnail_dir,
         thumbnail_cache_bytes=thumbnail_cache_mb << 20, allowed_hosts=tuple(allowed_host or ()), shards=specs, ray_address=ray_address,
+        shard_start_seconds=start_timeout,
     )
     served = f"a collection of {len(specs)} shard{'s' if len(specs) > 1 else ''}" if specs else escape(str(index_dir))
 

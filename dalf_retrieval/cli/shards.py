@@ -15,6 +15,7 @@ from .app import console
 
 SHARDS_HELP = ("Search a collection of shards instead of --index-dir: a shard's index directory, or a collection file listing "
                "them (repeatable). The query is extracted here once; each shard is searched by a Ray actor where it lives.")
+START_TIMEOUT_HELP = "With --shards: seconds to wait for the shards to start; a slower one is down until it answers, then joins."
 RAY_ADDRESS_HELP = "With --shards: run the shards' actors on the Ray cluster at ADDRESS (its head's host:port, or auto; default: a new local Ray instance)."
 
 
@@ -27,13 +28,14 @@ def shard_specs(paths: Optional[list[Path]], collection: Optional[Path] = None) 
     return specs + (read_collection_file(collection) if collection is not None else [])
 
 
-def open_collection(specs: list, address: Optional[str], weights: Optional[Path]):
+def open_collection(specs: list, address: Optional[str], weights: Optional[Path], start_timeout: float):
     """The collection of ``specs`` on Ray, saying on stderr what is starting meanwhile."""
     from dalf_retrieval.distributed import Collection
 
     start = time.perf_counter()
     with console.status("starting...") as status:
-        collection = Collection(specs, address, weights, progress=lambda what: status.update(f"{what}..."))
+        collection = Collection(specs, address, weights, start_timeout=start_timeout,
+                                progress=lambda what: status.update(f"{what}..."))
     up = [s for s in collection.describe() if s["error"] is None]
     console.print(f"{len(up)} of {len(specs)} shards up, {sum(s['images'] for s in up):,} images, in "
                   f"{time.perf_counter() - start:.1f} s", highlight=False)

@@ -32,7 +32,7 @@ from ..errors import IncompatibleIndexError, IndexNotFoundError, NoFeaturesError
 from ..index.directory import index_state
 from ..methods import FeatureMethod
 from ..rerank import region as object_region
-from ..config import QueryConfig
+from ..config import SHARD_START_SECONDS, QueryConfig
 from ..removal import query_itself
 from ..results import ShardStatus
 from ..search import QueryResult, query_input
@@ -40,7 +40,6 @@ from .merge import better_of_passes, merged
 from .session import first_line, import_ray, start_ray
 from .shard import FeatureSettings, ShardActor, ShardAnswer, ShardInfo
 
-START_TIMEOUT = 120.0  # seconds for every actor to start and open its index
 QUERY_TIMEOUT = 60.0  # seconds for the shards to answer one pass of a query
 ACTOR_RESTARTS = 3  # an actor that dies (out of memory, its process killed) is restarted and reopens its index
 
@@ -72,6 +71,7 @@ class Shard:
     images: int = 0
     settings: FeatureSettings | None = None
     failure: str | None = None
+    starting: object | None = None  # the start's reply still awaited from a shard too slow to start: it may join later
 
 
 def read_collection_file(path: str | os.PathLike) -> list[ShardSpec]:
@@ -106,11 +106,12 @@ class Collection:
     this process has initialised, else starts a local one; "host:port" (or "auto") joins that
     cluster. ``feature_method``: the shards' method, loaded already (else loaded here, a DALF
     one from the checkpoint ``weights``). ``timeout``: seconds a query's pass waits for the
-    shards (``start_timeout``: for the actors to start); ``progress`` is told what is starting."""
+    shards (``start_timeout``: for the actors to start: a shard slower than that is down until
+    it has answered, then joins); ``progress`` is told what is starting."""
 
     def __init__(
         self, shards: Sequence[ShardSpec | str | os.PathLike], address: str | None = None, weights: str | os.PathLike | None = None,
-        feature_method: FeatureMethod | None = None, timeout: float = QUERY_TIMEOUT, start_timeout: float = START_TIMEOUT,
+        feature_method: FeatureMethod | None = None, timeout: float = QUERY_TIMEOUT, start_timeout: float = SHARD_START_SECONDS,
         progress: Callable[[str], None] | None = None,
     ) -> None:
         self.ray = import_ray("a collection of shards")
@@ -160,11 +161,28 @@ class Collection:
             info = self._reply(ref, ready, timeout, "to start")
             if isinstance(info, str):
                 shard.failure = info
+                shard.starting = ref if ref not in ready else None
             elif info.absent:
                 raise IndexNotFoundError(f"shard {info.failure}", remedy="index")
             else:
                 shard.node, shard.images, shard.failure = info.node, info.images, info.failure
                 shard.settings = info.settings
+
+    def _join_late(self) -> None:
+        """Shards that missed the start's time limit (a loaded machine) and have answered
+        since: up from now on, where their features are the collection's."""
+        waiting = {s.starting: s for s in self.shards if s.starting is not None}
+        ready, _ = self.ray.wait(list(waiting), num_returns=len(waiting), timeout=0) if waiting else ([], [])
+        for ref in ready:
+            shard = waiting[ref]
+            shard.starting = None
+            info = self._reply(ref, ready, 0, "")
+            if isinstance(info, str) or info.absent or info.failure is not None:
+                shard.failure = info if isinstance(info, str) else (info.failure or f"{shard.spec.directory}: no index")
+            elif info.settings.differences(self.settings):
+                shard.failure = f"built with other features than the collection ({', '.join(info.settings.differences(self.settings))})"
+            else:
+                shard.node, shard.images, shard.settings, shard.failure = info.node, info.images, info.settings, None
 
     def _common_settings(self) -> FeatureSettings:
         """The feature settings every shard that opened shares; refused where one differs."""
@@ -213,6 +231,7 @@ class Collection:
         a whole photo's second pass is placed on the confident best hit of all shards (features
         given, extracted already, get none)."""
         config = replace(config or QueryConfig(), **settings).validate()
+        self._join_late()
         top_k = self.settings.top_k if config.keypoints is None else config.keypoints
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
         if config.exclude_self:  # its bytes: the shards' nodes may not see the file
@@ -270,7 +289,8 @@ class Collection:
 
     # describing and closing ----------------------------------------------------------------
     def describe(self) -> list[dict]:
-        """Each shard as it started: directory, node, images, and why it is down (None: up)."""
+        """Each shard now: directory, node, images, and why it is down (None: up)."""
+        self._join_late()
         return [{"directory": s.spec.directory, "node": s.node, "images": s.images, "error": s.failure} for s in self.shards]
 
     def close(self) -> None:

@@ -27,7 +27,8 @@ class CollectionService:
         settings.validate()
         self.settings = settings = settings.with_defaults()
         self.owned = collection is None
-        self.collection = collection or Collection(settings.shards, settings.ray_address, settings.weights, feature_method=method)
+        self.collection = collection or Collection(settings.shards, settings.ray_address, settings.weights, feature_method=method,
+                                                        start_timeout=settings.shard_start_seconds)
         self.settings = settings = settings.with_workers_for(getattr(self.collection.method, "precision", ""))
         self.queue = QueryQueue(settings.max_pending, settings.max_queued_bytes)
         self.executor = ThreadPoolExecutor(settings.workers, thread_name_prefix="dalf-query")

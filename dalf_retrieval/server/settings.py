@@ -9,6 +9,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..config import SHARD_START_SECONDS
 from ..errors import RetrievalError
 
 if TYPE_CHECKING:
@@ -62,6 +63,7 @@ class ServerSettings:
     allowed_hosts: tuple[str, ...] = field(default=())  # Host headers accepted besides the loopback names
     shards: tuple[ShardSpec, ...] = field(default=())  # a collection of shards served read-only instead of ``index_dir``
     ray_address: str | None = None  # the Ray cluster of the shards' actors (None: a new local instance)
+    shard_start_seconds: float = SHARD_START_SECONDS  # how long the start waits for the shards (a later one joins when it answers)
 
     def validate(self) -> None:
         """Raise ``RetrievalError`` for settings that cannot or must not be served."""
@@ -70,6 +72,8 @@ class ServerSettings:
         for name in ("workers", "io_workers", "max_upload_bytes", "max_pixels", "max_pending", "max_queued_bytes", "query_cache"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise RetrievalError(f"{name.replace('_', ' ')} must be at least 1, got {getattr(self, name)}")
+        if not self.shard_start_seconds > 0:
+            raise RetrievalError(f"the shards' start time limit must be above 0 seconds, got {self.shard_start_seconds:g}")
         if self.token is not None and not self.token.strip():
             raise RetrievalError("the write token is blank")
         if self.token is not None and self.token != self.token.strip():

@@ -219,6 +219,24 @@ def test_a_shard_unopenable_or_off_its_node_is_down_from_the_start(local_ray, ex
         assert result.shards[2].error == "no live Ray node at 203.0.113.9"
 
 
+def test_a_shard_too_slow_to_start_is_down_then_joins_once_it_answers(local_ray, exact, dataset, method, monkeypatch):
+    one_dir, a, b = exact
+    real_wait = local_ray.wait
+
+    def slow_second(refs, num_returns=1, timeout=None):  # the start's wait: the second shard has not answered yet
+        ready, rest = real_wait(refs, num_returns=num_returns, timeout=timeout)
+        return (ready[:1], rest + ready[1:]) if timeout == 7.5 else (ready, rest)
+
+    monkeypatch.setattr(local_ray, "wait", slow_second)
+    query = dataset.entries[dataset.queries[0]].path
+    with Collection([a, b], feature_method=method, start_timeout=7.5) as collection:  # started with one shard up
+        assert collection.shards[1].failure == "no answer within 7.5 s to start" and collection.shards[0].failure is None
+        monkeypatch.setattr(local_ray, "wait", real_wait)
+        first = collection.query(query, k=K)  # the second shard has answered since: it joins
+        assert [s.answered for s in first.shards] == [True, True] and collection.describe()[1]["error"] is None
+        assert collection.describe()[1]["images"] > 0 and {h.shard for h in first.hits} == {str(a), str(b)}
+
+
 def test_shards_that_are_not_indexes_or_differ_in_features_are_refused(local_ray, exact, dataset, tmp_path):
     one_dir, a, b = exact
     with pytest.raises(IndexNotFoundError, match=f"shard {tmp_path}: no index here"):
