@@ -230,7 +230,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
     @app.post("/api/images", response_model=schemas.AddOut, responses=ERRORS, dependencies=[Depends(writer)],
               summary="Upload images into the collection folder and index them")
     async def upload(
-        files: list[UploadFile] = File(..., description="Images, and masks named <stem>.mask.png beside their image."),
+        files: list[UploadFile] = File(..., min_length=1, description="Images, and masks named <stem>.mask.png beside their image."),
         folder: str = Form("", max_length=500, description="Sub-folder of the collection (the images' label); '' for its top."),
     ) -> dict:
         uploads = []

@@ -361,7 +361,8 @@ class RetrievalService:
         """Write uploaded images (and ``<stem>.mask.png`` masks) into ``folder`` of the
         collection and index them; a name that exists there already is refused (409) unless
         it holds these very bytes (a try cut short before it was indexed: indexed now), and
-        an upload the engine skips (a duplicate, no keypoints) is deleted again."""
+        an upload the engine skips (a duplicate, unreadable) or that has no keypoints is
+        deleted again."""
         names = [u.name for u in uploads]
         if len(set(names)) != len(names):
             raise ServiceError(400, "two uploaded files have the same name")
@@ -393,6 +394,11 @@ class RetrievalService:
                 raise ServiceError(507 if err.errno == errno.ENOSPC else 500, f"cannot write into the collection ({err.strerror})") from None
             images = [p for p in paths if not is_mask(p)]
             report = engine.add(images, root=root)
+            featureless = [key for key in report.added if engine.image_at(root, key)["n_keypoints"] == 0]
+            if featureless:  # nothing to match it by: an upload nobody could ever find, refused as a skip
+                engine.remove([root / key for key in featureless], keep_out=False)
+                report.added = [key for key in report.added if key not in featureless]
+                report.skipped.update({key: "no keypoints: nothing in it to match" for key in featureless})
             for key in report.skipped:  # not indexed: not left behind either
                 (root / key).unlink(missing_ok=True)
                 (root / key).with_name(Path(key).stem + ".mask.png").unlink(missing_ok=True)

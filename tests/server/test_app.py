@@ -513,6 +513,13 @@ def test_upload_adds_and_finds(fresh_index, serve):
     upload_only = client.post("/api/images", files=[("files", ("basename.png", (new / "china_2" / "view0.png").read_bytes(), "image/png"))])
     assert upload_only.json()["added"][0]["path"] == "basename.png"  # directly under the collection
     assert client.get("/api/info").json()["images"] == 8
+    blank = client.post("/api/images", files=[("files", ("blank.png", png(np.full((600, 800), 128, np.uint8)), "image/png"))]).json()
+    assert blank["added"] == [] and blank["skipped"] == {"blank.png": "no keypoints: nothing in it to match"}
+    assert not (photos / "blank.png").exists() and client.get("/api/info").json()["images"] == 8  # refused, as docs/service.md says
+    refused(client.post("/api/images", data={"folder": "x"}), 422, "files")
+    schema = client.get("/openapi.json").json()["components"]["schemas"]
+    upload = next(v for k, v in schema.items() if k.startswith("Body_upload"))
+    assert upload["properties"]["files"]["minItems"] == 1  # the schema says an upload needs a file
 
 
 def test_add_server_paths(fresh_index, serve, tmp_path):
