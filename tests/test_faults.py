@@ -4,10 +4,12 @@ that is a file, a creation cut short, two first builds at once, read-only storag
 from __future__ import annotations
 
 import errno
+import os
 import shutil
 import sqlite3
 import subprocess
 
+import cv2
 import pytest
 from typer.testing import CliRunner
 
@@ -62,7 +64,7 @@ def test_a_damaged_database_is_refused_and_left_untouched(built, collection):
                     ["query", collection / "flower_0" / "view0.png", "--index-dir", built],
                     ["info", "--index-dir", built]):
         result = cli(*command)
-        assert result.exit_code == 1 and "left untouched" in result.output
+        assert result.exit_code == 1 and result.output.count("left untouched") == 1  # said once
         assert len(result.output.strip().splitlines()) == 1
     assert snapshot(built) == before  # nothing deleted, nothing rewritten
 
@@ -261,3 +263,25 @@ def test_a_damaged_data_page_is_a_clear_refusal_and_a_check_problem(built, colle
     assert checked.exit_code == 1
     assert checked.output.splitlines() == ["database    PROBLEM   index.sqlite: database disk image is malformed"]
     assert (built / "index.sqlite").read_bytes() == before  # readers never rewrite it
+
+
+def test_small_command_line_defects(built, collection, tmp_path):
+    """-k 0 is a usage error; a FIFO is not a regular file (not "no such file"); list keeps
+    a name with a newline on its one line."""
+    query = collection / "flower_0" / "view0.png"
+    assert cli("query", query, "-k", "0", "--index-dir", built).exit_code == 2
+    fifo = tmp_path / "pipe.png"
+    os.mkfifo(fifo)
+    result = cli("query", fifo, "--index-dir", built)
+    assert result.exit_code == 1 and f"{fifo}: not a regular file" in result.output
+    odd = collection / "odd\nname"
+    odd.mkdir()
+    cv2.imwrite(str(odd / "x.png"), cv2.imread(str(collection / "flower_1" / "view1.png"))[::-1])
+    try:
+        engine = RetrievalEngine.open(built, read_only=False)
+        engine.add([odd / "x.png"], root=collection)
+        engine.close()
+        listed = cli("list", "--index-dir", built).output.splitlines()
+        assert any(line.endswith("odd\\nname/x.png  [odd\\nname]") for line in listed) and len(listed) == 9
+    finally:
+        shutil.rmtree(odd)

@@ -156,6 +156,12 @@ def method_bars(quiet: bool):
             bar.stop()
 
 
+def printable(text: str) -> str:
+    """``text`` on one line of a terminal: control characters (a newline in a file name)
+    and undecodable bytes written as escapes."""
+    return "".join(c if c.isprintable() or c == " " else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
 def query_error_message(image: Path, err: Exception) -> str:
     """Why a query failed, prefixed by its file (once)."""
     return str(err) if str(err).startswith(f"{image}: ") else f"{image}: {err}"

@@ -15,7 +15,8 @@ from dalf_model import DALFError, ImageError, MaskError
 from dalf_retrieval.errors import NoFeaturesError
 from dalf_retrieval.config import DEFAULT_BORDER_MARGIN, MATCH_LINES, SHARD_START_SECONDS, QueryConfig
 
-from .app import INDEX_DIR, PRECISION_HELP, WEIGHTS, app, cli_errors, console, progress_bar, query_error_message, report_query_error
+from .app import (INDEX_DIR, PRECISION_HELP, WEIGHTS, app, cli_errors, console, printable, progress_bar, query_error_message,
+                  report_query_error)
 from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, START_TIMEOUT_HELP
 
 
@@ -95,7 +96,8 @@ def query_files(arguments: list[Path]) -> list[tuple[Path, str | None]]:
             found = [(argument / entry.key, None) for entry in scan_images(argument)]
             queries += found or [(argument, "no images in this folder")]
         else:
-            queries.append((argument, None if argument.is_file() else "no such file"))
+            problem = None if argument.is_file() else "not a regular file" if argument.exists() else "no such file"
+            queries.append((argument, problem))
     return queries
 
 
@@ -103,7 +105,7 @@ def query_files(arguments: list[Path]) -> list[tuple[Path, str | None]]:
 @cli_errors
 def query(
     images: list[Path] = typer.Argument(..., metavar="IMAGE", help="Query images, or folders searched recursively for them (*.mask.png files are masks, not queries)."),
-    k: int = typer.Option(QueryConfig.k, "-k", metavar="N", help="How many results per query."),
+    k: int = typer.Option(QueryConfig.k, "-k", metavar="N", min=1, help="How many results per query."),
     mask: Optional[Path] = typer.Option(None, metavar="PATH", help="Object mask of the query image (one query only; otherwise the <stem>.mask.png beside each is used)."),
     index_dir: Path = INDEX_DIR,
     rerank: int = typer.Option(QueryConfig.rerank, metavar="N", help="Re-score this many first-stage candidates by verified local matches (0: the paper's plain BoVW ranking)."),
@@ -353,9 +355,9 @@ def list_images(
     out = sys.stdout  # written to as is, buffered: millions of lines, one flush per buffer
     with RetrievalEngine.open(index_dir) as engine:
         if removed:
-            lines = ((json.dumps(vars(r)) if as_json else f"{r.removed_at}  {r.absolute_path}") for r in engine.removed())
+            lines = ((json.dumps(vars(r)) if as_json else f"{r.removed_at}  {printable(r.absolute_path)}") for r in engine.removed())
         else:
-            lines = (json.dumps(vars(i)) if as_json else f"{i.id:>7}  {i.keypoints:>5}  {i.indexed_at or '-':<25}  {i.path}  [{i.label}]"
+            lines = (json.dumps(vars(i)) if as_json else f"{i.id:>7}  {i.keypoints:>5}  {i.indexed_at or '-':<25}  {printable(i.path)}  [{printable(i.label)}]"
                      for i in engine.images())
         for line in lines:
             out.write(line + "\n")

@@ -48,7 +48,7 @@ def index_state(directory: Path) -> str:
     except sqlite3.Error as err:
         if not guarded_sqlite.is_damage(err):  # full (no room for the shared-memory file), busy, failing
             return f"{DB_FILE} {CANNOT_READ} ({err}; on a full disk SQLite has no room for its shared-memory file)"
-        return f"{DB_FILE} is damaged or not an SQLite database ({err})"
+        return f"{DB_FILE} is damaged or not an SQLite database ({getattr(err, 'reason', err)})"
     return "ready" if found else f"{DB_FILE} is not a dalf-retrieval index (it describes no index)"
 
 

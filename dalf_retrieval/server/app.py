@@ -59,7 +59,8 @@ def _allowed_methods(app: FastAPI, path: str) -> list[str]:
     if not routes:
         return []
     chosen = min((r.path_format for r in routes), key=lambda form: form.count("{"))
-    return sorted({m for r in routes if r.path_format == chosen for m in r.methods} - {"HEAD"})
+    methods = {m for r in routes if r.path_format == chosen for m in r.methods}
+    return sorted(methods | ({"HEAD"} if "GET" in methods else set()))  # HEAD: answered as GET (``HeadAsGet``)
 
 
 def _install_error_handlers(app: FastAPI) -> None:
@@ -108,6 +109,23 @@ def hit_out(hit: Hit) -> dict:
     return {**hit.as_json(), "thumbnail": None if hit.shard is not None else f"/api/images/{hit.id}/thumbnail"}
 
 
+class HeadAsGet:
+    """ASGI middleware: a HEAD request answered as its GET without the body, as HTTP asks
+    (the routes declare GET only; HEAD was 405)."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] != "HEAD":
+            return await self.app(scope, receive, send)
+
+        async def without_body(message):
+            await send({**message, "body": b""} if message["type"] == "http.response.body" else message)
+
+        await self.app({**scope, "method": "GET"}, receive, without_body)
+
+
 def create_app(settings: ServerSettings, service: RetrievalService | CollectionService | None = None) -> FastAPI:
     """The ASGI application for ``settings`` (``service``: one already made, e.g. by a test).
     On a collection of shards: health, info and queries only."""
@@ -126,6 +144,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
     app.state.service = service
     _install_error_handlers(app)
     app.add_middleware(BodyLimit, limit=settings.max_upload_bytes)
+    app.add_middleware(HeadAsGet)
     app.add_middleware(HostGuard, settings=settings)  # added last: runs first
 
     def writer(request: Request) -> None:

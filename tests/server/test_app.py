@@ -322,7 +322,10 @@ def test_the_schema_states_what_the_server_enforces(shared_index, serve):
     assert bodies["Body_query_api_query_post"]["properties"]["mask"]["format"] == "binary"  # a file, never a plain string
     wrong = client.put("/api/info")
     refused(wrong, 405, "Method Not Allowed")
-    assert wrong.headers["allow"] == "GET"
+    assert wrong.headers["allow"] == "GET, HEAD"
+    head = client.head("/api/info")  # answered as GET, without the body
+    assert head.status_code == 200 and head.content == b"" and int(head.headers["content-length"]) > 0
+    assert client.head("/healthz").status_code == 200 and client.head("/").status_code == 200
 
 
 def _png_header(width: int, height: int) -> bytes:
