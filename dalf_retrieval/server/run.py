@@ -13,6 +13,7 @@ import uvicorn
 from ..errors import RetrievalError
 from .app import create_app, service_for
 from .collection import CollectionService
+from .protocol import protocol_for
 from .service import RetrievalService
 from .settings import ServerSettings
 
@@ -21,6 +22,7 @@ def _config(settings: ServerSettings, service: RetrievalService | CollectionServ
     return uvicorn.Config(
         create_app(settings, service), host=settings.host, port=settings.port, log_level=log_level,
         server_header=False, proxy_headers=False, timeout_keep_alive=5, timeout_graceful_shutdown=5,
+        http=protocol_for(settings.request_seconds),
     )
 
 

@@ -57,6 +57,7 @@ class ServerSettings:
     max_pixels: int = 40_000_000  # an uploaded image's width x height, checked from its header
     max_pending: int = 64  # queries queued or running before new ones get 503
     max_queued_bytes: int = 256 << 20  # the uploads of those queries together (each is decoded only when a worker takes it)
+    request_seconds: float = 60.0  # for a request to arrive whole, headers and body; a slower connection is closed
     query_cache: int = 64  # recent queries whose features are kept for the match view
     thumbnail_dir: Path | None = None  # default: the user cache's thumbnails folder
     thumbnail_cache_bytes: int = 512 << 20
@@ -72,6 +73,8 @@ class ServerSettings:
         for name in ("workers", "io_workers", "max_upload_bytes", "max_pixels", "max_pending", "max_queued_bytes", "query_cache"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise RetrievalError(f"{name.replace('_', ' ')} must be at least 1, got {getattr(self, name)}")
+        if not self.request_seconds > 0:
+            raise RetrievalError(f"the request time limit must be above 0 seconds, got {self.request_seconds:g}")
         if not self.shard_start_seconds > 0:
             raise RetrievalError(f"the shards' start time limit must be above 0 seconds, got {self.shard_start_seconds:g}")
         if self.token is not None and not self.token.strip():

@@ -713,3 +713,36 @@ def test_query_workers_default_to_one_on_openvino_and_two_otherwise(shared_index
         chosen.close()
         given.close()
         openvino.close()
+
+
+def test_a_request_that_does_not_arrive_in_time_has_its_connection_closed(shared_index, method):
+    """Slowloris: a client that sends nothing, or its headers a little at a time, is let go
+    after ``request_seconds``; a request that arrives whole is answered."""
+    import socket
+    import time
+
+    from dalf_retrieval.server.run import ServerThread
+
+    settings = ServerSettings(shared_index[1], read_only=True, request_seconds=1.0)
+    with ServerThread(settings, RetrievalService(settings, method)) as server:
+        def connected() -> socket.socket:
+            sock = socket.create_connection(("127.0.0.1", server.port), timeout=10)
+            sock.settimeout(10)
+            return sock
+
+        def closed(sock: socket.socket) -> bool:  # by the server: an end of file, or a reset where data was unread
+            try:
+                return sock.recv(100) == b""
+            except ConnectionResetError:
+                return True
+
+        silent, slow = connected(), connected()
+        slow.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # the blank line that ends the headers never comes
+        started = time.monotonic()
+        assert closed(silent) and closed(slow)
+        assert 0.9 < time.monotonic() - started < 8
+        whole = connected()
+        whole.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        assert whole.recv(100).startswith(b"HTTP/1.1 200")
+        for sock in (silent, slow, whole):
+            sock.close()
