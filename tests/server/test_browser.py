@@ -176,3 +176,41 @@ def test_a_refused_photo_disables_search_until_another_is_chosen(browser, site, 
     browser.find_element(By.ID, "image-input").send_keys(str(photos / "china_0" / "view0.png"))
     wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#results .card"))
     assert browser.find_element(By.ID, "search-button").is_enabled()
+
+
+def test_cards_show_their_count_whatever_the_label_and_keep_their_ratio_whatever_the_photo(browser, tmp_path):
+    import cv2
+
+    make_sample_collection(tmp_path / "photos", objects_per_photo=2, views=2)
+    long_label = tmp_path / "photos" / ("a folder whose name is far too long for any card of the grid " * 2).strip()
+    long_label.mkdir()
+    for view in (0, 1):  # a portrait photo (192 x 256, rotated) under a long label
+        cv2.imwrite(str(long_label / f"view{view}.png"), cv2.rotate(cv2.imread(str(tmp_path / "photos" / "china_1" / f"view{view}.png")),
+                                                                     cv2.ROTATE_90_CLOCKWISE))
+    with RetrievalEngine.create(tmp_path / "index", IndexConfig(method="sift", vocab_size=30, sample=1500)) as engine:
+        engine.index_folder(tmp_path / "photos")
+    settings = ServerSettings(tmp_path / "index", host="127.0.0.1", port=0, thumbnail_dir=tmp_path / "thumbnails")
+    with ServerThread(settings, RetrievalService(settings)) as server:
+        browser.set_window_size(900, 1000)  # four narrow cards a row
+        try:
+            browser.get(server.url + "/")
+            wait = WebDriverWait(browser, 60)
+            wait.until(lambda d: "10 images" in d.find_element(By.ID, "index-badge").text)
+            browser.find_element(By.ID, "image-input").send_keys(str(long_label / "view1.png"))
+            wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#results .card img")) == 10 and all(
+                image.get_property("complete") for image in d.find_elements(By.CSS_SELECTOR, "#results .card img")))
+            boxes = browser.execute_script("""return [...document.querySelectorAll('#results .card')].map(card => {
+                const c = card.getBoundingClientRect(), v = card.querySelector('.verified').getBoundingClientRect(),
+                      t = card.querySelector('.thumb').getBoundingClientRect();
+                return {label: card.querySelector('.label').textContent, inside: v.left >= c.left && v.right <= c.right + 0.5,
+                        ratio: t.width / t.height, height: c.height, top: c.top};
+            })""")
+        finally:
+            browser.set_window_size(1280, 1000)
+    assert any(box["label"].startswith("a folder whose name") for box in boxes)
+    assert all(box["inside"] for box in boxes), boxes  # every count shown whole
+    assert all(abs(box["ratio"] - 4 / 3) < 0.02 for box in boxes), boxes  # the portrait photo did not stretch its box
+    rows = {}
+    for box in boxes:
+        rows.setdefault(round(box["top"]), []).append(box["height"])
+    assert all(max(heights) - min(heights) < 30 for heights in rows.values()), rows  # nor its row
