@@ -15,7 +15,7 @@ from pathlib import Path
 from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -28,7 +28,7 @@ from ..errors import (DamagedIndexError, IncompatibleIndexError, IndexLockedErro
 from ..config import QueryConfig
 from ..results import Hit
 from . import schemas
-from .collection import CollectionService
+from .collection import CollectionService, about_page
 from .errors import ServiceError
 from .limits import BodyLimit, check_declared_type, decode_image, decode_mask, image_header
 from .security import HostGuard, safe_filename, write_refusal
@@ -209,7 +209,13 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
             **({"shards": [asdict(s) for s in result.shards]} if result.shards is not None else {}),
         }
 
-    if settings.shards:  # a collection: no page (it lists and matches one index), no listings, no writes
+    if settings.shards:  # a collection: no search page (it lists and matches one index), no listings, no writes
+        app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+        @app.get("/", include_in_schema=False)
+        async def about() -> HTMLResponse:  # a person opening the address sees what is served, not JSON
+            return HTMLResponse(about_page(await service.summary(), __version__), headers={"Cache-Control": "no-cache"})
+
         return app
 
     @app.get("/", include_in_schema=False)

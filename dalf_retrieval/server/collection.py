@@ -7,6 +7,7 @@ shards answered. The queue is bounded as the single index's service bounds it.""
 from __future__ import annotations
 
 import asyncio
+import html
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 import numpy as np
@@ -66,3 +67,21 @@ class CollectionService:
         self.executor.shutdown(wait=False, cancel_futures=True)
         if self.owned:
             self.collection.close()
+
+
+def about_page(summary: dict, version: str) -> str:
+    """The HTML a browser gets at ``/`` of a collection: its shards, and where the API is."""
+    rows = "".join(
+        f"<tr><td>{html.escape(s['directory'])}</td><td>{s['images']:,}</td>"
+        f"<td>{'up' if s['error'] is None else html.escape('down: ' + s['error'])}</td></tr>" for s in summary["shards"])
+    return (
+        '<!doctype html><html lang="en"><head><meta charset="utf-8"><title>dalf-retrieval: a collection of shards</title>'
+        '<link rel="stylesheet" href="/static/style.css"></head><body><main>'
+        f"<h1>dalf-retrieval {html.escape(version)}: a collection of {len(summary['shards'])} shards, "
+        f"{summary['images']:,} images</h1>"
+        "<p>This server answers searches over the collection through its HTTP API; the search page of a single "
+        'index is not served here. Search with <code>POST /api/query</code> (a photo as multipart <code>image</code>); '
+        'the API is described at <a href="/docs">/docs</a> and <a href="/openapi.json">/openapi.json</a>.</p>'
+        f'<table class="summary"><tr><th>shard</th><th>images</th><th>state</th></tr>{rows}</table>'
+        "</main></body></html>"
+    )

@@ -293,7 +293,7 @@ def test_serve_command_answers_queries_on_a_collection_over_http(local_ray, exac
                 return client.post("/api/query", params={"k": 5}, files={"image": (query.name, query.read_bytes(), "image/png")})
 
             answers.update(whole=ask(), health=client.get("/healthz"), info=client.get("/api/info"),
-                           write=client.post("/api/images/paths", json={"paths": ["x"]}))
+                           write=client.post("/api/images/paths", json={"paths": ["x"]}), page=client.get("/"))
             local_ray.kill(client.app.state.service.collection.shards[0].actor)
             answers["partial"] = ask()
 
@@ -305,6 +305,9 @@ def test_serve_command_answers_queries_on_a_collection_over_http(local_ray, exac
     assert [s["answered"] for s in body["shards"]] == [True, True] and body["query_id"] is None
     assert body["hits"][0]["shard"] in (str(a), str(b)) and body["hits"][0]["confident"] and body["hits"][0]["thumbnail"] is None
     assert answers["health"].json()["index"] == "ready" and answers["write"].status_code in (404, 405)
+    page = answers["page"]  # a person opening the address: what is served, and where the API is; not raw JSON
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert "a collection of 2 shards" in page.text and 'href="/docs"' in page.text and str(a) in page.text
     info = answers["info"].json()
     assert info["server"]["writes"] == "off" and [s["directory"] for s in info["shards"]] == [str(a), str(b)]
     partial = answers["partial"].json()
