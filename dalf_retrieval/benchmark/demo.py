@@ -34,8 +34,11 @@ def run_demo(
     data, index_dir, results_dir = folder / "dataset", folder / "index", folder / "benchmark"
     for old in (data, index_dir):
         shutil.rmtree(old, ignore_errors=True)
-    say(f"1/4 rendering a dataset of {objects} deformable objects x {views} hard views (cluttered scenes) -> {data}")
-    make_dataset(data, DatasetSpec(objects, views, max(2, objects // 2), DEMO_SIZE, 0, preset="hard"), real_folder(real))
+    say(f"1/4 rendering {objects} generated deformable objects x {views} hard views (cluttered scenes) -> {data}")
+    counts = make_dataset(data, DatasetSpec(objects, views, max(2, objects // 2), DEMO_SIZE, 0, preset="hard"), real_folder(real))
+    if counts["real_objects"]:
+        say(f"    and {counts['real_objects']} real ones from the shared videos and photos: {counts['objects']} objects, "
+            f"{counts['distractors']} distractors, {counts['images']} images")
     parsed = load_dataset(data)
     say(f"2/4 indexing the {len(parsed.database)} database images (queries left out) -> {index_dir}")
     with RetrievalEngine.create(index_dir, IndexConfig(), weights=weights) as engine:

@@ -33,7 +33,7 @@ def plot_accuracy_curves(results, path: Path) -> None:
                 ax.plot(ks, r.accuracy_at_k, style, color=colour, marker="o" if style == "-" else None,
                         markersize=3, label=f"{result.name} ({encoding}), AUC {r.auc:.2f}%")
     ax.set_xlabel("K")
-    ax.set_ylabel("Accuracy@K (%)")
+    ax.set_ylabel("Accuracy@K (%): found of min(K, relevant views)")
     ax.set_xticks(ks)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -58,9 +58,18 @@ def _thumbnail(path: Path, colour: tuple[int, int, int] | None) -> np.ndarray:
     return tile
 
 
+def _no_more_views() -> np.ndarray:
+    """The tile of a slot beyond the query's relevant views: light grey, saying so."""
+    tile = np.full((THUMB, THUMB, 3), 232, np.uint8)
+    for line, text in enumerate(("no more", "views")):
+        size = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0]
+        cv2.putText(tile, text, ((THUMB - size[0]) // 2, THUMB // 2 - 4 + 16 * line), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (110, 110, 110), 1, cv2.LINE_AA)
+    return tile
+
+
 def plot_retrievals(dataset, result, encoding: str, path: Path) -> None:
     """A row per query: the query, then its top results framed green (same object) or red;
-    black squares where the object has fewer relevant images than the row has slots."""
+    a grey "no more views" tile where the object has fewer relevant images than the row has slots."""
     queries = dataset.queries
     if len(queries) > MAX_ROWS:
         queries = [queries[i] for i in np.linspace(0, len(queries) - 1, MAX_ROWS).round().astype(int)]
@@ -72,13 +81,13 @@ def plot_retrievals(dataset, result, encoding: str, path: Path) -> None:
         tiles = [_thumbnail(dataset.entries[query].path, None), np.full((THUMB, THUMB // 4, 3), 255, np.uint8)]
         for slot in range(slots):
             if slot >= relevant:
-                tiles.append(np.zeros((THUMB, THUMB, 3), np.uint8))
+                tiles.append(_no_more_views())
             else:
                 key = ranking[slot]
                 same = dataset.labels[key] == dataset.labels[query]
                 tiles.append(_thumbnail(dataset.entries[key].path, GREEN if same else RED))
         rows.append(np.hstack(tiles))
-    title = f"{result.name} ({encoding}): query | top results (green: same object, red: other)"
+    title = f"{result.name} ({encoding}): query | top results (green: same object, red: other; grey: it has no more views)"
     width = max(rows[0].shape[1], cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)[0][0] + 12)  # the title never cut
     rows = [np.pad(row, ((0, 0), (0, width - row.shape[1]), (0, 0)), constant_values=255) for row in rows]
     header = np.full((28, width, 3), 255, np.uint8)

@@ -224,6 +224,11 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
     }
 
 
+ACCURACY_NOTE = ("Acc@K (the paper's Accuracy@K): the share of min(K, the query's relevant views) found in its top K. "
+                 "While K is at most the views an object has, a larger K asks for more of them, so it can fall from "
+                 "K = 1 to K = 3 before it rises.")
+
+
 def results_markdown(dataset: Dataset, results: list[MethodResult], settings: dict) -> str:
     counts = dataset.counts()
     shortlist = f"re-ranking a shortlist of {settings['rerank']}" if settings["rerank"] else "no re-ranking"
@@ -246,7 +251,7 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
                 f"| {r.name} | {encoding} | {v.vocabulary} | {accs} | **{v.auc:.2f}** | {v.map_at_k:.2f} | "
                 f"{ms['median']:.0f} / {ms['p95']:.0f} | {r.seconds_per_image:.3f} | {v.stored_bytes_per_image:,} |"
             )
-    lines += ["", "The rows of one method query with the same extracted features (extracted once; each row's "
+    lines += ["", ACCURACY_NOTE, "", "The rows of one method query with the same extracted features (extracted once; each row's "
               "query times include the extraction as long as it took)."]
     if settings["rerank"]:
         lines += ["", f"Confident hits among each query's top {K_MAX}:", "",
