@@ -35,7 +35,7 @@ from .index.rows import ImageRow
 from .index.store import Store, encode_words, now
 from .linking import Linker
 from .results import AddReport, FolderScan, Progress
-from .scan import ImageEntry, check_patterns, entry_for, matches_pattern, scan_images, shown_name, valid_name
+from .scan import ImageEntry, check_patterns, entry_for, matches_pattern, row_file, scan_images, shown_name, valid_name
 
 logger = logging.getLogger(__name__)
 
@@ -90,6 +90,12 @@ class Faults:
                                   f"theirs: {self.error}")
 
 
+def moved_here(twin: ImageRow, entry: ImageEntry) -> bool:
+    """Whether ``entry`` is the indexed ``twin`` (the same content) moved: the twin's file is
+    gone, and both have a mask or neither (a mask's content is not compared)."""
+    return not os.path.lexists(row_file(twin)) and (twin["mask_path"] is None) == (entry.mask is None)
+
+
 def disk_full(err: BaseException) -> bool:
     """Whether a write failed for want of space (the OS's error, a short write, or SQLite's)."""
     return out_of_room(err) or guarded_sqlite.is_full(err)
@@ -100,6 +106,7 @@ class Outcome(Enum):
 
     BATCHED = "batched"  # read, extracted, waiting in the batch to be committed
     UNCHANGED = "unchanged"  # indexed already with this content
+    MOVED = "moved"  # indexed already elsewhere, a file that is gone: re-keyed here, its features kept
 
 
 @dataclass(frozen=True)
@@ -256,6 +263,8 @@ class Ingest:
                 outcome = self.prepare(entry, str(root), batch, None if given is None else given[entry.key])
                 if outcome is Outcome.UNCHANGED:
                     report.unchanged.append(entry.key)
+                elif outcome is Outcome.MOVED:
+                    report.moved.append(entry.key)
                 elif outcome is Outcome.BATCHED:
                     faults.extracted()
                 elif isinstance(outcome, Skipped):
@@ -311,6 +320,10 @@ class Ingest:
             return Skipped(f"cannot read file ({err.strerror})")
         twin = self.store.image_with_sha(sha)
         if twin is not None and (existing is None or twin["id"] != existing["id"]):
+            if existing is None and moved_here(twin, entry):
+                mask = entry.mask.relative_to(root).as_posix() if entry.mask else None
+                self.store.move_image(twin["id"], root, entry.key, entry.label, mask, checked.stat)
+                return Outcome.MOVED
             return Skipped(f"duplicate of {twin['path']}")
         if batch.key_of(sha) is not None:
             return Skipped(f"duplicate of {batch.key_of(sha)}")

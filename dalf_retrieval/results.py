@@ -26,6 +26,7 @@ class AddReport:
     skipped: dict[str, str]  # key -> reason
     removed: list[str]
     excluded: list[str] = field(default_factory=list)  # left out: removed earlier (``remove``), or matching a pattern
+    moved: list[str] = field(default_factory=list)  # indexed before under another key, a file now gone: re-keyed, not re-extracted
 
     @classmethod
     def empty(cls) -> AddReport:
@@ -35,6 +36,7 @@ class AddReport:
         """Add what another part of the same update did (added, unchanged, skipped)."""
         self.added += other.added
         self.unchanged += other.unchanged
+        self.moved += other.moved
         self.skipped.update(other.skipped)
 
 

@@ -78,3 +78,35 @@ def test_each_stage_after_the_images_reports_its_name(tmp_path):
     engine.index_folder(root, progress=lambda done, total, what: reports.append((done, total, what)))
     assert "updating the vectors" in [what for _, _, what in reports if isinstance(what, Stage)]
     engine.close()
+
+
+def test_a_collection_moved_to_another_folder_keeps_its_features(tmp_path, monkeypatch):
+    """Photos moved (or their folder renamed): indexing the new place re-keys their rows,
+    keeping ids, features and words, and extracts nothing; the old place is not "duplicates"."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from dalf_retrieval.cli import app
+
+    root = tmp_path / "photos"
+    make_sample_collection(root, objects_per_photo=2, views=2)
+    engine = RetrievalEngine.create(tmp_path / "idx", CONFIG, FakeMethod())
+    engine.index_folder(root)
+    before = {r["sha256"]: r["id"] for r in engine.parts().store.images()}
+    engine.close()
+    shutil.move(root, tmp_path / "moved")
+    (tmp_path / "moved" / "flower_0").rename(tmp_path / "moved" / "flower_zero")  # a folder renamed too: its label follows
+    engine = RetrievalEngine.open(tmp_path / "idx", FakeMethod(), read_only=False)
+    extracted, extract = [], FakeMethod.extract
+    monkeypatch.setattr(FakeMethod, "extract", lambda self, *args: extracted.append(args) or extract(self, *args))
+    report = engine.index_folder(tmp_path / "moved")
+    assert len(report.moved) == 8 and not report.added and not report.skipped and extracted == []
+    rows = engine.parts().store.images()
+    assert {r["sha256"]: r["id"] for r in rows} == before and {r["root"] for r in rows} == {str(tmp_path / "moved")}
+    assert {r["label"] for r in rows} == {"flower_zero", "flower_1", "china_0", "china_1"}
+    hits = engine.query(tmp_path / "moved" / "china_1" / "view0.png", k=1)
+    engine.close()
+    summary = CliRunner().invoke(app, ["index", str(tmp_path / "moved"), "--index-dir", str(tmp_path / "idx"), "-q"])
+    assert "0 indexed, 8 unchanged, 0 skipped" in summary.output  # the next run: nothing to do
+    assert hits[0].path == "china_1/view0.png"

@@ -79,8 +79,9 @@ def index(
     for key, reason in report.skipped.items():
         console.print(f"[yellow]skipped[/yellow] {escape(key)}: {escape(reason)}", highlight=False)
     excluded = f", {len(report.excluded)} excluded" if report.excluded else ""
+    moved = f", {len(report.moved)} moved here (their features kept)" if report.moved else ""
     typer.echo(
-        f"{len(report.added)} indexed, {len(report.unchanged)} unchanged, {len(report.skipped)} skipped, "
+        f"{len(report.added)} indexed, {len(report.unchanged)} unchanged{moved}, {len(report.skipped)} skipped, "
         f"{len(report.removed)} gone from disk{excluded} in {seconds:.1f} s -> {index_dir}"
     )
 

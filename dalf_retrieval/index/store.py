@@ -168,6 +168,12 @@ class Store:
         """Record the size and modification time of an indexed file whose content is unchanged."""
         self._db["images"].update(image_id, {"file_size": stat.st_size, "file_mtime_ns": stat.st_mtime_ns})
 
+    def move_image(self, image_id: int, root: str, path: str, label: str, mask_path: str | None, stat: os.stat_result) -> None:
+        """Re-key an indexed image whose file moved with its content unchanged: its id,
+        features, words and links stay; only where it is (and its label) changes."""
+        self._db["images"].update(image_id, {"root": root, "path": path, "label": label, "mask_path": mask_path,
+                                             "file_size": stat.st_size, "file_mtime_ns": stat.st_mtime_ns})
+
     def histogrammed(self) -> int:
         """Images that have a histogram (all of them once a vocabulary exists)."""
         return int(self._db.execute("select count(*) from images where words is not null").fetchone()[0])
