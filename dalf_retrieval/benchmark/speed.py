@@ -130,10 +130,10 @@ def disguised(features: Features, rng: np.random.Generator) -> Features:
 
 def bench_rerank_at_scale(
     images: int = 10_000, repeats: int = 7, progress: Callable[[int, int, str], None] | None = None,
-    weights: str | Path | None = None,
+    weights: str | Path | None = None, size: tuple[int, int] = (640, 480),
 ) -> RerankScaleFigures:
     """A warm query with and without re-ranking over an index of ``images`` images, built
-    by the engine from the DALF features of 16 generated 640x480 views: objects of
+    by the engine from the DALF features of 16 generated views (``size``: width, height): objects of
     ``SCALE_VIEWS`` jittered copies each, the first one per real view, the rest disguised
     (``disguised``) so that a query's shortlist holds its own views and unrelated ones, as
     in a real collection. Each synthetic image gets a small file (the engine hashes files).
@@ -141,7 +141,7 @@ def bench_rerank_at_scale(
     method = DALFMethod(weights=weights)
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
-        views = make_sample_collection(Path(tmp) / "views", 4, 4, (640, 480))
+        views = make_sample_collection(Path(tmp) / "views", 4, 4, size)
         real = [method.extract(load_image(path), None) for path in views]
         root = Path(tmp) / "db"
         engine = RetrievalEngine.create(Path(tmp) / "idx", IndexConfig(search="exact"), method)

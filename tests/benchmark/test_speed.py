@@ -23,7 +23,7 @@ def test_synthetic_views_stay_unit_vectors_and_disguised_ones_differ():
 
 @pytest.mark.slow
 def test_rerank_at_scale_measures_both_modes(weights_path):
-    figures = speed.bench_rerank_at_scale(images=40, repeats=1)
+    figures = speed.bench_rerank_at_scale(images=40, repeats=1, size=(320, 240))  # the command's 640 x 480 views take 4x longer
     assert figures.images == 40 and len(figures.plain_ms) == len(figures.reranked_ms) == 1
     assert figures.reranked_found == speed.SCALE_VIEWS  # the query's own object's views come first
     assert "re-ranking 100 candidates" in speed.format_report(None, figures)
