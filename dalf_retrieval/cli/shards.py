@@ -37,7 +37,7 @@ def open_collection(specs: list, address: Optional[str], weights: Optional[Path]
         collection = Collection(specs, address, weights, start_timeout=start_timeout,
                                 progress=lambda what: status.update(f"{what}..."))
     up = [s for s in collection.describe() if s["error"] is None]
-    console.print(f"{len(up)} of {len(specs)} shards up, {sum(s['images'] for s in up):,} images, in "
+    console.print(f"{len(up)} of {len(specs)} shards started, {sum(s['images'] for s in up):,} images, in "
                   f"{time.perf_counter() - start:.1f} s", highlight=False)
     for number, shard in enumerate(collection.describe(), 1):
         state = f"down: {shard['error']}" if shard["error"] else f"{shard['images']:,} images on {shard['node']}"

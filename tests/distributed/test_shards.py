@@ -269,7 +269,7 @@ def test_query_command_on_a_collection(local_ray, exact, dataset, method, tmp_pa
             expected = one.query(query, k=5).hits
             assert [h["verified"] for h in line["hits"]] == [h.verified for h in expected]
             assert {h["shard"] for h in line["hits"]} <= {str(a), str(b)} and line["hits"][0]["confident"]
-    assert "2 of 2 shards up, 22 images" in result.stderr
+    assert "2 of 2 shards started, 22 images" in result.stderr
     text = runner.invoke(cli, ["query", "--shards", str(a), "--shards", str(b), queries[0], "-k", "3"])
     assert text.exit_code == 0, text.output
     header, *rows = text.stdout.splitlines()
