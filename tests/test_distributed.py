@@ -40,6 +40,7 @@ from dalf_retrieval.distributed import BATCH_SIZE, INSTALL_HINT, index_folder_on
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import RetrievalError
 from dalf_retrieval.index.vocabulary import Quantiser
+from dalf_retrieval.results import Stage
 
 pytestmark = pytest.mark.slow  # Ray: a local instance, worker processes killed
 
@@ -233,7 +234,7 @@ def ray_index(local_ray, collection, shared_cache, tmp_path_factory) -> tuple[Pa
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("DALF_CACHE_DIR", str(shared_cache))
         engine = RetrievalEngine.create(directory, CONFIG)
-        report = index_folder_on_ray(engine, collection, workers=WORKERS, progress=lambda done, total, key: seen.append((done, total)))
+        report = index_folder_on_ray(engine, collection, workers=WORKERS, progress=lambda done, total, key: isinstance(key, Stage) or seen.append((done, total)))
         engine.close()
     return directory, report, seen
 
@@ -256,6 +257,8 @@ def test_a_killed_worker_loses_and_duplicates_nothing(local_ray, sift_collection
     no_extractors_left()
 
     def kill_one_worker(done: int, total: int, key: str) -> None:
+        if isinstance(key, Stage):  # the work after the images
+            return
         if not killed and done >= 2 * BATCH_SIZE:  # the first batches are committed
             pid = extractor_pids()[0]
             os.kill(pid, signal.SIGKILL)

@@ -222,23 +222,22 @@ def test_a_full_disk_mid_update_keeps_what_was_committed(built, collection, tmp_
     writer.close()
 
 
-@pytest.mark.slow  # eight runs of index on a tmpfs remounted each time
-def test_a_disk_filled_at_any_point_of_index_gives_one_line_and_a_sound_index(collection, read_only_storage):
-    """From the first database page to the vectors and the links: wherever the disk fills
-    up, one line says so (no "unexpected", never "damaged"), and once there is room the
-    index opens, answers, and passes check after the next run of index finished it."""
+@pytest.mark.slow  # six runs of index on a tmpfs remounted each time
+def test_a_disk_filled_during_index_gives_one_line_and_a_sound_index(collection, read_only_storage):
+    """A disk too small at whatever point the sizes reach (creating the database, committing
+    the features, ...): one line says so (no "unexpected", never "damaged"), and once there
+    is room the index opens, and passes check after the next run of index finished it. Where
+    each size falls depends on SQLite's and the libraries' versions; the stages after the
+    commit are failed on purpose below."""
     command = ["--method", "sift", "--vocab-size", "10", "--sample", "1000", "-q"]
-    outcomes, committed = set(), set()
-    # the database made (8k: not even its shared-memory file), the features committed
-    # (~570k: the write-ahead log holds them twice), the vocabulary, vectors and links (~630k)
-    for level, size in enumerate(["8k", "200k", "440k", "560k", "580k", "600k", "620k", "1m"]):
+    outcomes = set()
+    for level, size in enumerate(["8k", "64k", "200k", "400k", "600k", "2m"]):
         directory = read_only_storage / f"idx{level}"  # mounted, not yet read-only: small and writable
         subprocess.run(["mount", "-o", f"remount,size={size}", str(read_only_storage)], check=True)
         result = cli("index", collection, "--index-dir", directory, *command)
         outcomes.add(result.exit_code)
         if result.exit_code:
             assert "disk is full" in result.output and len(result.output.strip().splitlines()) == 1, (size, result.output)
-            committed.add("the 8 images indexed before are kept" in result.output)
             for reading in (["info"], ["check"]):  # still full: refusals maybe, never a verdict of damage
                 told = cli(*reading, "--index-dir", directory)
                 assert "damaged" not in told.output and "unexpected" not in told.output, (size, told.output)
@@ -248,7 +247,31 @@ def test_a_disk_filled_at_any_point_of_index_gives_one_line_and_a_sound_index(co
             assert finished.exit_code == 0, (size, finished.output)
             assert cli("check", "--index-dir", directory).exit_code == 0, size
         shutil.rmtree(directory)
-    assert outcomes == {0, 1} and committed == {False, True}  # full before the features were committed, and after
+    assert outcomes == {0, 1}  # the sizes reach from too small to enough
+
+
+@pytest.mark.parametrize("stage", ["vocabulary", "vectors"])
+def test_a_disk_full_after_the_features_were_committed_is_one_line(collection, tmp_path, stage):
+    """numpy reports a short write without an error number ("109056 requested and 47072
+    written") and FAISS quotes the OS's words in a RuntimeError: both are a full disk."""
+    import faiss
+
+    from dalf_retrieval import atomic
+
+    def short_write(*args, **kwargs):
+        raise OSError("109056 requested and 47072 written")
+
+    def no_space(*args, **kwargs):
+        raise RuntimeError("Error in faiss::FileIOWriter::operator(): write error ... No space left on device")
+
+    directory = tmp_path / "idx"
+    command = ["index", collection, "--index-dir", directory, "--method", "sift", "--vocab-size", "10", "--sample", "1000", "-q"]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(*((atomic.np, "save", short_write) if stage == "vocabulary" else (faiss, "write_index", no_space)))
+        result = cli(*command)
+    assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+    assert "disk is full" in result.output and "the 8 images indexed before are kept" in result.output
+    assert cli(*command).exit_code == 0 and cli("check", "--index-dir", directory).exit_code == 0
 
 
 def test_a_damaged_data_page_is_a_clear_refusal_and_a_check_problem(built, collection):

@@ -59,7 +59,7 @@ def test_synthetic_rerank_data_verifies_views_of_the_query_object_only(monkeypat
 def test_compressed_index_recall_and_incremental_updates(tmp_path, monkeypatch):
     rebuilt_by_updates = []
     rebuild = FirstStage.rebuild
-    monkeypatch.setattr(FirstStage, "rebuild", lambda self, previous=None: rebuilt_by_updates.append(previous is not None) or rebuild(self, previous))
+    monkeypatch.setattr(FirstStage, "rebuild", lambda self, previous=None, **kw: rebuilt_by_updates.append(previous is not None) or rebuild(self, previous, **kw))
     figures = scale.bench_scale(1500, workdir=tmp_path, queries=10, search="compressed")
     assert figures.kind == "compressed" and figures.recall_at_100 > 0.6  # a small index probes few lists; docs/scale.md: 10^5, 10^6
     # one rebuild, the removal's (100 of 1,540 is past the share of removed vectors kept apart): the added images were appended

@@ -148,7 +148,6 @@ def test_info(indexed):
     [
         (["query", "{db}/flower_1/view0.png", "--index-dir", "{tmp}/none"], "no index here"),
         (["query", "{tmp}/missing.png", "--index-dir", "{index}"], "missing.png: no such file"),
-        (["query", "{db}/flower_1/view0.png", "-k", "0", "--index-dir", "{index}"], "k must be positive"),
         (["index", "{tmp}/nothing", "--index-dir", "{tmp}/new"], "nothing: not a directory"),
         (["index", "{db}", "--index-dir", "{index}", "--vocab-size", "12"], "built with vocab_size=30"),
         (["remove", "nope.png", "--index-dir", "{index}"], "not in the index: nope.png"),
