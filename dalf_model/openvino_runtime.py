@@ -222,20 +222,17 @@ def _made_part(network: DALF, part: str, precision: str, calibration: _Calibrati
     ``precision`` ("float32", or "int8": quantised on ``calibration``)."""
     if part == "dense":
         width, height = CALIBRATION_SIZE
-        model = _float_dense(network, torch.zeros(1, 1, height, width))
+        name, model, kept_float = "backbone", _float_dense(network, torch.zeros(1, 1, height, width)), _float_backbone_parts
     else:
-        model = _float_hardnet(network, torch.zeros(8, 1, PATCH_SIZE, PATCH_SIZE))
+        name, model, kept_float = "HardNet", _float_hardnet(network, torch.zeros(8, 1, PATCH_SIZE, PATCH_SIZE)), _float_hardnet_parts
     if precision == "float32":
         return model
     import nncf
 
-    name = "backbone" if part == "dense" else "HardNet"
     logger.warning("quantising DALF's %s to int8 for this machine's OpenVINO (once, under a minute)", name)
-    if part == "dense":
-        return _quantised(model, nncf.Dataset(calibration.photos), subset_size=len(calibration.photos),
-                          fast_bias_correction=False, ignored_scope=_float_backbone_parts(model))
-    return _quantised(model, nncf.Dataset(calibration.patches), subset_size=len(calibration.patches),
-                      fast_bias_correction=False, ignored_scope=_float_hardnet_parts(model))
+    samples = calibration.photos if part == "dense" else calibration.patches
+    return _quantised(model, nncf.Dataset(samples), subset_size=len(samples), fast_bias_correction=False,
+                      ignored_scope=kept_float(model))
 
 
 def _float_hardnet_parts(hardnet):

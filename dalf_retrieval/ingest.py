@@ -268,8 +268,9 @@ class Ingest:
                 elif outcome is Outcome.BATCHED:
                     faults.extracted()
                 elif isinstance(outcome, Skipped):
-                    report.skipped[shown_name(entry.key)] = outcome.reason
-                    self.record_skipped({shown_name(entry.key): outcome.reason}, root)
+                    shown = shown_name(entry.key)
+                    report.skipped[shown] = outcome.reason
+                    self.record_skipped({shown: outcome.reason}, root)
                     try:
                         faults.failed(outcome)
                     except ExtractionFault as err:

@@ -21,8 +21,6 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from dalf_model import DALFError
-from dalf_model.atomic import out_of_room
-from dalf_retrieval.index.guarded_sqlite import is_full
 from dalf_retrieval.results import Stage
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Deformable-object retrieval with DALF features.")
@@ -75,7 +73,9 @@ def cli_errors(command):
         except (typer.Exit, typer.Abort, click.ClickException):
             raise
         except Exception as err:  # a full disk, a bug or an unforeseen fault: never a bare traceback
-            if out_of_room(err) or is_full(err):
+            from dalf_retrieval.ingest import disk_full  # here: its imports are not the start-up's
+
+            if disk_full(err):
                 where = f" at {err.filename}" if getattr(err, "filename", None) else ""
                 console.print(f"[red]error:[/red] the disk is full{escape(where)}; what was written before is kept: "
                               "free some space and run it again", highlight=False, soft_wrap=True)
@@ -130,8 +130,8 @@ def progress_bar(description: str, quiet: bool):
         if isinstance(key, Stage):  # the work after the images: its name, its count (or a pulse), its own clock
             if bar.tasks[0].description != key:
                 bar.reset(task, description=key, completed=done, rate="")
-            bar.update(task, completed=done, total=total or 1)
-            bar.tasks[0].total = total or None  # rich's update keeps the total it is given None for
+            bar.update(task, completed=done)
+            bar.tasks[0].total = total or None  # rich's update leaves the total alone when given None
             return
         rate = done / max(time.perf_counter() - start, 1e-9)
         bar.update(task, description=description, completed=done, total=total, rate=f"{rate:.2f} img/s")

@@ -177,10 +177,11 @@ class Collection:
             shard = waiting[ref]
             shard.starting = None
             info = self._reply(ref, ready, 0, "")
-            if isinstance(info, str) or info.absent or info.failure is not None:
+            differ = None if isinstance(info, str) or info.absent or info.failure is not None else info.settings.differences(self.settings)
+            if differ is None:
                 shard.failure = info if isinstance(info, str) else (info.failure or f"{shard.spec.directory}: no index")
-            elif info.settings.differences(self.settings):
-                shard.failure = f"built with other features than the collection ({', '.join(info.settings.differences(self.settings))})"
+            elif differ:
+                shard.failure = f"built with other features than the collection ({', '.join(differ)})"
             else:
                 shard.node, shard.images, shard.settings, shard.failure = info.node, info.images, info.settings, None
 

@@ -205,7 +205,7 @@ class FeatureStore:
         temporary name first, so that no reader ever sees a half-made one."""
         if self._db is None:
             if not self.database.exists():
-                if self._indexed() and not self._recreating:
+                if not self._recreating and self.lost():
                     raise DamagedIndexError(f"{self.database}: missing, and with it the stored features of the indexed images",
                                             remedy="repair")
                 if not create:
