@@ -245,7 +245,8 @@ def test_a_disk_filled_during_index_gives_one_line_and_a_sound_index(collection,
         if (directory / "index.sqlite").exists():
             finished = cli("index", collection, "--index-dir", directory, *command)
             assert finished.exit_code == 0, (size, finished.output)
-            assert cli("check", "--index-dir", directory).exit_code == 0, size
+            checked = cli("check", "--index-dir", directory)
+            assert checked.exit_code == 0, (size, result.output, checked.output)
         shutil.rmtree(directory)
     assert outcomes == {0, 1}  # the sizes reach from too small to enough
 

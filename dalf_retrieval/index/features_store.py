@@ -160,14 +160,21 @@ def _give_back_free_pages(db: sqlite3.Connection) -> None:
 
 
 def _create(path: Path) -> None:
-    """An empty features database at ``path`` (auto_vacuum can only be chosen before the first table)."""
+    """An empty features database at ``path`` (auto_vacuum can only be chosen before the first
+    table). The table is committed through the rollback journal, into the file itself, and
+    only then is the file switched to WAL: a table committed in WAL mode lives in the ``-wal``
+    file until a checkpoint, which a full disk fails silently at close, leaving a file without
+    it under the final name and the WAL orphaned under the temporary one."""
     db = sqlite3.connect(path)
     try:
         db.execute("pragma auto_vacuum = incremental")
-        db.execute("pragma journal_mode = wal")
         db.execute("create table features (id integer primary key, sha256 text not null unique, data blob not null)")
+        db.commit()
+        db.execute("pragma journal_mode = wal")
     finally:
         db.close()
+        for companion in ("-journal", "-wal", "-shm"):  # empty (nothing was written in WAL mode) or of a failed write
+            path.with_name(path.name + companion).unlink(missing_ok=True)
 
 
 class FeatureStore:
@@ -228,10 +235,11 @@ class FeatureStore:
         return self._db
 
     def _open_error(self, err: sqlite3.DatabaseError) -> Exception:
-        """Why the database did not open: no room, damage, or the file system's refusal. On a
-        full disk SQLite cannot size the WAL's shared-memory file and says "disk I/O error"."""
-        if getattr(err, "sqlite_errorname", None) == "SQLITE_IOERR_SHMSIZE":  # Python >= 3.11
-            return OSError(errno.ENOSPC, f"{self.database}: no room for its shared-memory file ({err})")
+        """Why the database did not open: no room (for the database, or for the WAL's
+        shared-memory file, which SQLite calls a "disk I/O error"), damage, or the file
+        system's refusal."""
+        if guarded_sqlite.is_full(err):
+            return OSError(errno.ENOSPC, f"{self.database}: no room on the disk ({err})")
         if isinstance(err, sqlite3.OperationalError) and "no such table" not in str(err):
             return RetrievalError(f"{self.database}: cannot open the features database ({err})")
         return DamagedIndexError(f"{self.database}: damaged or not a features database ({err})")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import shutil
 import signal
+import sqlite3
 import subprocess
 import time
 
@@ -13,6 +14,8 @@ import numpy as np
 import pytest
 
 from dalf_model import Features
+from dalf_model.atomic import out_of_room
+from dalf_retrieval.index import guarded_sqlite
 from dalf_retrieval.index.directory import FEATURES_DB
 from dalf_retrieval.errors import DamagedIndexError
 from dalf_retrieval.index.features_store import HEADER, FeatureStore, decode_features, encode_features
@@ -140,6 +143,39 @@ def test_read_only_media(tmp_path, read_only_storage, with_wal):
         assert_same(reader.load(sha(i), (480, 640)), stored)
     assert reader.integrity() == ["ok"]
     reader.close()
+
+
+def test_a_disk_that_fills_while_the_database_is_made_leaves_no_broken_database(read_only_storage):
+    """With only a few KB free, creating the database and storing the first features either
+    works or fails for want of room; once there is room again, the database opens whole (or is not
+    there) and nothing of the failed attempt is left beside it. The table was once committed in
+    WAL mode, where a full disk failed the checkpoint at close silently: the file renamed into
+    place lacked the table ("malformed"), and its WAL stayed behind under the temporary name."""
+    filler = read_only_storage / "filler"
+    for free_kb in range(0, 160, 4):
+        directory = read_only_storage / f"idx{free_kb}"
+        directory.mkdir()
+        filler.write_bytes(b"")
+        room = shutil.disk_usage(read_only_storage).free - free_kb * 1024
+        with open(filler, "wb") as handle:  # a tmpfs counts whole pages: fill to within free_kb
+            handle.truncate(0)
+            handle.write(b"\0" * max(room, 0))
+        store = FeatureStore(directory)
+        try:
+            store.save(sha(1), features(1, 64))
+        except (OSError, sqlite3.OperationalError) as err:  # as the command line's handler sorts them
+            assert out_of_room(err) or guarded_sqlite.is_full(err), (free_kb, err)
+        finally:
+            store.close()
+        filler.unlink()
+        left = {p.name for p in directory.iterdir()}  # a WAL not checkpointed for want of room is the database's own
+        assert left <= {FEATURES_DB, f"{FEATURES_DB}-wal", f"{FEATURES_DB}-shm"}, (free_kb, left)
+        reopened = FeatureStore(directory)
+        if (directory / FEATURES_DB).exists():
+            assert reopened.integrity() == ["ok"], free_kb
+            reopened.save(sha(2), features(2, 64))
+        reopened.close()
+        shutil.rmtree(directory)
 
 
 def _write_until_killed(directory, start: int, acks: int) -> None:
