@@ -600,28 +600,41 @@ def test_changes_by_another_writer_show_up(fresh_index, serve, method, tmp_path)
 
 
 def test_concurrent_queries_overlap(shared_index, serve, monkeypatch):
+    """The first of two simultaneous queries waits (up to 2 s) inside the engine for the
+    second to come in: with two workers it does, and the two overlap; with one it cannot,
+    and they run one after the other. (On timing alone the test was flaky: a quick query
+    could end before the other's thread had started.)"""
     photos, index_dir = shared_index
-    spans, intervals = {}, []
+    spans, intervals, arrivals = {}, [], []
+    both_in, lock = threading.Event(), threading.Lock()
     original = RetrievalEngine.query
 
     def timed(*args, **kwargs):
         start = time.perf_counter()
+        with lock:
+            arrivals.append(start)
+            if len(arrivals) == 2:
+                both_in.set()
+        both_in.wait(timeout=2.0)
         result = original(*args, **kwargs)
         intervals.append((start, time.perf_counter()))
         return result
 
-    monkeypatch.setattr(RetrievalEngine, "query", timed)
     for workers in (1, 2):
         client = serve(index_dir, workers=workers)
         query(client, photos / "china_0" / "view0.png")  # both threads' engines are opened below, this warms one
-        intervals.clear()
+        monkeypatch.setattr(RetrievalEngine, "query", timed)
         threads = [threading.Thread(target=query, args=(client, photos / f"{name}" / "view1.png")) for name in ("china_0", "flower_1")]
         for thread in threads:
             thread.start()
         for thread in threads:
             thread.join()
+        monkeypatch.setattr(RetrievalEngine, "query", original)
         (a0, a1), (b0, b1) = sorted(intervals)
         spans[workers] = min(a1, b1) - max(a0, b0)
+        intervals.clear()
+        arrivals.clear()
+        both_in.clear()
     assert spans[1] <= 0 < spans[2]  # one worker serialises; two run at once
 
 
