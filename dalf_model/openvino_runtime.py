@@ -343,7 +343,7 @@ def probe_seconds(threads: int, rounds: int = 2) -> dict[str, float]:
     patches = torch.rand(CALIBRATION_KEYPOINTS, 1, PATCH_SIZE, PATCH_SIZE)
     network = fold_batchnorm(DALF())
     dense, hardnet = _float_dense(network, gray), _float_hardnet(network, patches[:8])
-    quantisable = _float_dense(network, gray), _float_hardnet(network, patches[:8])  # copies of their own: quantising changes a model
+    quantisable = dense.clone(), hardnet.clone()  # copies of their own: quantising changes a model (cloned: converting again took 5 s)
     int8_dense = _quantised(quantisable[0], nncf.Dataset([gray.numpy()]), subset_size=1, ignored_scope=_float_backbone_parts(quantisable[0]))
     calibration = nncf.Dataset([patches[:CALIBRATION_PATCH_BATCH].numpy()])
     int8_hardnet = _quantised(quantisable[1], calibration, subset_size=1, ignored_scope=_float_hardnet_parts(quantisable[1]))
