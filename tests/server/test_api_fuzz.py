@@ -63,7 +63,7 @@ def test_schemathesis_finds_no_server_error_and_no_undocumented_status(live_serv
     url, log = live_server
     run = subprocess.run(
         ["schemathesis", "run", f"{url}/openapi.json", "--checks", "all", "--exclude-checks", SKIPPED_CHECKS,
-         "--max-examples", str(EXAMPLES), "--seed", "1", "--workers", "1", "--request-timeout", "60",
+         "--max-examples", str(EXAMPLES), "--seed", "1", "--workers", "2", "--request-timeout", "60",
          "--report-dir", str(tmp_path / "report")],
         capture_output=True, text=True, timeout=900, env={**os.environ, "NO_COLOR": "1"})
     summary = run.stdout[-6000:]
