@@ -15,6 +15,7 @@ from .errors import IncompatibleIndexError, RetrievalError
 DEFAULT_SHORTLIST = 100  # candidates re-scored per query (0: the plain first stage)
 DEFAULT_MAX_SIDE = 1600  # pixels; DALF takes about 2 s and under 1 GB at 1600 x 1200
 DEFAULT_BORDER_MARGIN = 16  # pixels; DALF's training border, measured best of 0 / 8 / 16 / 32 (docs/how-it-works.md)
+TRACE_DEPTH = 1000  # first-stage ranks a traced query records (``QueryConfig.trace``)
 DEFAULT_LINK_CANDIDATES = 20  # first-stage candidates verified per new image (docs/how-it-works.md: linked views)
 ENCODINGS = ("paper", "tfidf", "sqrt-tfidf")  # the histogram encodings (``index.bovw``)
 SHARD_START_SECONDS = 120.0  # a collection's start waits this long for its shards; a later one joins when it answers
@@ -102,6 +103,7 @@ class QueryConfig:
     exclude_self: bool = False  # leave out the indexed copies of the query's own file (same bytes)
     confident_only: bool = False  # only the hits verified beyond what unrelated images reach (needs rerank)
     keypoints: int | None = None  # keypoints extracted from the query (None: the index's top_k)
+    trace: bool = False  # record each stage's ranking in the result (``QueryTrace``: which stage lost an image)
 
     def validate(self) -> QueryConfig:
         """This configuration, refused with the setting to change when it cannot be answered."""

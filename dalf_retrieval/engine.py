@@ -218,7 +218,7 @@ class RetrievalEngine:
         top_k = self.config.top_k if config.keypoints is None else config.keypoints
         if config.exclude_self:
             exclude = set(exclude) | removal.identical_to_query(self._store, image, itself)
-        request = QueryRequest(config.k, config.rerank, config.expand, frozenset(exclude), top_k)
+        request = QueryRequest(config.k, config.rerank, config.expand, frozenset(exclude), top_k, config.trace)
         self._search.check_ready(self.directory, writing=self._lock is not None)
         start = time.perf_counter()
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""

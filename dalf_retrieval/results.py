@@ -107,3 +107,17 @@ class ShardStatus:
     answered: bool
     error: str | None = None
     seconds: float | None = None  # its search time (both passes of a whole photo)
+
+
+@dataclass
+class QueryTrace:
+    """The ranking after each stage of one query's search, recorded when the query asks
+    (``QueryConfig.trace``), so that for an image missing from the hits one can tell which
+    stage lost it (the benchmark's ``losses``). Ids are the index's; ``paths`` names them."""
+
+    depth: int  # first-stage ranks recorded per pass
+    first_stage: list[list[int]] = field(default_factory=list)  # per pass (a whole photo's second pass is the second): ids by cosine
+    stages: list[tuple[str, list[int]]] = field(default_factory=list)  # (stage, ids best first) in order: "first stage",
+    # "verification", "expansion", "links" (those that ran), "second pass" (the merged ranking); the last is the answer's
+    verified: dict[int, int] = field(default_factory=dict)  # the verified matches of every re-ranked image (its better pass)
+    paths: dict[int, str] = field(default_factory=dict)  # the path of every id above

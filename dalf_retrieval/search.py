@@ -29,7 +29,8 @@ from .rerank import expansion
 from .rerank import links as view_links
 from .rerank import region as object_region
 from .rerank import rerank as shortlist_rerank
-from .results import Hit, ShardStatus
+from .config import TRACE_DEPTH
+from .results import Hit, QueryTrace, ShardStatus
 from .scan import mask_for, row_file
 from .threads import map_candidates
 
@@ -46,6 +47,7 @@ class QueryRequest:
     expand: bool
     exclude: frozenset[int]
     top_k: int  # keypoints the query's extractions keep (the second pass's too)
+    trace: bool = False  # record each stage's ranking (``QueryTrace``)
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,7 @@ class QueryResult(Sequence[Hit]):
     extract_seconds: float = 0.0
     search_seconds: float = 0.0
     shards: list[ShardStatus] | None = None  # a collection's: each shard's status
+    trace: QueryTrace | None = None  # each stage's ranking, when the query asked for it
 
     def __getitem__(self, index):  # type: ignore[override]
         return self.hits[index]
@@ -140,34 +143,68 @@ class Search:
     def run(self, features: Features, request: QueryRequest, name: str = "", refine_from: np.ndarray | None = None) -> QueryResult:
         """First stage, re-ranking (and expansion, links), the second pass of a whole photo
         given as ``refine_from`` (its pixels); ``name`` prefixes the no-features error."""
-        ranking = self.ranked(features, request, name)
+        trace = QueryTrace(TRACE_DEPTH) if request.trace else None
+        ranking = self.ranked(features, request, name, trace)
         if refine_from is not None and request.rerank:
-            ranking = self.refined(refine_from, features, ranking, request)
-        return QueryResult(self.hits(ranking, request.k), features, ranking.evidence, ranking.query_side)
+            ranking = self.refined(refine_from, features, ranking, request, trace)
+        if trace is not None:
+            trace.verified = {i: seen.verified for i, seen in ranking.evidence.items()}
+            trace.paths.update({i: row["path"] for i, row in ranking.rows.items()})
+        return QueryResult(self.hits(ranking, request.k), features, ranking.evidence, ranking.query_side, trace=trace)
 
-    def ranked(self, features: Features, request: QueryRequest, name: str = "") -> Ranking:
-        """One pass: the first stage's candidates, the first ``rerank`` re-scored."""
+    def ranked(self, features: Features, request: QueryRequest, name: str = "", trace: QueryTrace | None = None,
+               first_pass: bool = True) -> Ranking:
+        """One pass: the first stage's candidates, the first ``rerank`` re-scored; ``trace``
+        gains the pass's first-stage ranks and, for the ``first_pass``, each stage's ranking."""
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.method.upper()} keypoints found (inside the mask); cannot query")
         vector = self.first_stage.encode_query(features.descriptors)
         rows: dict[int, ImageRow] = {}
         found = self.first_stage.search(vector, max(request.k, request.rerank), rows, request.exclude)
+        stage = self._recorder(trace, vector, found, request.exclude, first_pass)
         evidence: dict[int, Evidence] = {}
         if request.rerank:
             def load(image_id: int) -> Features:
                 return self.load(rows[image_id])
 
+            rest = found[request.rerank :]
             head = shortlist_rerank(features, found[: request.rerank], load)
             evidence = {s.id: s.evidence for s in head}
+            stage("verification", head, rest)
             anchors = expansion.trusted(head) if request.expand else []
             if anchors:
                 head = self._expanded(features, vector, anchors, head, evidence, rows, request, load)
+                stage("expansion", head, rest)
             if self.links:
                 head = self._linked(features, vector, head, evidence, rows, load, request.exclude)
-            found = [(s.id, s.score) for s in head] + [f for f in found[request.rerank :] if f[0] not in evidence]
+                stage("links", head, rest)
+            found = [(s.id, s.score) for s in head] + [f for f in rest if f[0] not in evidence]
         return Ranking(found, evidence, dict.fromkeys(evidence, features), rows)
 
-    def refined(self, pixels: np.ndarray, features: Features, first: Ranking, request: QueryRequest) -> Ranking:
+    def _recorder(self, trace: QueryTrace | None, vector: np.ndarray, found: list[tuple[int, float]],
+                  exclude: frozenset[int], first_pass: bool) -> Callable[[str, list[Scored], list[tuple[int, float]]], None]:
+        """Record a pass's first-stage ranks in ``trace`` (to its depth), and give the function
+        that records the ranking after each later stage of the ``first_pass`` (a no-op without
+        a trace, or in the second pass, whose merge is recorded as one stage)."""
+        if trace is None:
+            return lambda name, head, rest: None
+        deep, rows = found, {}
+        if len(found) < trace.depth:
+            deep = self.first_stage.search(vector, trace.depth, rows, exclude)
+            trace.paths.update({i: row["path"] for i, row in rows.items()})
+        trace.first_stage.append([i for i, _ in deep])
+        if not first_pass:
+            return lambda name, head, rest: None
+        trace.stages.append(("first stage", [i for i, _ in found]))
+
+        def stage(name: str, head: list[Scored], rest: list[tuple[int, float]]) -> None:
+            shortlisted = {s.id for s in head}
+            trace.stages.append((name, [s.id for s in head] + [i for i, _ in rest if i not in shortlisted]))
+
+        return stage
+
+    def refined(self, pixels: np.ndarray, features: Features, first: Ranking, request: QueryRequest,
+                trace: QueryTrace | None = None) -> Ranking:
         """The second pass of a whole-photo query (``rerank.region``), merged with the first:
         each image keeps its better score and the evidence with more verified matches. It
         extracts the region of the confident best hit's matches, or with no confident best
@@ -180,7 +217,7 @@ class Search:
         )
         if inside is None:
             return first
-        second = self.ranked(inside, request)
+        second = self.ranked(inside, request, trace=trace, first_pass=False)
         scores = dict(first.found)
         for image_id, score in second.found:
             scores[image_id] = max(score, scores.get(image_id, score))
@@ -189,6 +226,8 @@ class Search:
             if image_id not in evidence or seen.verified > evidence[image_id].verified:
                 evidence[image_id], sides[image_id] = seen, second.query_side[image_id]
         found = sorted(scores.items(), key=lambda f: -f[1])
+        if trace is not None:
+            trace.stages.append(("second pass", [i for i, _ in found]))
         return Ranking(found, evidence, sides, {**first.rows, **second.rows})
 
     @staticmethod

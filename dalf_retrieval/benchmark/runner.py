@@ -27,11 +27,13 @@ from dalf_model.precisions import resolve_precision
 from dalf_model.weights import cache_dir
 
 from ..atomic import save_npz, write_atomically
+from ..config import TRACE_DEPTH
 from ..engine import IndexConfig, RetrievalEngine
 from ..errors import NoFeaturesError, RetrievalError
 from ..index.vocabulary import SAMPLES_PER_WORD
 from ..methods import DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
 from ..rerank import DEFAULT_SHORTLIST
+from . import losses as stage_losses
 from . import properties
 from .config import BenchmarkConfig
 from .dataset import Dataset
@@ -55,6 +57,7 @@ class EncodingResult:
     vocabulary: int = 0  # visual words the engine trained
     confident: dict[str, int] = field(default_factory=dict)  # counts of confident hits (``confidence_counts``)
     stored_bytes_per_image: int = 0  # what the index stores per image for re-ranking (``features.sqlite``'s blobs)
+    losses: list[stage_losses.Loss] = field(default_factory=list)  # each relevant view missing from a top K_MAX, and where it was lost
 
 
 @dataclass
@@ -152,20 +155,26 @@ def evaluate(
                     f"{dataset.root}: too few descriptors for a vocabulary of {config.vocab_size} words"
                     f" ({SAMPLES_PER_WORD} per word; the database images have {available})"
                 )
-            rankings, query_ms, confident = {}, [], {}
+            rankings, query_ms, confident, lost = {}, [], {}, []
             for query in dataset.queries:
                 entry = dataset.entries[query]
                 pixels = load_image(entry.path)  # decoding is not timed: the file may come from anywhere
                 mask = entry.mask if query_masks else None
                 start, replayed = time.perf_counter(), replayed_seconds(method)
                 try:
-                    hits = engine.query(pixels, mask=mask, k=K_MAX, rerank=rerank, expand=expand, refine=refine, keypoints=query_keypoints)
+                    hits = engine.query(pixels, mask=mask, k=K_MAX, rerank=rerank, expand=expand, refine=refine,
+                                        keypoints=query_keypoints, trace=True)
                 except NoFeaturesError:
-                    hits = []  # no features: no ranking
+                    hits = None  # no features: no ranking
                 # an extraction shared with an earlier row counts as long as it took there
                 query_ms.append(1000 * (time.perf_counter() - start + replayed_seconds(method) - replayed))
-                rankings[query] = [hit.path for hit in hits]
-                confident[query] = [bool(hit.confident) for hit in hits]
+                rankings[query] = [hit.path for hit in hits or []]
+                confident[query] = [bool(hit.confident) for hit in hits or []]
+                views = set(dataset.relevant(query))
+                if hits is None:
+                    lost += [stage_losses.Loss(query, view, "first stage", None, None, None) for view in sorted(views)]
+                else:
+                    lost += stage_losses.losses(query, hits.trace, views, K_MAX)
         finally:
             engine.close()
     hits = [[dataset.labels[k] == dataset.labels[q] for k in rankings[q]] + [False] * (K_MAX - len(rankings[q])) for q in dataset.queries]
@@ -175,7 +184,7 @@ def evaluate(
     return EncodingResult(
         [round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings,
         round(mean_average_precision(hits, relevant), 4), query_ms, words, confidence_counts(dataset, rankings, confident),
-        stored_per_image,
+        stored_per_image, lost,
     )
 
 
@@ -214,7 +223,8 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
             r.name: {
                 **{e: {"auc": v.auc, "map": v.map_at_k, "accuracy_at_k": v.accuracy_at_k,
                        "query_ms": latency(v), "vocabulary": v.vocabulary, "confident": v.confident,
-                       "stored_bytes_per_image": v.stored_bytes_per_image}
+                       "stored_bytes_per_image": v.stored_bytes_per_image,
+                       "missed_by_stage": stage_losses.summary(v.losses, _relevant_views(dataset))}
                    for e, v in r.encodings.items()},
                 "seconds_per_image": round(r.seconds_per_image, 4),
                 "features_from_cache": r.cached,
@@ -222,6 +232,11 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
             for r in results
         },
     }
+
+
+def _relevant_views(dataset: Dataset) -> int:
+    """(query, relevant view) pairs in all: the views each query should find."""
+    return sum(len(dataset.relevant(q)) for q in dataset.queries)
 
 
 ACCURACY_NOTE = ("Acc@K (the paper's Accuracy@K): the share of min(K, the query's relevant views) found in its top K. "
@@ -285,6 +300,9 @@ def write_outputs(out: Path, dataset: Dataset, results: list[MethodResult], sett
     payload = json.dumps(summary, indent=2)
     write_atomically(paths["results.json"], lambda tmp: tmp.write_text(payload))
     table = results_markdown(dataset, results, settings)
+    table += "\n" + stage_losses.markdown(
+        {r.name: stage_losses.summary(r.encodings[shown_encoding].losses, _relevant_views(dataset)) for r in results},
+        shown_encoding, K_MAX, TRACE_DEPTH)
     if by_property:
         table += "\n" + properties.markdown(by_property, shown_encoding)
     write_atomically(paths["results.md"], lambda tmp: tmp.write_text(table))

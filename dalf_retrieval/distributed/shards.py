@@ -232,6 +232,8 @@ class Collection:
         a whole photo's second pass is placed on the confident best hit of all shards (features
         given, extracted already, get none)."""
         config = replace(config or QueryConfig(), **settings).validate()
+        if config.trace:
+            raise RetrievalError("a collection's answer has no trace: trace the query on each shard's index")
         self._join_late()
         top_k = self.settings.top_k if config.keypoints is None else config.keypoints
         name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""

@@ -31,7 +31,7 @@ from dalf_model.image_io import load_image
 from dalf_retrieval.cli import app as cli
 from dalf_retrieval.distributed import Collection, ShardsDownError, ShardSpec
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
-from dalf_retrieval.errors import IndexNotFoundError
+from dalf_retrieval.errors import IndexNotFoundError, RetrievalError
 from dalf_retrieval.methods import DALFMethod, bounded_features
 from dalf_retrieval.server import create_app
 
@@ -188,6 +188,8 @@ def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(local
     with Collection([a, b], feature_method=method) as collection:
         assert collection.query(dataset.entries[own].path, k=3).hits[0].path == own
         assert own not in [h.path for h in collection.query(dataset.entries[own].path, k=K, exclude_self=True).hits]
+        with pytest.raises(RetrievalError, match="a collection's answer has no trace"):
+            collection.query(query, trace=True)
         whole = collection.query(query, k=K)
         local_ray.kill(collection.shards[1].actor)
         partial = collection.query(query, k=K)
