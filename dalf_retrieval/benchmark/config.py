@@ -34,6 +34,7 @@ class BenchmarkConfig:
     links: int = DEFAULT_LINK_CANDIDATES  # candidates verified per database image to link it to its views
     encodings: tuple[str, ...] = ENCODINGS  # the rows reported per method
     stored_features: tuple[str, ...] = (IndexConfig.stored_features,)  # how the index stores re-ranking data: a row set per method each
+    distractors: tuple[int, ...] = (0,)  # generated distractors added to the database (``distractors``): a row set per count
 
     def checked(self) -> BenchmarkConfig:
         """This configuration, refused when it cannot run."""
@@ -48,6 +49,8 @@ class BenchmarkConfig:
             except ValueError as err:
                 raise RetrievalError(str(err)) from None
         check_precision(self.precision)
+        if not self.distractors or any(n < 0 for n in self.distractors) or len(set(self.distractors)) < len(self.distractors):
+            raise RetrievalError(f"distractor counts must be distinct and >= 0, got {', '.join(map(str, self.distractors)) or 'none'}")
         if self.expand and not self.rerank:
             raise RetrievalError("query expansion uses verified results: it needs re-ranking (rerank > 0)")
         return self

@@ -59,6 +59,13 @@ def _stage(trace: QueryTrace, image_id: int | None, k: int) -> str:
     return "verification" if image_id in trace.verified else "first stage"
 
 
+def shortlisted(trace: QueryTrace, relevant: set[str], shortlist: int) -> int:
+    """How many of ``relevant`` the first pass's first stage ranked within ``shortlist``
+    (the candidates re-ranked): the first stage's recall, before anything can recover a view."""
+    first = trace.first_stage[0][:shortlist] if trace.first_stage else []
+    return sum(trace.paths.get(i) in relevant for i in first)
+
+
 def summary(found: list[Loss], views: int) -> dict:
     """Counts per stage of ``found`` over ``views`` relevant views, with what describes each
     kind: the first-stage losses' median rank (and how many lay beyond the trace's depth),

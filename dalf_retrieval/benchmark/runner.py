@@ -32,11 +32,13 @@ from ..engine import IndexConfig, RetrievalEngine
 from ..errors import NoFeaturesError, RetrievalError
 from ..index.vocabulary import SAMPLES_PER_WORD
 from ..methods import DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
+from ..scan import ImageEntry, is_mask
 from ..rerank import DEFAULT_SHORTLIST
 from . import losses as stage_losses
 from . import properties
 from .config import BenchmarkConfig
 from .dataset import Dataset
+from .distractors import PREFIX, dataset_kind, distractor_folder, make_distractors, with_distractors
 from .metrics import K_MAX, accuracy_at_k, auc, mean_average_precision
 from .properties import missed_by_property
 from .remembered import trainings
@@ -58,6 +60,7 @@ class EncodingResult:
     confident: dict[str, int] = field(default_factory=dict)  # counts of confident hits (``confidence_counts``)
     stored_bytes_per_image: int = 0  # what the index stores per image for re-ranking (``features.sqlite``'s blobs)
     losses: list[stage_losses.Loss] = field(default_factory=list)  # each relevant view missing from a top K_MAX, and where it was lost
+    shortlisted: int = 0  # relevant views the first pass's first stage ranked within the shortlist re-ranked
 
 
 @dataclass
@@ -66,6 +69,7 @@ class MethodResult:
     seconds_per_image: float
     cached: bool
     encodings: dict[str, EncodingResult]
+    distractors: int = 0  # generated distractors added to the database
 
 
 def dataset_fingerprint(dataset: Dataset) -> str:
@@ -135,18 +139,24 @@ def evaluate(
     dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig,
     rerank: int = DEFAULT_SHORTLIST, exact_vocabulary: bool = False, expand: bool = False,
     query_masks: bool = True, refine: bool = True, query_keypoints: int | None = None,
+    extra: tuple[Path, list[ImageEntry]] | None = None,
 ) -> EncodingResult:
     """Index the database images' features in a real engine index built with ``config``,
     query it with every query image through the engine's query path, as ``query`` does
     (extraction inside the mask unless ``query_masks`` is off, re-ranking the first
     ``rerank`` candidates, the second pass of whole-photo queries with ``refine``, the engine's
     ``query_keypoints`` unless given), and score
-    it. With ``exact_vocabulary`` a database too small for ``config.vocab_size`` words is an
+    it. ``extra``: distractors in the database, indexed under their own folder (their keys
+    are in ``dataset.database`` too). With ``exact_vocabulary`` a database too small for ``config.vocab_size`` words is an
     error; otherwise the vocabulary is as large as the engine makes it for this database."""
     with tempfile.TemporaryDirectory(prefix="dalf-benchmark-") as workdir:
         engine = RetrievalEngine.create(Path(workdir) / "index", config, method)
         try:
-            engine.add_features([dataset.entries[k] for k in dataset.database], features, dataset.root)
+            extra_keys = set() if extra is None else {e.key for e in extra[1]}
+            engine.add_features([dataset.entries[k] for k in dataset.database if k not in extra_keys], features, dataset.root,
+                                finish=extra is None)
+            if extra is not None:
+                engine.add_features(extra[1], features, extra[0])
             words = engine.quantiser.size if engine.quantiser else 0
             stored_per_image = engine.summary()["stored_bytes_per_image"]
             if exact_vocabulary and words != config.vocab_size:  # the engine sizes it by the descriptors it has
@@ -155,7 +165,7 @@ def evaluate(
                     f"{dataset.root}: too few descriptors for a vocabulary of {config.vocab_size} words"
                     f" ({SAMPLES_PER_WORD} per word; the database images have {available})"
                 )
-            rankings, query_ms, confident, lost = {}, [], {}, []
+            rankings, query_ms, confident, lost, shortlisted = {}, [], {}, [], 0
             for query in dataset.queries:
                 entry = dataset.entries[query]
                 pixels = load_image(entry.path)  # decoding is not timed: the file may come from anywhere
@@ -175,6 +185,7 @@ def evaluate(
                     lost += [stage_losses.Loss(query, view, "first stage", None, None, None) for view in sorted(views)]
                 else:
                     lost += stage_losses.losses(query, hits.trace, views, K_MAX)
+                    shortlisted += stage_losses.shortlisted(hits.trace, views, rerank or K_MAX)
         finally:
             engine.close()
     hits = [[dataset.labels[k] == dataset.labels[q] for k in rankings[q]] + [False] * (K_MAX - len(rankings[q])) for q in dataset.queries]
@@ -184,7 +195,7 @@ def evaluate(
     return EncodingResult(
         [round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings,
         round(mean_average_precision(hits, relevant), 4), query_ms, words, confidence_counts(dataset, rankings, confident),
-        stored_per_image, lost,
+        stored_per_image, lost, shortlisted,
     )
 
 
@@ -224,10 +235,12 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
                 **{e: {"auc": v.auc, "map": v.map_at_k, "accuracy_at_k": v.accuracy_at_k,
                        "query_ms": latency(v), "vocabulary": v.vocabulary, "confident": v.confident,
                        "stored_bytes_per_image": v.stored_bytes_per_image,
-                       "missed_by_stage": stage_losses.summary(v.losses, _relevant_views(dataset))}
+                       "missed_by_stage": stage_losses.summary(v.losses, _relevant_views(dataset)),
+                       "first_stage_recall": round(100 * v.shortlisted / max(_relevant_views(dataset), 1), 2)}
                    for e, v in r.encodings.items()},
                 "seconds_per_image": round(r.seconds_per_image, 4),
                 "features_from_cache": r.cached,
+                "distractors": r.distractors,
             }
             for r in results
         },
@@ -266,6 +279,15 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
                 f"| {r.name} | {encoding} | {v.vocabulary} | {accs} | **{v.auc:.2f}** | {v.map_at_k:.2f} | "
                 f"{ms['median']:.0f} / {ms['p95']:.0f} | {r.seconds_per_image:.3f} | {v.stored_bytes_per_image:,} |"
             )
+    if any(r.distractors for r in results):
+        lines += ["", f"Among distractors (generated images of the dataset's kind showing no query object; first-stage "
+                  f"recall: the relevant views ranked within the first {settings['rerank'] or K_MAX} by the first stage):", "",
+                  "| method | encoding | distractors | database images | AUC | first-stage recall |", "|---|---|---:|---:|---:|---:|"]
+        relevant = max(_relevant_views(dataset), 1)
+        for r in results:
+            for encoding, v in r.encodings.items():
+                lines.append(f"| {r.name} | {encoding} | {r.distractors:,} | {counts['database'] + r.distractors:,} | "
+                             f"**{v.auc:.2f}** | {100 * v.shortlisted / relevant:.2f} |")
     lines += ["", ACCURACY_NOTE, "", "The rows of one method query with the same extracted features (extracted once; each row's "
               "query times include the extraction as long as it took)."]
     if settings["rerank"]:
@@ -285,8 +307,10 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(out: Path, dataset: Dataset, results: list[MethodResult], settings: dict) -> dict[str, Path]:
-    """results.json, results.md, accuracy_at_k.png and retrievals.png in ``out``."""
+def write_outputs(out: Path, dataset: Dataset, results: list[MethodResult], settings: dict,
+                  with_extra: Dataset | None = None) -> dict[str, Path]:
+    """results.json, results.md, accuracy_at_k.png and retrievals.png in ``out``;
+    ``with_extra``: the dataset with the distractors the rankings may show."""
     from .plots import plot_accuracy_curves, plot_retrievals
 
     out.mkdir(parents=True, exist_ok=True)
@@ -308,8 +332,21 @@ def write_outputs(out: Path, dataset: Dataset, results: list[MethodResult], sett
     write_atomically(paths["results.md"], lambda tmp: tmp.write_text(table))
     plot_accuracy_curves(results, paths["accuracy_at_k.png"])
     shown = next((r for r in results if r.name == "dalf"), results[0])
-    plot_retrievals(dataset, shown, shown_encoding, paths["retrievals.png"])
+    plot_retrievals(with_extra or dataset, shown, shown_encoding, paths["retrievals.png"])
     return paths
+
+
+def distractor_set(dataset: Dataset, count: int, seed: int, progress_for=None) -> tuple[Dataset | None, list[Path]]:
+    """The first ``count`` distractors of the dataset's kind (drawn once into the user cache),
+    and every distractor drawn so far as a dataset of its own, which their features are
+    cached under (so that a smaller count later reads them)."""
+    if not count:
+        return None, []
+    kind, size = dataset_kind(dataset)
+    folder = distractor_folder(kind, size, seed)
+    paths = make_distractors(folder, count, kind, size, seed, progress_for("distractors") if progress_for else None)
+    entries = with_distractors(dataset, sorted(p for p in folder.glob(f"{PREFIX}_*.png") if not is_mask(p)))[1]
+    return Dataset(folder, {e.key: e for e in entries}, [], [e.key for e in entries], {e.key: e.key for e in entries}), paths
 
 
 def run_benchmark(
@@ -336,6 +373,7 @@ def run_benchmark(
         raise RetrievalError("no methods given")
     methods = [make_method(name, config.top_k, resolve_precision(config.precision), weights) for name in method_names]  # fail early on a bad name
     links = config.links if config.rerank else 0  # only re-ranking follows links
+    extra_set, extra_paths = distractor_set(dataset, max(config.distractors), config.seed, progress_for)
     results = []
     with trainings():  # one vocabulary (and codec) per method's features, whatever the rows built from them
         for method in methods:
@@ -347,26 +385,38 @@ def run_benchmark(
             )
             several = len(config.stored_features) > 1
             querying = SharedExtractions(method)  # every row of one method queries with the same features, extracted once
-            for stored in config.stored_features:
-                rows = {}
-                for encoding in config.encodings:
-                    index_config = IndexConfig(
-                        method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
-                        encoding=encoding, top_k=config.top_k, seed=config.seed, search="exact", mask_margin=config.mask_margin,
-                        max_side=config.max_side, border_margin=config.border_margin, links=links, stored_features=stored,
-                    )
-                    rows[encoding] = evaluate(
-                        dataset, querying, features, index_config, config.rerank, exact_vocabulary, config.expand,
-                        config.query_masks, config.refine, config.query_keypoints,
-                    )
-                label = method.name if method.precision == "float32" or method.engine_name != "dalf" else f"{method.name} {method.precision}"
-                results.append(MethodResult(f"{label}, {stored}" if several else label, per_image, cached, rows))
+            extra_features = {} if extra_set is None else extract_all(
+                extra_set, method, cache, progress, config.mask_margin, [p.name for p in extra_paths], max_side=config.max_side,
+                border_margin=config.border_margin)[0]  # the distractors', as the database's, for the largest count
+            for count in config.distractors:
+                among, extra, features_among = dataset, None, features
+                if count:
+                    among, entries = with_distractors(dataset, extra_paths[:count])
+                    features_among = {**features, **{e.key: extra_features[e.key] for e in entries}}
+                    extra = (extra_set.root, entries)
+                for stored in config.stored_features:
+                    rows = {}
+                    for encoding in config.encodings:
+                        index_config = IndexConfig(
+                            method=method.engine_name, precision=method.precision, vocab_size=vocab_size, sample=sample,
+                            encoding=encoding, top_k=config.top_k, seed=config.seed, search="exact", mask_margin=config.mask_margin,
+                            max_side=config.max_side, border_margin=config.border_margin, links=links, stored_features=stored,
+                        )
+                        rows[encoding] = evaluate(
+                            among, querying, features_among, index_config, config.rerank, exact_vocabulary, config.expand,
+                            config.query_masks, config.refine, config.query_keypoints, extra,
+                        )
+                    label = method.name if method.precision == "float32" or method.engine_name != "dalf" else f"{method.name} {method.precision}"
+                    label = f"{label}, {stored}" if several else label
+                    label = f"{label} +{count:,} distractors" if count else label
+                    results.append(MethodResult(label, per_image, cached, rows, count))
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": config.top_k, "precision": config.precision, "seed": config.seed,
         "mask_margin": config.mask_margin, "max_side": config.max_side, "border_margin": config.border_margin,
         "rerank": config.rerank, "expand": config.expand, "refine": config.refine,
         "query_keypoints": config.query_keypoints or config.top_k, "links": links, "stored_features": list(config.stored_features),
-        "query_masks": "use" if config.query_masks else "none",
+        "query_masks": "use" if config.query_masks else "none", "distractors": list(config.distractors),
         "k_max": K_MAX, "encoding_shown": IndexConfig.encoding if IndexConfig.encoding in config.encodings else config.encodings[0],
     }
-    return results, write_outputs(Path(out), dataset, results, settings)
+    shown = with_distractors(dataset, extra_paths)[0] if extra_paths else None
+    return results, write_outputs(Path(out), dataset, results, settings, shown)

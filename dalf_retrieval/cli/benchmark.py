@@ -141,6 +141,7 @@ def benchmark(
     query_keypoints: Optional[int] = typer.Option(None, metavar="N", help="Keypoints extracted per query (default: --top-k, as 'query' does)."),
     links: int = typer.Option(DEFAULT_LINK_CANDIDATES, metavar="N", help="Candidates verified per database image to link it to its views, as new indexes do (0: no links)."),
     stored_features: str = typer.Option(",".join(BenchmarkConfig.stored_features), metavar="KIND,...", help="What the index stores for re-ranking: compact, full or opq<bytes>x<keypoints>; several (e.g. full,compact): rows side by side, queried with the same features."),
+    distractors: str = typer.Option("0", metavar="N,...", help="Generated distractors of the dataset's kind added to the database (drawn once into the cache); several (e.g. 0,1000,10000): rows side by side."),
     weights: Optional[Path] = WEIGHTS,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
@@ -155,6 +156,7 @@ def benchmark(
         refine=refine, query_keypoints=query_keypoints, links=links,
         encodings=tuple(e.strip() for e in encodings.split(",") if e.strip()),
         stored_features=tuple(e.strip() for e in stored_features.split(",") if e.strip()),
+        distractors=distractor_counts(distractors),
     ))
     names = [m.strip() for m in methods.split(",") if m.strip()]
     start = time.perf_counter()
@@ -165,6 +167,14 @@ def benchmark(
         source = "cached features" if r.cached else "extracted now"
         typer.echo(f"{r.name}: {r.seconds_per_image:.3f} s per image ({source})")
     typer.echo(f"total {time.perf_counter() - start:.1f} s; pictures: {paths['accuracy_at_k.png']}, {paths['retrievals.png']}")
+
+
+def distractor_counts(given: str) -> tuple[int, ...]:
+    """``--distractors 0,1000,10000`` as counts; one line for anything else."""
+    try:
+        return tuple(int(n.strip().replace("_", "")) for n in given.split(",") if n.strip())
+    except ValueError:
+        raise DALFError(f"--distractors takes counts separated by commas (e.g. 0,1000), got {given!r}") from None
 
 
 @app.command()

@@ -1,0 +1,95 @@
+"""Distractors added to a benchmark's database: many images of the dataset's kind that show
+no query object, so that accuracy is measured among thousands of unrelated images, as in a
+user's collection, and not among a few hundred, where a shortlist of 100 holds a third of it.
+
+Each distractor is a sheet in a scene, drawn as the dataset's own views are (the hard
+preset: bent and tilted in a cluttered scene; the default: deformed over a background), but
+the sheet is cut from the scene photographs, a random window, turned and colour-shifted,
+which no object of either preset uses (objects come from ``synth.OBJECT_PHOTOS`` less the
+scenes). Image ``i`` depends only on (seed, i), so a set of 1,000 is the first 1,000 of a set
+of 10,000; they are written once into the user cache, and their features are cached as any
+dataset's are.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from dalf_model.image_io import load_image
+from dalf_model.weights import cache_dir
+
+from ..scan import ImageEntry
+from . import hard
+from .dataset import Dataset
+from .synth import background_images, photo_tiles, read_packaged_photo, render_view, write_png
+
+GENERATOR_VERSION = 1  # bump when the images drawn change, so that old caches are not reused
+PREFIX = "extra"  # their keys: extra_00042.png, directly under their folder (each its own object)
+
+
+def distractor_folder(kind: str, size: tuple[int, int], seed: int) -> Path:
+    """Where the distractors of a ``kind`` ("hard" or "default") and frame ``size`` are kept."""
+    width, height = size
+    return cache_dir() / "benchmark_distractors" / f"{kind}-{width}x{height}-s{seed}-v{GENERATOR_VERSION}"
+
+
+def dataset_kind(dataset: Dataset) -> tuple[str, tuple[int, int]]:
+    """The preset a dataset was made with (a ``views.json`` marks the hard one) and its frame size."""
+    kind = "hard" if (dataset.root / hard.VIEWS_FILE).is_file() else "default"
+    height, width = load_image(dataset.entries[dataset.database[0]].path).shape[:2]
+    return kind, (width, height)
+
+
+def _sheet(photos: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
+    """A textured sheet cut from a random window of a scene photograph, turned and tinted."""
+    photo = photos[rng.integers(len(photos))]
+    height, width = photo.shape[:2]
+    side = int(rng.integers(hard.TILE_MIN_SIDE, max(hard.TILE_MIN_SIDE + 1, min(height, width) // 2)))
+    aspect = rng.uniform(0.7, 1.4)
+    h, w = min(height, int(side * aspect)), min(width, side)
+    y, x = rng.integers(0, height - h + 1), rng.integers(0, width - w + 1)
+    sheet = np.rot90(photo[y : y + h, x : x + w], k=int(rng.integers(4)))
+    tint = rng.uniform(0.75, 1.25, 3)
+    return np.clip(sheet.astype(np.float32) * tint, 0, 255).astype(np.uint8)
+
+
+def make_distractors(folder: Path, count: int, kind: str, size: tuple[int, int], seed: int, progress=None) -> list[Path]:
+    """The first ``count`` distractors in ``folder`` (image and mask), drawn where missing."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = [folder / f"{PREFIX}_{i:05d}.png" for i in range(count)]
+    missing = [i for i, p in enumerate(paths) if not p.is_file()]
+    if missing:
+        photos = [read_packaged_photo(*p) for p in hard.SCENE_PHOTOS]
+        clutter = [tile for photo in photos for tile in photo_tiles(photo, hard.TILE_MIN_SIDE, hard.TILES_PER_SIDE)] if kind == "hard" else []
+        backgrounds = background_images(size) if kind != "hard" else []
+        for done, i in enumerate(missing, 1):
+            rng = np.random.default_rng([seed, 7919, i])
+            sheet = _sheet(photos, rng)
+            if kind == "hard":
+                image, mask, _ = hard.render_hard_view(sheet, photos[rng.integers(len(photos))], clutter, rng, size)
+            else:
+                image, mask = render_view(sheet, backgrounds[rng.integers(len(backgrounds))], rng.uniform(0.2, 1.0), rng, size)
+            write_png(paths[i].with_name(paths[i].stem + ".mask.png"), mask)  # the mask first: an image without one is drawn again
+            write_png(paths[i], image)
+            if progress:
+                progress(done, len(missing), paths[i].name)
+    return paths
+
+
+def with_distractors(dataset: Dataset, paths: list[Path]) -> tuple[Dataset, list[ImageEntry]]:
+    """``dataset`` with the distractors at ``paths`` in its database (each its own object),
+    and their entries (indexed under their own folder)."""
+    entries = []
+    for path in paths:
+        mask = path.with_name(path.stem + ".mask.png")
+        entries.append(ImageEntry(path, path.name, path.stem, mask if mask.is_file() else None))
+    added = replace(
+        dataset,
+        entries={**dataset.entries, **{e.key: e for e in entries}},
+        database=dataset.database + [e.key for e in entries],
+        labels={**dataset.labels, **{e.key: e.key for e in entries}},
+    )
+    return added, entries
