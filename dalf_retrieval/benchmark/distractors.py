@@ -13,6 +13,9 @@ dataset's are.
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -56,26 +59,62 @@ def _sheet(photos: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
     return np.clip(sheet.astype(np.float32) * tint, 0, 255).astype(np.uint8)
 
 
+class _Painter:
+    """What drawing a distractor reads (the scene photos, their clutter, the backgrounds),
+    loaded once per process."""
+
+    def __init__(self, kind: str, size: tuple[int, int], seed: int) -> None:
+        self.kind, self.size, self.seed = kind, size, seed
+        self.photos = [read_packaged_photo(*p) for p in hard.SCENE_PHOTOS]
+        self.clutter = [t for photo in self.photos for t in photo_tiles(photo, hard.TILE_MIN_SIDE, hard.TILES_PER_SIDE)] if kind == "hard" else []
+        self.backgrounds = background_images(size) if kind != "hard" else []
+
+    def draw(self, i: int, path: Path) -> None:
+        """Distractor ``i`` at ``path``, with its mask beside it (written first: an image
+        without its mask is drawn again)."""
+        rng = np.random.default_rng([self.seed, 7919, i])
+        sheet = _sheet(self.photos, rng)
+        if self.kind == "hard":
+            image, mask, _ = hard.render_hard_view(sheet, self.photos[rng.integers(len(self.photos))], self.clutter, rng, self.size)
+        else:
+            background = self.backgrounds[rng.integers(len(self.backgrounds))]
+            image, mask = render_view(sheet, background, rng.uniform(0.2, 1.0), rng, self.size)
+        write_png(path.with_name(path.stem + ".mask.png"), mask)
+        write_png(path, image)
+
+
+_painter: _Painter | None = None  # a worker process's
+
+
+def _start_worker(kind: str, size: tuple[int, int], seed: int) -> None:
+    global _painter
+    _painter = _Painter(kind, size, seed)
+
+
+def _draw_in_worker(job: tuple[int, Path]) -> str:
+    _painter.draw(*job)
+    return job[1].name
+
+
 def make_distractors(folder: Path, count: int, kind: str, size: tuple[int, int], seed: int, progress=None) -> list[Path]:
-    """The first ``count`` distractors in ``folder`` (image and mask), drawn where missing."""
+    """The first ``count`` distractors in ``folder`` (image and mask), drawn where missing,
+    on every core (a 640x480 one takes about 0.3 s)."""
     folder.mkdir(parents=True, exist_ok=True)
     paths = [folder / f"{PREFIX}_{i:05d}.png" for i in range(count)]
-    missing = [i for i, p in enumerate(paths) if not p.is_file()]
-    if missing:
-        photos = [read_packaged_photo(*p) for p in hard.SCENE_PHOTOS]
-        clutter = [tile for photo in photos for tile in photo_tiles(photo, hard.TILE_MIN_SIDE, hard.TILES_PER_SIDE)] if kind == "hard" else []
-        backgrounds = background_images(size) if kind != "hard" else []
-        for done, i in enumerate(missing, 1):
-            rng = np.random.default_rng([seed, 7919, i])
-            sheet = _sheet(photos, rng)
-            if kind == "hard":
-                image, mask, _ = hard.render_hard_view(sheet, photos[rng.integers(len(photos))], clutter, rng, size)
-            else:
-                image, mask = render_view(sheet, backgrounds[rng.integers(len(backgrounds))], rng.uniform(0.2, 1.0), rng, size)
-            write_png(paths[i].with_name(paths[i].stem + ".mask.png"), mask)  # the mask first: an image without one is drawn again
-            write_png(paths[i], image)
+    missing = [(i, p) for i, p in enumerate(paths) if not p.is_file()]
+    workers = min(len(missing) // 8, os.cpu_count() or 1)
+    if workers <= 1:
+        painter = _Painter(kind, size, seed) if missing else None
+        for done, (i, path) in enumerate(missing, 1):
+            painter.draw(i, path)
             if progress:
-                progress(done, len(missing), paths[i].name)
+                progress(done, len(missing), path.name)
+        return paths
+    context = multiprocessing.get_context("spawn")  # never fork a process that may hold torch's threads
+    with ProcessPoolExecutor(workers, context, initializer=_start_worker, initargs=(kind, size, seed)) as pool:
+        for done, name in enumerate(pool.map(_draw_in_worker, missing, chunksize=16), 1):
+            if progress:
+                progress(done, len(missing), name)
     return paths
 
 

@@ -30,6 +30,13 @@ def test_a_smaller_set_is_the_start_of_a_larger_one_and_nothing_is_drawn_twice(t
     assert other[0].read_bytes() != many[0].read_bytes()
 
 
+def test_drawn_on_every_core_as_in_one_process(tmp_path):
+    """From 16 missing images on, a pool of processes draws them: the same images."""
+    serial = make_distractors(tmp_path / "serial", 4, "hard", (160, 120), seed=5)
+    pooled = make_distractors(tmp_path / "pooled", 17, "hard", (160, 120), seed=5)
+    assert [p.read_bytes() for p in serial] == [p.read_bytes() for p in pooled[:4]] and all(p.is_file() for p in pooled)
+
+
 def test_the_benchmark_reports_each_count_and_reads_their_features_back(tiny_dataset, tmp_path, monkeypatch):
     config = BenchmarkConfig(vocab_size=20, sample=1000, encodings=("sqrt-tfidf",), distractors=(0, 6))
     results, paths = run_benchmark(tiny_dataset, ["sift"], tmp_path / "out", config=config)
