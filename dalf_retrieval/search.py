@@ -19,6 +19,7 @@ import numpy as np
 from dalf_model import Features
 from dalf_model.image_io import load_image
 
+from .config import TRACE_DEPTH
 from .errors import NoFeaturesError, VocabularyError
 from .index.directory import writer_active
 from .index.first_stage import FirstStage
@@ -29,7 +30,6 @@ from .rerank import expansion
 from .rerank import links as view_links
 from .rerank import region as object_region
 from .rerank import rerank as shortlist_rerank
-from .config import TRACE_DEPTH
 from .results import Hit, QueryTrace, ShardStatus
 from .scan import mask_for, row_file
 from .threads import map_candidates
