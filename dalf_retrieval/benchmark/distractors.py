@@ -24,6 +24,7 @@ import numpy as np
 from dalf_model.image_io import load_image
 from dalf_model.weights import cache_dir
 
+from ..atomic import write_atomically
 from ..scan import ImageEntry
 from . import hard
 from .dataset import Dataset
@@ -70,8 +71,8 @@ class _Painter:
         self.backgrounds = background_images(size) if kind != "hard" else []
 
     def draw(self, i: int, path: Path) -> None:
-        """Distractor ``i`` at ``path``, with its mask beside it (written first: an image
-        without its mask is drawn again)."""
+        """Distractor ``i`` at ``path``, with its mask beside it, each written whole (the mask
+        first: a run stopped between them draws the image again)."""
         rng = np.random.default_rng([self.seed, 7919, i])
         sheet = _sheet(self.photos, rng)
         if self.kind == "hard":
@@ -79,8 +80,8 @@ class _Painter:
         else:
             background = self.backgrounds[rng.integers(len(self.backgrounds))]
             image, mask = render_view(sheet, background, rng.uniform(0.2, 1.0), rng, self.size)
-        write_png(path.with_name(path.stem + ".mask.png"), mask)
-        write_png(path, image)
+        for target, pixels in ((path.with_name(path.stem + ".mask.png"), mask), (path, image)):  # each whole or not there
+            write_atomically(target, lambda tmp, pixels=pixels: write_png(tmp, pixels), suffix=".png")
 
 
 _painter: _Painter | None = None  # a worker process's
