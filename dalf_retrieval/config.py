@@ -103,6 +103,7 @@ class QueryConfig:
     exclude_self: bool = False  # leave out the indexed copies of the query's own file (same bytes)
     confident_only: bool = False  # only the hits verified beyond what unrelated images reach (needs rerank)
     keypoints: int | None = None  # keypoints extracted from the query (None: the index's top_k)
+    regions: bool = True  # a photo without a mask: the first stage also ranks by its regions (``index.regions``)
     trace: bool = False  # record each stage's ranking in the result (``QueryTrace``: which stage lost an image)
 
     def validate(self) -> QueryConfig:

@@ -210,23 +210,23 @@ class RetrievalEngine:
         """The one query entry point of every interface: ``image`` (a file, RGB pixels, or
         features extracted already, e.g. by a collection's coordinator) searched as ``config``
         asks (``settings``: ``QueryConfig`` fields overriding it, ``k=5``). A query file's
-        ``<stem>.mask.png`` is its mask unless ``mask`` is given; ``exclude``: ids left out;
-        ``itself``: the query's file or bytes when ``image`` is not a file, whose indexed copies
-        ``exclude_self`` leaves out. Features given get no second pass (it needs the pixels).
-        The result is the hits, best first, with the query-side features each was verified with."""
+        ``<stem>.mask.png`` is its mask unless ``mask`` is given; ``exclude``: ids left out; ``itself``:
+        the query's file or bytes when ``image`` is not a file, whose indexed copies ``exclude_self``
+        leaves out. Features given get no second pass (it needs the pixels). The result: the hits,
+        best first, with the query-side features each was verified with."""
         config = replace(config or QueryConfig(), **settings).validate()
         top_k = self.config.top_k if config.keypoints is None else config.keypoints
         if config.exclude_self:
             exclude = set(exclude) | removal.identical_to_query(self._store, image, itself)
-        request = QueryRequest(config.k, config.rerank, config.expand, frozenset(exclude), top_k, config.trace)
         self._search.check_ready(self.directory, writing=self._lock is not None)
-        start = time.perf_counter()
-        name = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
+        start, name = time.perf_counter(), (f"{image}: " if isinstance(image, (str, os.PathLike)) else "")
         if isinstance(image, Features):
             features, refine_from = image, None
         else:
             pixels, mask = query_input(image, mask)
             features, refine_from = self.extract(pixels, mask, top_k), (pixels if config.refine and mask is None else None)
+        request = QueryRequest(config.k, config.rerank, config.expand, frozenset(exclude), top_k, config.trace,
+                               config.regions and mask is None)  # a whole photo (features given: unless a mask is named)
         extracted = time.perf_counter()
         result = self._search.run(features, request, name, refine_from)
         if config.confident_only:

@@ -22,6 +22,7 @@ from dalf_model.image_io import load_image
 from .config import TRACE_DEPTH
 from .errors import NoFeaturesError, VocabularyError
 from .index.directory import writer_active
+from .index import regions
 from .index.first_stage import FirstStage
 from .index.rows import ImageRow
 from .index.store import Store
@@ -48,6 +49,7 @@ class QueryRequest:
     exclude: frozenset[int]
     top_k: int  # keypoints the query's extractions keep (the second pass's too)
     trace: bool = False  # record each stage's ranking (``QueryTrace``)
+    regions: bool = False  # a whole photo: the shortlist also takes the best of its regions' vectors (``index.regions``)
 
 
 @dataclass(frozen=True)
@@ -161,6 +163,8 @@ class Search:
         vector = self.first_stage.encode_query(features.descriptors)
         rows: dict[int, ImageRow] = {}
         found = self.first_stage.search(vector, max(request.k, request.rerank), rows, request.exclude)
+        if request.regions and request.rerank:
+            found = self._with_regions(features, found, rows, request)
         stage = self._recorder(trace, vector, found, request.exclude, first_pass)
         evidence: dict[int, Evidence] = {}
         if request.rerank:
@@ -181,6 +185,18 @@ class Search:
             found = [(s.id, s.score) for s in head] + [f for f in rest if f[0] not in evidence]
         return Ranking(found, evidence, dict.fromkeys(evidence, features), rows)
 
+    def _with_regions(self, features: Features, found: list[tuple[int, float]], rows: dict[int, ImageRow],
+                      request: QueryRequest) -> list[tuple[int, float]]:
+        """``found`` with its first ``rerank`` taken in turn from it and from the rankings of
+        the photo's regions (``index.regions``); ``rows`` gains theirs."""
+        rankings = [found[: request.rerank]] + [
+            self.first_stage.search(self.first_stage.encode_query(features.descriptors[inside]), request.rerank, rows, request.exclude)
+            for inside in regions.region_masks(features.keypoints, features.image_size)
+        ]
+        shortlist = regions.interleaved(rankings, request.rerank)
+        chosen = {image_id for image_id, _ in shortlist}
+        return shortlist + [f for f in found if f[0] not in chosen]
+
     def _recorder(self, trace: QueryTrace | None, vector: np.ndarray, found: list[tuple[int, float]],
                   exclude: frozenset[int], first_pass: bool) -> Callable[[str, list[Scored], list[tuple[int, float]]], None]:
         """Record a pass's first-stage ranks in ``trace`` (to its depth), and give the function
@@ -188,11 +204,13 @@ class Search:
         a trace, or in the second pass, whose merge is recorded as one stage)."""
         if trace is None:
             return lambda name, head, rest: None
-        deep, rows = found, {}
-        if len(found) < trace.depth:
+        ranked, rows = [i for i, _ in found], {}
+        if len(found) < trace.depth:  # deeper, as the photo's vector ranks them
             deep = self.first_stage.search(vector, trace.depth, rows, exclude)
             trace.paths.update({i: row["path"] for i, row in rows.items()})
-        trace.first_stage.append([i for i, _ in deep])
+            listed = set(ranked)
+            ranked += [i for i, _ in deep if i not in listed][: trace.depth - len(ranked)]
+        trace.first_stage.append(ranked)
         if not first_pass:
             return lambda name, head, rest: None
         trace.stages.append(("first stage", [i for i, _ in found]))

@@ -139,7 +139,7 @@ def evaluate(
     dataset: Dataset, method: FeatureMethod, features: dict[str, Features], config: IndexConfig,
     rerank: int = DEFAULT_SHORTLIST, exact_vocabulary: bool = False, expand: bool = False,
     query_masks: bool = True, refine: bool = True, query_keypoints: int | None = None,
-    extra: tuple[Path, list[ImageEntry]] | None = None,
+    extra: tuple[Path, list[ImageEntry]] | None = None, regions: bool = True,
 ) -> EncodingResult:
     """Index the database images' features in a real engine index built with ``config``,
     query it with every query image through the engine's query path, as ``query`` does
@@ -173,7 +173,7 @@ def evaluate(
                 start, replayed = time.perf_counter(), replayed_seconds(method)
                 try:
                     hits = engine.query(pixels, mask=mask, k=K_MAX, rerank=rerank, expand=expand, refine=refine,
-                                        keypoints=query_keypoints, trace=True)
+                                        keypoints=query_keypoints, regions=regions, trace=True)
                 except NoFeaturesError:
                     hits = None  # no features: no ranking
                 # an extraction shared with an earlier row counts as long as it took there
@@ -404,7 +404,7 @@ def run_benchmark(
                         )
                         rows[encoding] = evaluate(
                             among, querying, features_among, index_config, config.rerank, exact_vocabulary, config.expand,
-                            config.query_masks, config.refine, config.query_keypoints, extra,
+                            config.query_masks, config.refine, config.query_keypoints, extra, config.regions,
                         )
                     label = method.name if method.precision == "float32" or method.engine_name != "dalf" else f"{method.name} {method.precision}"
                     label = f"{label}, {stored}" if several else label
@@ -413,7 +413,7 @@ def run_benchmark(
     settings = {
         "vocab_size": vocab_size, "sample": sample, "top_k": config.top_k, "precision": config.precision, "seed": config.seed,
         "mask_margin": config.mask_margin, "max_side": config.max_side, "border_margin": config.border_margin,
-        "rerank": config.rerank, "expand": config.expand, "refine": config.refine,
+        "rerank": config.rerank, "expand": config.expand, "refine": config.refine, "regions": config.regions,
         "query_keypoints": config.query_keypoints or config.top_k, "links": links, "stored_features": list(config.stored_features),
         "query_masks": "use" if config.query_masks else "none", "distractors": list(config.distractors),
         "k_max": K_MAX, "encoding_shown": IndexConfig.encoding if IndexConfig.encoding in config.encodings else config.encodings[0],

@@ -137,6 +137,7 @@ def benchmark(
     query_masks: str = typer.Option("use", metavar="use|none", help="use: queries inside their masks; none: whole query photos against the masked database."),
     expand: bool = typer.Option(False, "--expand", help="Query with expansion from verified results, as 'query --expand' does."),
     refine: bool = typer.Option(True, "--refine/--no-refine", help="Second pass of whole-photo queries (the region of the confident best hit's matches, else the photo enlarged), as 'query' does."),
+    regions: bool = typer.Option(True, "--regions/--no-regions", help="Whole-photo queries shortlisted by the vectors of their regions too, as 'query' does."),
     encodings: str = typer.Option("paper,tfidf,sqrt-tfidf", metavar="NAME,...", help="Histogram encodings to report, a row each per method (the engine's is sqrt-tfidf)."),
     query_keypoints: Optional[int] = typer.Option(None, metavar="N", help="Keypoints extracted per query (default: --top-k, as 'query' does)."),
     links: int = typer.Option(DEFAULT_LINK_CANDIDATES, metavar="N", help="Candidates verified per database image to link it to its views, as new indexes do (0: no links)."),
@@ -153,7 +154,7 @@ def benchmark(
     config = named(protocol, BenchmarkConfig(
         vocab_size=vocab_size, sample=sample, top_k=top_k, precision=precision, seed=seed, mask_margin=mask_margin,
         max_side=max_side, border_margin=border_margin, rerank=rerank, query_masks=query_masks == "use", expand=expand,
-        refine=refine, query_keypoints=query_keypoints, links=links,
+        refine=refine, regions=regions, query_keypoints=query_keypoints, links=links,
         encodings=tuple(e.strip() for e in encodings.split(",") if e.strip()),
         stored_features=tuple(e.strip() for e in stored_features.split(",") if e.strip()),
         distractors=distractor_counts(distractors),

@@ -114,6 +114,7 @@ def query(
     exclude_self: bool = typer.Option(False, "--exclude-self", help="Leave each query's own image out of its results: the same file, or a byte-identical copy, indexed; still K results."),
     explain: Optional[Path] = typer.Option(None, metavar="DIR", help="Write a picture of the verified matches with each hit into this folder (a subfolder per query when there are several)."),
     refine: bool = typer.Option(QueryConfig.refine, "--refine/--no-refine", help="Query a photo without a mask a second time: the region its confident best hit's matches cover, else the photo enlarged (finds more views of a small object)."),
+    regions: bool = typer.Option(QueryConfig.regions, "--regions/--no-regions", help="A photo without a mask: shortlist by the vectors of its regions too (finds small objects in clutter)."),
     confident_only: bool = typer.Option(False, "--confident-only", help="Show only confident hits: verified matches beyond what unrelated images reach."),
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "confident": true|false, "hits": [...]}, or {"query": IMAGE, "error": why}; on a collection, each hit with its "shard" and the "shards" that answered or not.'),
@@ -131,7 +132,7 @@ def query(
     from dalf_retrieval.engine import RetrievalEngine
 
     config = QueryConfig(k=k, rerank=rerank, expand=expand, refine=refine, exclude_self=exclude_self,
-                         confident_only=confident_only).validate()
+                         confident_only=confident_only, regions=regions).validate()
     queries = query_files(images)
     several = len(queries) > 1 or any(image.is_dir() for image in images)
     if mask is not None and several:

@@ -253,7 +253,8 @@ class Collection:
             raise NoFeaturesError(f"{name}no {self.settings.method.upper()} keypoints found (inside the mask); cannot query")
         refining = pixels is not None and config.refine and mask is None and config.rerank > 0
         asked = replace(config, k=max(config.k, config.rerank) if refining else config.k, refine=False,
-                        confident_only=False, keypoints=top_k)  # what the engine merges its two passes from; itself: the bytes
+                        confident_only=False, keypoints=top_k,  # what the engine merges its two passes from; itself: the bytes
+                        regions=config.regions and (pixels is None or mask is None))  # a whole photo's, as the engine's
         answers = self._ask(features, asked, itself, refining)
         if refining:
             best = merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], 1)

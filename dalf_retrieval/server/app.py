@@ -185,9 +185,10 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
         exclude_self: bool = Query(QueryConfig.exclude_self, description="Leave out indexed images byte-identical to the uploaded file."),
         refine: bool = Query(QueryConfig.refine, description="Without a mask: a second pass on the region the confident best hit's matches cover, else on the photo enlarged."),
         confident_only: bool = Query(QueryConfig.confident_only, description="Only confident hits (needs rerank > 0)."),
+        regions: bool = Query(QueryConfig.regions, description="Without a mask: shortlist by the vectors of the photo's regions too."),
     ) -> dict:
         config = QueryConfig(k=k, rerank=rerank, expand=expand, refine=refine, exclude_self=exclude_self,
-                             confident_only=confident_only).validate()
+                             confident_only=confident_only, regions=regions).validate()
         name, data = await read_upload(image, "image")
         image_header(data, name, settings.max_pixels)  # refused now, from the header; decoded when a worker takes it
         mask_name, mask_data = (None, b"")
