@@ -32,8 +32,8 @@ from ..engine import IndexConfig, RetrievalEngine
 from ..errors import NoFeaturesError, RetrievalError
 from ..index.vocabulary import SAMPLES_PER_WORD
 from ..methods import DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
-from ..scan import ImageEntry, is_mask
 from ..rerank import DEFAULT_SHORTLIST
+from ..scan import ImageEntry, is_mask
 from . import losses as stage_losses
 from . import properties
 from .config import BenchmarkConfig
@@ -145,10 +145,11 @@ def evaluate(
     query it with every query image through the engine's query path, as ``query`` does
     (extraction inside the mask unless ``query_masks`` is off, re-ranking the first
     ``rerank`` candidates, the second pass of whole-photo queries with ``refine``, the engine's
-    ``query_keypoints`` unless given), and score
-    it. ``extra``: distractors in the database, indexed under their own folder (their keys
-    are in ``dataset.database`` too). With ``exact_vocabulary`` a database too small for ``config.vocab_size`` words is an
-    error; otherwise the vocabulary is as large as the engine makes it for this database."""
+    ``query_keypoints`` unless given, the regions of whole photos with ``regions``), traced,
+    and score it. ``extra``: distractors in the database, indexed under their own folder
+    (their keys are in ``dataset.database`` too). With ``exact_vocabulary`` a database too
+    small for ``config.vocab_size`` words is an error; otherwise the vocabulary is as large as
+    the engine makes it for this database."""
     with tempfile.TemporaryDirectory(prefix="dalf-benchmark-") as workdir:
         engine = RetrievalEngine.create(Path(workdir) / "index", config, method)
         try:
