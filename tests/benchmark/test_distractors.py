@@ -56,3 +56,17 @@ def test_distractor_counts_are_checked():
     for bad in ((), (-1,), (5, 5)):
         with pytest.raises(RetrievalError, match="distractor counts must be distinct and >= 0"):
             BenchmarkConfig(distractors=bad).checked()
+
+
+def test_the_command_line_takes_counts_and_refuses_anything_else(tiny_dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from dalf_retrieval.cli import app
+
+    bad = CliRunner().invoke(app, ["benchmark", str(tiny_dataset), "--methods", "sift", "--distractors", "0,many"])
+    assert bad.exit_code == 1 and "--distractors takes counts separated by commas" in bad.output
+    assert len(bad.output.strip().splitlines()) == 1
+    good = CliRunner().invoke(app, ["benchmark", str(tiny_dataset), "--methods", "sift", "--distractors", "0,2", "--vocab-size", "20",
+                                    "--sample", "1000", "--encodings", "sqrt-tfidf", "--out", str(tmp_path / "o"), "-q"])
+    assert good.exit_code == 0, good.output
+    assert "| sift +2 distractors | sqrt-tfidf | 2 | 9 |" in good.stdout
