@@ -5,9 +5,11 @@ The previous default kept border keypoints, made no links between indexed views 
 whole photos in one pass; today's drops keypoints within ``DEFAULT_BORDER_MARGIN`` of the
 border, links each new image to the views it matches confidently (``rerank.links``: the
 verification runs at indexing) and gives a whole-photo query its second pass (the region of a
-confident best hit, else the photo enlarged: ``rerank.region``). Both indexes are built from the same images with one loaded
-model, alternating image by image, and every query runs through both, alternating, so that
-load on the machine falls on both alike.
+confident best hit, else the photo enlarged: ``rerank.region``) and shortlists it by its
+regions too (``index.regions``); the side "no regions" is today's index queried without them,
+what the defaults were before them. Both indexes are built from the same images with one
+loaded model, alternating image by image, and every query runs through every side,
+alternating, so that load on the machine falls on all alike.
 """
 
 from __future__ import annotations
@@ -58,11 +60,12 @@ def bench_defaults(
     method = make_method("dalf", IndexConfig.top_k, "float32", weights)
     configs = {"previous": IndexConfig(precision="float32", border_margin=0, links=0),
                "today": IndexConfig(precision="float32")}
-    refine = {"previous": False, "today": True}
+    sides = {"previous": ("previous", {"refine": False, "regions": False}), "no regions": ("today", {"regions": False}),
+             "today": ("today", {})}  # side -> (index, query settings)
     index_seconds = {name: [] for name in configs}
-    query_ms = {name: [] for name in configs}
-    confident, links = dict.fromkeys(configs, 0), dict.fromkeys(configs, 0)
-    total, done = 2 * (len(database) + len(asked)), 0
+    query_ms = {name: [] for name in sides}
+    confident = dict.fromkeys(sides, 0)
+    total, done = 2 * len(database) + len(sides) * len(asked), 0
     with tempfile.TemporaryDirectory(prefix="dalf-bench-defaults-") as work:
         engines = {name: RetrievalEngine.create(Path(work) / name, config, method) for name, config in configs.items()}
         try:
@@ -76,11 +79,13 @@ def bench_defaults(
                         progress(done, total, f"{name}: {key}")
             for name, engine in engines.items():
                 engine.rebuild_vocabulary()  # both at the size their images support, as after a full run
-            for key in asked:
+            for turn, key in enumerate(asked):
                 pixels = load_image(dataset.entries[key].path)
-                for name, engine in engines.items():
+                order = list(sides) if turn % 2 == 0 else list(reversed(sides))
+                for name in order:
+                    index, settings = sides[name]
                     start = time.perf_counter()
-                    hits = engine.query(pixels, refine=refine[name])
+                    hits = engines[index].query(pixels, **settings)
                     query_ms[name].append(1000 * (time.perf_counter() - start))
                     confident[name] += bool(hits and hits[0].confident)
                     done += 1
@@ -90,11 +95,11 @@ def bench_defaults(
         finally:
             for engine in engines.values():
                 engine.close()
-    return [Side(name, index_seconds[name], query_ms[name], confident[name], links[name]) for name in configs]
+    return [Side(name, index_seconds[index], query_ms[name], confident[name], links[index]) for name, (index, _) in sides.items()]
 
 
 def format_report(sides: list[Side]) -> str:
-    previous, today = sides
+    previous, before_regions, today = sides
     lines = [f"{'':<10} {'index s/image (median / p95)':>30} {'query ms (median / p95)':>26} {'confident first hits':>22} {'links':>7}"]
     for side in sides:
         index = _summary(side.index_seconds)
@@ -106,4 +111,6 @@ def format_report(sides: list[Side]) -> str:
         f"ratio today / previous: indexing {index[0][0] / index[1][0]:.2f}x, query {query[0][0] / query[1][0]:.2f}x (medians); "
         f"p95: indexing {index[0][1] / index[1][1]:.2f}x, query {query[0][1] / query[1][1]:.2f}x"
     )
+    regions, plain = _summary(today.query_ms), _summary(before_regions.query_ms)
+    lines.append(f"ratio today / no regions: query {regions[0] / plain[0]:.2f}x (medians); p95 {regions[1] / plain[1]:.2f}x")
     return "\n".join(lines)

@@ -139,8 +139,9 @@ def test_bench_defaults_times_both_sides_and_reports_the_ratio(tiny_dataset, wei
     result = runner.invoke(app, ["bench-defaults", str(tiny_dataset), "--images", "5", "--queries", "2", "-q"])
     assert result.exit_code == 0, result.output
     lines = result.stdout.strip().splitlines()
-    assert lines[1].startswith("previous") and lines[2].startswith("today") and "of 2" in lines[2]
-    assert lines[3].startswith("ratio today / previous: indexing ") and "query " in lines[3]
+    assert lines[1].startswith("previous") and lines[2].startswith("no regions") and lines[3].startswith("today") and "of 2" in lines[3]
+    assert lines[4].startswith("ratio today / previous: indexing ") and "query " in lines[4]
+    assert lines[5].startswith("ratio today / no regions: query ")
     bad = runner.invoke(app, ["bench-defaults", str(tiny_dataset), "--images", "1"])
     assert bad.exit_code == 1 and "--images must be at least 2" in bad.output
 
