@@ -25,6 +25,7 @@ from dalf_model.image_io import load_image
 from dalf_model.weights import cache_dir
 
 from ..atomic import write_atomically
+from ..results import Progress
 from ..scan import ImageEntry
 from . import hard
 from .dataset import Dataset
@@ -97,7 +98,8 @@ def _draw_in_worker(job: tuple[int, Path]) -> str:
     return job[1].name
 
 
-def make_distractors(folder: Path, count: int, kind: str, size: tuple[int, int], seed: int, progress=None) -> list[Path]:
+def make_distractors(folder: Path, count: int, kind: str, size: tuple[int, int], seed: int,
+                     progress: Progress | None = None) -> list[Path]:
     """The first ``count`` distractors in ``folder`` (image and mask), drawn where missing,
     on every core (a 640x480 one takes about 0.3 s)."""
     folder.mkdir(parents=True, exist_ok=True)

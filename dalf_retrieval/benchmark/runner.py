@@ -337,7 +337,8 @@ def write_outputs(out: Path, dataset: Dataset, results: list[MethodResult], sett
     return paths
 
 
-def distractor_set(dataset: Dataset, count: int, seed: int, progress_for=None) -> tuple[Dataset | None, list[Path]]:
+def distractor_set(dataset: Dataset, count: int, seed: int, progress_for: Callable[[str], Progress | None] | None = None,
+                   ) -> tuple[Dataset | None, list[Path]]:
     """The first ``count`` distractors of the dataset's kind (drawn once into the user cache),
     and every distractor drawn so far as a dataset of its own, which their features are
     cached under (so that a smaller count later reads them)."""
