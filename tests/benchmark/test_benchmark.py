@@ -127,7 +127,7 @@ def test_confident_hits_are_counted_against_the_truth(tmp_path):
 def test_end_to_end_reports_confidence_and_takes_encodings(tiny_dataset, tmp_path, weights_path):
     results, paths = run_benchmark(tiny_dataset, ["sift"], tmp_path / "out", config=BenchmarkConfig(vocab_size=20, sample=1500, encodings=("tfidf",)))
     data = json.loads(paths["results.json"].read_text())
-    assert set(data["methods"]["sift"]) == {"tfidf", "seconds_per_image", "features_from_cache"}
+    assert set(data["methods"]["sift"]) == {"tfidf", "seconds_per_image", "features_from_cache", "distractors"}
     counts = data["methods"]["sift"]["tfidf"]["confident"]
     assert counts["queries"] == 3 and counts["relevant"] + counts["unrelated"] > 0
     assert "Confident hits among each query's top 20" in paths["results.md"].read_text()

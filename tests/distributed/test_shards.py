@@ -224,15 +224,16 @@ def test_a_shard_unopenable_or_off_its_node_is_down_from_the_start(local_ray, ex
 def test_a_shard_too_slow_to_start_is_down_then_joins_once_it_answers(local_ray, exact, dataset, method, monkeypatch):
     one_dir, a, b = exact
     real_wait = local_ray.wait
+    limit = 60.0  # the first shard's real start must fit in it on a loaded machine (7.5 s did not, once)
 
     def slow_second(refs, num_returns=1, timeout=None):  # the start's wait: the second shard has not answered yet
         ready, rest = real_wait(refs, num_returns=num_returns, timeout=timeout)
-        return (ready[:1], rest + ready[1:]) if timeout == 7.5 else (ready, rest)
+        return (ready[:1], rest + ready[1:]) if timeout == limit else (ready, rest)
 
     monkeypatch.setattr(local_ray, "wait", slow_second)
     query = dataset.entries[dataset.queries[0]].path
-    with Collection([a, b], feature_method=method, start_timeout=7.5) as collection:  # started with one shard up
-        assert collection.shards[1].failure == "no answer within 7.5 s to start" and collection.shards[0].failure is None
+    with Collection([a, b], feature_method=method, start_timeout=limit) as collection:  # started with one shard up
+        assert collection.shards[1].failure == "no answer within 60 s to start" and collection.shards[0].failure is None
         monkeypatch.setattr(local_ray, "wait", real_wait)
         first = collection.query(query, k=K)  # the second shard has answered since: it joins
         assert [s.answered for s in first.shards] == [True, True] and collection.describe()[1]["error"] is None
