@@ -228,6 +228,7 @@ def latency(encoding: EncodingResult) -> dict[str, float]:
 
 
 def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) -> dict:
+    views = _relevant_views(dataset)
     return {
         "dataset": {"root": str(dataset.root), **dataset.counts()},
         "settings": settings,
@@ -236,8 +237,8 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
                 **{e: {"auc": v.auc, "map": v.map_at_k, "accuracy_at_k": v.accuracy_at_k,
                        "query_ms": latency(v), "vocabulary": v.vocabulary, "confident": v.confident,
                        "stored_bytes_per_image": v.stored_bytes_per_image,
-                       "missed_by_stage": stage_losses.summary(v.losses, _relevant_views(dataset)),
-                       "first_stage_recall": round(100 * v.shortlisted / max(_relevant_views(dataset), 1), 2)}
+                       "missed_by_stage": stage_losses.summary(v.losses, views),
+                       "first_stage_recall": round(100 * v.shortlisted / max(views, 1), 2)}
                    for e, v in r.encodings.items()},
                 "seconds_per_image": round(r.seconds_per_image, 4),
                 "features_from_cache": r.cached,
@@ -325,8 +326,9 @@ def write_outputs(out: Path, dataset: Dataset, results: list[MethodResult], sett
     payload = json.dumps(summary, indent=2)
     write_atomically(paths["results.json"], lambda tmp: tmp.write_text(payload))
     table = results_markdown(dataset, results, settings)
+    views = _relevant_views(dataset)
     table += "\n" + stage_losses.markdown(
-        {r.name: stage_losses.summary(r.encodings[shown_encoding].losses, _relevant_views(dataset)) for r in results},
+        {r.name: stage_losses.summary(r.encodings[shown_encoding].losses, views) for r in results},
         shown_encoding, K_MAX, TRACE_DEPTH)
     if by_property:
         table += "\n" + properties.markdown(by_property, shown_encoding)
