@@ -5,9 +5,12 @@ The tests mirror the packages (``tests/model`` for ``dalf_model``, ``tests/index
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -29,25 +32,59 @@ def require(path: Path) -> Path:
     return path
 
 
+@contextmanager
+def made_once(tmp_path_factory, name: str) -> Iterator[Path]:
+    """A folder ``name`` that every worker of this run shares (pytest-xdist runs the suite in
+    several processes): the first to ask makes it while the others wait on its lock, then
+    they find it made. Without xdist, a folder of this session's."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the run's folder, above each worker's own
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield root / name
+
+
 @pytest.fixture(scope="session")
 def tuning_file(tmp_path_factory) -> Path:
-    """This machine's HardNet tuning, measured once per test session, in a private cache."""
+    """This machine's HardNet tuning, measured once per test run, in a private cache."""
     from dalf_model import tuning
 
-    cache = tmp_path_factory.mktemp("tuning")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("DALF_CACHE_DIR", str(cache))
-        return tuning.keep_in_cache()
+    with made_once(tmp_path_factory, "tuning") as cache:
+        made = sorted(cache.glob("tuning-*.json"))
+        if made:
+            return made[0]
+        cache.mkdir(exist_ok=True)  # a worker that failed to measure may have made it
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setenv("DALF_CACHE_DIR", str(cache))
+            return tuning.keep_in_cache()
 
 
 MODEL_FIXTURES = {"weights_path", "extractor", "fast_extractor", "int8_extractor", "int8_hardnet_extractor", "tuning_file"}  # the tests that run the network
 
 
 @pytest.fixture(scope="session")
-def openvino_models(tmp_path_factory) -> Path:
-    """Where the session keeps DALF's int8 models: quantised by the first test that needs
-    them (about a minute), read by the others."""
-    return tmp_path_factory.mktemp("openvino")
+def openvino_models(tmp_path_factory, tuning_file) -> Path:
+    """Where the run keeps DALF's OpenVINO models, made once (int8's quantisation takes
+    under a minute) and read by every other test. Alone, the first test that needs them
+    makes them; beside other workers, the first worker to run the network quantises them
+    while the others wait, rather than each quantising its own."""
+    with made_once(tmp_path_factory, "openvino") as models:
+        if not models.is_dir():
+            staging = tmp_path_factory.mktemp("quantising") / "openvino"
+            staging.mkdir()
+            if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1 and WEIGHTS.is_file() and _openvino_installed():
+                cache = _fill_cache(tmp_path_factory.mktemp("quantising-cache"), tuning_file, staging)
+                for precision in ("int8", "int8-hardnet"):
+                    _load(WEIGHTS, cache, precision)
+            os.replace(staging, models)
+        return models
+
+
+def _openvino_installed() -> bool:
+    from dalf_model import openvino_runtime
+
+    return openvino_runtime.openvino_available()
 
 
 def _fill_cache(cache: Path, tuning_file: Path, openvino_models: Path) -> Path:
@@ -153,3 +190,11 @@ def local_ray():
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     yield ray
     ray.shutdown()
+
+
+def pytest_collection_modifyitems(items) -> None:
+    """Under pytest-xdist's ``--dist loadgroup``, the tests on the session's Ray instance run
+    in one worker, so that Ray starts once per run."""
+    for item in items:
+        if "local_ray" in item.fixturenames:
+            item.add_marker(pytest.mark.xdist_group("ray"))
