@@ -4,11 +4,12 @@ user's collection, and not among a few hundred, where a shortlist of 100 holds a
 
 Each distractor is a sheet in a scene, drawn as the dataset's own views are (the hard
 preset: bent and tilted in a cluttered scene; the default: deformed over a background), but
-the sheet is cut from the scene photographs, a random window, turned and colour-shifted,
-which no object of either preset uses (objects come from ``synth.OBJECT_PHOTOS`` less the
-scenes). Image ``i`` depends only on (seed, i), so a set of 1,000 is the first 1,000 of a set
-of 10,000; they are written once into the user cache, and their features are cached as any
-dataset's are.
+the sheet is printed with a texture made for it (``printed_sheet``: coloured noise at several
+scales under shapes, lines and lettering), which no photo of either preset holds: neither
+an object's texture nor a window of the scene photographs that the hard preset's views lie
+in (a window of those would verify against a query's own background). Image ``i`` depends
+only on (seed, i), so a set of 1,000 is the first 1,000 of a set of 10,000; they are written
+once into the user cache, and their features are cached as any dataset's are.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from dalf_model.image_io import load_image
@@ -31,7 +33,7 @@ from . import hard
 from .dataset import Dataset
 from .synth import background_images, photo_tiles, read_packaged_photo, render_view, write_png
 
-GENERATOR_VERSION = 1  # bump when the images drawn change, so that old caches are not reused
+GENERATOR_VERSION = 2  # bump when the images drawn change, so that old caches are not reused
 PREFIX = "extra"  # their keys: extra_00042.png, directly under their folder (each its own object)
 
 
@@ -48,26 +50,63 @@ def dataset_kind(dataset: Dataset) -> tuple[str, tuple[int, int]]:
     return kind, (width, height)
 
 
-def _sheet(photos: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
-    """A textured sheet cut from a random window of a scene photograph, turned and tinted."""
-    photo = photos[rng.integers(len(photos))]
-    height, width = photo.shape[:2]
-    side = int(rng.integers(hard.TILE_MIN_SIDE, max(hard.TILE_MIN_SIDE + 1, min(height, width) // 2)))
-    aspect = rng.uniform(0.7, 1.4)
-    h, w = min(height, int(side * aspect)), min(width, side)
-    y, x = rng.integers(0, height - h + 1), rng.integers(0, width - w + 1)
-    sheet = np.rot90(photo[y : y + h, x : x + w], k=int(rng.integers(4)))
-    tint = rng.uniform(0.75, 1.25, 3)
-    return np.clip(sheet.astype(np.float32) * tint, 0, 255).astype(np.uint8)
+SHEET_SIDES = (128, 320)  # the printed sheet's shorter side, in pixels: the hard preset's tiles' range
+FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX, cv2.FONT_HERSHEY_TRIPLEX, cv2.FONT_HERSHEY_SCRIPT_SIMPLEX)
+LETTERS = np.array(list("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789"))
+
+
+def _coloured_noise(height: int, width: int, rng: np.random.Generator) -> np.ndarray:
+    """RGB uint8 noise summed over octaves (each half the last's weight), each channel its own: the
+    look of paper, cloth, wood or paint rather than of a photo."""
+    image = np.zeros((height, width, 3), np.float32)
+    weight = 1.0
+    for cells in (2, 4, 8, 16, 32):
+        coarse = rng.uniform(-1, 1, (cells, max(2, cells * width // height), 3)).astype(np.float32)
+        image += weight * cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
+        weight *= 0.55
+    base = rng.uniform(40, 215, 3)
+    return np.clip(base + image * rng.uniform(30, 80), 0, 255).astype(np.uint8)
+
+
+def _colour(rng: np.random.Generator) -> tuple[float, float, float]:
+    return tuple(float(c) for c in rng.uniform(0, 255, 3))
+
+
+def _point(rng: np.random.Generator, image: np.ndarray) -> tuple[int, int]:
+    return int(rng.integers(image.shape[1])), int(rng.integers(image.shape[0]))
+
+
+def printed_sheet(rng: np.random.Generator) -> np.ndarray:
+    """A sheet's texture, RGB uint8: coloured noise under random shapes, lines and lettering
+    (as a label, a poster or a packaging), different for every ``rng``."""
+    side = int(rng.integers(*SHEET_SIDES))
+    height, width = (side, int(side * rng.uniform(1.0, 1.5)))[:: 1 if rng.random() < 0.5 else -1]
+    sheet = _coloured_noise(height, width, rng)
+    for _ in range(int(rng.integers(6, 16))):
+        kind, thick = rng.integers(4), int(rng.choice([-1, 1, 2, 4]))
+        if kind == 0:
+            cv2.rectangle(sheet, _point(rng, sheet), _point(rng, sheet), _colour(rng), thick)
+        elif kind == 1:
+            cv2.circle(sheet, _point(rng, sheet), int(rng.integers(4, side // 4)), _colour(rng), thick)
+        elif kind == 2:
+            cv2.line(sheet, _point(rng, sheet), _point(rng, sheet), _colour(rng), max(1, thick))
+        else:
+            axes = (int(rng.integers(4, side // 3)), int(rng.integers(4, side // 3)))
+            cv2.ellipse(sheet, _point(rng, sheet), axes, float(rng.uniform(0, 180)), 0, float(rng.uniform(90, 360)), _colour(rng), thick)
+    for _ in range(int(rng.integers(2, 7))):
+        text = "".join(rng.choice(LETTERS, int(rng.integers(3, 10))))
+        cv2.putText(sheet, text, _point(rng, sheet), int(rng.choice(FONTS)), float(rng.uniform(0.4, 1.6)), _colour(rng),
+                    int(rng.integers(1, 3)), cv2.LINE_AA)
+    return cv2.GaussianBlur(sheet, (3, 3), 0.7)
 
 
 class _Painter:
-    """What drawing a distractor reads (the scene photos, their clutter, the backgrounds),
-    loaded once per process."""
+    """What drawing a distractor reads (the scene photos and their clutter, or the
+    backgrounds), loaded once per process."""
 
     def __init__(self, kind: str, size: tuple[int, int], seed: int) -> None:
         self.kind, self.size, self.seed = kind, size, seed
-        self.photos = [read_packaged_photo(*p) for p in hard.SCENE_PHOTOS]
+        self.photos = [read_packaged_photo(*p) for p in hard.SCENE_PHOTOS] if kind == "hard" else []
         self.clutter = [t for photo in self.photos for t in photo_tiles(photo, hard.TILE_MIN_SIDE, hard.TILES_PER_SIDE)] if kind == "hard" else []
         self.backgrounds = background_images(size) if kind != "hard" else []
 
@@ -75,7 +114,7 @@ class _Painter:
         """Distractor ``i`` at ``path``, with its mask beside it, each written whole (the mask
         first: a run stopped between them draws the image again)."""
         rng = np.random.default_rng([self.seed, 7919, i])
-        sheet = _sheet(self.photos, rng)
+        sheet = printed_sheet(rng)
         if self.kind == "hard":
             image, mask, _ = hard.render_hard_view(sheet, self.photos[rng.integers(len(self.photos))], self.clutter, rng, self.size)
         else:

@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 
 import cv2
+import numpy as np
 import pytest
 
 from dalf_retrieval.benchmark import BenchmarkConfig, run_benchmark
 from dalf_retrieval.benchmark import runner
-from dalf_retrieval.benchmark.distractors import make_distractors
+from dalf_retrieval.benchmark import hard, synth
+from dalf_retrieval.benchmark.distractors import make_distractors, printed_sheet
 from dalf_retrieval.errors import RetrievalError
 
 
@@ -28,6 +30,33 @@ def test_a_smaller_set_is_the_start_of_a_larger_one_and_nothing_is_drawn_twice(t
     assert [p.stat().st_mtime_ns for p in many] == times
     other = make_distractors(tmp_path / "other", 1, kind, (160, 120), seed=6)
     assert other[0].read_bytes() != many[0].read_bytes()
+
+
+def _homography_inliers(sheet: np.ndarray, photo: np.ndarray) -> int:
+    """Points of ``photo`` that SIFT matches of ``sheet`` explained by one homography land on
+    (distinct points: many sheet points matched to one photo point are one match)."""
+    sift = cv2.SIFT_create()
+    points_a, descriptors_a = sift.detectAndCompute(cv2.cvtColor(sheet, cv2.COLOR_RGB2GRAY), None)
+    points_b, descriptors_b = sift.detectAndCompute(cv2.cvtColor(photo, cv2.COLOR_RGB2GRAY), None)
+    pairs = [m for m, n in cv2.BFMatcher().knnMatch(descriptors_a, descriptors_b, k=2) if m.distance < 0.8 * n.distance]
+    if len(pairs) < 4:
+        return len(pairs)
+    source = np.float32([points_a[m.queryIdx].pt for m in pairs])
+    target = np.float32([points_b[m.trainIdx].pt for m in pairs])
+    _, inliers = cv2.findHomography(source, target, cv2.RANSAC, 5.0)
+    return 0 if inliers is None else len(np.unique(target[inliers.ravel() > 0].round(), axis=0))
+
+
+def test_a_sheet_shows_no_scene_photo_and_no_other_sheet():
+    """A distractor's sheet must not verify against the photos the hard preset's views lie
+    in (a window of one would match a query's own background), nor against another sheet."""
+    sheets = [printed_sheet(np.random.default_rng([3, i])) for i in range(3)]
+    scenes = [synth.read_packaged_photo(*p) for p in hard.SCENE_PHOTOS]
+    assert all(len(cv2.SIFT_create().detect(cv2.cvtColor(s, cv2.COLOR_RGB2GRAY))) > 50 for s in sheets)  # textured
+    assert max(_homography_inliers(sheet, scene) for sheet in sheets for scene in scenes) < 12
+    assert max(_homography_inliers(sheets[0], other) for other in sheets[1:]) < 12
+    window = scenes[0][100:300, 150:350]  # what the first generator printed: a scene's window, which verifies
+    assert _homography_inliers(np.ascontiguousarray(np.rot90(window)), scenes[0]) > 40
 
 
 def test_drawn_on_every_core_as_in_one_process(tmp_path):
