@@ -5,13 +5,16 @@ The tests mirror the packages (``tests/model`` for ``dalf_model``, ``tests/index
 
 from __future__ import annotations
 
+import fcntl
 import os
+import shutil
 import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
-import shared_models
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = REPO_ROOT.parent / "shared"
@@ -29,49 +32,73 @@ def require(path: Path) -> Path:
     return path
 
 
-def run_root(tmp_path_factory) -> Path:
-    """The folder every process of this test run shares (pytest-xdist's workers each have
-    their own under it); without xdist, this session's."""
+@contextmanager
+def made_once(tmp_path_factory, name: str) -> Iterator[Path]:
+    """A folder ``name`` that every worker of this run shares (pytest-xdist runs the suite in
+    several processes): the first to ask makes it while the others wait on its lock, then
+    they find it made. Without xdist, a folder of this session's."""
     root = tmp_path_factory.getbasetemp()
-    return root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root
-
-
-def _workers() -> int:
-    return int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
-
-
-MODEL_FIXTURES = {"weights_path", "extractor", "fast_extractor", "int8_extractor", "int8_hardnet_extractor", "tuning_file"}  # the tests that run the network
-
-
-@pytest.fixture(scope="session", autouse=True)
-def models_made_ahead(request, tmp_path_factory) -> None:
-    """Beside other workers, the first starts making the run's tuning and int8 models in
-    the background (if any of its tests runs the network), while tests that need neither run."""
-    if _workers() > 1 and os.environ.get("PYTEST_XDIST_WORKER") == "gw0" and WEIGHTS.is_file():
-        if any(MODEL_FIXTURES & set(item.fixturenames) for item in request.session.items):
-            shared_models.prepare_in_background(run_root(tmp_path_factory), WEIGHTS)
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the run's folder, above each worker's own
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield root / name
 
 
 @pytest.fixture(scope="session")
 def tuning_file(tmp_path_factory) -> Path:
     """This machine's HardNet tuning, measured once per test run, in a private cache."""
-    return shared_models.tuning_file(run_root(tmp_path_factory))
+    from dalf_model import tuning
+
+    with made_once(tmp_path_factory, "tuning") as cache:
+        made = sorted(cache.glob("tuning-*.json"))
+        if made:
+            return made[0]
+        cache.mkdir(exist_ok=True)  # a worker that failed to measure may have made it
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setenv("DALF_CACHE_DIR", str(cache))
+            return tuning.keep_in_cache()
+
+
+MODEL_FIXTURES = {"weights_path", "extractor", "fast_extractor", "int8_extractor", "int8_hardnet_extractor", "tuning_file"}  # the tests that run the network
 
 
 @pytest.fixture(scope="session")
 def openvino_models(tmp_path_factory, tuning_file) -> Path:
-    """Where the run keeps DALF's OpenVINO models, made once and read by every other test:
-    beside other workers int8's are quantised ahead (``models_made_ahead``), alone by the
-    first test that needs them."""
-    ahead = WEIGHTS if _workers() > 1 and WEIGHTS.is_file() else None
-    return shared_models.openvino_models(run_root(tmp_path_factory), tuning_file, ahead)
+    """Where the run keeps DALF's OpenVINO models, made once (int8's quantisation takes
+    under a minute) and read by every other test. Alone, the first test that needs them
+    makes them; beside other workers, the first worker to run the network quantises them
+    while the others wait, rather than each quantising its own."""
+    with made_once(tmp_path_factory, "openvino") as models:
+        if not models.is_dir():
+            staging = tmp_path_factory.mktemp("quantising") / "openvino"
+            staging.mkdir()
+            if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1 and WEIGHTS.is_file() and _openvino_installed():
+                cache = _fill_cache(tmp_path_factory.mktemp("quantising-cache"), tuning_file, staging)
+                for precision in ("int8", "int8-hardnet"):
+                    _load(WEIGHTS, cache, precision)
+            os.replace(staging, models)
+        return models
+
+
+def _openvino_installed() -> bool:
+    from dalf_model import openvino_runtime
+
+    return openvino_runtime.openvino_available()
+
+
+def _fill_cache(cache: Path, tuning_file: Path, openvino_models: Path) -> Path:
+    """``cache`` with the session's tuning and int8 models in it."""
+    shutil.copy(tuning_file, cache / tuning_file.name)
+    (cache / "openvino").symlink_to(openvino_models, target_is_directory=True)
+    return cache
 
 
 @pytest.fixture(scope="session")
 def session_cache(tmp_path_factory, tuning_file, openvino_models) -> Path:
     """The cache the session's extractors are loaded with (session fixtures are made before
     any test's ``private_cache``)."""
-    return shared_models.fill_cache(tmp_path_factory.mktemp("session-cache"), tuning_file, openvino_models)
+    return _fill_cache(tmp_path_factory.mktemp("session-cache"), tuning_file, openvino_models)
 
 
 @pytest.fixture(autouse=True)
@@ -82,7 +109,7 @@ def private_cache(request, tmp_path_factory, monkeypatch):
     cache = tmp_path_factory.mktemp("cache")
     runs_the_network = bool(MODEL_FIXTURES & set(request.fixturenames))
     if runs_the_network:
-        shared_models.fill_cache(cache, request.getfixturevalue("tuning_file"), request.getfixturevalue("openvino_models"))
+        _fill_cache(cache, request.getfixturevalue("tuning_file"), request.getfixturevalue("openvino_models"))
     monkeypatch.setenv("DALF_CACHE_DIR", str(cache))
     yield
     measured = list(cache.glob("tuning-*.json")) if not runs_the_network else []
@@ -166,13 +193,8 @@ def local_ray():
 
 
 def pytest_collection_modifyitems(items) -> None:
-    """Under pytest-xdist: the modules whose tests run the network last, so that the workers
-    run the others while the run's tuning and int8 models are made (``models_made_ahead``),
-    each module's tests still together; and the tests on the session's Ray instance in one
-    worker (``--dist loadgroup``), so that Ray starts once per run."""
+    """Under pytest-xdist's ``--dist loadgroup``, the tests on the session's Ray instance run
+    in one worker, so that Ray starts once per run."""
     for item in items:
         if "local_ray" in item.fixturenames:
             item.add_marker(pytest.mark.xdist_group("ray"))
-    if _workers() > 1:
-        networked = {item.module.__name__ for item in items if MODEL_FIXTURES & set(item.fixturenames)}
-        items.sort(key=lambda item: item.module.__name__ in networked)
