@@ -56,7 +56,7 @@ LETTERS = np.array(list("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz012
 
 
 def _coloured_noise(height: int, width: int, rng: np.random.Generator) -> np.ndarray:
-    """RGB uint8 noise summed over octaves (each half the last's weight), each channel its own: the
+    """RGB uint8 noise summed over octaves (each 0.55 of the last's weight), each channel its own: the
     look of paper, cloth, wood or paint rather than of a photo."""
     image = np.zeros((height, width, 3), np.float32)
     weight = 1.0
