@@ -108,14 +108,18 @@ class DALF(nn.Module):
         stay in the CPU cache are several times faster than one huge batch. ``hardnet``
         runs in its place when given (a compiled copy: ``openvino_runtime``).
         """
-        size = gray.shape[-2:]
-        distinct = sample_at_keypoints(dense.features, keypoints, size, mode="bicubic")
-        param_features = sample_at_keypoints(dense.tps_features, keypoints, size, mode="bilinear")
-        theta = self.tps_net.theta(param_features)
-        patches = self.tps_net.sample_patches(gray.float(), keypoints, theta)
+        distinct = sample_at_keypoints(dense.features, keypoints, gray.shape[-2:], mode="bicubic")
+        patches = self.polar_patches(gray, dense, keypoints)
         run = hardnet or self.hardnet
         hardnet_input = patches if hardnet else patches.to(parameter_dtype(self.hardnet))
         chunks = hardnet_input.split(patch_batch) if patch_batch else [hardnet_input]
         invariant = torch.cat([run(chunk) for chunk in chunks]).float()
         descriptors = self.fusion_layer(invariant, distinct)
         return SparseOutput(descriptors, invariant, distinct, patches)
+
+    def polar_patches(self, gray: torch.Tensor, dense: DenseOutput, keypoints: torch.Tensor) -> torch.Tensor:
+        """The N x 1 x 32 x 32 polar patches the TPS warper cuts around N x 2 pixel keypoints
+        of ``gray``: the HardNet's input (int8 calibrates on them without describing)."""
+        param_features = sample_at_keypoints(dense.tps_features, keypoints, gray.shape[-2:], mode="bilinear")
+        theta = self.tps_net.theta(param_features)
+        return self.tps_net.sample_patches(gray.float(), keypoints, theta)

@@ -171,7 +171,7 @@ def _calibration_patches(network: DALF, photos: list[np.ndarray]) -> list[np.nda
         dense = network.dense(gray)
         keypoints, _ = detect(dense.heatmap[0, 0], CALIBRATION_KEYPOINTS, DETECTION_THRESHOLD)
         if len(keypoints):
-            patches = network.describe(gray, dense, keypoints, patch_batch=CALIBRATION_PATCH_BATCH).patches
+            patches = network.polar_patches(gray, dense, keypoints)
             batches += [chunk.numpy() for chunk in patches.split(CALIBRATION_PATCH_BATCH)]
     return batches
 
