@@ -43,10 +43,13 @@ def runnable_precision(precision: str) -> str:
     ``auto`` picks where it is installed) opens, and is queried in float32, where OpenVINO is
     not installed. int8-hardnet's keypoints are float32's, int8's within 1.5 pixels of them
     for 98%, and their descriptors float32's at a median cosine of 0.999, so the index still
-    answers."""
+    answers. Only an OpenVINO precision asks whether OpenVINO is installed (its module
+    imports PyTorch: seconds a SIFT index would wait for)."""
+    if precision not in WITHOUT_OPENVINO:
+        return precision
     from .openvino_runtime import INSTALL_HINT, openvino_available
 
-    if precision in WITHOUT_OPENVINO and not openvino_available():
+    if not openvino_available():
         if precision not in SAME_FEATURES:
             logger.warning("OpenVINO is not installed: querying this %s index in float32 (keypoints and "
                            "descriptors within int8's rounding; %s for its own)", precision, INSTALL_HINT)

@@ -4,6 +4,7 @@ configuration, and the check that a feature method is the one the index was buil
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Union
@@ -37,10 +38,11 @@ class Opened:
 
 
 def as_method(method: FeatureMethod | DALFExtractor, config: IndexConfig) -> FeatureMethod:
-    """A feature method for ``config`` (a DALF extractor is wrapped as its DALF method)."""
-    from dalf_model.extractor import DALFExtractor  # loaded already when one is given
-
-    if isinstance(method, DALFExtractor):
+    """A feature method for ``config`` (a DALF extractor is wrapped as its DALF method).
+    Importing the extractor's module would import torch (seconds) for SIFT or ORB too: a
+    DALF extractor given has loaded it already."""
+    extractor = sys.modules.get("dalf_model.extractor")
+    if extractor is not None and isinstance(method, extractor.DALFExtractor):
         method = DALFMethod(method, top_k=config.top_k)
     if method.top_k != config.top_k:
         raise RetrievalError(f"the {method.name} method keeps {method.top_k} keypoints, the index {config.top_k}")

@@ -14,7 +14,8 @@ bit at one thread, up to rounding on every core), and its failures are skipped f
 path's reasons. Ray's own mechanics (a worker killed, a worker dead for good, exclusions, the
 command line) run on SIFT, whose features are as deterministic and far cheaper, on images
 large enough that the workers, not the writer, are the bottleneck: a killed worker then has
-a batch in hand. Ray: the session's instance (``local_ray`` in tests/conftest.py).
+a batch in hand. Ray: the session's instance (``local_ray`` in tests/conftest.py). A worker
+for SIFT, like a shard's actor, imports no PyTorch, so that it starts in a second, not four.
 """
 
 from __future__ import annotations
@@ -45,33 +46,39 @@ from dalf_retrieval.results import Stage
 pytestmark = pytest.mark.slow  # Ray: a local instance, worker processes killed
 
 # float32 everywhere ("auto" may pick another precision at another thread count); a
-# vocabulary of few words, each trained on many samples (80), which rounding does not move
-CONFIG = IndexConfig(vocab_size=50, sample=4000, precision="float32")
+# vocabulary of few words, each trained on many samples (some 70: 1,410 keypoints), which rounding does not move
+CONFIG = IndexConfig(vocab_size=20, sample=4000, precision="float32")
 SIFT = IndexConfig(method="sift", vocab_size=100, sample=4000)
 WORKERS = 2  # the session's Ray instance has 2 CPUs
-IMAGES = 40  # in each collection: 10 batches, more than the writer keeps queued (8)
+IMAGES = 20  # in the DALF collection, in batches of DALF_BATCH: 10 batches, more than the writer keeps queued (8)
+DALF_BATCH = 2
+SIFT_IMAGES = 40  # in the SIFT collection, in batches of BATCH_SIZE: a killed worker's batches are redone while others run
 
 
 @pytest.fixture(scope="module")
 def collection(tmp_path_factory) -> Path:
-    """40 generated images of 160 x 120 with masks: 9 objects x 4 views, 4 distractors."""
+    """20 generated images of 160 x 120 with masks: 4 objects x 4 views, 4 distractors."""
     from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset
 
     root = tmp_path_factory.mktemp("collection")
-    counts = make_dataset(root, DatasetSpec(objects=9, views=4, distractors=4, size=(160, 120), seed=3))
+    counts = make_dataset(root, DatasetSpec(objects=4, views=4, distractors=4, size=(160, 120), seed=3))
     assert counts["images"] == IMAGES
     return root
 
 
 @pytest.fixture(scope="module")
-def sift_collection(tmp_path_factory) -> Path:
-    """40 generated images of 320 x 240 with masks (10 objects x 4 views), for SIFT: a batch
-    takes a worker longer than the writer takes to commit one."""
-    from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset
-
+def sift_collection(collection, tmp_path_factory) -> Path:
+    """40 images of 320 x 240 with masks, for SIFT: the collection's and their mirror images
+    (in ``mirrored/``), at twice the size (generating them at that size takes seconds): a
+    batch takes a worker longer than the writer takes to commit one."""
     root = tmp_path_factory.mktemp("sift_collection")
-    counts = make_dataset(root, DatasetSpec(objects=10, views=4, distractors=0, size=(320, 240), seed=4))
-    assert counts["images"] == IMAGES
+    for path in collection.rglob("*.png"):
+        mask = path.name.endswith(".mask.png")
+        pixels = cv2.resize(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), None, fx=2, fy=2,
+                            interpolation=cv2.INTER_NEAREST if mask else cv2.INTER_LINEAR)
+        for folder, image in ((root, pixels), (root / "mirrored", cv2.flip(pixels, 1))):
+            (folder / path.parent.name).mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(folder / path.relative_to(collection)), image)
     return root
 
 
@@ -102,13 +109,13 @@ def torch_threads(n: int):
         torch.set_num_threads(before)
 
 
-def plain_index(directory: Path, collection: Path, cache: Path, threads: int, config: IndexConfig = CONFIG) -> Path:
+def plain_index(directory: Path, collection: Path, cache: Path, threads: int, config: IndexConfig = CONFIG, images: int = IMAGES) -> Path:
     with pytest.MonkeyPatch.context() as patch, torch_threads(threads):
         patch.setenv("DALF_CACHE_DIR", str(cache))
         engine = RetrievalEngine.create(directory, config)
         report = engine.index_folder(collection)
         engine.close()
-    assert len(report.added) == IMAGES and not report.skipped
+    assert len(report.added) == images and not report.skipped
     return directory
 
 
@@ -121,7 +128,7 @@ def plain_one_thread(collection, shared_cache, tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def plain_sift(sift_collection, tmp_path_factory) -> Path:
     """The plain path's SIFT index of the SIFT collection."""
-    return plain_index(tmp_path_factory.mktemp("plain_sift") / "idx", sift_collection, tmp_path_factory.mktemp("sift_cache"), 1, SIFT)
+    return plain_index(tmp_path_factory.mktemp("plain_sift") / "idx", sift_collection, tmp_path_factory.mktemp("sift_cache"), 1, SIFT, SIFT_IMAGES)
 
 
 @pytest.fixture
@@ -229,12 +236,14 @@ def no_extractors_left() -> None:
 
 @pytest.fixture(scope="module")
 def ray_index(local_ray, collection, shared_cache, tmp_path_factory) -> tuple[Path, object, list]:
-    """The collection indexed on a local Ray instance: 2 workers of one thread (the default)."""
+    """The collection indexed on a local Ray instance: 2 workers of one thread (the default),
+    in small batches, so that there are more than the writer keeps queued."""
     directory, seen = tmp_path_factory.mktemp("ray") / "idx", []
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("DALF_CACHE_DIR", str(shared_cache))
         engine = RetrievalEngine.create(directory, CONFIG)
-        report = index_folder_on_ray(engine, collection, workers=WORKERS, progress=lambda done, total, key: isinstance(key, Stage) or seen.append((done, total)))
+        report = index_folder_on_ray(engine, collection, workers=WORKERS, batch_size=DALF_BATCH,
+                                     progress=lambda done, total, key: isinstance(key, Stage) or seen.append((done, total)))
         engine.close()
     return directory, report, seen
 
@@ -242,7 +251,7 @@ def ray_index(local_ray, collection, shared_cache, tmp_path_factory) -> tuple[Pa
 def test_ray_index_equals_the_plain_index_at_the_same_thread_count(ray_index, plain_one_thread):
     directory, report, seen = ray_index
     assert len(report.added) == IMAGES and not report.skipped and not report.unchanged
-    assert seen[-1] == (IMAGES, IMAGES) and len(seen) == IMAGES // BATCH_SIZE  # progress after every batch
+    assert seen[-1] == (IMAGES, IMAGES) and len(seen) == IMAGES // DALF_BATCH  # progress after every batch
     assert_same_index(plain_one_thread, directory)
 
 
@@ -271,17 +280,15 @@ def test_a_killed_worker_loses_and_duplicates_nothing(local_ray, sift_collection
     keys = [r["path"] for r in engine.parts().store.images()]
     engine.close()
     assert killed and killed[0] not in survivors and len(survivors) == WORKERS  # Ray restarted it
-    assert len(keys) == len(set(keys)) == IMAGES and sorted(report.added) == sorted(keys)
+    assert len(keys) == len(set(keys)) == SIFT_IMAGES and sorted(report.added) == sorted(keys)
     assert_same_index(plain_sift, tmp_path / "idx")
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="finds Ray's worker processes in /proc")
 def test_a_worker_dead_for_good_stops_the_run_and_the_next_run_resumes(local_ray, sift_collection, tmp_path):
+    """One worker each run: the pool's size is not what is tested (the test above kills one of two)."""
     from dalf_retrieval.distributed import extraction
 
-    db = tmp_path / "db"
-    for folder in sorted(sift_collection.iterdir())[:10]:  # 40 images
-        shutil.copytree(folder, db / folder.name)
     no_extractors_left()
 
     def kill_every_worker(done: int, total: int, key: str) -> None:
@@ -291,14 +298,14 @@ def test_a_worker_dead_for_good_stops_the_run_and_the_next_run_resumes(local_ray
     engine = RetrievalEngine.create(tmp_path / "idx", SIFT)
     with pytest.MonkeyPatch.context() as patch, pytest.raises(RetrievalError, match="died once more after 0 restarts"):
         patch.setattr(extraction, "MAX_RESTARTS", 0)
-        index_folder_on_ray(engine, db, workers=WORKERS, progress=kill_every_worker)
+        index_folder_on_ray(engine, sift_collection, workers=1, progress=kill_every_worker)
     committed = len(engine.parts().store.images())
-    assert 0 < committed < 40
-    report = index_folder_on_ray(engine, db, workers=WORKERS)
+    assert 0 < committed < SIFT_IMAGES
+    report = index_folder_on_ray(engine, sift_collection, workers=1)
     keys = [r["path"] for r in engine.parts().store.images()]
     engine.close()
-    assert len(report.unchanged) == committed and len(report.added) == 40 - committed
-    assert len(keys) == len(set(keys)) == 40
+    assert len(report.unchanged) == committed and len(report.added) == SIFT_IMAGES - committed
+    assert len(keys) == len(set(keys)) == SIFT_IMAGES
 
 
 @pytest.fixture(scope="module")
@@ -319,7 +326,7 @@ def corpus(collection, tmp_path_factory) -> Path:
     return root
 
 
-def test_failed_images_are_skipped_as_without_ray_and_a_rerun_resumes(local_ray, corpus, in_shared_cache, tmp_path):
+def test_failed_images_are_skipped_as_without_ray_and_a_rerun_resumes_and_prunes(local_ray, corpus, in_shared_cache, tmp_path):
     corpus = shutil.copytree(corpus, tmp_path / "db")  # a file is removed below
     plain = RetrievalEngine.create(tmp_path / "plain", CONFIG)
     expected = plain.index_folder(corpus)
@@ -330,12 +337,21 @@ def test_failed_images_are_skipped_as_without_ray_and_a_rerun_resumes(local_ray,
     assert report.skipped == expected.skipped and set(report.skipped) == {"z_copy.png", "zero.png", "text.jpg", "one_pixel.png", "wrong_mask.png"}
     assert report.skipped["z_copy.png"] == "duplicate of view00.png"
     assert {r["path"]: r["reason"] for r in engine.parts().store.skipped()} == report.skipped
-    again = index_folder_on_ray(engine, corpus, workers=1)
-    assert again.added == [] and sorted(again.unchanged) == sorted(expected.added) and again.skipped == expected.skipped
     (corpus / "view02.png").unlink()
-    pruned = index_folder_on_ray(engine, corpus, workers=1)
-    assert pruned.removed == ["view02.png"] and [r["path"] for r in engine.parts().store.images()] == ["view00.png", "view01.png"]
+    again = index_folder_on_ray(engine, corpus, workers=1)  # the failed files are tried again (on Ray), the gone one pruned
+    assert again.added == [] and sorted(again.unchanged) == ["view00.png", "view01.png"] and again.skipped == expected.skipped
+    assert again.removed == ["view02.png"] and [r["path"] for r in engine.parts().store.images()] == ["view00.png", "view01.png"]
     engine.close()
+
+
+def test_a_worker_for_opencv_features_and_a_shards_actor_import_no_pytorch(corpus, tmp_path):
+    """Ray starts them in a second, not in the four PyTorch's import takes, and each holds
+    some 180 MB less, on every node."""
+    script = ("import sys; from dalf_retrieval.distributed.extraction import Extractor; from dalf_retrieval.distributed.shard import ShardActor; "
+              f"features = Extractor('sift', 1024, 'float32', 0, 1600, 16, 1).extract([({str(corpus / 'view00.png')!r}, None)]); "
+              f"ShardActor({str(tmp_path)!r}); print(len(features[0]), 'torch' in sys.modules)")
+    found, torch_loaded = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.split()
+    assert int(found) > 0 and torch_loaded == "False"
 
 
 def test_removed_files_and_patterns_stay_out_as_without_ray(local_ray, corpus, tmp_path):

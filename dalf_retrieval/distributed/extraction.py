@@ -19,8 +19,6 @@ import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-import torch
-
 from dalf_model import DALFError, Features
 from dalf_model.image_io import load_image
 
@@ -46,7 +44,10 @@ class Extractor:
         self, method: str, top_k: int, precision: str, mask_margin: int, max_side: int, border_margin: int, threads: int,
         weights: str | None = None,
     ) -> None:
-        torch.set_num_threads(threads)
+        if method == "dalf":  # before it loads: the network's CPU tuning is per thread count
+            import torch  # here: OpenCV's methods, and the shards' actors (``shard``), need no PyTorch
+
+            torch.set_num_threads(threads)
         self.mask_margin, self.max_side, self.border_margin = mask_margin, max_side, border_margin
         self.method, self.failure = None, None
         try:
