@@ -9,6 +9,7 @@ import fcntl
 import os
 import shutil
 import subprocess
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -180,21 +181,54 @@ def read_only_storage(tmp_path):
 
 @pytest.fixture(scope="session")
 def local_ray():
-    """One local Ray instance (2 CPUs) for the whole session, started by the first test that
-    needs it and shut down at the end. Distributed indexing and collections of shards use the
+    """One local Ray instance (2 CPUs) for the tests that need it, started by the first and
+    shut down after the last (``pytest_runtest_teardown``: idle, its nine processes still
+    took 6% of a core here). Distributed indexing and collections of shards use the
     instance this process has initialised, so Ray starts once for tests/test_distributed.py
     and tests/distributed/. Tests that kill Ray's workers or actors leave the instance up
     (Ray restarts them, or the code under test stops them); a test that needs Ray started
     afresh runs the command line in a subprocess, which starts its own."""
     ray = pytest.importorskip("ray")
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    _start_ray(ray)
     yield ray
     ray.shutdown()
 
 
+def _start_ray(ray) -> None:
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+
+
+def _uses_ray(item) -> bool:
+    return "local_ray" in item.fixturenames
+
+
 def pytest_collection_modifyitems(items) -> None:
-    """Under pytest-xdist's ``--dist loadgroup``, the tests on the session's Ray instance run
-    in one worker, so that Ray starts once per run."""
-    for item in items:
-        if "local_ray" in item.fixturenames:
-            item.add_marker(pytest.mark.xdist_group("ray"))
+    """The tests on the session's Ray instance run one after another (tests/distributed/
+    then tests/test_distributed.py, each module's in its order) and, under pytest-xdist's
+    ``--dist loadgroup``, in one worker: Ray starts once per run and stops after them."""
+    on_ray = [item for item in items if _uses_ray(item)]
+    for item in on_ray:
+        item.add_marker(pytest.mark.xdist_group("ray"))
+    if on_ray:
+        first = items.index(on_ray[0])
+        others = [item for item in items if not _uses_ray(item)]
+        items[:] = others[:first] + on_ray + others[first:]
+
+
+_ray_stopped: list[bool] = []  # set once the hook below has stopped the session's instance
+
+
+def pytest_runtest_setup(item) -> None:
+    """Ray again for a test on it that the scheduler ran after the others had stopped it."""
+    if _uses_ray(item) and _ray_stopped and not sys.modules["ray"].is_initialized():
+        _start_ray(sys.modules["ray"])
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item, nextitem):
+    """Ray stops once the last test on it is done (the next one does not use it), after
+    that test's fixtures are torn down (a collection's actors are stopped on Ray)."""
+    yield
+    if _uses_ray(item) and (nextitem is None or not _uses_ray(nextitem)):
+        sys.modules["ray"].shutdown()
+        _ray_stopped.append(True)
