@@ -69,7 +69,8 @@ def crowded(tmp_path_factory):
 
 
 def test_the_benchmark_counts_each_miss_once_by_stage(crowded, tmp_path):
-    results, paths = run_benchmark(crowded, ["sift"], tmp_path / "out", config=BenchmarkConfig(vocab_size=20, sample=1000, query_masks=False))
+    config = BenchmarkConfig(vocab_size=20, sample=1000, query_masks=False, encodings=("sqrt-tfidf",))  # one index, not one per encoding
+    results, paths = run_benchmark(crowded, ["sift"], tmp_path / "out", config=config)
     from dalf_retrieval.benchmark.dataset import load_dataset
 
     dataset = load_dataset(crowded)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
+from fake_method import FakeMethod
 
 from dalf_model import Features
 from dalf_retrieval.benchmark import speed
@@ -21,9 +21,12 @@ def test_synthetic_views_stay_unit_vectors_and_disguised_ones_differ():
     assert np.abs((other.descriptors * base.descriptors).sum(1)).mean() < 0.3  # another object
 
 
-@pytest.mark.slow
-def test_rerank_at_scale_measures_both_modes(weights_path):
-    figures = speed.bench_rerank_at_scale(images=40, repeats=1, size=(320, 240))  # the command's 640 x 480 views take 4x longer
+def test_rerank_at_scale_measures_both_modes(monkeypatch):
+    # the fake method's features, of views a quarter of the command's 640 x 480 each way (240
+    # keypoints): what is measured is the index built from their copies and the two kinds of
+    # query, the same whatever method extracted them (DALF's features are tests/model's)
+    monkeypatch.setattr(speed, "DALFMethod", lambda weights=None: FakeMethod())
+    figures = speed.bench_rerank_at_scale(images=40, repeats=1, size=(160, 120))
     assert figures.images == 40 and len(figures.plain_ms) == len(figures.reranked_ms) == 1
     assert figures.reranked_found == speed.SCALE_VIEWS  # the query's own object's views come first
     assert "re-ranking 100 candidates" in speed.format_report(None, figures)

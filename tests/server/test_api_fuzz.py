@@ -16,9 +16,13 @@ import pytest
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.samples import make_sample_collection
 
-pytestmark = pytest.mark.slow  # a live server fuzzed for about a minute
+pytestmark = pytest.mark.slow  # a live server fuzzed for about half a minute
 
-EXAMPLES = 25  # per operation and phase: bounded, so the run takes about a minute
+# Per operation, in the fuzzing and stateful phases (the coverage phase sends all its boundary
+# cases whatever this says). 10 get every status code from every operation that 25 did (each
+# method's 405, the 404s and 422s, a removal's 200, the uploads' 400 and 415: the runs' HAR
+# reports compared) in two thirds of the time.
+EXAMPLES = 10
 # Every check but one: "positive_data_acceptance" wants any request the schema allows to
 # succeed, but a schema cannot say "the bytes of a decodable photograph", so a generated
 # upload is rightly refused with 400/415.
