@@ -3,6 +3,8 @@ answers queries, and resumes; queries run while another process indexes."""
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import shutil
 import signal
 import sqlite3
@@ -20,59 +22,126 @@ from dalf_retrieval.errors import VocabularyError
 pytestmark = pytest.mark.slow
 
 
-# ``python -m dalf_retrieval`` with two test knobs (the indexing itself untouched): each image
-# read ``pace`` seconds slower, so that SIFT indexes at the pace of DALF on a laptop (a batch
-# an image or two, time to look and query in between); and SIGKILL at an exact moment: the
-# ``nth`` call of a step of an update (``KILL_POINTS``), whatever the machine's speed
-LAUNCHER = r"""
-import os, signal, sys, time
-from pathlib import Path
+# ``dalf-retrieve`` in a forked child (``ForkedCommand``) with two test knobs, the indexing itself
+# untouched: each image read ``pace`` seconds slower, so that SIFT indexes at the pace of DALF
+# on a laptop (a batch an image or two, time to look and query in between); and SIGKILL at
+# an exact moment: the ``nth`` call of a step of an update (``KILL_POINTS``), whatever the
+# machine's speed
+KILL_POINTS = [("extraction", 5), ("rows", 1), ("vocabulary", 1), ("vectors", 1), ("links", 1)]  # in the order an update meets them
+PACE = 0.3  # s an image: SIFT then commits a batch of an image or two, as DALF does
 
-import dalf_retrieval.ingest as ingest
-from dalf_retrieval.index.store import Store
 
-def kill_at(owner, name, nth, matches=lambda *args: True):
+def kill_at(owner, name: str, nth: int, matches=lambda *args: True) -> None:
+    """SIGKILL this process at the ``nth`` call of ``owner.name`` whose arguments match."""
     real, calls = getattr(owner, name), []
+
     def hooked(*args, **kwargs):
         if matches(*args):
             calls.append(1)
             if len(calls) == nth:
                 os.kill(os.getpid(), signal.SIGKILL)
         return real(*args, **kwargs)
+
     setattr(owner, name, hooked)
 
-pace, point, nth = float(sys.argv[1]), sys.argv[2], int(sys.argv[3])
-if pace:
-    read = ingest.load_image
-    ingest.load_image = lambda path: (time.sleep(pace), read(path))[1]
-if point == "extraction":  # reading the nth new image, the batch before it not committed
-    kill_at(ingest, "load_image", nth)
-elif point == "rows":  # a batch's features stored, its rows not yet
-    kill_at(Store, "add_images", nth)
-elif point == "vocabulary":  # the new vocabulary's file written, the histograms not switched to it
-    kill_at(Store, "set_words", nth)
-elif point == "vectors":  # the checkpoint's FAISS file written, its state file complete but not renamed
-    kill_at(os, "replace", nth, lambda src, dst: Path(dst).name.startswith("vectors-") and str(dst).endswith(".npz"))
-elif point == "links":  # every image indexed and searchable, the new images' links verified but not stored
-    kill_at(Store, "add_links", nth)
-elif point != "none":
-    raise SystemExit(f"unknown kill point {point}")
-sys.argv = ["dalf-retrieve", *sys.argv[4:]]
-from dalf_retrieval.cli import app
-app()
-"""
-KILL_POINTS = [("extraction", 5), ("rows", 1), ("vocabulary", 1), ("vectors", 1), ("links", 1)]  # in the order an update meets them
-PACE = 0.3  # s an image: SIFT then commits a batch of an image or two, as DALF does
+
+def knobs(pace: float, kill: tuple[str, int]) -> None:
+    """In the child, before the command: the pace of its reads, and where it is killed."""
+    from dalf_retrieval import ingest
+    from dalf_retrieval.index.store import Store
+
+    if pace:
+        read = ingest.load_image
+        ingest.load_image = lambda path: (time.sleep(pace), read(path))[1]
+    point, nth = kill
+    if point == "extraction":  # reading the nth new image, the batch before it not committed
+        kill_at(ingest, "load_image", nth)
+    elif point == "rows":  # a batch's features stored, its rows not yet
+        kill_at(Store, "add_images", nth)
+    elif point == "vocabulary":  # the new vocabulary's file written, the histograms not switched to it
+        kill_at(Store, "set_words", nth)
+    elif point == "vectors":  # the checkpoint's FAISS file written, its state file complete but not renamed
+        kill_at(os, "replace", nth, lambda src, dst: Path(dst).name.startswith("vectors-") and str(dst).endswith(".npz"))
+    elif point == "links":  # every image indexed and searchable, the new images' links verified but not stored
+        kill_at(Store, "add_links", nth)
+    elif point != "none":
+        raise SystemExit(f"unknown kill point {point}")
 
 
-def launched(*args: str, pace: float = 0, kill: tuple[str, int] = ("none", 0)) -> list[str]:
-    """The command line of ``dalf-retrieve args`` through ``LAUNCHER``."""
-    return [sys.executable, "-c", LAUNCHER, str(pace), kill[0], str(kill[1]), *args]
+FORK = multiprocessing.get_context("fork")
 
 
-def index_command(db: Path, index_dir: Path, pace: float = PACE) -> list[str]:
-    return launched("index", str(db), "--index-dir", str(index_dir), "--method", "sift",
-                    "--vocab-size", "40", "--sample", "2000", "--quiet", pace=pace)
+def _command_line(args: tuple[str, ...], output: Path, pace: float, kill: tuple[str, int]) -> None:
+    """The forked child: ``dalf-retrieve args`` with the knobs set, its stdout and stderr in
+    ``output``.out and .err; it exits with the command's code."""
+    from threadpoolctl import threadpool_limits
+
+    from dalf_retrieval.cli import app
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # a terminal's Ctrl-C, whatever the test process does with it
+    # the OpenMP threads stayed in the parent: GNU OpenMP hangs at a parallel region of two
+    # threads after a fork (PyTorch's DataLoader workers take one thread for the same reason).
+    # Fine for SIFT; DALF would look for the tuning of a one-thread machine, and measure it
+    threadpool_limits(1)
+    for fd, suffix in ((1, ".out"), (2, ".err")):
+        with open(output.with_suffix(suffix), "w") as file:
+            os.dup2(file.fileno(), fd)
+    sys.stdout, sys.stderr = open(1, "w", buffering=1, closefd=False), open(2, "w", buffering=1, closefd=False)
+    knobs(pace, kill)
+    app(list(args), prog_name="dalf-retrieve")
+
+
+class ForkedCommand:
+    """``dalf-retrieve args`` running in a forked child: what a fresh process is to the
+    command (its own stdout and stderr, Ctrl-C raising KeyboardInterrupt, the knobs set
+    there only), with everything imported already (a fresh interpreter spends seconds
+    importing scipy and FAISS again). Reads as a ``subprocess.Popen``."""
+
+    def __init__(self, output: Path, *args: str, pace: float = 0, kill: tuple[str, int] = ("none", 0)) -> None:
+        self.output = output
+        self.process = FORK.Process(target=_command_line, args=(args, output, pace, kill))
+        self.process.start()
+
+    @property
+    def returncode(self) -> int | None:
+        """As subprocess's: the exit code, minus the signal that killed it, None while it runs."""
+        return self.process.exitcode
+
+    @property
+    def stdout(self) -> str:
+        return self._written(".out")
+
+    @property
+    def stderr(self) -> str:
+        return self._written(".err")
+
+    def _written(self, suffix: str) -> str:
+        path = self.output.with_suffix(suffix)
+        return path.read_text() if path.exists() else ""  # not there: the child died before it was made
+
+    def send_signal(self, sig: int) -> None:
+        os.kill(self.process.pid, sig)
+
+    def wait(self, timeout: float) -> int | None:
+        self.process.join(timeout)
+        return self.returncode
+
+    def kill(self) -> None:
+        self.process.kill()
+        self.process.join()
+
+
+def run(output: Path, *args: str, kill: tuple[str, int] = ("none", 0)) -> ForkedCommand:
+    """``dalf-retrieve args`` in a forked child, to its end (or its kill point)."""
+    command = ForkedCommand(output, *args, kill=kill)
+    if command.wait(120) is None:
+        command.kill()
+        raise AssertionError(f"dalf-retrieve {' '.join(args)} did not finish in two minutes: {command.stderr}")
+    return command
+
+
+def index_args(db: Path, index_dir: Path) -> tuple[str, ...]:
+    return ("index", str(db), "--index-dir", str(index_dir), "--method", "sift", "--vocab-size", "40", "--sample", "2000", "--quiet")
 
 
 def indexed(index_dir: Path, columns: str = "path") -> list[tuple]:
@@ -97,26 +166,24 @@ def best(engine: RetrievalEngine, image: Path, k: int) -> list:
     return list(getattr(result, "hits", result))  # a QueryResult's, or the list an older engine returns
 
 
-def run_until(db: Path, index_dir: Path, images: int, sig: int, during=None) -> int:
+def run_until(db: Path, index_dir: Path, images: int, sig: int, output: Path, during=None) -> int:
     """Start indexing, wait until ``images`` rows are committed, then send ``sig``."""
-    # the child's SIGINT as a terminal's would be, whatever this test process inherited
-    process = subprocess.Popen(index_command(db, index_dir), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    child = ForkedCommand(output, *index_args(db, index_dir), pace=PACE)
     deadline = time.monotonic() + 120
     try:
         while committed_images(index_dir) < images:
-            assert process.poll() is None, process.stderr.read().decode()
+            assert child.returncode is None, child.stderr
             assert time.monotonic() < deadline, "indexing did not progress"
             if during is not None:
                 during()
             time.sleep(0.05)
-        assert process.poll() is None, f"finished before the signal: {process.stdout.read().decode()}"
-        process.send_signal(sig)
-        process.wait(timeout=60)
+        assert child.returncode is None, f"finished before the signal: {child.stdout}"
+        child.send_signal(sig)
+        child.wait(timeout=60)
     finally:
-        if process.poll() is None:
-            process.kill()
-    return process.returncode
+        if child.returncode is None:
+            child.kill()
+    return child.returncode
 
 
 def test_kill_during_update_then_query_and_resume(tmp_path):
@@ -126,7 +193,7 @@ def test_kill_during_update_then_query_and_resume(tmp_path):
     later.mkdir()
     for folder in sorted(db.iterdir())[2:]:
         shutil.move(str(folder), later / folder.name)
-    first = subprocess.run(index_command(db, index_dir, pace=0), capture_output=True, text=True)
+    first = run(tmp_path / "first", *index_args(db, index_dir))
     assert first.returncode == 0, first.stderr
     for folder in sorted(later.iterdir()):
         shutil.move(str(folder), db / folder.name)
@@ -141,7 +208,7 @@ def test_kill_during_update_then_query_and_resume(tmp_path):
             answers.append((time.monotonic(), best(engine, query, 3)[0].path, {before, committed_images(index_dir)}))
             engine.close()
 
-    code = run_until(db, index_dir, 9, signal.SIGKILL, during=query_meanwhile)
+    code = run_until(db, index_dir, 9, signal.SIGKILL, tmp_path / "killed", during=query_meanwhile)
     assert code == -signal.SIGKILL
     assert answers and all(path == "china_0/view1.png" for _, path, _ in answers)
     assert len(set().union(*(seen for _, _, seen in answers))) > 1  # the queries ran while images were being committed
@@ -153,7 +220,7 @@ def test_kill_during_update_then_query_and_resume(tmp_path):
     assert hits[0].path == "china_0/view1.png" and len(hits) == present
     engine.close()
 
-    resumed = subprocess.run(index_command(db, index_dir, pace=0), capture_output=True, text=True)
+    resumed = run(tmp_path / "resumed", *index_args(db, index_dir))
     assert resumed.returncode == 0, resumed.stderr
     assert f"{18 - present} indexed, {present} unchanged" in resumed.stdout
     engine = RetrievalEngine.open(index_dir)
@@ -163,14 +230,14 @@ def test_kill_during_update_then_query_and_resume(tmp_path):
 def test_ctrl_c_during_first_build_then_resume(tmp_path):
     db, index_dir = tmp_path / "db", tmp_path / "idx"
     make_collection(db)
-    code = run_until(db, index_dir, 3, signal.SIGINT)
+    code = run_until(db, index_dir, 3, signal.SIGINT, tmp_path / "interrupted")
     assert code == 130
     engine = RetrievalEngine.open(index_dir)
     assert 3 <= committed_images(index_dir) < 18
     with pytest.raises(VocabularyError, match="no vocabulary yet"):
         engine.query(db / "china_0" / "view0.png")
     engine.close()
-    resumed = subprocess.run(index_command(db, index_dir, pace=0), capture_output=True, text=True)
+    resumed = run(tmp_path / "resumed", *index_args(db, index_dir))
     assert resumed.returncode == 0, resumed.stderr
     engine = RetrievalEngine.open(index_dir)
     assert best(engine, db / "china_0" / "view0.png", 1)[0].path == "china_0/view0.png"
@@ -195,13 +262,13 @@ def test_sigkill_at_each_step_of_an_update(point, tmp_path):
     make_collection(db / "new", objects_per_photo=2, views=2, size=(320, 240))
     args = ["index", str(db), "--index-dir", str(index_dir), "--quiet"]
 
-    killed = subprocess.run(launched(*args, kill=point), capture_output=True, text=True, timeout=120)
+    killed = run(tmp_path / "killed", *args, kill=point)
     assert killed.returncode == -signal.SIGKILL, f"not killed at {point}: {killed.stderr}"
     engine = RetrievalEngine.open(index_dir)  # opens, whatever the moment
     assert best(engine, db / "old" / "flower_0" / "view0.png", 1)[0].path == "old/flower_0/view0.png"
     engine.close()
 
-    resumed = subprocess.run(launched(*args), capture_output=True, text=True, timeout=120)  # the next run
+    resumed = run(tmp_path / "resumed", *args)  # the next run
     assert resumed.returncode == 0, resumed.stderr
     engine = RetrievalEngine.open(index_dir)
     keys = [path for path, in indexed(index_dir)]
@@ -215,13 +282,14 @@ def test_sigkill_at_each_step_of_an_update(point, tmp_path):
 def test_an_8000x6000_photo_under_an_8_gb_address_space_limit(tmp_path, weights_path):
     """The big photo is indexed downscaled (max_side), and every other image with it (in
     float32: 'auto' would quantise DALF for OpenVINO first, a minute and a half, which is not
-    what this test is about)."""
+    what this test is about). A fresh interpreter, not a fork: the limit counts the whole
+    address space, and a fork's would start with the test process's."""
     import resource
 
     import cv2
 
     db = tmp_path / "db"
-    paths = make_collection(db, objects_per_photo=1, views=2)
+    paths = make_collection(db, objects_per_photo=1, views=1)
     big = cv2.resize(cv2.imread(str(paths[0])), (8000, 6000), interpolation=cv2.INTER_CUBIC)
     (db / "big").mkdir()
     cv2.imwrite(str(db / "big" / "photo.jpg"), big, [cv2.IMWRITE_JPEG_QUALITY, 90])

@@ -32,12 +32,21 @@ def collection(tmp_path_factory):
     return root
 
 
-@pytest.fixture
-def built(collection, tmp_path):
-    directory = tmp_path / "idx"
+@pytest.fixture(scope="module")
+def built_once(collection, tmp_path_factory):
+    directory = tmp_path_factory.mktemp("built") / "idx"
     engine = RetrievalEngine.create(directory, CONFIG)
     engine.index_folder(collection)
     engine.close()
+    return directory
+
+
+@pytest.fixture
+def built(built_once, tmp_path):
+    """The index of ``collection``, this test's copy to damage or fill (built once: its
+    files are all there is to it, and the images it names stay where they are)."""
+    directory = tmp_path / "idx"
+    shutil.copytree(built_once, directory)
     return directory
 
 

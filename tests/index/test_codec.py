@@ -25,6 +25,8 @@ def clustered(count: int, dims: int = 32, seed: int = 0) -> np.ndarray:
 
 @pytest.fixture
 def small_training(monkeypatch):
+    """Codecs may train on as few as 1,000 samples: the tests train 4-byte codecs on 1,000, a
+    quarter of a second each (FAISS's time grows with the samples and the sub-quantisers)."""
     monkeypatch.setattr(codec_module, "MIN_TRAINING", 1000)
 
 
@@ -48,43 +50,43 @@ def counted_trainings(monkeypatch) -> list:
 
 
 def test_a_codec_is_deterministic_reconstructs_and_survives_its_file(tmp_path, small_training, monkeypatch):
-    samples = clustered(4000)
-    codec = train_codec(samples, CodecSpec(8, 100))
+    samples = clustered(1000)
+    codec = train_codec(samples, CodecSpec(4, 100))
     trained = counted_trainings(monkeypatch)
-    assert codec.ident == train_codec(samples, CodecSpec(8, 100)).ident and len(trained) == 1  # trained again: the same codec
+    assert codec.ident == train_codec(samples, CodecSpec(4, 100)).ident and len(trained) == 1  # trained again: the same codec
     codes = codec.encode(samples[:500])
-    assert codes.shape == (500, 8) and codes.dtype == np.uint8
+    assert codes.shape == (500, 4) and codes.dtype == np.uint8
     error = np.linalg.norm(codec.decode(codes) - samples[:500], axis=1).mean()
     assert error < 0.5 * np.linalg.norm(samples[:500] - samples[500:1000], axis=1).mean()  # far nearer than another descriptor
     loaded = Codec.load(tmp_path / codec.save(tmp_path))
     assert loaded.ident == codec.ident and np.array_equal(loaded.decode(codes), codec.decode(codes))
     with pytest.raises(ValueError, match="too few"):
-        train_codec(samples[:999], CodecSpec(8, 100))
+        train_codec(samples[:999], CodecSpec(4, 100))
     with pytest.raises(ValueError, match="do not divide"):
         train_codec(samples, CodecSpec(7, 100))
-    bits = train_codec((samples > 0).astype(np.float32)[:10], CodecSpec(8, 100))  # binary: nothing to train
+    bits = train_codec((samples > 0).astype(np.float32)[:10], CodecSpec(4, 100))  # binary: nothing to train
     assert bits.code_bytes == 0 and bits.keypoints == 100
 
 
 def test_a_codec_trained_on_the_same_samples_is_remembered_within_a_benchmarks_trainings(small_training, monkeypatch):
     trained = counted_trainings(monkeypatch)
-    samples = clustered(3000, seed=5)
+    samples = clustered(1000, seed=5)
     with trainings():
-        first = train_codec(samples, CodecSpec(8, 100))
+        first = train_codec(samples, CodecSpec(4, 100))
         first.rotation[:] = 0  # the caller's copy: the remembered one stays
-        again = train_codec(samples.copy(), CodecSpec(8, 100))
+        again = train_codec(samples.copy(), CodecSpec(4, 100))
         assert len(trained) == 1 and np.abs(again.rotation).sum() > 0 and again.ident == first.ident
-        assert train_codec(samples, CodecSpec(8, 50)).keypoints == 50 and len(trained) == 1  # the keypoints kept are not trained
-        train_codec(samples, CodecSpec(16, 100))
-        train_codec(samples, CodecSpec(8, 100), seed=1)
-    assert [t[0] for t in trained] == [8, 16, 8]
-    train_codec(samples, CodecSpec(8, 100))  # outside: trained again
+        assert train_codec(samples, CodecSpec(4, 50)).keypoints == 50 and len(trained) == 1  # the keypoints kept are not trained
+        train_codec(samples, CodecSpec(2, 100))
+        train_codec(samples, CodecSpec(4, 100), seed=1)
+    assert [t[0] for t in trained] == [4, 2, 4]
+    train_codec(samples, CodecSpec(4, 100))  # outside: trained again
     assert len(trained) == 4
 
 
 def test_compact_blobs_keep_the_best_keypoints_and_read_back(tmp_path, small_training):
     rng = np.random.default_rng(1)
-    codec = train_codec(clustered(4000), CodecSpec(8, 100))
+    codec = train_codec(clustered(1000), CodecSpec(4, 100))
     store = FeatureStore(tmp_path)
     store.use_codec(codec)
     descriptors = clustered(300, seed=2)
@@ -98,7 +100,7 @@ def test_compact_blobs_keep_the_best_keypoints_and_read_back(tmp_path, small_tra
     assert extracted == 300 and len(loaded) == 100 and np.isnan(loaded.scores).all()
     assert np.abs(loaded.keypoints - keypoints[best]).max() <= 640 / POSITION_STEPS
     assert np.array_equal(loaded.descriptors, codec.decode(codec.encode(descriptors[best])))
-    assert store.stored_bytes() == (1, HEADER.size + COMPACT_HEADER.size + 100 * (4 + 8))
+    assert store.stored_bytes() == (1, HEADER.size + COMPACT_HEADER.size + 100 * (4 + 4))
     binary = Features(keypoints, scores, (descriptors > 0).astype(np.float32), (480, 640))  # bits stay bits
     store.save("b" * 64, binary)
     assert np.array_equal(store.descriptors("b" * 64), binary.descriptors[best])

@@ -1,6 +1,7 @@
 """An index turning compact (``index.compaction``): when it happens, what it keeps, a rewrite
 cut short, the conversion of a full index, and readers beside it. On the fake method, with
-the thresholds lowered to fit its few keypoints."""
+the thresholds lowered to fit its few keypoints, and "compact" meaning 4-byte codes (the
+default's 32 sub-quantisers take ten times as long to train, on the same steps)."""
 
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ def collection(tmp_path, monkeypatch):
     monkeypatch.setenv("DALF_WEIGHTS", str(tmp_path / "no-weights-here.pth"))
     monkeypatch.setattr(compaction, "CODEC_AFTER", 1000)
     monkeypatch.setattr(codec, "MIN_TRAINING", 1000)
+    monkeypatch.setattr(codec, "COMPACT_SPEC", "opq4x384")
     root = tmp_path / "db"
     make_sample_collection(root, objects_per_photo=2, views=2)
     return root

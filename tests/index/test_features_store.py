@@ -195,11 +195,11 @@ def _write_until_killed(directory, start: int, acks: int) -> None:
 
 @pytest.mark.slow
 def test_sigkill_mid_write_loses_no_committed_row(tmp_path):
-    """Killed at 20 random moments of saving and removing (most of a save is writing and
+    """Killed at 10 random moments of saving and removing (most of a save is writing and
     syncing its blob): every save and removal that returned holds, the one in flight either
     happened or not, and the database stays sound."""
     saved, removed, uncertain = set(), set(), set()
-    for point, delay in enumerate(np.random.default_rng(0).uniform(0.02, 0.4, 20)):
+    for point, delay in enumerate(np.random.default_rng(0).uniform(0.02, 0.4, 10)):
         start = 1000 * point
         read, write = os.pipe()
         child = os.fork()

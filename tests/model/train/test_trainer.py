@@ -22,6 +22,8 @@ from dalf_model.train.trainer import Trainer, TrainingConfig, TrainingError, pre
 from dalf_model.weights import file_sha256, resolve_weights
 
 TINY = dict(batch=2, size=64, validation_pairs=1, validate_every=0, checkpoint_every=0)
+# a run validates before and after, on the network: a test of one asks for ``tuning_file``
+# (or ``weights_path``), so that the validation reads the session's tuning, not measures it
 
 
 @pytest.fixture(scope="module")
@@ -103,24 +105,26 @@ def test_checkpoint_loads_with_load_dalf_and_extracts(photos, tmp_path, weights_
     assert any(not torch.equal(released[k], tuned[k]) for k in released)  # training changed the weights
 
 
-def test_a_stopped_run_resumes_to_the_weights_of_an_uninterrupted_one(photos, tmp_path):
-    config = TrainingConfig(steps=6, init="scratch", learning_rate=1e-3, **TINY)  # stage 1 for 3 steps, then 2
+def test_a_stopped_run_resumes_to_the_weights_of_an_uninterrupted_one(photos, tmp_path, tuning_file):
+    """Stopped inside stage 2, a step after it began: the resumed step needs that stage's
+    optimiser state, as well as the weights and the step's seeds."""
+    config = TrainingConfig(steps=4, init="scratch", learning_rate=1e-3, **TINY)  # stage 1 for 2 steps, then 2
     straight = Trainer.start(photos, tmp_path / "straight.pth", config, device="cpu")
     straight.run()
     stopped = Trainer.start(photos, tmp_path / "stopped.pth", config, device="cpu")
     steps = []
-    result = stopped.run(on_step=lambda report: steps.append(report.step), should_stop=lambda: len(steps) == 5)
-    assert result.stopped and result.steps_done == 5 and load_checkpoint(tmp_path / "stopped.pth")[1].step == 5
+    result = stopped.run(on_step=lambda report: steps.append(report.step), should_stop=lambda: len(steps) == 3)
+    assert result.stopped and result.steps_done == 3 and load_checkpoint(tmp_path / "stopped.pth")[1].step == 3
     resumed = Trainer.resume(photos, tmp_path / "stopped.pth", device="cpu")
-    assert resumed.run().steps_done == 6
+    assert resumed.run().steps_done == 4
     final_straight, _ = load_checkpoint(tmp_path / "straight.pth")
     final_resumed, state = load_checkpoint(tmp_path / "stopped.pth")
-    assert state.step == 6 and state.optimizer_stage == 2
+    assert state.step == 4 and state.optimizer_stage == 2
     for name, tensor in final_straight.items():
         assert torch.allclose(tensor.float(), final_resumed[name].float(), atol=1e-6), name
 
 
-def test_a_failed_save_keeps_the_previous_checkpoint(photos, tmp_path, monkeypatch):
+def test_a_failed_save_keeps_the_previous_checkpoint(photos, tmp_path, monkeypatch, tuning_file):
     out = tmp_path / "run.pth"
     trainer = Trainer.start(photos, out, TrainingConfig(steps=3, init="scratch", **{**TINY, "checkpoint_every": 1}), device="cpu")
     saves = []
@@ -168,7 +172,7 @@ def test_fine_tuning_keeps_the_released_detector_working(photos, tmp_path, weigh
     assert len(load_dalf(out).extract(image)) > 0.8 * len(load_dalf(weights_path).extract(image))
 
 
-def test_pair_workers_feed_the_same_steps(photos, tmp_path):
+def test_pair_workers_feed_the_same_steps(photos, tmp_path, tuning_file):
     """Pairs made in worker processes are those of the same steps made in the loop, so the
     weights come out the same."""
     config = TrainingConfig(steps=3, stages="1", init="scratch", learning_rate=1e-3, **TINY)
