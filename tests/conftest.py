@@ -184,8 +184,8 @@ def local_ray():
     """One local Ray instance (2 CPUs) for the tests that need it, started by the first and
     shut down after the last (``pytest_runtest_teardown``: idle, its nine processes still
     took 6% of a core here). Distributed indexing and collections of shards use the
-    instance this process has initialised, so Ray starts once for tests/test_distributed.py
-    and tests/distributed/. Tests that kill Ray's workers or actors leave the instance up
+    instance this process has initialised, so Ray starts once in each worker that runs
+    tests/test_distributed.py or tests/distributed/test_shards.py. Tests that kill Ray's workers or actors leave the instance up
     (Ray restarts them, or the code under test stops them); a test that needs Ray started
     afresh runs the command line in a subprocess, which starts its own."""
     ray = pytest.importorskip("ray")
@@ -202,17 +202,33 @@ def _uses_ray(item) -> bool:
     return "local_ray" in item.fixturenames
 
 
+def _runs_the_network(item) -> bool:
+    return bool(MODEL_FIXTURES & set(item.fixturenames))
+
+
 def pytest_collection_modifyitems(items) -> None:
-    """The tests on the session's Ray instance run one after another (tests/distributed/
-    then tests/test_distributed.py, each module's in its order) and, under pytest-xdist's
-    ``--dist loadgroup``, in one worker: Ray starts once per run and stops after them."""
+    """The order the workers take the tests in (pytest-xdist's ``--dist loadgroup`` hands the
+    next test to whichever worker is free), so that no worker waits while another makes the
+    run's tuning and int8 models (a minute and a half): first one test of int8, which makes
+    them, while the other workers take the modules that never run the network; then the
+    tests on a Ray instance, those on SIFT first; then the others. The Ray tests of a module
+    run one after another in one worker (an xdist group), so that the worker's instance
+    starts once for them and stops after them (two workers may each run one). Each module's
+    tests keep their order, and stay together but for the Ray tests' split."""
     on_ray = [item for item in items if _uses_ray(item)]
     for item in on_ray:
-        item.add_marker(pytest.mark.xdist_group("ray"))
-    if on_ray:
-        first = items.index(on_ray[0])
-        others = [item for item in items if not _uses_ray(item)]
-        items[:] = others[:first] + on_ray + others[first:]
+        item.add_marker(pytest.mark.xdist_group(f"ray-{item.path.stem}"))
+    modules_on_the_network = {item.path for item in items if _runs_the_network(item) and not _uses_ray(item)}
+    first = next((item for item in items if "int8_extractor" in item.fixturenames), None)
+
+    def place(item) -> int:
+        if item is first:
+            return 0
+        if _uses_ray(item):
+            return 3 if _runs_the_network(item) else 2
+        return 4 if item.path in modules_on_the_network else 1
+
+    items.sort(key=place)
 
 
 _ray_stopped: list[bool] = []  # set once the hook below has stopped the session's instance
