@@ -184,8 +184,8 @@ def local_ray():
     """One local Ray instance (2 CPUs) for the tests that need it, started by the first and
     shut down after the last (``pytest_runtest_teardown``: idle, its nine processes still
     took 6% of a core here). Distributed indexing and collections of shards use the
-    instance this process has initialised, so Ray starts once in each worker that runs
-    tests/test_distributed.py or tests/distributed/test_shards.py. Tests that kill Ray's workers or actors leave the instance up
+    instance this process has initialised, so Ray starts once for tests/test_distributed.py
+    and tests/distributed/. Tests that kill Ray's workers or actors leave the instance up
     (Ray restarts them, or the code under test stops them); a test that needs Ray started
     afresh runs the command line in a subprocess, which starts its own."""
     ray = pytest.importorskip("ray")
@@ -211,13 +211,14 @@ def pytest_collection_modifyitems(items) -> None:
     next test to whichever worker is free), so that no worker waits while another makes the
     run's tuning and int8 models (a minute and a half): first one test of int8, which makes
     them, while the other workers take the modules that never run the network; then the
-    tests on a Ray instance, those on SIFT first; then the others. The Ray tests of a module
-    run one after another in one worker (an xdist group), so that the worker's instance
-    starts once for them and stops after them (two workers may each run one). Each module's
-    tests keep their order, and stay together but for the Ray tests' split."""
+    tests on the session's Ray instance, those on SIFT first, one after another in one
+    worker (an xdist group), so that Ray starts once and stops after them (a group per
+    module, two instances on the same two cores, measured no faster: 487-503 s against
+    477-497 s); then the others. Each module's tests keep their order, and stay together
+    but for the Ray tests' split."""
     on_ray = [item for item in items if _uses_ray(item)]
     for item in on_ray:
-        item.add_marker(pytest.mark.xdist_group(f"ray-{item.path.stem}"))
+        item.add_marker(pytest.mark.xdist_group("ray"))
     modules_on_the_network = {item.path for item in items if _runs_the_network(item) and not _uses_ray(item)}
     first = next((item for item in items if "int8_extractor" in item.fixturenames), None)
 
@@ -236,15 +237,18 @@ _ray_stopped: list[bool] = []  # set once the hook below has stopped the session
 
 def pytest_runtest_setup(item) -> None:
     """Ray again for a test on it that the scheduler ran after the others had stopped it."""
-    if _uses_ray(item) and _ray_stopped and not sys.modules["ray"].is_initialized():
-        _start_ray(sys.modules["ray"])
+    ray = sys.modules.get("ray")
+    if _uses_ray(item) and _ray_stopped and ray is not None and not ray.is_initialized():
+        _start_ray(ray)
 
 
-@pytest.hookimpl(hookwrapper=True)
+@pytest.hookimpl(wrapper=True)
 def pytest_runtest_teardown(item, nextitem):
     """Ray stops once the last test on it is done (the next one does not use it), after
     that test's fixtures are torn down (a collection's actors are stopped on Ray)."""
-    yield
-    if _uses_ray(item) and (nextitem is None or not _uses_ray(nextitem)):
-        sys.modules["ray"].shutdown()
+    torn_down = yield
+    ray = sys.modules.get("ray")
+    if _uses_ray(item) and (nextitem is None or not _uses_ray(nextitem)) and ray is not None and ray.is_initialized():
+        ray.shutdown()
         _ray_stopped.append(True)
+    return torn_down
