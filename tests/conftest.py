@@ -64,6 +64,10 @@ def tuning_file(tmp_path_factory) -> Path:
 MODEL_FIXTURES = {"weights_path", "extractor", "fast_extractor", "int8_extractor", "int8_hardnet_extractor", "tuning_file"}  # the tests that run the network
 
 
+def _runs_the_network(item) -> bool:
+    return bool(MODEL_FIXTURES & set(item.fixturenames))
+
+
 @pytest.fixture(scope="session")
 def openvino_models(tmp_path_factory, tuning_file) -> Path:
     """Where the run keeps DALF's OpenVINO models, made once (int8's quantisation takes
@@ -108,7 +112,7 @@ def private_cache(request, tmp_path_factory, monkeypatch):
     with the session's HardNet tuning (measured once, a few seconds) and its int8 models, so
     that neither it nor its subprocesses measure or quantise again; the others never pay."""
     cache = tmp_path_factory.mktemp("cache")
-    runs_the_network = bool(MODEL_FIXTURES & set(request.fixturenames))
+    runs_the_network = _runs_the_network(request.node)
     if runs_the_network:
         _fill_cache(cache, request.getfixturevalue("tuning_file"), request.getfixturevalue("openvino_models"))
     monkeypatch.setenv("DALF_CACHE_DIR", str(cache))
@@ -200,10 +204,6 @@ def _start_ray(ray) -> None:
 
 def _uses_ray(item) -> bool:
     return "local_ray" in item.fixturenames
-
-
-def _runs_the_network(item) -> bool:
-    return bool(MODEL_FIXTURES & set(item.fixturenames))
 
 
 def pytest_collection_modifyitems(items) -> None:
