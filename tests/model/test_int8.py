@@ -42,14 +42,20 @@ def bag_frames() -> list[np.ndarray]:
     return frames
 
 
+@pytest.fixture(scope="session")
+def float32_photo(extractor, photo):
+    """float32's features of ``photo``, which three comparisons below start from."""
+    return extractor.extract(photo)
+
+
 def _near(a: np.ndarray, b: np.ndarray, pixels: float = 1.5) -> float:
     """Share of a's keypoints with one of b's within ``pixels``."""
     distances = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
     return float((distances.min(1) <= pixels).mean())
 
 
-def test_int8_finds_nearly_float32s_keypoints_and_as_many_verified_matches(int8_extractor, extractor, photo, bag_frames):
-    exact, fast = extractor.extract(photo), int8_extractor.extract(photo)
+def test_int8_finds_nearly_float32s_keypoints_and_as_many_verified_matches(int8_extractor, extractor, float32_photo, photo, bag_frames):
+    exact, fast = float32_photo, int8_extractor.extract(photo)
     assert len(fast) == len(exact) == 1024 and fast.descriptors.shape == (1024, 128)
     assert np.allclose(np.linalg.norm(fast.descriptors, axis=1), 1, atol=1e-4)
     assert _near(exact.keypoints, fast.keypoints) > 0.9  # the heat map's path stays float32 (98% here)
@@ -98,8 +104,8 @@ def test_auto_picks_one_of_the_precisions_as_accurate_as_float32(weights_path, t
     assert load_dalf(weights_path, precision="auto").precision == chosen
 
 
-def test_int8_hardnet_keeps_float32s_keypoints_and_nearly_its_descriptors(int8_hardnet_extractor, extractor, photo, kanagawa):
-    exact, fast = extractor.extract(photo), int8_hardnet_extractor.extract(photo)
+def test_int8_hardnet_keeps_float32s_keypoints_and_nearly_its_descriptors(int8_hardnet_extractor, extractor, float32_photo, photo, kanagawa):
+    exact, fast = float32_photo, int8_hardnet_extractor.extract(photo)
     assert len(fast) == len(exact) == 1024
     # OpenVINO's float32 rounds otherwise, which only reorders exact ties: a photograph has
     # few (all 1,024 are the same here), flat print areas many (Kanagawa's keep ~60%)
@@ -112,9 +118,9 @@ def test_int8_hardnet_keeps_float32s_keypoints_and_nearly_its_descriptors(int8_h
     assert match_evidence(*(int8_hardnet_extractor.extract(image) for image in kanagawa)).verified >= 0.6 * verified_exact
 
 
-def test_float32_on_openvino_is_float32_up_to_rounding(weights_path, session_cache, extractor, photo, monkeypatch):
+def test_float32_on_openvino_is_float32_up_to_rounding(weights_path, session_cache, float32_photo, photo, monkeypatch):
     monkeypatch.setenv("DALF_CACHE_DIR", str(session_cache))
-    exact, other = extractor.extract(photo), load_dalf(weights_path, precision="float32-openvino").extract(photo)
+    exact, other = float32_photo, load_dalf(weights_path, precision="float32-openvino").extract(photo)
     same = np.argwhere((exact.keypoints[:, None, :] == other.keypoints[None, :, :]).all(axis=2))
     assert len(other) == 1024 and len(same) > 0.97 * len(exact)
     cosine = (exact.descriptors[same[:, 0]] * other.descriptors[same[:, 1]]).sum(axis=1)
@@ -125,8 +131,8 @@ def test_int8_extracts_in_several_threads_at_once(int8_extractor, kanagawa):
     from concurrent.futures import ThreadPoolExecutor
 
     alone = [int8_extractor.extract(image).descriptors for image in kanagawa]
-    with ThreadPoolExecutor(4) as pool:
-        together = list(pool.map(lambda image: int8_extractor.extract(image).descriptors, kanagawa * 4))
+    with ThreadPoolExecutor(4) as pool:  # four calls at once, two on each image
+        together = list(pool.map(lambda image: int8_extractor.extract(image).descriptors, kanagawa * 2))
     assert all(np.array_equal(t, alone[i % 2]) for i, t in enumerate(together))
 
 

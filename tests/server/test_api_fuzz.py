@@ -27,6 +27,11 @@ EXAMPLES = 10
 # succeed, but a schema cannot say "the bytes of a decodable photograph", so a generated
 # upload is rightly refused with 400/415.
 SKIPPED_CHECKS = "positive_data_acceptance"
+# One worker: two are two threads in schemathesis's process, and hypothesis parses source
+# (ast.parse, to describe its strategies) in both at once, which CPython 3.11's AST
+# constructor does not survive: "SystemError: AST constructor recursion depth mismatch"
+# failed 2 runs of about 20 here (python/cpython#106905).
+WORKERS = 1
 
 
 def _free_port() -> int:
@@ -67,7 +72,7 @@ def test_schemathesis_finds_no_server_error_and_no_undocumented_status(live_serv
     url, log = live_server
     run = subprocess.run(
         ["schemathesis", "run", f"{url}/openapi.json", "--checks", "all", "--exclude-checks", SKIPPED_CHECKS,
-         "--max-examples", str(EXAMPLES), "--seed", "1", "--workers", "2", "--request-timeout", "60",
+         "--max-examples", str(EXAMPLES), "--seed", "1", "--workers", str(WORKERS), "--request-timeout", "60",
          "--report-dir", str(tmp_path / "report")],
         capture_output=True, text=True, timeout=900, env={**os.environ, "NO_COLOR": "1"})
     summary = run.stdout[-6000:]
