@@ -4,9 +4,10 @@ The HardNet over up to 1024 polar patches is half of an extraction, and what is 
 for it differs between CPUs: bfloat16 is 2-3x faster than float32 with AMX or AVX-512 BF16
 and several times slower without them; the patch batch that stays in cache and the memory
 layout oneDNN prefers depend on the cache sizes and the kernel ISA. So the first extractor
-built on a machine times every combination on synthetic patches (a few seconds, once) and
-keeps the result in the user cache, keyed by ``cpu.CPUInfo.fingerprint`` (CPU, ISA caps,
-threads, torch version). The backbone has one layout (channels-last), the fastest on every
+built on a machine times every combination on synthetic patches, once (about 30 s on a
+2-core AMD EPYC with OpenVINO installed: 8 s for PyTorch's candidates, the rest converting
+and timing OpenVINO's precisions), and keeps the result in the user cache, keyed by
+``cpu.CPUInfo.fingerprint`` (CPU, ISA caps, threads, torch version). The backbone has one layout (channels-last), the fastest on every
 ISA measured; it is timed too, since "float32-openvino" replaces it with OpenVINO's.
 
 ``precision="auto"`` then means the fastest of ``AUTO_PRECISIONS`` on this machine's two
@@ -174,7 +175,7 @@ def machine_tuning() -> Tuning:
     path = _cache_path(fingerprint)
     tuning = _load(path, fingerprint)
     if tuning is None:
-        logger.info("timing DALF's networks on this CPU (once per machine, a few seconds)")
+        logger.info("timing DALF's networks on this CPU (once per machine, about half a minute)")
         tuning = measure()
         _save(path, tuning)
     _memo[fingerprint] = tuning
