@@ -24,7 +24,7 @@ import numpy as np
 
 from .verify import MIN_SHARED, NEIGHBOURS
 
-CONFIDENT_SIGNIFICANCE = 20.0  # at most 1% of unrelated shortlisted pairs on the hard benchmark reach it (docs/how-it-works.md)
+CONFIDENT_SIGNIFICANCE = 10.0  # with the locally affine test, no more unrelated re-ranked hits reach it on the hard benchmark's tuning seed than reached 20 before (docs/how-it-works.md)
 MIN_CONFIDENT_VERIFIED = 10  # and never fewer verified matches than this, whatever their count's odds
 MAX_SIGNIFICANCE = 300.0  # a pair beyond float precision
 BORDER = 12  # pixels: verified matches this close to an image's border are not counted as evidence

@@ -15,7 +15,7 @@ from dalf_retrieval.errors import RetrievalError
 from dalf_retrieval.rerank import Evidence, Scored, verified_matches
 from dalf_retrieval.rerank.expansion import MIN_VERIFIED, expanded_vector, trusted
 from dalf_retrieval.rerank.matching import mutual_matches
-from dalf_retrieval.rerank.verify import consistent_matches
+from dalf_retrieval.rerank.verify import consistent_matches, locally_affine, shared_neighbours
 from dalf_retrieval.scan import scan_images
 
 
@@ -60,6 +60,20 @@ def test_verifier_keeps_a_bent_grid_and_rejects_scrambled_matches():
     scrambled = bent[rng.permutation(len(bent))]
     assert consistent_matches(points, scrambled).mean() < 0.05
     assert not consistent_matches(points[:5], bent[:5]).any()  # too few to judge
+
+
+def test_chance_matches_clustered_on_both_sides_pass_the_shared_neighbours_but_not_the_affine_test():
+    """A textured patch of a whole photo's clutter matched at random into a textured patch
+    of a candidate: each match's neighbours are each other's on both sides, so the first
+    test keeps many, but they land nowhere near where their neighbours' affine map puts them."""
+    rng = np.random.default_rng(0)
+    patch, elsewhere = rng.uniform(0, 40, (30, 2)), rng.uniform(0, 40, (30, 2)) + 200
+    query = np.concatenate([patch, rng.uniform(0, 600, (150, 2))])
+    candidate = np.concatenate([elsewhere, rng.uniform(0, 600, (150, 2))])
+    assert shared_neighbours(query, candidate)[:30].sum() >= 12
+    assert consistent_matches(query, candidate)[:30].sum() <= 2 and not consistent_matches(query, candidate)[30:].any()
+    points = rng.uniform(0, 300, (60, 2))
+    assert locally_affine(points, points @ np.array([[0.9, 0.3], [-0.2, 1.1]]) + 40).all()  # an affine map itself passes
 
 
 @pytest.fixture(scope="module")
