@@ -73,8 +73,9 @@ def locally_affine(
     normal = design.transpose(0, 2, 1) @ design
     reach = np.maximum(np.median(np.linalg.norm(offsets, axis=2), axis=1), 1.0)
     normal += 1e-6 * (reach**2)[:, None, None] * np.eye(3)  # neighbours on a line: a tiny ridge keeps the solve defined
-    fit = np.linalg.solve(normal, design.transpose(0, 2, 1) @ candidate[near])
-    spread = np.median(np.linalg.norm(candidate[near] - candidate[near].mean(1, keepdims=True), axis=2), axis=1)
+    around = candidate[near]  # the neighbours' positions in the candidate
+    fit = np.linalg.solve(normal, design.transpose(0, 2, 1) @ around)
+    spread = np.median(np.linalg.norm(around - around.mean(1, keepdims=True), axis=2), axis=1)
     return np.linalg.norm(fit[:, 2, :] - candidate, axis=1) <= tolerance * np.maximum(spread, 1.0)
 
 
