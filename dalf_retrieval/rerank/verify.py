@@ -17,6 +17,10 @@ other, and over a small neighbourhood the deformation is nearly affine. Two test
    candidate: a smooth deformation moves neighbours together, a cluster of chance matches
    scatters them. On the hard preset's whole photos (tuning seed) the unrelated candidates in
    a top 20 went from a median of 13 verified matches to 8, the relevant ones from 29.5 to 28.
+   A set of at most ``neighbours`` kept matches is checked with all the others as each one's
+   neighbours, and one under ``MIN_AFFINE_SET`` is rejected: unchecked, such handfuls of
+   chance matches outscored the weak true ones (tuning seed: whole photos 72.75 -> 75.35 AUC,
+   masked 79.90 -> 83.44).
 
 Cost: two 2-D k-NN searches of M points for M matches, about 1 ms each at M = 1,000 with a
 k-d tree, and one more with a batch of 3 x 3 solves for the matches the first test kept.
@@ -29,6 +33,7 @@ import numpy as np
 NEIGHBOURS = 8
 MIN_SHARED = 2
 AFFINE_TOLERANCE = 0.5  # a match's distance from its neighbours' affine prediction, in units of their spread (one value tried, on the tuning seed)
+MIN_AFFINE_SET = 5  # fewer kept matches cannot check each other (an affine fit needs 3 neighbours, 4 leave one to spare): none kept
 
 
 def _nearest(points: np.ndarray, k: int) -> np.ndarray:
@@ -61,11 +66,13 @@ def locally_affine(
 ) -> np.ndarray:
     """Bool mask over matches that lie where the affine map of their ``neighbours`` nearest
     matches (in the query) predicts them in the candidate, within ``tolerance`` times those
-    neighbours' median distance from their centroid there (test 2). With too few matches
-    to fit, all are kept."""
+    neighbours' median distance from their centroid there (test 2). A set of at most
+    ``neighbours`` matches is checked with all the others as each one's neighbours; one of
+    fewer than ``MIN_AFFINE_SET`` cannot be checked and is rejected."""
     m = len(query_xy)
-    if m <= neighbours:
-        return np.ones(m, bool)
+    if m < MIN_AFFINE_SET:
+        return np.zeros(m, bool)
+    neighbours = min(neighbours, m - 1)
     query, candidate = query_xy.astype(np.float64), candidate_xy.astype(np.float64)
     near = _nearest(query, neighbours)
     offsets = query[near] - query[:, None, :]  # the neighbours about the match: the fit's constant term predicts the match

@@ -20,16 +20,19 @@ from dalf_retrieval.rerank.confidence import (
     CONFIDENT_SIGNIFICANCE, MIN_CONFIDENT_VERIFIED, chance_pass_probability, is_confident, significance, away_from_border,
 )
 from dalf_retrieval.rerank.region import MAX_REGION_FRACTION, verified_region
-from dalf_retrieval.rerank.verify import consistent_matches
+from dalf_retrieval.rerank.verify import consistent_matches, shared_neighbours
 from dalf_retrieval.scan import scan_images
 
 
 def test_chance_level_matches_a_simulation_of_random_matches():
+    """The model is the shared-neighbours test's; the locally affine test only removes more,
+    so the significance of a chance pair is, if anything, overstated."""
     rng = np.random.default_rng(0)
     for matches in (30, 100, 400):
-        passed = [consistent_matches(rng.uniform(0, 500, (matches, 2)), rng.uniform(0, 500, (matches, 2))).mean()
-                  for _ in range(60)]
-        assert np.mean(passed) == pytest.approx(chance_pass_probability(matches), abs=0.01)
+        pairs = [(rng.uniform(0, 500, (matches, 2)), rng.uniform(0, 500, (matches, 2))) for _ in range(60)]
+        first = np.mean([shared_neighbours(q, c).mean() for q, c in pairs])
+        assert first == pytest.approx(chance_pass_probability(matches), abs=0.01)
+        assert np.mean([consistent_matches(q, c).mean() for q, c in pairs]) <= first
     assert chance_pass_probability(8) == 0.0  # too few to verify
 
 

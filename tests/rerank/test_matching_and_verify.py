@@ -76,6 +76,21 @@ def test_chance_matches_clustered_on_both_sides_pass_the_shared_neighbours_but_n
     assert locally_affine(points, points @ np.array([[0.9, 0.3], [-0.2, 1.1]]) + 40).all()  # an affine map itself passes
 
 
+def test_the_affine_test_checks_small_sets_against_each_other_and_rejects_the_smallest():
+    """The first test can keep a handful of chance matches; at most ``NEIGHBOURS`` of them
+    are each fitted with all the others, and fewer than ``MIN_AFFINE_SET`` are no evidence."""
+    from dalf_retrieval.rerank.verify import MIN_AFFINE_SET, NEIGHBOURS
+
+    rng = np.random.default_rng(1)
+    warp = np.array([[0.9, 0.3], [-0.2, 1.1]])
+    for m in range(MIN_AFFINE_SET, NEIGHBOURS + 1):
+        points = rng.uniform(0, 300, (m, 2))
+        assert locally_affine(points, points @ warp + 40).all(), m
+        assert locally_affine(points, rng.uniform(0, 300, (m, 2))).sum() <= 1, m
+    few = rng.uniform(0, 300, (MIN_AFFINE_SET - 1, 2))
+    assert not locally_affine(few, few + 5).any()
+
+
 @pytest.fixture(scope="module")
 def views(tiny_dataset, extractor):
     """DALF features of every view of the tiny dataset, inside its mask."""
