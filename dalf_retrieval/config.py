@@ -99,7 +99,7 @@ class QueryConfig:
     k: int = 20  # hits returned (fewer if the index holds fewer)
     rerank: int = DEFAULT_SHORTLIST  # first-stage candidates re-scored by verified matches (0: the paper's plain BoVW ranking)
     expand: bool = False  # query expansion from the best verified hits (needs rerank)
-    refine: bool = True  # a photo without a mask: a second pass on its best hit's region, or on the photo enlarged
+    refine: bool = True  # a second pass: a masked query on its mask enlarged, a photo without one on its best hit's region or the photo enlarged
     exclude_self: bool = False  # leave out the indexed copies of the query's own file (same bytes)
     confident_only: bool = False  # only the hits verified beyond what unrelated images reach (needs rerank)
     keypoints: int | None = None  # keypoints extracted from the query (None: the index's top_k)

@@ -224,11 +224,11 @@ class RetrievalEngine:
             features, refine_from = image, None
         else:
             pixels, mask = query_input(image, mask)
-            features, refine_from = self.extract(pixels, mask, top_k), (pixels if config.refine and mask is None else None)
+            features, refine_from = self.extract(pixels, mask, top_k), (pixels if config.refine else None)
         request = QueryRequest(config.k, config.rerank, config.expand, frozenset(exclude), top_k, config.trace,
                                config.regions and mask is None)  # a whole photo (features given: unless a mask is named)
         extracted = time.perf_counter()
-        result = self._search.run(features, request, name, refine_from)
+        result = self._search.run(features, request, name, refine_from, mask)
         if config.confident_only:
             result = replace(result, hits=[h for h in result.hits if h.confident])
         return replace(result, extract_seconds=extracted - start, search_seconds=time.perf_counter() - extracted)

@@ -116,7 +116,7 @@ class QueryTrace:
     stage lost it (the benchmark's ``losses``). Ids are the index's; ``paths`` names them."""
 
     depth: int  # first-stage ranks recorded per pass
-    first_stage: list[list[int]] = field(default_factory=list)  # per pass (a whole photo's second pass is the second): ids by cosine
+    first_stage: list[list[int]] = field(default_factory=list)  # per pass (the second pass is the second): ids by cosine
     stages: list[tuple[str, list[int]]] = field(default_factory=list)  # (stage, ids best first) in order: "first stage",
     # "verification", "expansion", "links" (those that ran), "second pass" (the merged ranking); the last is the answer's
     verified: dict[int, int] = field(default_factory=dict)  # the verified matches of every re-ranked image (its better pass)

@@ -2,8 +2,8 @@
 
 first stage (``FirstStage.search``) -> shortlist re-ranked by verified matches (``rerank``)
 -> query expansion (``rerank.expansion``, optional) -> the views linked to confident hits
-(``rerank.links``) -> for a whole photo, a second pass on the region of the confident best
-hit or on the photo enlarged (``rerank.region``) -> a ``QueryResult``: the hits, and what
+(``rerank.links``) -> a second pass: a masked query's mask enlarged, a whole photo's region
+of the confident best hit or the photo enlarged (``rerank.region``) -> a ``QueryResult``: the hits, and what
 matching found for each, which ``explain.explain_hits`` draws without matching again."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from dalf_model import Features
-from dalf_model.image_io import load_image
+from dalf_model.image_io import load_image, load_mask
 
 from .config import TRACE_DEPTH
 from .errors import NoFeaturesError, VocabularyError
@@ -67,7 +67,7 @@ class Ranking:
 class QueryResult(Sequence[Hit]):
     """A query's answer, whichever interface asked: the hits best first (the result is that
     sequence) and, per re-ranked hit, the verified correspondences and the query-side
-    features of the pass that found them (a whole photo's second pass extracts again), so
+    features of the pass that found them (the second pass extracts again), so
     that every view of a hit (``--explain``, the page's match view) shows what ranked it. A
     collection's answer has no evidence (its shards keep it) and says how each shard fared."""
 
@@ -115,11 +115,13 @@ class QueryResult(Sequence[Hit]):
 
 def query_input(
     image: str | os.PathLike | np.ndarray, mask: str | os.PathLike | np.ndarray | None,
-) -> tuple[np.ndarray, str | os.PathLike | np.ndarray | None]:
-    """A query's pixels and mask: the one given, else the ``<stem>.mask.png`` beside a query file."""
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """A query's pixels and mask (H x W bool): the one given, else the ``<stem>.mask.png``
+    beside a query file (the second pass enlarges its box)."""
     if mask is None and isinstance(image, (str, os.PathLike)):
         mask = mask_for(Path(image))
-    return load_image(image), mask
+    pixels = load_image(image)
+    return pixels, None if mask is None else load_mask(mask, pixels.shape[:2])
 
 
 class Search:
@@ -142,13 +144,15 @@ class Search:
         if self.first_stage.quantiser is None:
             raise VocabularyError(f"{directory}: the index has no vocabulary yet; indexing its folder again finishes it", remedy="index")
 
-    def run(self, features: Features, request: QueryRequest, name: str = "", refine_from: np.ndarray | None = None) -> QueryResult:
-        """First stage, re-ranking (and expansion, links), the second pass of a whole photo
-        given as ``refine_from`` (its pixels); ``name`` prefixes the no-features error."""
+    def run(self, features: Features, request: QueryRequest, name: str = "", refine_from: np.ndarray | None = None,
+            mask: np.ndarray | None = None) -> QueryResult:
+        """First stage, re-ranking (and expansion, links), the second pass of a query given
+        as ``refine_from`` (its pixels) and ``mask`` (a masked query's, H x W bool); ``name``
+        prefixes the no-features error."""
         trace = QueryTrace(TRACE_DEPTH) if request.trace else None
         ranking = self.ranked(features, request, name, trace)
         if refine_from is not None and request.rerank:
-            ranking = self.refined(refine_from, features, ranking, request, trace)
+            ranking = self.refined(refine_from, features, ranking, request, trace, mask)
         if trace is not None:
             trace.verified = {i: seen.verified for i, seen in ranking.evidence.items()}
             trace.paths.update({i: row["path"] for i, row in ranking.rows.items()})
@@ -222,16 +226,16 @@ class Search:
         return stage
 
     def refined(self, pixels: np.ndarray, features: Features, first: Ranking, request: QueryRequest,
-                trace: QueryTrace | None = None) -> Ranking:
-        """The second pass of a whole-photo query (``rerank.region``), merged with the first:
-        each image keeps its better score and the evidence with more verified matches. It
-        extracts the region of the confident best hit's matches, or with no confident best
-        hit the whole photo enlarged (nothing when it cannot be enlarged: it is at
-        ``max_side`` already)."""
-        best = first.evidence.get(first.found[0][0]) if first.found else None
+                trace: QueryTrace | None = None, mask: np.ndarray | None = None) -> Ranking:
+        """The second pass of a query (``rerank.region``), merged with the first: each image
+        keeps its better score and the evidence with more verified matches. It extracts a
+        masked query's ``mask`` box enlarged; a whole photo's region of the confident best
+        hit's matches, or with no confident best hit the whole photo enlarged (nothing when
+        it cannot be enlarged: it is at ``max_side`` already)."""
+        best = first.evidence.get(first.found[0][0]) if first.found and mask is None else None
         points = features.keypoints[best.pairs[:, 0]] if best is not None and best.confident else None
         inside = object_region.second_pass(
-            pixels, features.image_size, points, self.max_side, lambda crop: self.extract(crop, None, request.top_k),
+            pixels, features.image_size, points, self.max_side, lambda crop, inside: self.extract(crop, inside, request.top_k), mask,
         )
         if inside is None:
             return first

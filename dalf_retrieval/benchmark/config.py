@@ -29,7 +29,7 @@ class BenchmarkConfig:
     rerank: int = DEFAULT_SHORTLIST  # first-stage candidates re-scored per query (0: none)
     query_masks: bool = True  # False: whole query photos against the masked database
     expand: bool = False  # query expansion from verified results
-    refine: bool = True  # the second pass of whole-photo queries
+    refine: bool = True  # the second pass of each query (``rerank.region``)
     regions: bool = True  # whole-photo queries shortlisted by their regions too (``index.regions``)
     query_keypoints: int | None = None  # keypoints per query (None: top_k, as ``query``)
     links: int = DEFAULT_LINK_CANDIDATES  # candidates verified per database image to link it to its views

@@ -144,7 +144,7 @@ def evaluate(
     """Index the database images' features in a real engine index built with ``config``,
     query it with every query image through the engine's query path, as ``query`` does
     (extraction inside the mask unless ``query_masks`` is off, re-ranking the first
-    ``rerank`` candidates, the second pass of whole-photo queries with ``refine``, the engine's
+    ``rerank`` candidates, the second pass of each query with ``refine``, the engine's
     ``query_keypoints`` unless given, the regions of whole photos with ``regions``), traced,
     and score it. ``extra``: distractors in the database, indexed under their own folder
     (their keys are in ``dataset.database`` too). With ``exact_vocabulary`` a database too

@@ -136,7 +136,7 @@ def benchmark(
     protocol: str = typer.Option("engine", metavar="NAME", help="engine (the engine's query path with its defaults) or paper (300 words, 10,000 samples, no re-ranking)."),
     query_masks: str = typer.Option("use", metavar="use|none", help="use: queries inside their masks; none: whole query photos against the masked database."),
     expand: bool = typer.Option(False, "--expand", help="Query with expansion from verified results, as 'query --expand' does."),
-    refine: bool = typer.Option(True, "--refine/--no-refine", help="Second pass of whole-photo queries (the region of the confident best hit's matches, else the photo enlarged), as 'query' does."),
+    refine: bool = typer.Option(True, "--refine/--no-refine", help="Second pass of each query (a masked one on its mask box enlarged; a whole photo on the region of the confident best hit's matches, else the photo enlarged), as 'query' does."),
     regions: bool = typer.Option(True, "--regions/--no-regions", help="Whole-photo queries shortlisted by the vectors of their regions too, as 'query' does."),
     encodings: str = typer.Option("paper,tfidf,sqrt-tfidf", metavar="NAME,...", help="Histogram encodings to report, a row each per method (the engine's is sqrt-tfidf)."),
     query_keypoints: Optional[int] = typer.Option(None, metavar="N", help="Keypoints extracted per query (default: --top-k, as 'query' does)."),

@@ -113,7 +113,7 @@ def query(
     expand: bool = typer.Option(False, "--expand", help="Query expansion from verified results: a second search with the best verified hits added to the query (slower, finds more views)."),
     exclude_self: bool = typer.Option(False, "--exclude-self", help="Leave each query's own image out of its results: the same file, or a byte-identical copy, indexed; still K results."),
     explain: Optional[Path] = typer.Option(None, metavar="DIR", help="Write a picture of the verified matches with each hit into this folder (a subfolder per query when there are several)."),
-    refine: bool = typer.Option(QueryConfig.refine, "--refine/--no-refine", help="Query a photo without a mask a second time: the region its confident best hit's matches cover, else the photo enlarged (finds more views of a small object)."),
+    refine: bool = typer.Option(QueryConfig.refine, "--refine/--no-refine", help="Query a second time, enlarged: a masked query's mask box; a photo without a mask, the region its confident best hit's matches cover, else the whole photo (finds more views of a small object)."),
     regions: bool = typer.Option(QueryConfig.regions, "--regions/--no-regions", help="A photo without a mask: shortlist by the vectors of its regions too (finds small objects in clutter)."),
     confident_only: bool = typer.Option(False, "--confident-only", help="Show only confident hits: verified matches beyond what unrelated images reach."),
     weights: Optional[Path] = WEIGHTS,

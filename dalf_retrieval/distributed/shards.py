@@ -6,9 +6,9 @@ placed on the Ray node a shard names (``ShardSpec.node``) or wherever Ray puts i
 holding its index open read-only for the collection's life. A query is extracted once, here,
 with the shards' common feature method (shards whose features would differ are refused);
 its features go to every actor, which runs the engine's query path after extraction where
-its data lives, and the answers are merged by fused score (``merge``). A whole photo's
-second pass is placed, as the engine places it, on the merged best hit's verified matches,
-extracted here and sent again. A shard that is down (its index unopenable or changing under
+its data lives, and the answers are merged by fused score (``merge``). A query's second
+pass is placed as the engine places it (a whole photo's on the merged best hit's verified
+matches, a masked query's on its mask), extracted here and sent again. A shard that is down (its index unopenable or changing under
 it, its actor dead, no answer in time) is named in the answer, which the others still give; a
 query no shard answers is an error, and so is a shard whose query raised (``ShardError``).
 """
@@ -229,8 +229,8 @@ class Collection:
         """``RetrievalEngine.query`` over the collection: the ``k`` best hits of all shards,
         each naming its shard, and each shard's status (``itself``: the query's file or bytes
         when ``image`` is its pixels, for ``exclude_self``). The query is extracted here once;
-        a whole photo's second pass is placed on the confident best hit of all shards (features
-        given, extracted already, get none)."""
+        a whole photo's second pass is placed on the confident best hit of all shards, a
+        masked query's on its mask (features given, extracted already, get none)."""
         config = replace(config or QueryConfig(), **settings).validate()
         if config.trace:
             raise RetrievalError("a collection's answer has no trace: trace the query on each shard's index")
@@ -251,16 +251,16 @@ class Collection:
         extracted = time.perf_counter()
         if len(features) == 0:
             raise NoFeaturesError(f"{name}no {self.settings.method.upper()} keypoints found (inside the mask); cannot query")
-        refining = pixels is not None and config.refine and mask is None and config.rerank > 0
+        refining = pixels is not None and config.refine and config.rerank > 0
         asked = replace(config, k=max(config.k, config.rerank) if refining else config.k, refine=False,
                         confident_only=False, keypoints=top_k,  # what the engine merges its two passes from; itself: the bytes
                         regions=config.regions and (pixels is None or mask is None))  # a whole photo's, as the engine's
-        answers = self._ask(features, asked, itself, refining)
+        answers = self._ask(features, asked, itself, refining and mask is None)  # a whole photo's region comes from its best hit
         if refining:
             best = merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], 1)
             points = answers[self._position(best[0].shard)].best_points if best and best[0].confident else None
             inside = object_region.second_pass(pixels, features.image_size, points, self.settings.max_side,
-                                               lambda crop: self.extract(crop, None, top_k))
+                                               lambda crop, inside: self.extract(crop, inside, top_k), mask)
             if inside is not None:
                 second = self._ask(inside, asked, itself, False)
                 answers = [_both(a, b) for a, b in zip(answers, second)]

@@ -1,4 +1,4 @@
-"""The second pass of a whole-photo query: the object's region, found by the first pass.
+"""The second pass of a query: the object's region, found by the first pass or given by its mask.
 
 A user photographs a small object in clutter and queries with the whole photo: most of its
 keypoints describe the background, which fills the first stage's histogram and takes matches
@@ -7,10 +7,14 @@ the object is in the query. The region around them (padded) is extracted again, 
 that the object gets the detector's full attention, and queried on its own, as if the user
 had masked it. When the first pass finds nothing confident, the object may be too small in
 the photo for DALF, which is not scale invariant: the whole photo is extracted enlarged
-(``whole_photo``) and queried again. Either way the second pass is one more extraction and
-re-ranking, and the enlargement never takes the longer side past the index's ``max_side``.
+(``whole_photo``) and queried again. A masked query's object is where its mask is, and is
+often as small: its second pass is the mask's box (``mask_region``), with the mask enlarged
+too. Either way the second pass is one more extraction and re-ranking at up to twice the
+first pass's scale; a region (the best hit's or the mask's) is enlarged to no longer side
+than the first pass's image, so that it costs at most the first extraction (the median
+whole-photo query on the tuning seed: 3.85 -> 3.5 s, the same AUC), the whole photo to no
+longer side than the index's ``max_side``.
 """
-
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -58,21 +62,36 @@ def verified_region(points: np.ndarray, image_size: tuple[int, int]) -> Region |
     return region
 
 
+def mask_region(mask: np.ndarray) -> Region | None:
+    """The box around a query's mask, padded by ``PAD_PIXELS`` (None: an empty mask)."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    height, width = mask.shape
+    return Region(max(int(xs.min()) - PAD_PIXELS, 0), max(int(ys.min()) - PAD_PIXELS, 0),
+                  min(int(xs.max()) + 1 + PAD_PIXELS, width), min(int(ys.max()) + 1 + PAD_PIXELS, height))
+
+
 def whole_photo(image_size: tuple[int, int]) -> Region:
     """The whole image as a region (``image_size``: height, width)."""
     return Region(0, 0, image_size[1], image_size[0])
 
 
-def region_pixels(pixels: np.ndarray, region: Region, max_side: int) -> tuple[np.ndarray, float]:
-    """The region's pixels enlarged by up to ``REGION_UPSCALE`` (no longer side over
-    ``max_side``, 0: no limit), and the factor used."""
-    crop = pixels[region.y0 : region.y1, region.x0 : region.x1]
-    longer = max(crop.shape[:2])
-    factor = REGION_UPSCALE if not max_side else max(1.0, min(REGION_UPSCALE, max_side / longer))
+def enlargement(region: Region, photo_longer: int, max_side: int, within_photo: bool) -> float:
+    """The factor a region's pixels are resized by for the second pass: ``REGION_UPSCALE``
+    times the scale the first pass saw the photo at (downscaled to ``max_side``, 0: no
+    limit), the longer side no longer than ``max_side``, nor, ``within_photo``, than the first
+    pass's image (so that the second extraction costs at most the first)."""
+    first_scale = min(1.0, max_side / photo_longer) if max_side else 1.0
+    limit = first_scale * photo_longer if within_photo else (max_side or np.inf)
+    return min(REGION_UPSCALE * first_scale, limit / max(region.x1 - region.x0, region.y1 - region.y0))
+
+
+def enlarged(crop: np.ndarray, factor: float, interpolation: int = cv2.INTER_CUBIC) -> np.ndarray:
+    """``crop`` resized by ``factor`` (itself, contiguous, at 1)."""
     if factor == 1.0:
-        return np.ascontiguousarray(crop), 1.0
-    size = (round(crop.shape[1] * factor), round(crop.shape[0] * factor))
-    return cv2.resize(crop, size, interpolation=cv2.INTER_CUBIC), factor
+        return np.ascontiguousarray(crop)
+    return cv2.resize(crop, (round(crop.shape[1] * factor), round(crop.shape[0] * factor)), interpolation=interpolation)
 
 
 def to_image(features: Features, region: Region, factor: float, image_size: tuple[int, int]) -> Features:
@@ -83,21 +102,31 @@ def to_image(features: Features, region: Region, factor: float, image_size: tupl
 
 def second_pass(
     pixels: np.ndarray, image_size: tuple[int, int], best_points: np.ndarray | None, max_side: int,
-    extract: Callable[[np.ndarray], Features],
+    extract: Callable[[np.ndarray, np.ndarray | None], Features], mask: np.ndarray | None = None,
 ) -> Features | None:
-    """The features of a whole photo's second query, in its pixels, or None when it gets
-    none. ``best_points``: the query points of the confident best hit's verified matches
-    (None: no confident best hit, so the whole photo, enlarged); ``extract`` gives the
-    query's features of an image. None when the matches place no region, when the photo
-    cannot be enlarged (it is at ``max_side`` already), or when nothing is found inside."""
+    """The features of a query's second pass, in its pixels, or None when it gets none.
+    ``mask``: a masked query's (H x W bool), whose box is enlarged with it; else a whole photo:
+    ``best_points``, the query points of the confident best hit's verified matches (None: no
+    confident best hit, so the whole photo, enlarged). ``extract`` gives the query's features
+    of an image inside a mask (or none). None when no region is placed, when the mask's box
+    or the whole photo cannot be enlarged (the photo is at ``max_side`` already, or the box is
+    the photo's size), or when nothing is found inside."""
     whole = whole_photo(image_size)
-    region = whole if best_points is None else verified_region(best_points, image_size)
+    if mask is not None:
+        region = mask_region(mask)
+    else:
+        region = whole if best_points is None else verified_region(best_points, image_size)
     if region is None:
         return None
-    crop, factor = region_pixels(pixels, region, max_side)
-    if factor == 1.0 and region == whole:
+    photo_longer = max(image_size)
+    factor = enlargement(region, photo_longer, max_side, within_photo=mask is not None or region != whole)
+    first_scale = min(1.0, max_side / photo_longer) if max_side else 1.0
+    if (mask is not None or region == whole) and factor <= 1.01 * first_scale:
         return None  # the first pass again
-    inside = extract(crop)
+    crop = enlarged(pixels[region.y0 : region.y1, region.x0 : region.x1], factor)
+    inside_mask = None if mask is None else enlarged(
+        mask[region.y0 : region.y1, region.x0 : region.x1].astype(np.uint8), factor, cv2.INTER_NEAREST) > 0
+    inside = extract(crop, inside_mask)
     if len(inside) == 0:
         return None
     return to_image(inside, region, factor, image_size)

@@ -183,7 +183,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
         rerank: int = Query(QueryConfig.rerank, ge=0, le=MAX_RERANK, description="First-stage candidates re-scored by verified matches (0: none)."),
         expand: bool = Query(QueryConfig.expand, description="Query expansion from verified hits (needs rerank > 0)."),
         exclude_self: bool = Query(QueryConfig.exclude_self, description="Leave out indexed images byte-identical to the uploaded file."),
-        refine: bool = Query(QueryConfig.refine, description="Without a mask: a second pass on the region the confident best hit's matches cover, else on the photo enlarged."),
+        refine: bool = Query(QueryConfig.refine, description="A second pass: with a mask, on its box enlarged; without, on the region the confident best hit's matches cover, else on the photo enlarged."),
         confident_only: bool = Query(QueryConfig.confident_only, description="Only confident hits (needs rerank > 0)."),
         regions: bool = Query(QueryConfig.regions, description="Without a mask: shortlist by the vectors of the photo's regions too."),
     ) -> dict:

@@ -19,7 +19,7 @@ from dalf_retrieval.errors import NoFeaturesError
 from dalf_retrieval.rerank.confidence import (
     CONFIDENT_SIGNIFICANCE, MIN_CONFIDENT_VERIFIED, chance_pass_probability, is_confident, significance, away_from_border,
 )
-from dalf_retrieval.rerank.region import MAX_REGION_FRACTION, verified_region
+from dalf_retrieval.rerank.region import MAX_REGION_FRACTION, REGION_UPSCALE, Region, enlargement, verified_region, whole_photo
 from dalf_retrieval.rerank.verify import consistent_matches, shared_neighbours
 from dalf_retrieval.scan import scan_images
 
@@ -58,6 +58,17 @@ def test_region_of_verified_matches():
     spread = np.array([[0, 0], [639, 479], [0, 479], [639, 0]] * 3, np.float32)
     assert verified_region(spread, (480, 640)) is None  # most of the photo: no second pass
     assert MAX_REGION_FRACTION < 1
+
+
+def test_a_region_is_enlarged_twice_but_never_past_the_first_pass_image():
+    small, wide = Region(100, 100, 300, 250), Region(0, 100, 400, 400)
+    assert enlargement(small, 640, 1600, within_photo=True) == REGION_UPSCALE  # 200 px -> 400
+    assert enlargement(wide, 640, 1600, within_photo=True) == pytest.approx(640 / 400)  # the photo's 640 px at most
+    assert enlargement(whole_photo((480, 640)), 640, 1600, within_photo=False) == REGION_UPSCALE  # the photo, to max_side
+    assert enlargement(whole_photo((480, 640)), 640, 1000, within_photo=False) == pytest.approx(1000 / 640)
+    seen_at = 1600 / 3200  # a photo past max_side: the first pass saw it at half size
+    assert enlargement(small, 3200, 1600, within_photo=True) == pytest.approx(REGION_UPSCALE * seen_at)
+    assert enlargement(whole_photo((2400, 3200)), 3200, 1600, within_photo=False) == pytest.approx(seen_at)  # not enlarged
 
 
 @pytest.fixture(scope="module")
@@ -135,3 +146,32 @@ def test_the_second_pass_enlarges_the_photo_when_nothing_is_confident(collection
     big = cv2.resize(lonely, (1700, 1275))
     collection.query(big, k=5)  # past max_side already: enlarging it would not reach the detector
     assert shapes == [(1275, 1700)]
+
+
+def test_a_masked_query_is_queried_again_on_its_mask_enlarged(collection, small_dataset, monkeypatch):
+    """A small mask's box (padded) is extracted again enlarged, as far as the photo's own size,
+    with the mask enlarged too; what the second pass verified lies inside the mask, in the
+    photo's pixels."""
+    from dalf_retrieval.rerank.region import PAD_PIXELS
+
+    seen = []
+    bounded = engine_module.bounded_features
+    monkeypatch.setattr(engine_module, "bounded_features",
+                        lambda method, pixels, mask, *rest: seen.append((pixels.shape[:2], mask)) or bounded(method, pixels, mask, *rest))
+    view = next(q for q in sorted(small_dataset.glob("*/view00.png")) if (q.parent / "view01.png").exists())
+    mask = np.zeros((240, 320), bool)
+    mask[70:170, 90:230] = True
+    result = collection.query(view, k=5, mask=mask)
+    box = (100 + 2 * PAD_PIXELS, 140 + 2 * PAD_PIXELS)
+    factor = min(2.0, 320 / max(box))
+    assert [shape for shape, _ in seen] == [(240, 320), (round(box[0] * factor), round(box[1] * factor))]
+    enlarged_mask = seen[1][1]
+    assert enlarged_mask.shape == seen[1][0] and enlarged_mask.mean() == pytest.approx(100 * 140 / (box[0] * box[1]), abs=0.02)
+    second = {i for i, side in result.query_side.items() if side is not result.features}
+    assert second, "the enlarged mask should verify more matches for some hit"
+    for image_id in second:
+        points = result.matches_for(image_id, collection.stored(image_id)[1])[0]
+        assert ((points >= [89, 69]) & (points <= [230, 170])).all()
+    seen.clear()
+    collection.query(view, k=5, mask=mask, refine=False)
+    assert len(seen) == 1
