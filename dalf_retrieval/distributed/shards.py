@@ -8,9 +8,10 @@ with the shards' common feature method (shards whose features would differ are r
 its features go to every actor, which runs the engine's query path after extraction where
 its data lives, and the answers are merged by fused score (``merge``). A query's second
 pass is placed as the engine places it (a whole photo's on the merged best hit's verified
-matches, a masked query's on its mask), extracted here and sent again. A shard that is down (its index unopenable or changing under
-it, its actor dead, no answer in time) is named in the answer, which the others still give; a
-query no shard answers is an error, and so is a shard whose query raised (``ShardError``).
+matches, a masked query's on its mask), extracted here and sent again. A shard that is down
+(its index unopenable or changing under it, its actor dead, no answer in time) is named in
+the answer, which the others still give; a query no shard answers is an error, and so is a
+shard whose query raised (``ShardError``).
 """
 
 from __future__ import annotations

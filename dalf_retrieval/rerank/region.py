@@ -15,6 +15,7 @@ than the first pass's image, so that it costs at most the first extraction (the 
 whole-photo query on the tuning seed: 3.85 -> 3.5 s, the same AUC), the whole photo to no
 longer side than the index's ``max_side``.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -77,12 +78,17 @@ def whole_photo(image_size: tuple[int, int]) -> Region:
     return Region(0, 0, image_size[1], image_size[0])
 
 
+def first_pass_scale(photo_longer: int, max_side: int) -> float:
+    """The scale the first pass extracted the photo at (downscaled to ``max_side``, 0: no limit)."""
+    return min(1.0, max_side / photo_longer) if max_side else 1.0
+
+
 def enlargement(region: Region, photo_longer: int, max_side: int, within_photo: bool) -> float:
     """The factor a region's pixels are resized by for the second pass: ``REGION_UPSCALE``
-    times the scale the first pass saw the photo at (downscaled to ``max_side``, 0: no
-    limit), the longer side no longer than ``max_side``, nor, ``within_photo``, than the first
-    pass's image (so that the second extraction costs at most the first)."""
-    first_scale = min(1.0, max_side / photo_longer) if max_side else 1.0
+    times the first pass's scale, the longer side no longer than ``max_side``, nor,
+    ``within_photo``, than the first pass's image (so that the second extraction costs at
+    most the first)."""
+    first_scale = first_pass_scale(photo_longer, max_side)
     limit = first_scale * photo_longer if within_photo else (max_side or np.inf)
     return min(REGION_UPSCALE * first_scale, limit / max(region.x1 - region.x0, region.y1 - region.y0))
 
@@ -120,8 +126,7 @@ def second_pass(
         return None
     photo_longer = max(image_size)
     factor = enlargement(region, photo_longer, max_side, within_photo=mask is not None or region != whole)
-    first_scale = min(1.0, max_side / photo_longer) if max_side else 1.0
-    if (mask is not None or region == whole) and factor <= 1.01 * first_scale:
+    if (mask is not None or region == whole) and factor <= 1.01 * first_pass_scale(photo_longer, max_side):
         return None  # the first pass again
     crop = enlarged(pixels[region.y0 : region.y1, region.x0 : region.x1], factor)
     inside_mask = None if mask is None else enlarged(
