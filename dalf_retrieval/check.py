@@ -4,7 +4,8 @@ One finding per check: the databases' integrity (SQLite's own check of ``index.s
 ``features.sqlite``), every row's stored features (present, readable, as many as recorded),
 the vocabulary (present, readable, of the descriptors' size), the histograms (one per row
 once a vocabulary exists), the vectors file (current, one vector per histogram), the links
-between views (made for every image) and orphans
+between views (made for every image; in a snapshot taken during an update, pending ones are
+noted, not faults) and orphans
 (stored features no row uses, old vocabularies, temporary files of writes cut short).
 
 Repair rebuilds derived data only: histograms and vectors from the stored features, the
@@ -28,6 +29,7 @@ from .index import vectors
 from .errors import IndexLockedError
 from .index.directory import DB_FILE, FEATURES_DB, LOCK_FILE, UNREADABLE_ERRORS, writer_active
 from .index.rows import ImageRow
+from .index.snapshot import SNAPSHOT_KEY
 from .index.parts import IndexParts
 from .index.store import decode_words
 
@@ -214,9 +216,10 @@ def _links(engine: RetrievalEngine, parts: IndexParts, images: int, repair: bool
     """The links between views (``rerank.links``): made for every image, unless the index has none."""
     if not engine.config.links:
         return Finding("links", True, "none (the index was built without links)")
-    pending = len(parts.store.unlinked_ids())
-    finding = Finding("links", not pending, f"{parts.store.link_count()} between views" if not pending else
-                      f"{pending} of {images} images not linked yet (an update was cut short)")
+    pending, snapshot = len(parts.store.unlinked_ids()), parts.store.info().get(SNAPSHOT_KEY)
+    why = "the snapshot was taken during an update; updating this copy links them" if snapshot else "an update was cut short"
+    finding = Finding("links", not pending or bool(snapshot), f"{parts.store.link_count()} between views" if not pending else
+                      f"{pending} of {images} images not linked yet ({why})")
     if repair and pending:
         parts.linker.link_pending()
         finding.repaired.append(f"linked {pending} images to their views")

@@ -29,6 +29,7 @@ from .index.compaction import Compaction
 from .index.parts import IndexParts
 from .index.first_stage import FirstStage
 from .index.rows import ImageRow
+from .index.snapshot import Snapshot, take_snapshot
 from .index.vocabulary import Quantiser
 from .ingest import Ingest
 from .linking import Linker
@@ -89,10 +90,10 @@ class RetrievalEngine:
         engine = cls.open(directory, feature_method, read_only=False, weights=weights)
         try:
             check_options(engine.config, options, engine.directory)
+            return engine
         except IncompatibleIndexError:
             engine.close()
             raise
-        return engine
 
     @property
     def method(self) -> FeatureMethod:
@@ -159,9 +160,8 @@ class RetrievalEngine:
         self, entries: list[ImageEntry], features: dict[str, Features], root: str | os.PathLike, progress: Progress | None = None,
         *, finish: bool = True,
     ) -> AddReport:
-        """Index images whose features were extracted already, with this index's method and
-        settings (``features`` by entry key): the benchmark's cached features, Ray's batches.
-        An update made of several calls passes ``finish=False`` and ends with ``finish``."""
+        """Index images whose features (by entry key) were extracted with this index's method and
+        settings: cached, or Ray's batches. Several calls pass ``finish=False``, then ``finish``."""
         self._writable()
         return self._ingest.add_entries(entries, Path(os.path.abspath(root)), progress, features, finish)
 
@@ -171,8 +171,7 @@ class RetrievalEngine:
         self._ingest.finish(progress)
 
     def pending(self, entries: list[ImageEntry], root: str | os.PathLike) -> list[ImageEntry]:
-        """The entries ``add`` would extract: all but those indexed under ``root`` with the
-        same content, so extraction can run elsewhere (``distributed``) for only those."""
+        """The entries ``add`` would extract (not indexed under ``root`` as they are), for Ray's workers."""
         return self._ingest.pending(entries, Path(os.path.abspath(root)), refresh_stats=not self.read_only)
 
     def record_skipped(self, skipped: dict[str, str], root: str | os.PathLike) -> None:
@@ -187,8 +186,7 @@ class RetrievalEngine:
         return removal.remove(self._store, self._ingest, paths, keep_out)
 
     def forget(self, rows: list[ImageRow]) -> list[str]:
-        """Forget indexed images by their rows, unrecorded, leaving the vectors to the next
-        update (``check --repair``'s removals of images whose features are lost)."""
+        """Forget images by their rows, unrecorded, the vectors left to the next update (repairs)."""
         self._writable()
         return self._ingest.forget(rows, save=False)
 
@@ -207,13 +205,12 @@ class RetrievalEngine:
         mask: str | os.PathLike | np.ndarray | None = None, exclude: Collection[int] = (),
         itself: str | os.PathLike | bytes | None = None, **settings: object,
     ) -> QueryResult:
-        """The one query entry point of every interface: ``image`` (a file, RGB pixels, or
-        features extracted already, e.g. by a collection's coordinator) searched as ``config``
-        asks (``settings``: ``QueryConfig`` fields overriding it, ``k=5``). A query file's
-        ``<stem>.mask.png`` is its mask unless ``mask`` is given; ``exclude``: ids left out; ``itself``:
-        the query's file or bytes when ``image`` is not a file, whose indexed copies ``exclude_self``
-        leaves out. Features given get no second pass (it needs the pixels). The result: the hits,
-        best first, with the query-side features each was verified with."""
+        """The one query entry point of every interface: ``image`` (a file, RGB pixels, or features
+        extracted already, which get no second pass) searched as ``config`` asks (``settings``: its
+        fields overridden, ``k=5``). A query file's ``<stem>.mask.png`` is its mask unless ``mask``
+        is given; ``exclude``: ids left out; ``itself``: the query's file or bytes when ``image`` is
+        not a file, whose copies ``exclude_self`` leaves out. The hits, best first, with the
+        query-side features each was verified with."""
         config = replace(config or QueryConfig(), **settings).validate()
         top_k = self.config.top_k if config.keypoints is None else config.keypoints
         if config.exclude_self:
@@ -263,6 +260,10 @@ class RetrievalEngine:
     def built_with(self) -> str:  # the identity of the feature method the index was built with
         return built_with(self._store)
 
+    def snapshot(self, destination: str | os.PathLike) -> Snapshot:
+        """The index copied to the new ``destination`` as of one change, others writing or not (``index.snapshot``)."""
+        return take_snapshot(self.directory, Path(destination))
+
     def check(self, repair: bool = False) -> list[Finding]:
         """Verify the index, and with ``repair`` (opened for writing) rebuild what is derived (``check``)."""
         return check_index(self, self.parts(), repair)
@@ -272,7 +273,6 @@ class RetrievalEngine:
         and the scale benchmark's bulk loading (the layout test allows no other caller)."""
         return IndexParts(self._store, self._features, self._first_stage, self._linker)
 
-    # describing --------------------------------------------------------------------------
     def summary(self) -> dict:
         """What is in the index, for ``dalf-retrieve info`` (``describe.summary``)."""
         return describe.summary(self.directory, self._store, self.quantiser, self._features.stored_bytes())

@@ -1,4 +1,4 @@
-"""The index's commands: index, query, match, info, remove, restore, list, check."""
+"""The index's commands: index, query, match, info, remove, restore, list, check, snapshot."""
 
 from __future__ import annotations
 
@@ -394,3 +394,22 @@ def check(
                 typer.echo(f"{'':<21} {action}")
     if not all(f.ok for f in after):
         raise typer.Exit(1)
+
+
+@app.command()
+@cli_errors
+def snapshot(
+    destination: Path = typer.Argument(..., metavar="DEST", help="A new directory for the copy (it must not exist)."),
+    index_dir: Path = INDEX_DIR,
+) -> None:
+    """Copy an index as it is at one moment, safe while 'index' writes to it and 'serve' answers from it.
+
+    The copy opens as an index, passes 'check', and answers queries as the index did at the change it shows. A snapshot cut short (Ctrl-C, a crash) leaves no DEST."""
+    from dalf_retrieval.index.snapshot import take_snapshot
+
+    start = time.perf_counter()
+    with console.status(f"copying {index_dir}..."):
+        taken = take_snapshot(index_dir, destination)
+    tries = f", after {taken.attempts} tries (the index changed meanwhile)" if taken.attempts > 1 else ""
+    typer.echo(f"{taken.images} images, change {taken.generation}, {taken.bytes / 1e6:.1f} MB in "
+               f"{time.perf_counter() - start:.1f} s{tries} -> {destination}")
