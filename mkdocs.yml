@@ -21,6 +21,7 @@ nav:
   - Benchmark and results: benchmark.md
   - Performance and scale: scale.md
   - Collections of shards: shards.md
+  - Filtered queries: filters.md
   - Snapshots: snapshots.md
   - The DALF model: model.md
   - Extraction speed: speed.md

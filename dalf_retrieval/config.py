@@ -5,9 +5,13 @@ them and take their defaults from them."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING
 
 from .errors import IncompatibleIndexError, RetrievalError
+
+if TYPE_CHECKING:
+    from .index.filters import ImageFilter
 
 # the defaults, written once; the modules that use them import them from here (and this
 # module imports nothing heavy, so that the command line's options take them without
@@ -105,6 +109,9 @@ class QueryConfig:
     keypoints: int | None = None  # keypoints extracted from the query (None: the index's top_k)
     regions: bool = True  # a photo without a mask: the first stage also ranks by its regions (``index.regions``)
     trace: bool = False  # record each stage's ranking in the result (``QueryTrace``: which stage lost an image)
+    labels: tuple[str, ...] = ()  # only images of these labels (none: any label)
+    under: str = ""  # only images whose key is under this folder of the collection ('': any)
+    since: str = ""  # only images indexed at or after this time, ISO 8601, UTC unless it names a zone ('': any)
 
     def validate(self) -> QueryConfig:
         """This configuration, refused with the setting to change when it cannot be answered."""
@@ -118,4 +125,19 @@ class QueryConfig:
             raise RetrievalError("confident hits are verified ones: confident_only needs rerank > 0")
         if self.keypoints is not None and self.keypoints < 1:
             raise RetrievalError(f"a query needs at least one keypoint, got keypoints={self.keypoints}")
-        return self
+        from .index.filters import normalised_since, normalised_under
+
+        if isinstance(self.labels, str) or not all(isinstance(label, str) for label in self.labels):
+            raise RetrievalError(f"labels must be a sequence of label names, got {self.labels!r}")
+        try:
+            since = normalised_since(self.since)
+        except ValueError as err:
+            raise RetrievalError(str(err)) from None
+        return replace(self, labels=tuple(dict.fromkeys(self.labels)), under=normalised_under(self.under), since=since)
+
+    @property
+    def kept(self) -> ImageFilter:
+        """The images this query may return (an empty filter: all)."""
+        from .index.filters import ImageFilter
+
+        return ImageFilter(self.labels, self.under, self.since)

@@ -223,7 +223,7 @@ class RetrievalEngine:
             pixels, mask = query_input(image, mask)
             features, refine_from = self.extract(pixels, mask, top_k), (pixels if config.refine else None)
         request = QueryRequest(config.k, config.rerank, config.expand, frozenset(exclude), top_k, config.trace,
-                               config.regions and mask is None)  # a whole photo (features given: unless a mask is named)
+                               config.regions and mask is None, config.kept)  # regions: a whole photo (given features: unless masked)
         extracted = time.perf_counter()
         result = self._search.run(features, request, name, refine_from, mask)
         if config.confident_only:

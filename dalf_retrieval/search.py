@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
@@ -23,6 +23,7 @@ from .config import TRACE_DEPTH
 from .errors import NoFeaturesError, VocabularyError
 from .index.directory import writer_active
 from .index import regions
+from .index.filters import ImageFilter, admitted
 from .index.first_stage import FirstStage
 from .index.rows import ImageRow
 from .index.store import Store
@@ -50,6 +51,8 @@ class QueryRequest:
     top_k: int  # keypoints the query's extractions keep (the second pass's too)
     trace: bool = False  # record each stage's ranking (``QueryTrace``)
     regions: bool = False  # a whole photo: the shortlist also takes the best of its regions' vectors (``index.regions``)
+    kept: ImageFilter = ImageFilter()  # the images the query may return (``index.filters``)
+    allowed: np.ndarray | None = field(default=None, compare=False)  # their sorted ids, as ``Search.run`` resolves them (None: all)
 
 
 @dataclass(frozen=True)
@@ -133,6 +136,7 @@ class Search:
     ):
         self.store, self.first_stage, self.load, self.extract = store, first_stage, load, extract
         self.links, self.max_side, self.method = links, max_side, method
+        self._allowed: tuple[tuple[ImageFilter, int], np.ndarray] | None = None  # the last filter's ids, at a generation
 
     def check_ready(self, directory: Path, writing: bool) -> None:
         """Other writers' changes picked up; refused before any work when the index cannot
@@ -150,6 +154,8 @@ class Search:
         as ``refine_from`` (its pixels) and ``mask`` (a masked query's, H x W bool); ``name``
         prefixes the no-features error."""
         trace = QueryTrace(TRACE_DEPTH) if request.trace else None
+        if request.kept and request.allowed is None:
+            request = replace(request, allowed=self.allowed(request.kept))
         ranking = self.ranked(features, request, name, trace)
         if refine_from is not None and request.rerank:
             ranking = self.refined(refine_from, features, ranking, request, trace, mask)
@@ -157,6 +163,13 @@ class Search:
             trace.verified = {i: seen.verified for i, seen in ranking.evidence.items()}
             trace.paths.update({i: row["path"] for i, row in ranking.rows.items()})
         return QueryResult(self.hits(ranking, request.k), features, ranking.evidence, ranking.query_side, trace=trace)
+
+    def allowed(self, kept: ImageFilter) -> np.ndarray:
+        """The sorted ids of the images ``kept`` keeps, read once per filter and change."""
+        key, cached = (kept, self.store.generation()), self._allowed
+        if cached is None or cached[0] != key:
+            cached = self._allowed = (key, self.store.ids_matching(kept))
+        return cached[1]
 
     def ranked(self, features: Features, request: QueryRequest, name: str = "", trace: QueryTrace | None = None,
                first_pass: bool = True) -> Ranking:
@@ -166,10 +179,10 @@ class Search:
             raise NoFeaturesError(f"{name}no {self.method.upper()} keypoints found (inside the mask); cannot query")
         vector = self.first_stage.encode_query(features.descriptors)
         rows: dict[int, ImageRow] = {}
-        found = self.first_stage.search(vector, max(request.k, request.rerank), rows, request.exclude)
+        found = self.first_stage.search(vector, max(request.k, request.rerank), rows, request.exclude, request.allowed)
         if request.regions and request.rerank:
             found = self._with_regions(features, found, rows, request)
-        stage = self._recorder(trace, vector, found, request.exclude, first_pass)
+        stage = self._recorder(trace, vector, found, request, first_pass)
         evidence: dict[int, Evidence] = {}
         if request.rerank:
             def load(image_id: int) -> Features:
@@ -184,7 +197,7 @@ class Search:
                 head = self._expanded(features, vector, anchors, head, evidence, rows, request, load)
                 stage("expansion", head, rest)
             if self.links:
-                head = self._linked(features, vector, head, evidence, rows, load, request.exclude)
+                head = self._linked(features, vector, head, evidence, rows, load, request)
                 stage("links", head, rest)
             found = [(s.id, s.score) for s in head] + [f for f in rest if f[0] not in evidence]
         return Ranking(found, evidence, dict.fromkeys(evidence, features), rows)
@@ -194,7 +207,8 @@ class Search:
         """``found`` with its first ``rerank`` taken in turn from it and from the rankings of
         the photo's regions (``index.regions``); ``rows`` gains theirs."""
         rankings = [found[: request.rerank]] + [
-            self.first_stage.search(self.first_stage.encode_query(features.descriptors[inside]), request.rerank, rows, request.exclude)
+            self.first_stage.search(self.first_stage.encode_query(features.descriptors[inside]), request.rerank, rows, request.exclude,
+                                    request.allowed)
             for inside in regions.region_masks(features.keypoints, features.image_size)
         ]
         shortlist = regions.interleaved(rankings, request.rerank)
@@ -202,7 +216,7 @@ class Search:
         return shortlist + [f for f in found if f[0] not in chosen]
 
     def _recorder(self, trace: QueryTrace | None, vector: np.ndarray, found: list[tuple[int, float]],
-                  exclude: frozenset[int], first_pass: bool) -> Callable[[str, list[Scored], list[tuple[int, float]]], None]:
+                  request: QueryRequest, first_pass: bool) -> Callable[[str, list[Scored], list[tuple[int, float]]], None]:
         """Record a pass's first-stage ranks in ``trace`` (to its depth), and give the function
         that records the ranking after each later stage of the ``first_pass`` (a no-op without
         a trace, or in the second pass, whose merge is recorded as one stage)."""
@@ -210,7 +224,7 @@ class Search:
             return lambda name, head, rest: None
         ranked, rows = [i for i, _ in found], {}
         if len(found) < trace.depth:  # deeper, as the photo's vector ranks them
-            deep = self.first_stage.search(vector, trace.depth, rows, exclude)
+            deep = self.first_stage.search(vector, trace.depth, rows, request.exclude, request.allowed)
             trace.paths.update({i: row["path"] for i, row in rows.items()})
             listed = set(ranked)
             ranked += [i for i, _ in deep if i not in listed][: trace.depth - len(ranked)]
@@ -274,7 +288,7 @@ class Search:
         them with the first shortlist ``head``. ``evidence`` and ``rows`` gain the new ones."""
         expanded = expansion.expanded_vector(vector, self.first_stage.exact_vectors(anchors, rows))
         shortlisted = [s.id for s in head]
-        more = self.first_stage.search(expanded, request.rerank + len(shortlisted), rows, request.exclude)
+        more = self.first_stage.search(expanded, request.rerank + len(shortlisted), rows, request.exclude, request.allowed)
         new = [f for f in more if f[0] not in evidence][: request.rerank]
         candidates = dict(zip(shortlisted, (float(s) for s in self.first_stage.exact_vectors(shortlisted, rows) @ expanded[0])))
         candidates.update(new)
@@ -282,7 +296,7 @@ class Search:
 
     def _linked(
         self, features: Features, vector: np.ndarray, head: list[Scored], evidence: dict[int, Evidence],
-        rows: dict[int, ImageRow], load: Callable[[int], Features], exclude: frozenset[int],
+        rows: dict[int, ImageRow], load: Callable[[int], Features], request: QueryRequest,
     ) -> list[Scored]:
         """``head`` re-scored with the views linked to its confident first hits
         (``rerank.links``): each scores the better of its own verified matches and those it
@@ -292,7 +306,8 @@ class Search:
         if not anchored:
             return head
         through = view_links.through_scores(anchored, self.store.links_of(s.id for s in anchored))
-        new = [i for i in through if i not in evidence and i not in exclude]
+        new = [i for i in through if i not in evidence and i not in request.exclude]
+        new = [i for i, kept in zip(new, admitted(request.allowed, new)) if kept]  # a filter's leaves out the others
         rows.update(self.store.images_by_id([i for i in new if i not in rows]))
         new = [i for i in new if i in rows]  # removed meanwhile: left out
         scored = [Scored(s.id, max(s.score, through.get(s.id, 0.0)), s.evidence) for s in head]

@@ -34,6 +34,7 @@ from ..scan import ImageEntry
 from .rerank_data import RerankData
 
 VIEWS = 5
+FOLDERS = 100  # the bulk's keys are spread over this many folders: a filter by one keeps 1% of the collection
 KEYPOINTS = 1000
 BULK_BATCH = 5000
 ADD_BATCH = 500  # images per add_features call while adding 1%
@@ -65,6 +66,12 @@ class ScaleFigures:
     query_rerank_p50_ms: float | None = None  # query_features, k=20, re-ranking 100 candidates (extraction excluded)
     query_rerank_p95_ms: float | None = None
     rerank_rss_bytes: int | None = None  # peak resident memory of a fresh process that opens the index and re-ranks a query
+    # a filter keeping 1% of the images (one folder of the bulk's keys: ``QueryConfig.under``)
+    filtered_p50_ms: float | None = None  # query_features, k=100, filtered (the filter's ids read once, as a service reads them)
+    filtered_p95_ms: float | None = None
+    query_features_p95_ms: float | None = None  # the unfiltered query_features, to compare with
+    filter_ids_ms: float | None = None  # reading a filter's ids from the database (median over folders, uncached)
+    filtered_recall_at_100: float | None = None  # of the exact filtered top 100 (brute force over the kept images)
 
 
 class Collection:
@@ -153,11 +160,46 @@ def _bulk_insert(engine: RetrievalEngine, collection: Collection, images: int, r
         numbers = np.arange(first, min(first + BULK_BATCH, images))
         counts = collection.histograms(numbers)
         engine.parts().store.add_images([
-            {"path": f"bulk/{n}.png", "root": str(root), "label": f"object_{n // VIEWS}", "width": 640, "height": 480,
+            {"path": bulk_key(n), "root": str(root), "label": f"object_{n // VIEWS}", "width": 640, "height": 480,
              "n_keypoints": KEYPOINTS, "sha256": f"bulk-{n}", "indexed_at": now(), "words": encode_words(c), "linked": 1}
             for n, c in zip(numbers, counts)
         ])
         progress(f"inserted {numbers[-1] + 1:,} of {images:,} histograms")
+
+
+def bulk_key(n: int) -> str:
+    return f"bulk/{n % FOLDERS:02d}/{n}.png"
+
+
+def _filtered_queries(engine: RetrievalEngine, queries: list[Features], encoded: np.ndarray) -> dict:
+    """The queries again, filtered to one folder of the bulk (1% of the images): the whole
+    query's time, the filter's ids read from the database, and the recall of the exact
+    filtered top 100."""
+    from ..index.filters import ImageFilter
+
+    store, first_stage = engine.parts().store, engine.parts().first_stage
+    reads = []
+    for folder in range(1, 6):
+        began = time.perf_counter()
+        store.ids_matching(ImageFilter(under=f"bulk/{folder:02d}"))
+        reads.append(1000 * (time.perf_counter() - began))
+    kept = ImageFilter(under="bulk/07")
+    engine.query(queries[0], k=RECALL_AT, rerank=0, under=kept.under)  # warm: the filter's ids read once
+    times = []
+    for features in queries:
+        began = time.perf_counter()
+        engine.query(features, k=RECALL_AT, rerank=0, under=kept.under)
+        times.append(1000 * (time.perf_counter() - began))
+    allowed = store.ids_matching(kept)
+    rows = store.images_by_id(allowed.tolist())
+    exact = encoded @ first_stage.exact_vectors(allowed.tolist(), rows).T
+    recalls = []
+    for vector, scores in zip(encoded, exact):
+        found = {i for i, _ in first_stage.search(vector[None], RECALL_AT, {}, allowed=allowed)}
+        best = set(allowed[np.argsort(-scores)[:RECALL_AT]].tolist())
+        recalls.append(len(found & best) / len(best))
+    return {"filtered_p50_ms": float(np.median(times)), "filtered_p95_ms": float(np.percentile(times, 95)),
+            "filter_ids_ms": float(np.median(reads)), "filtered_recall_at_100": float(np.mean(recalls))}
 
 
 def _exact_top(engine: RetrievalEngine, queries: np.ndarray, k: int) -> list[set[int]]:
@@ -264,7 +306,7 @@ def bench_scale(
         add = time.perf_counter() - start
         vector_seconds = updating.seconds
 
-        removed = [f"bulk/{n}.png" for n in rng.choice(images, min(100, images // 2), replace=False)]
+        removed = [bulk_key(n) for n in rng.choice(images, min(100, images // 2), replace=False)]
         start = time.perf_counter()
         engine.remove(removed)
         remove = time.perf_counter() - start
@@ -285,6 +327,7 @@ def bench_scale(
             hits = engine.parts().first_stage.search(vector[None], RECALL_AT, {})
             times.append(1000 * (time.perf_counter() - began))
             found.append({image_id for image_id, _ in hits})
+        filtered = _filtered_queries(engine, query_features, encoded)
         rerank_times = []
         if data is not None:
             progress("querying with re-ranking")
@@ -309,6 +352,7 @@ def bench_scale(
         images, kind, build, add, vector_seconds, remove,
         float(np.median(times)), float(np.percentile(times, 95)), float(np.median(whole)), recall, one_image, rss,
         index_bytes // total, features_bytes // max(stored_rows, 1), *accurate,
+        query_features_p95_ms=float(np.percentile(whole, 95)), **filtered,
     )
 
 
@@ -338,6 +382,12 @@ def format_scale(figures: list[ScaleFigures]) -> str:
         )
     for f in figures:
         lines.append(f"{f.images:,} images: adding 1% took {f.add_1pct_s / f.build_s:.1%} of a full rebuild of the vectors")
+    for f in figures:
+        if f.filtered_p95_ms is not None:
+            lines.append(f"{f.images:,} images, a filter keeping 1% (one folder): query p50 {f.filtered_p50_ms:.2f} ms, p95 "
+                         f"{f.filtered_p95_ms:.2f} ms vs {f.query_features_p95_ms:.2f} ms unfiltered "
+                         f"({f.filtered_p95_ms / f.query_features_p95_ms:.2f}x); its ids read in {f.filter_ids_ms:.1f} ms; "
+                         f"recall@100 of the exact filtered top 100 {f.filtered_recall_at_100:.3f}")
     return "\n".join(lines + format_accurate(figures))
 
 

@@ -33,6 +33,10 @@ INDEX_DIR = typer.Option(Path("index_data"), "--index-dir", metavar="DIR", help=
 PRECISION_HELP = ("DALF precision: float32, bfloat16, float32-openvino, int8-hardnet, int8 (the last three on OpenVINO) "
                   "or auto (the fastest on this CPU of those as accurate as float32).")
 WEIGHTS = typer.Option(None, "--weights", metavar="PATH", help="DALF checkpoint (default: $DALF_WEIGHTS, the cache, a checked download).")
+# a query's filters (``QueryConfig.labels``, ``under``, ``since``), the same on every command that searches
+LABELS = typer.Option(None, "--label", metavar="LABEL", help="Only images of this label (repeat for several: any of them).")
+UNDER = typer.Option("", "--under", metavar="FOLDER", help="Only images whose key (as 'list' shows it) is under this folder of the collection.")
+SINCE = typer.Option("", "--since", metavar="TIME", help="Only images indexed at or after this time: ISO 8601 (2026-12-21, 2026-12-21T09:30), UTC unless it names a zone.")
 
 
 def _log_traceback(err: BaseException) -> Path | None:

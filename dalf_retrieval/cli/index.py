@@ -15,8 +15,8 @@ from dalf_model import DALFError, ImageError, MaskError
 from dalf_retrieval.errors import NoFeaturesError
 from dalf_retrieval.config import DEFAULT_BORDER_MARGIN, MATCH_LINES, SHARD_START_SECONDS, QueryConfig
 
-from .app import (INDEX_DIR, PRECISION_HELP, WEIGHTS, app, cli_errors, console, printable, progress_bar, query_error_message,
-                  report_query_error)
+from .app import (INDEX_DIR, LABELS, PRECISION_HELP, SINCE, UNDER, WEIGHTS, app, cli_errors, console, printable, progress_bar,
+                  query_error_message, report_query_error)
 from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, START_TIMEOUT_HELP
 
 
@@ -116,6 +116,9 @@ def query(
     refine: bool = typer.Option(QueryConfig.refine, "--refine/--no-refine", help="Query a second time, enlarged: a masked query's mask box; a photo without a mask, the region its confident best hit's matches cover, else the whole photo (finds more views of a small object)."),
     regions: bool = typer.Option(QueryConfig.regions, "--regions/--no-regions", help="A photo without a mask: shortlist by the vectors of its regions too (finds small objects in clutter)."),
     confident_only: bool = typer.Option(False, "--confident-only", help="Show only confident hits: verified matches beyond what unrelated images reach."),
+    labels: Optional[list[str]] = LABELS,
+    under: str = UNDER,
+    since: str = SINCE,
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "confident": true|false, "hits": [...]}, or {"query": IMAGE, "error": why}; on a collection, each hit with its "shard" and the "shards" that answered or not.'),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown on stderr for several queries)."),
@@ -132,7 +135,7 @@ def query(
     from dalf_retrieval.engine import RetrievalEngine
 
     config = QueryConfig(k=k, rerank=rerank, expand=expand, refine=refine, exclude_self=exclude_self,
-                         confident_only=confident_only, regions=regions).validate()
+                         confident_only=confident_only, regions=regions, labels=tuple(labels or ()), under=under, since=since).validate()
     queries = query_files(images)
     several = len(queries) > 1 or any(image.is_dir() for image in images)
     if mask is not None and several:
@@ -153,10 +156,11 @@ def query(
 
 
 def run_queries(searched, queries: list[tuple[Path, str | None]], config, mask: Optional[Path], as_json: bool, quiet: bool,
-                explain: Optional[Path] = None) -> int:
-    """``query``'s loop, on an index or a collection of shards (``searched``: either, with
-    its ``query``): each query answered or its error reported, the others going on; the
-    number of queries that failed."""
+                explain: Optional[Path] = None, show=None) -> int:
+    """``query``'s loop (and ``identify``'s, whose ``show`` prints an answer in place of
+    ``print_result``), on an index or a collection of shards (``searched``: either, with its
+    ``query``): each query answered or its error reported, the others going on; the number
+    of queries that failed."""
     from dalf_retrieval.distributed.shards import ShardsDownError
 
     failed, several = 0, len(queries) > 1
@@ -176,7 +180,7 @@ def run_queries(searched, queries: list[tuple[Path, str | None]], config, mask: 
             else:
                 if explain is not None:
                     _explain(searched, image, result, explain / folders[image] if several else explain)
-                print_result(image, result, as_json, several, first=done == 1)
+                (show or print_result)(image, result, as_json, several, first=done == 1)
             update(done, len(queries), str(image))
     return failed
 

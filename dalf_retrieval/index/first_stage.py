@@ -184,12 +184,13 @@ class FirstStage:
 
     def search(
         self, vector: np.ndarray, count: int, rows: dict[int, ImageRow], exclude: frozenset[int] = frozenset(),
+        allowed: np.ndarray | None = None,
     ) -> list[tuple[int, float]]:
-        """The ``count`` best (id, cosine) for an encoded query, none of ``exclude``; ``rows``
-        gains their rows. A compressed index's candidates are re-scored exactly from their
-        histograms."""
+        """The ``count`` best (id, cosine) for an encoded query, none of ``exclude`` and, given
+        ``allowed`` (a filter's sorted ids), only those; ``rows`` gains their rows. A compressed
+        index's candidates are re-scored exactly from their histograms."""
         index = self.vectors().index
-        scores, ids = index.search(vector, count + len(exclude))
+        scores, ids = index.search(vector, count + len(exclude), allowed)
         kept = [(int(i), float(s)) for i, s in zip(ids, scores) if int(i) not in exclude][:count]
         rows.update(self.store.images_by_id([i for i, _ in kept if i not in rows]))
         found = [(i, s) for i, s in kept if i in rows]  # removed meanwhile: left out

@@ -71,9 +71,15 @@ def m008_path_and_label_indexes(db: sqlite_utils.Database) -> None:
     db.execute("create index if not exists images_label on images(label)")
 
 
+def m009_indexed_at_index(db: sqlite_utils.Database) -> None:
+    """A query filtered by the time images were indexed (``since``) reads only those rows."""
+    db.execute("create index if not exists images_indexed_at on images(indexed_at)")
+
+
 MIGRATIONS: list[Migration] = [
     (f.__name__, f) for f in (m001_images, m002_skipped, m003_index_info, m004_vector_changes, m005_excluded, m006_links,
-                              m007_file_stat_and_linked, m008_path_and_label_indexes)
+                              m007_file_stat_and_linked, m008_path_and_label_indexes,
+                              m009_indexed_at_index)
 ]
 NAMES = [name for name, _ in MIGRATIONS]
 

@@ -33,6 +33,7 @@ import sqlite_utils
 from ..errors import IncompatibleIndexError, RetrievalError
 from . import guarded_sqlite
 from .migrations import applied, migrate, schema_problem
+from .filters import ImageFilter, key_range
 from .rows import ImageRow, RemovalRow, SkipRow
 
 ADDED, REMOVED, CHANGED = 1, 0, 2  # vector_changes.change
@@ -151,6 +152,22 @@ class Store:
         names = [c for c in self._db["images"].columns_dict if c != "words"]
         (total,) = self._db.execute(f"select count(*) from images where {matching}", args).fetchone()
         return [dict(zip(names, r)) for r in rows], int(total)
+
+    def ids_matching(self, kept: ImageFilter) -> np.ndarray:
+        """The sorted ids of the images ``kept`` keeps, found through the indexes on label, key
+        and time (``migrations``): a filter keeping 1% of 10^6 images reads 1% of the rows."""
+        where, args = [], []
+        if kept.labels:
+            where.append(f"label in ({','.join('?' * len(kept.labels))})")
+            args += list(kept.labels)
+        if kept.under:
+            where.append("path >= ? and path < ?")
+            args += list(key_range(kept.under))
+        if kept.since:
+            where.append("indexed_at >= ?")
+            args.append(kept.since)
+        found = self._db.execute(f"select id from images where {' and '.join(where) or '1'} order by id", args).fetchall()
+        return np.array([i for (i,) in found], np.int64)
 
     def roots(self, most: int) -> list[str]:
         """Up to ``most`` of the collection folders images are indexed under."""

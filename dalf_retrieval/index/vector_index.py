@@ -34,6 +34,7 @@ REFINE_FACTOR = 25  # shortlist of the product codes, in multiples of k
 MIN_SCANNED, MIN_PROBED_SHARE = 50_000, 16  # a search scans this many vectors, and this share of the lists, at least (probed_lists)
 TRAINING_IMAGES = 100_000  # at most this many vectors train the compressed index
 COMPRESSED_MIN_TRAINING = 2 * PCA_DIMENSIONS  # fewer images than this are searched exactly, whatever the kind
+FEW_ALLOWED = 20_000  # a filter keeping at most this many of a compressed index's images scores each (VectorIndex._search_among)
 
 
 def resolve_kind(kind: str, size: int) -> str:
@@ -74,6 +75,7 @@ class VectorIndex:
         self.removed = np.zeros(0, np.int64)
         self._params: faiss.SearchParameters | None = None
         self._ids: np.ndarray | None = None
+        self._ids_sorted = False
         self._appended: VectorIndex | None = None  # see keep_appends_apart
         self._tune()
         if removed is not None:
@@ -176,36 +178,82 @@ class VectorIndex:
         """FAISS's position -> id table, read once per change."""
         if self._ids is None or len(self._ids) != self.index.ntotal:
             self._ids = faiss.vector_to_array(self.index.id_map)
+            self._ids_sorted = bool(np.all(self._ids[1:] > self._ids[:-1]))
         return self._ids
 
-    def search(self, vector: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Top-k (scores, ids); never more than exist, never removed ids or FAISS's -1 padding."""
-        k = min(k, len(self))
+    def _positions(self, ids: np.ndarray) -> np.ndarray:
+        """The positions of the sorted ``ids`` held here: a binary search where ids were added
+        in order, as the engine adds them (a pass over every position otherwise)."""
+        held = self._id_map()
+        if not self._ids_sorted:
+            return np.flatnonzero(np.isin(held, ids)).astype(np.int64)
+        at = np.searchsorted(held, ids)
+        inside = at < len(held)
+        at, wanted = at[inside], ids[inside]
+        return at[held[at] == wanted].astype(np.int64)
+
+    def search(self, vector: np.ndarray, k: int, allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Top-k (scores, ids); never more than exist, never removed ids or FAISS's -1 padding;
+        with ``allowed`` (sorted ids), only those (``_search_among``)."""
+        k = min(k, len(self) if allowed is None else len(allowed))
         if k <= 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
         query = np.ascontiguousarray(vector.reshape(1, -1), np.float32)
-        if self.kind == "exact":
+        if allowed is not None:
+            scores, ids = self._search_among(query, k, allowed)
+        elif self.kind == "exact":
             scores, ids = self.index.search(query, k)
         else:
-            scores, ids = self._search_compressed(query, k)
+            scores, ids = self._search_compressed(query, k, self._params)
         keep = ids[0] >= 0
         scores, ids = scores[0][keep], ids[0][keep]
         if self._appended is not None and len(self._appended):
-            more_scores, more_ids = self._appended.search(vector, k)
+            more_scores, more_ids = self._appended.search(vector, k, allowed)
             order = np.argsort(-np.concatenate([scores, more_scores]), kind="stable")[:k]
             scores, ids = np.concatenate([scores, more_scores])[order], np.concatenate([ids, more_ids])[order]
         return scores, ids
 
-    def _search_compressed(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def _search_among(self, query: np.ndarray, k: int, allowed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The top-k of the ``allowed`` ids (a filter's) only, inside FAISS (an id selector).
+        Exact: the flat scan skips the others. Compressed: when they are few (``FEW_ALLOWED``),
+        every one is scored with its 8-bit re-scoring vector, a scan of those alone; else the
+        inverted file scans proportionally more lists, so as many allowed vectors are met as
+        an unfiltered search meets vectors."""
+        params = faiss.SearchParameters()
+        if self.kind == "exact":
+            selector = faiss.IDSelectorBatch(allowed)
+            params.sel = selector
+            return self.index.search(query, k, params=params)
+        positions = self._positions(allowed)
+        if len(self.removed):  # held still, and filtered: a filter made from the database's rows names none, but may
+            positions = positions[~np.isin(self._id_map()[positions], self.removed)]
+        if not len(positions):
+            return np.zeros((1, 0), np.float32), np.zeros((1, 0), np.int64)
+        selector = faiss.IDSelectorBatch(positions)
+        inner = faiss.downcast_index(self.index.index)
+        if len(positions) <= FEW_ALLOWED:
+            params.sel = selector
+            scores, found = faiss.downcast_index(inner.refine_index).search(query, min(k, len(positions)), params=params)
+            ids = self._id_map()[np.maximum(found, 0)]
+            return scores, np.where(found >= 0, ids, -1)
+        ivf = faiss.SearchParametersIVF()
+        lists = faiss.extract_index_ivf(inner)
+        ivf.nprobe = int(min(lists.nlist, np.ceil(lists.nprobe * self.index.ntotal / len(positions))))
+        ivf.sel = selector
+        params = faiss.IndexRefineSearchParameters()
+        params.base_index_params, params.k_factor, params.sel = ivf, REFINE_FACTOR, selector
+        return self._search_compressed(query, k, params)
+
+    def _search_compressed(self, query: np.ndarray, k: int, params: faiss.SearchParameters | None) -> tuple[np.ndarray, np.ndarray]:
         """One query scans a few lists: OpenMP's start-up would cost more than a second
         thread saves (7 ms against 0.3 ms measured at 200,000 images), so it runs on one."""
         inner = faiss.downcast_index(self.index.index)
-        if self._params is None:
+        if params is None:
             inner.k_factor = REFINE_FACTOR
         threads = faiss.omp_get_max_threads()
         faiss.omp_set_num_threads(1)
         try:
-            scores, positions = inner.search(query, k, params=self._params)
+            scores, positions = inner.search(query, k, params=params)
         finally:
             faiss.omp_set_num_threads(threads)
         ids = self._id_map()[np.maximum(positions, 0)]

@@ -39,6 +39,7 @@ from .thumbnails import SIZES
 logger = logging.getLogger(__name__)
 STATIC = Path(__file__).parent / "static"
 MAX_K, MAX_RERANK = 1000, 1000
+MAX_LABELS = 100  # labels one query may be restricted to
 MAX_ID = 2**63 - 1  # SQLite's largest integer: any id or page mark above it is refused by the schema
 ERRORS = {status: {"model": schemas.Error} for status in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
 # library errors -> HTTP status (the first match in order wins; anything else of DALFError's: 400)
@@ -101,6 +102,14 @@ def _install_error_handlers(app: FastAPI) -> None:
 def service_for(settings: ServerSettings) -> RetrievalService | CollectionService:
     """The service ``settings`` describe: on one index, or read-only on a collection of shards."""
     return CollectionService(settings) if settings.shards else RetrievalService(settings)
+
+
+def query_facts(query_id: str | None, result) -> dict:
+    """What every answer to an uploaded photo says of the query itself."""
+    height, width = result.features.image_size
+    return {"query_id": query_id, "keypoints": len(result.features), "width": width, "height": height,
+            "seconds": {"extract": round(result.extract_seconds, 4), "search": round(result.search_seconds, 4),
+                        "total": round(result.extract_seconds + result.search_seconds, 4)}}
 
 
 def hit_out(hit: Hit) -> dict:
@@ -186,9 +195,18 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
         refine: bool = Query(QueryConfig.refine, description="A second pass: with a mask, on its box enlarged; without, on the region the confident best hit's matches cover, else on the photo enlarged."),
         confident_only: bool = Query(QueryConfig.confident_only, description="Only confident hits (needs rerank > 0)."),
         regions: bool = Query(QueryConfig.regions, description="Without a mask: shortlist by the vectors of the photo's regions too."),
+        label: list[str] = Query([], max_length=MAX_LABELS, description="Only images of this label; repeated: of any of them."),
+        under: str = Query(QueryConfig.under, max_length=1000, description="Only images whose key is under this folder of the collection."),
+        since: str = Query(QueryConfig.since, max_length=64, description="Only images indexed at or after this time (ISO 8601; UTC unless it names a zone)."),
     ) -> dict:
         config = QueryConfig(k=k, rerank=rerank, expand=expand, refine=refine, exclude_self=exclude_self,
-                             confident_only=confident_only, regions=regions).validate()
+                             confident_only=confident_only, regions=regions, labels=tuple(label), under=under, since=since).validate()
+        query_id, result = await answer(image, mask, config)
+        return {**query_facts(query_id, result), "confident": result.confident, "hits": [hit_out(h) for h in result],
+                **({"shards": [asdict(s) for s in result.shards]} if result.shards is not None else {})}
+
+    async def answer(image: UploadFile, mask: UploadFile | None, config: QueryConfig) -> tuple:
+        """An uploaded photo (and mask) searched as ``config`` asks: (query id, ``QueryResult``)."""
         name, data = await read_upload(image, "image")
         image_header(data, name, settings.max_pixels)  # refused now, from the header; decoded when a worker takes it
         mask_name, mask_data = (None, b"")
@@ -200,15 +218,7 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
             pixels = decode_image(data, name, settings.max_pixels)
             return pixels, (decode_mask(mask_data, mask_name, settings.max_pixels) if mask_name else None)
 
-        query_id, result = await service.query(decode, config, data if exclude_self else None, len(data) + len(mask_data))
-        height, width = result.features.image_size
-        return {
-            "query_id": query_id, "keypoints": len(result.features), "width": width, "height": height,
-            "seconds": {"extract": round(result.extract_seconds, 4), "search": round(result.search_seconds, 4),
-                        "total": round(result.extract_seconds + result.search_seconds, 4)},
-            "confident": result.confident, "hits": [hit_out(h) for h in result],
-            **({"shards": [asdict(s) for s in result.shards]} if result.shards is not None else {}),
-        }
+        return await service.query(decode, config, data if config.exclude_self else None, len(data) + len(mask_data))
 
     if settings.shards:  # a collection: no search page (it lists and matches one index), no listings, no writes
         app.mount("/static", StaticFiles(directory=STATIC), name="static")

@@ -276,6 +276,20 @@ def test_listing_pages(shared_index, serve):
 
 
 # bad input ---------------------------------------------------------------------------------
+def test_a_filtered_query_returns_only_what_its_filter_keeps(shared_index, serve):
+    photos, index_dir = shared_index
+    client = serve(index_dir)
+    query_photo = photos / "flower_1" / "view1.png"
+    by_label = query(client, query_photo, k=10, label=["china_0", "flower_0"])
+    assert by_label["hits"] and {h["label"] for h in by_label["hits"]} == {"china_0", "flower_0"}
+    under = query(client, query_photo, k=10, under="china_1/")
+    assert under["hits"] and {h["path"].split("/")[0] for h in under["hits"]} == {"china_1"}
+    assert query(client, query_photo, k=10, since="2999-01-01")["hits"] == []
+    assert len(query(client, query_photo, k=10, since="2000-01-01T00:00+02:00")["hits"]) == 8
+    refused(client.post("/api/query", files={"image": ("q.png", query_photo.read_bytes(), "image/png")}, params={"since": "soon"}),
+            400, "since must be a date or time in ISO 8601")
+
+
 def test_bad_queries_get_one_line_errors(shared_index, serve):
     photos, index_dir = shared_index
     client = serve(index_dir)
