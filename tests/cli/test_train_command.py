@@ -73,7 +73,8 @@ def test_ctrl_c_saves_a_checkpoint_that_resume_takes_up(photos, tmp_path, tuning
     command = [sys.executable, "-m", "dalf_retrieval", "train", str(photos), "--out", str(out), "--steps", "1000",
                "--init", "scratch", "--checkpoint-every", "0", "--validate-every", "0", *TINY]
     with open(log, "wb") as stderr:
-        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr)
+        # its own session: nothing the child (or anything signalling its group) does reaches the test's process
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, start_new_session=True)
         try:
             deadline = time.monotonic() + 120
             while "step 0: MS" not in log.read_text():  # the handler is in place once training starts
