@@ -21,6 +21,8 @@ nav:
   - Benchmark and results: benchmark.md
   - Performance and scale: scale.md
   - Collections of shards: shards.md
+  - Identify an object: identify.md
+  - Groups of views: groups.md
   - Filtered queries: filters.md
   - Snapshots: snapshots.md
   - The DALF model: model.md

@@ -141,11 +141,7 @@ class RetrievalEngine:
     ) -> AddReport:
         """Index every image under ``folder`` ``scan_folder`` keeps; ``prune`` forgets files gone."""
         self._writable()
-        scan = self.scan_folder(folder, exclude, include_removed)
-        removed = self._ingest.prune(scan, save=False) if prune else []
-        report = self._ingest.add_entries(scan.entries, scan.root, progress)
-        report.removed, report.excluded = removed, scan.excluded
-        return report
+        return self._ingest.index_folder(folder, prune, progress, exclude, include_removed)
 
     def scan_folder(self, folder: str | os.PathLike, exclude: Sequence[str] = (), include_removed: bool = False) -> FolderScan:
         """The images under ``folder`` an update indexes (``Ingest.scan_folder``)."""
@@ -259,6 +255,10 @@ class RetrievalEngine:
 
     def built_with(self) -> str:  # the identity of the feature method the index was built with
         return built_with(self._store)
+
+    def links(self) -> Iterator[tuple[int, int, int]]:
+        """Every verified link between two views once, as (image id, other id, verified matches)."""
+        return self._store.all_links()
 
     def snapshot(self, destination: str | os.PathLike) -> Snapshot:
         """The index copied to the new ``destination`` as of one change, others writing or not (``index.snapshot``)."""

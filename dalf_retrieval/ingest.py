@@ -204,6 +204,15 @@ class Ingest:
         left_out = {e.key for e in everything if e.key in removed or matches_pattern(e.key, exclude)}
         return FolderScan(root, [e for e in everything if e.key not in left_out], {e.key for e in everything}, sorted(left_out))
 
+    def index_folder(self, folder: str | os.PathLike, prune: bool, progress: Progress | None, exclude: Sequence[str],
+                     include_removed: bool) -> AddReport:
+        """Index every image under ``folder`` ``scan_folder`` keeps; ``prune`` forgets files gone."""
+        scan = self.scan_folder(folder, exclude, include_removed)
+        removed = self.prune(scan, save=False) if prune else []
+        report = self.add_entries(scan.entries, scan.root, progress)
+        report.removed, report.excluded = removed, scan.excluded
+        return report
+
     def prune(self, scan: FolderScan, save: bool = True) -> list[str]:
         """Forget the rows of files under the scanned root that are no longer there, and the
         recorded removals of such files; their keys. ``save=False`` leaves the vectors to

@@ -30,6 +30,8 @@ from ..atomic import save_npz, write_atomically
 from ..config import TRACE_DEPTH
 from ..engine import IndexConfig, RetrievalEngine
 from ..errors import NoFeaturesError, RetrievalError
+from .. import grouping
+from ..identify import IDENTIFY_HITS, ObjectMatch, objects
 from ..index.vocabulary import SAMPLES_PER_WORD
 from ..methods import DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
 from ..rerank import DEFAULT_SHORTLIST
@@ -61,6 +63,8 @@ class EncodingResult:
     stored_bytes_per_image: int = 0  # what the index stores per image for re-ranking (``features.sqlite``'s blobs)
     losses: list[stage_losses.Loss] = field(default_factory=list)  # each relevant view missing from a top K_MAX, and where it was lost
     shortlisted: int = 0  # relevant views the first pass's first stage ranked within the shortlist re-ranked
+    objects: dict[str, int] = field(default_factory=dict)  # identify's first objects: right, confident right / wrong (``object_counts``)
+    groups: dict[str, float | int] = field(default_factory=dict)  # the database's groups against its labels (``grouping.agreement``)
 
 
 @dataclass
@@ -160,27 +164,30 @@ def evaluate(
                 engine.add_features(extra[1], features, extra[0])
             words = engine.quantiser.size if engine.quantiser else 0
             stored_per_image = engine.summary()["stored_bytes_per_image"]
+            labels = {image.id: dataset.labels.get(image.path, image.path) for image in engine.images()}
+            groups = grouping.agreement(grouping.groups(labels, engine.links()), labels)
             if exact_vocabulary and words != config.vocab_size:  # the engine sizes it by the descriptors it has
                 available = sum(len(features[k]) for k in dataset.database)
                 raise RetrievalError(
                     f"{dataset.root}: too few descriptors for a vocabulary of {config.vocab_size} words"
                     f" ({SAMPLES_PER_WORD} per word; the database images have {available})"
                 )
-            rankings, query_ms, confident, lost, shortlisted = {}, [], {}, [], 0
+            rankings, query_ms, confident, lost, shortlisted, first_objects = {}, [], {}, [], 0, {}
             for query in dataset.queries:
                 entry = dataset.entries[query]
                 pixels = load_image(entry.path)  # decoding is not timed: the file may come from anywhere
                 mask = entry.mask if query_masks else None
                 start, replayed = time.perf_counter(), replayed_seconds(method)
                 try:
-                    hits = engine.query(pixels, mask=mask, k=K_MAX, rerank=rerank, expand=expand, refine=refine,
-                                        keypoints=query_keypoints, regions=regions, trace=True)
+                    hits = engine.query(pixels, mask=mask, k=max(K_MAX, IDENTIFY_HITS), rerank=rerank, expand=expand, refine=refine,
+                                        keypoints=query_keypoints, regions=regions, trace=True)  # identify's hits; the top K_MAX ranked
                 except NoFeaturesError:
                     hits = None  # no features: no ranking
                 # an extraction shared with an earlier row counts as long as it took there
                 query_ms.append(1000 * (time.perf_counter() - start + replayed_seconds(method) - replayed))
-                rankings[query] = [hit.path for hit in hits or []]
-                confident[query] = [bool(hit.confident) for hit in hits or []]
+                rankings[query] = [hit.path for hit in hits or []][:K_MAX]
+                confident[query] = [bool(hit.confident) for hit in hits or []][:K_MAX]
+                first_objects[query] = next(iter(objects(hits or [])), None)
                 views = set(dataset.relevant(query))
                 if hits is None:
                     lost += [stage_losses.Loss(query, view, "first stage", None, None, None) for view in sorted(views)]
@@ -196,8 +203,21 @@ def evaluate(
     return EncodingResult(
         [round(100 * a, 4) for a in accuracies], round(auc(accuracies), 4), rankings,
         round(mean_average_precision(hits, relevant), 4), query_ms, words, confidence_counts(dataset, rankings, confident),
-        stored_per_image, lost, shortlisted,
+        stored_per_image, lost, shortlisted, object_counts(dataset, first_objects), groups,
     )
+
+
+def object_counts(dataset: Dataset, first: dict[str, ObjectMatch | None]) -> dict[str, int]:
+    """How identify's first object of each query agrees with the truth: right (its views are
+    the query's object), and confident right or wrong."""
+    counts = dict.fromkeys(("queries", "right", "confident_right", "confident_wrong"), 0)
+    for query, found in first.items():
+        right = found is not None and dataset.labels[found.views[0].path] == dataset.labels[query]
+        counts["queries"] += 1
+        counts["right"] += right
+        if found is not None and found.confident:
+            counts["confident_right" if right else "confident_wrong"] += 1
+    return counts
 
 
 def confidence_counts(dataset: Dataset, rankings: dict[str, list[str]], confident: dict[str, list[bool]]) -> dict[str, int]:
@@ -238,7 +258,7 @@ def results_json(dataset: Dataset, results: list[MethodResult], settings: dict) 
                        "query_ms": latency(v), "vocabulary": v.vocabulary, "confident": v.confident,
                        "stored_bytes_per_image": v.stored_bytes_per_image,
                        "missed_by_stage": stage_losses.summary(v.losses, views),
-                       "first_stage_recall": round(100 * v.shortlisted / max(views, 1), 2)}
+                       "first_stage_recall": round(100 * v.shortlisted / max(views, 1), 2), "objects": v.objects, "groups": v.groups}
                    for e, v in r.encodings.items()},
                 "seconds_per_image": round(r.seconds_per_image, 4),
                 "features_from_cache": r.cached,
@@ -306,6 +326,21 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
                     f"{c['relevant_confident']} / {c['relevant']} | {c['first_confident_right']} / {c['first_confident_wrong']}"
                     f" of {c['queries']} |"
                 )
+        lines += ["", "Objects (`identify`: the hits grouped by object, each scored by its best views together; "
+                  "Acc@1 of its first object against the image ranking's):", "",
+                  "| method | encoding | object Acc@1 | image Acc@1 | first object confident: right / wrong |", "|---|---|---:|---:|---:|"]
+        for r in results:
+            for encoding, v in r.encodings.items():
+                o = v.objects
+                lines.append(f"| {r.name} | {encoding} | {100 * o['right'] / max(o['queries'], 1):.2f} | {v.accuracy_at_k[0]:.2f} | "
+                             f"{o['confident_right']} / {o['confident_wrong']} of {o['queries']} |")
+        if any(v.groups for r in results for v in r.encodings.values()):
+            lines += ["", "The database's groups (`groups`: connected components of the links made at indexing) against its labels:", "",
+                      "| method | encoding | pairwise precision | pairwise recall | groups | objects (labels of 2+ images) |", "|---|---|---:|---:|---:|---:|"]
+            for r in results:
+                for encoding, v in r.encodings.items():
+                    g = v.groups
+                    lines.append(f"| {r.name} | {encoding} | {g['precision']:.3f} | {g['recall']:.3f} | {g['groups']} | {g['objects']} |")
     return "\n".join(lines) + "\n"
 
 

@@ -4,6 +4,7 @@ on ``app`` when imported, in the order ``--help`` lists them."""
 
 from .app import app
 from . import index  # noqa: F401,E402  index, query, match, info, remove, restore, list, check, snapshot
+from . import objects  # noqa: F401,E402  identify, groups
 from . import service  # noqa: F401,E402  serve, bench-serve
 from . import benchmark  # noqa: F401,E402  benchmark, make-dataset, demo, bench-retrieval, bench-defaults
 from . import model  # noqa: F401,E402  extract, validate, train, bench-extract

@@ -295,6 +295,18 @@ class Store:
             links.setdefault(image_id, []).append((other, verified))
         return links
 
+    def all_links(self, chunk: int = 100_000) -> Iterator[tuple[int, int, int]]:
+        """Each link once (image id < other id) with its verified matches, read in chunks."""
+        last = (-1, -1)
+        while True:
+            rows = self._db.execute(
+                "select image_id, other_id, verified from links where image_id < other_id and (image_id, other_id) > (?, ?)"
+                " order by image_id, other_id limit ?", [*last, chunk]).fetchall()
+            yield from rows
+            if len(rows) < chunk:
+                return
+            last = rows[-1][:2]
+
     def link_count(self) -> int:
         """Links stored, each counted once."""
         return self._db.execute("select count(*) from links").fetchone()[0] // 2

@@ -26,6 +26,7 @@ from .. import __version__
 from ..errors import (DamagedIndexError, IncompatibleIndexError, IndexLockedError, IndexNotFoundError, NoFeaturesError,
                       VocabularyError)
 from ..config import QueryConfig
+from ..identify import IDENTIFY_HITS, objects
 from ..results import Hit
 from . import schemas
 from .collection import CollectionService, about_page
@@ -205,6 +206,21 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
         return {**query_facts(query_id, result), "confident": result.confident, "hits": [hit_out(h) for h in result],
                 **({"shards": [asdict(s) for s in result.shards]} if result.shards is not None else {})}
 
+    @app.post("/api/identify", response_model=schemas.IdentifyOut, responses=ERRORS, summary="Which object a photo shows")
+    async def identify(
+        image: UploadFile = File(..., description="The photo (PNG, JPEG, WebP, BMP or TIFF)."),
+        mask: UploadFile = File(None, description="Optional mask of its object, same size; non-zero = object."),
+        k: int = Query(5, ge=1, le=MAX_K, description="How many objects."),
+        label: list[str] = Query([], max_length=MAX_LABELS, description="Only objects of this label; repeated: of any of them."),
+        under: str = Query(QueryConfig.under, max_length=1000, description="Only images whose key is under this folder of the collection."),
+        since: str = Query(QueryConfig.since, max_length=64, description="Only images indexed at or after this time (ISO 8601; UTC unless it names a zone)."),
+    ) -> dict:
+        config = QueryConfig(k=max(IDENTIFY_HITS, k), labels=tuple(label), under=under, since=since).validate()
+        query_id, result = await answer(image, mask, config)
+        found = objects(result.hits)[:k]
+        return {**query_facts(query_id, result), "confident": any(o.confident for o in found),
+                "objects": [{**o.as_json(), "views": [hit_out(h) for h in o.views]} for o in found]}
+
     async def answer(image: UploadFile, mask: UploadFile | None, config: QueryConfig) -> tuple:
         """An uploaded photo (and mask) searched as ``config`` asks: (query id, ``QueryResult``)."""
         name, data = await read_upload(image, "image")
@@ -249,6 +265,10 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
         search: str | None = Query(None, max_length=200, description="Only paths containing this text."),
     ) -> dict:
         return await service.images(after, limit, label, search)
+
+    @app.get("/api/groups", response_model=schemas.GroupsOut, responses=ERRORS, summary="The collection's objects, found from the links between views")
+    async def groups(min_size: int = Query(2, ge=2, le=1000, description="Views a group has at least.")) -> dict:
+        return await service.groups(min_size)
 
     @app.get("/api/images/{image_id:int}", response_model=schemas.ImageOut, responses=ERRORS, summary="One indexed image")
     async def image(image_id: int = PathParam(..., ge=1, le=MAX_ID)) -> dict:

@@ -52,6 +52,35 @@ class QueryOut(BaseModel):
     shards: list[ShardOut] | None = Field(None, description="On a collection of shards: each shard, and whether it answered (a partial answer names those that did not).")
 
 
+class ObjectOut(BaseModel):
+    label: str = Field(description="The object: the folder its views are indexed under (an image at the collection's top is its own).")
+    score: float = Field(description="The significances of its best 3 views added up: the evidence of its views together.")
+    confident: bool | None = Field(description="One of its views is confident (null: not re-ranked).")
+    views: list[HitOut] = Field(description="Its views among the photo's hits, best first.")
+
+
+class IdentifyOut(BaseModel):
+    query_id: str | None = Field(description="Names the photo's features for /api/match while they are kept; null on a collection of shards.")
+    confident: bool = Field(description="Whether any object is confident: false means the object is probably not in the collection.")
+    objects: list[ObjectOut]
+    keypoints: int = Field(description="Keypoints found in the photo (inside its mask).")
+    width: int
+    height: int
+    seconds: dict[str, float] = Field(description="extract, search and total time on the server.")
+
+
+class GroupOut(BaseModel):
+    ids: list[int] = Field(description="Its images' ids, ascending.")
+    paths: list[str] = Field(description="Its images, relative to their collection folder, in the order of ids.")
+    labels: dict[str, int] = Field(description="The labels (folders) of its images, and how many each, most first.")
+
+
+class GroupsOut(BaseModel):
+    images: int = Field(description="Images in the index.")
+    alone: int = Field(description="Images in no group: linked to no other view.")
+    groups: list[GroupOut] = Field(description="Groups of views linked to each other, directly or through others, largest first.")
+
+
 class MatchOut(BaseModel):
     query_id: str
     image_id: int

@@ -21,7 +21,7 @@ import errno
 import os
 import threading
 import uuid
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -34,6 +34,7 @@ from dalf_model import load_dalf
 from dalf_model.precisions import resolve_precision
 from dalf_model.weights import cache_dir
 
+from .. import grouping
 from ..config import IndexConfig, QueryConfig
 from ..engine import RetrievalEngine
 from ..search import QueryResult
@@ -175,6 +176,7 @@ class RetrievalService:
         self._queries = QueryCache(settings.query_cache)
         self.queue = QueryQueue(settings.max_pending, settings.max_queued_bytes)  # queries queued or running
         self._summary: tuple[tuple, dict] | None = None
+        self._groups: tuple[tuple, dict] | None = None
         self._damage: tuple[tuple, str] | None = None  # the database file as it was when a request found it damaged, and why
         self.thumbnails = ThumbnailCache(settings.thumbnail_dir or cache_dir() / "thumbnails", settings.thumbnail_cache_bytes)
         self._search = _EnginePool("dalf-query", settings.workers, self._open_for_queries, self.directory)
@@ -323,6 +325,23 @@ class RetrievalService:
             if cached is None or cached[0] != key:
                 summary = {"state": "ready", **engine.summary(), "roots": engine.roots(2)}
                 self._summary = cached = (key, summary)
+            return cached[1]
+
+        return await self._io.run(job)
+
+    async def groups(self, min_size: int) -> dict:
+        """The collection's groups of views (``grouping``), computed once per change and size."""
+
+        def job(engine: RetrievalEngine) -> dict:
+            key = (_identity(self.directory), engine.generation(), min_size)
+            cached = self._groups
+            if cached is None or cached[0] != key:
+                images = {image.id: image for image in engine.images()}
+                found = grouping.groups(images, engine.links(), min_size)
+                answer = {"images": len(images), "alone": len(images) - sum(len(g) for g in found), "groups": [
+                    {"ids": group, "paths": [images[i].path for i in group],
+                     "labels": dict(Counter(images[i].label for i in group).most_common())} for group in found]}
+                self._groups = cached = (key, answer)
             return cached[1]
 
         return await self._io.run(job)

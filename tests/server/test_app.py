@@ -290,6 +290,33 @@ def test_a_filtered_query_returns_only_what_its_filter_keeps(shared_index, serve
             400, "since must be a date or time in ISO 8601")
 
 
+def test_identify_answers_with_objects(shared_index, serve):
+    photos, index_dir = shared_index
+    client = serve(index_dir)
+    files = {"image": ("q.png", (photos / "china_1" / "view0.png").read_bytes(), "image/png")}
+    response = client.post("/api/identify", files=files, params={"k": 2})
+    assert response.status_code == 200, response.text
+    answer = response.json()
+    first = answer["objects"][0]
+    assert answer["confident"] and first["label"] == "china_1" and first["confident"] and len(answer["objects"]) == 2
+    assert [v["label"] for v in first["views"]] == ["china_1", "china_1"] and first["views"][0]["thumbnail"].startswith("/api/images/")
+    assert answer["query_id"] and set(answer["seconds"]) == {"extract", "search", "total"}
+    filtered = client.post("/api/identify", files=files, params={"label": "flower_0"}).json()
+    assert [o["label"] for o in filtered["objects"]] == ["flower_0"]
+    refused(client.post("/api/identify", files=files, params={"k": 0}), 422, "k: Input should be greater than or equal to 1")
+
+
+def test_groups_are_the_objects_of_the_collection(shared_index, serve):
+    _, index_dir = shared_index
+    client = serve(index_dir)
+    answer = client.get("/api/groups").json()
+    assert answer["images"] == 8 and answer["alone"] == 0
+    assert sorted(tuple(g["labels"]) for g in answer["groups"]) == [("china_0",), ("china_1",), ("flower_0",), ("flower_1",)]
+    assert all(len(g["ids"]) == len(g["paths"]) == 2 for g in answer["groups"])
+    assert client.get("/api/groups", params={"min_size": 3}).json()["groups"] == []
+    refused(client.get("/api/groups", params={"min_size": 1}), 422, "min_size")
+
+
 def test_bad_queries_get_one_line_errors(shared_index, serve):
     photos, index_dir = shared_index
     client = serve(index_dir)

@@ -1,0 +1,107 @@
+"""The commands that answer with objects rather than images: identify, groups."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from dalf_model import DALFError
+from dalf_retrieval.config import QueryConfig
+
+from .app import INDEX_DIR, LABELS, SINCE, UNDER, WEIGHTS, app, cli_errors, printable
+from .index import query_files, run_queries
+
+
+@app.command()
+@cli_errors
+def identify(
+    images: list[Path] = typer.Argument(..., metavar="PHOTO", help="Photos to identify, or folders searched recursively for them."),
+    k: int = typer.Option(5, "-k", metavar="N", min=1, help="How many objects per photo."),
+    mask: Optional[Path] = typer.Option(None, metavar="PATH", help="Object mask of the photo (one photo only; otherwise the <stem>.mask.png beside each is used)."),
+    index_dir: Path = INDEX_DIR,
+    labels: Optional[list[str]] = LABELS,
+    under: str = UNDER,
+    since: str = SINCE,
+    weights: Optional[Path] = WEIGHTS,
+    as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per photo, {"query": PHOTO, "confident": true|false, "objects": [{"label", "score", "confident", "views": [hits]}]}.'),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown on stderr for several photos)."),
+) -> None:
+    """Which indexed object each PHOTO shows: its objects (labels) ranked by the evidence of all their views.
+
+    An object's score adds up the significance of its best 3 views' verified matches; it is confident when one of its views is. An image indexed at the top of its collection (no folder) is an object of its own."""
+    from dalf_retrieval.engine import RetrievalEngine
+    from dalf_retrieval.identify import IDENTIFY_HITS
+
+    config = QueryConfig(k=max(IDENTIFY_HITS, k), labels=tuple(labels or ()), under=under, since=since).validate()
+    queries = query_files(images)
+    several = len(queries) > 1 or any(image.is_dir() for image in images)
+    if mask is not None and several:
+        raise DALFError("--mask goes with one photo; with several, each uses the <stem>.mask.png beside it")
+    with RetrievalEngine.open(index_dir, weights=weights) as engine:
+        failed = run_queries(engine, queries, config, mask, as_json, quiet,
+                             show=lambda image, result, as_json, several, first: print_objects(image, result, k, as_json, several, first))
+    if failed:
+        raise typer.Exit(1)
+
+
+def print_objects(image: Path, result, most: int, as_json: bool, several: bool, first: bool) -> None:
+    """One photo's objects: a JSON line, or a line per object under a header when there are several."""
+    from dalf_retrieval.identify import objects
+
+    found = objects(result.hits)[:most]
+    confident = any(o.confident for o in found)
+    if as_json:
+        typer.echo(json.dumps({"query": str(image), "confident": confident, "objects": [o.as_json() for o in found]}))
+        return
+    if several:
+        typer.echo(("" if first else "\n") + f"==> {image} <==")
+    if not confident:
+        typer.echo("no confident object: no view of any indexed object shares more verified matches with this photo than unrelated images do"
+                   + ("; the closest:" if found else ""))
+    if found:
+        typer.echo(f"{'rank':>4}  {'score':>7}  {'views':>5}  {'best':>5}  {'object':<9}  label  (best view)")
+    for rank, o in enumerate(found, 1):
+        best = o.views[0]
+        verdict = "confident" if o.confident else "weak" if o.confident is False else "-"
+        typer.echo(f"{rank:>4}  {o.score:>7.1f}  {len(o.views):>5}  {best.verified if best.verified is not None else '-':>5}  "
+                   f"{verdict:<9}  {printable(o.label)}  ({printable(best.path)})")
+
+
+@app.command()
+@cli_errors
+def groups(
+    index_dir: Path = INDEX_DIR,
+    min_size: int = typer.Option(2, "--min-size", metavar="N", min=2, help="Views a group has at least."),
+    sheets: Optional[Path] = typer.Option(None, "--sheets", metavar="DIR", help="Also write a contact sheet per group into this folder (group_0001.jpg, ...)."),
+    as_json: bool = typer.Option(False, "--json", help='One JSON object: {"images", "alone", "groups": [{"paths", "ids", "labels": {label: images}}]}.'),
+) -> None:
+    """The objects of a collection, found without its labels: its views grouped by the verified links made at indexing.
+
+    A group is a set of views each linked, directly or through others, to the rest; an image linked to none is an object of its own ('alone'). The groups follow the index as images are added and removed, with no rebuild."""
+    from collections import Counter
+
+    from dalf_retrieval.engine import RetrievalEngine
+    from dalf_retrieval.grouping import groups as grouped
+
+    with RetrievalEngine.open(index_dir) as engine:
+        images = {image.id: image for image in engine.images()}
+        found = grouped(images, engine.links(), min_size)
+    alone = len(images) - sum(len(g) for g in found)
+    if sheets is not None:
+        from dalf_retrieval.sheets import write_sheets
+
+        write_sheets([[images[i].absolute_path for i in group] for group in found], sheets)
+    if as_json:
+        typer.echo(json.dumps({"images": len(images), "alone": alone, "groups": [
+            {"paths": [images[i].path for i in group], "ids": group, "labels": dict(Counter(images[i].label for i in group).most_common())}
+            for group in found]}))
+        return
+    typer.echo(f"{len(found)} groups of {min_size} views or more among {len(images)} images ({alone} alone)"
+               + (f"; contact sheets -> {sheets}" if sheets is not None and found else ""))
+    for n, group in enumerate(found, 1):
+        labels = Counter(images[i].label for i in group).most_common()
+        named = ", ".join(f"{printable(label)} ({count})" for label, count in labels[:3]) + (", ..." if len(labels) > 3 else "")
+        typer.echo(f"{n:>5}  {len(group):>5} views  {named}")

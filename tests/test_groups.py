@@ -1,0 +1,69 @@
+"""``groups``: the objects of a collection from the links between its views, following the
+index as images are added and removed; their agreement with labels; contact sheets."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import pytest
+from typer.testing import CliRunner
+
+from dalf_retrieval.cli import app
+from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.grouping import agreement, groups
+from dalf_retrieval.samples import make_sample_collection
+
+runner = CliRunner()
+
+
+def test_groups_are_the_connected_components_of_the_links():
+    links = [(1, 2, 30), (2, 3, 12), (5, 6, 9), (7, 99, 40)]  # 99 is not an image any more: its link is ignored
+    assert groups(range(1, 9), links) == [[1, 2, 3], [5, 6]]
+    assert groups(range(1, 9), links, min_size=3) == [[1, 2, 3]]
+    assert groups([], links) == []
+
+
+def test_agreement_counts_pairs():
+    labels = {1: "a", 2: "a", 3: "b", 4: "b", 5: "b", 6: "c"}
+    found = [[1, 2, 3], [4, 5]]  # one wrong pair in three, b split
+    figures = agreement(found, labels)
+    assert figures["precision"] == pytest.approx(2 / 4) and figures["recall"] == pytest.approx(2 / 4)
+    assert (figures["groups"], figures["objects"]) == (2, 2)
+    assert agreement([], labels)["recall"] == 0.0 and agreement([], labels)["precision"] == 1.0
+
+
+def listed(directory, *options: str) -> dict:
+    result = runner.invoke(app, ["groups", "--index-dir", str(directory), "--json", *options])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout)
+
+
+def test_groups_follow_the_index_without_a_rebuild(tmp_path):
+    """Four objects of three views: four groups, one per label; a new view joins its object's
+    group with the update that indexes it, a removed one leaves it, and contact sheets show each."""
+    root = tmp_path / "photos"
+    make_sample_collection(root, objects_per_photo=2, views=3)
+    extra = tmp_path / "later"
+    make_sample_collection(extra, objects_per_photo=1, views=4)  # china_0 and flower_0 again, a 4th view each
+    directory = tmp_path / "idx"
+    with RetrievalEngine.create(directory, IndexConfig(method="sift", vocab_size=20, sample=2000)) as engine:
+        engine.index_folder(root)
+    found = listed(directory)
+    assert found["images"] == 12 and found["alone"] == 0
+    assert sorted(tuple(g["labels"]) for g in found["groups"]) == [("china_0",), ("china_1",), ("flower_0",), ("flower_1",)]
+    assert all(len(g["paths"]) == 3 and len(g["ids"]) == 3 for g in found["groups"])
+
+    (root / "china_0" / "view3.png").write_bytes((extra / "china_0" / "view3.png").read_bytes())
+    with RetrievalEngine.open(directory, read_only=False) as engine:
+        engine.index_folder(root)  # the update links the new view
+        engine.remove([root / "flower_1" / "view0.png"])
+    after = {tuple(g["labels"]): g for g in listed(directory)["groups"]}
+    assert "china_0/view3.png" in after[("china_0",)]["paths"] and len(after[("china_0",)]["paths"]) == 4
+    assert "flower_1/view0.png" not in after[("flower_1",)]["paths"] and len(after[("flower_1",)]["paths"]) == 2
+
+    text = runner.invoke(app, ["groups", "--index-dir", str(directory), "--sheets", str(tmp_path / "sheets")])
+    assert text.exit_code == 0 and text.stdout.startswith("4 groups of 2 views or more among 12 images (0 alone)")
+    sheets = sorted((tmp_path / "sheets").glob("group_*.jpg"))
+    assert len(sheets) == 4 and cv2.imread(str(sheets[0])).shape[0] > 160
+    assert listed(directory, "--min-size", "4")["groups"][0]["labels"] == {"china_0": 4}
