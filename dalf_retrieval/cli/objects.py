@@ -31,7 +31,7 @@ def identify(
 ) -> None:
     """Which indexed object each PHOTO shows: its objects (labels) ranked by the evidence of all their views.
 
-    An object's score adds up the significance of its best 3 views' verified matches; it is confident when one of its views is. An image indexed at the top of its collection (no folder) is an object of its own."""
+    An object's score adds up the significance of its best 3 views' verified matches; it is confident when its best view is among the photo's leading confident hits. An image indexed at the top of its collection (no folder) is an object of its own."""
     from dalf_retrieval.engine import RetrievalEngine
     from dalf_retrieval.identify import IDENTIFY_HITS
 

@@ -101,7 +101,7 @@ def _copy(source: Path, partial: Path) -> tuple[int, int] | None:
         if shas and not info.get("vocabulary_file"):
             raise RetrievalError(f"{source}: the index is being built (its first images have no vocabulary yet); "
                                  "snapshot it once that update has finished")
-        if info.get("vectors_vocabulary", "") != info.get("vocabulary_file", ""):
+        if "vectors_checkpoint" in info and info.get("vectors_vocabulary") != info.get("vocabulary_file"):
             return None  # a new vocabulary whose vectors are being written: a moment later, they are
         with index:  # the copy says what it is (the generation stays the source's)
             index.execute("insert or replace into index_info (key, value) values (?, ?)",

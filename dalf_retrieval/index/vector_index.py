@@ -225,7 +225,7 @@ class VectorIndex:
             params.sel = selector
             return self.index.search(query, k, params=params)
         positions = self._positions(allowed)
-        if len(self.removed):  # held still, and filtered: a filter made from the database's rows names none, but may
+        if len(self.removed):  # ids removed but still held: a filter read from the database names none, a caller's might
             positions = positions[~np.isin(self._id_map()[positions], self.removed)]
         if not len(positions):
             return np.zeros((1, 0), np.float32), np.zeros((1, 0), np.int64)

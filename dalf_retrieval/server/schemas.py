@@ -41,32 +41,31 @@ class ShardOut(BaseModel):
     seconds: float | None = Field(description="Its search time (null: it did not answer).")
 
 
-class QueryOut(BaseModel):
+class PhotoAnswer(BaseModel):
+    """What every answer to an uploaded photo says of the query itself."""
+
     query_id: str | None = Field(description="Names the query's features for /api/match while they are kept (the last few queries); null on a collection of shards.")
-    confident: bool = Field(description="Whether any hit is confident: false means the object is probably not in the collection.")
-    hits: list[HitOut]
+    confident: bool = Field(description="Whether any hit (object) is confident: false means the object is probably not in the collection.")
     keypoints: int = Field(description="Keypoints found in the query (inside its mask).")
     width: int
     height: int
     seconds: dict[str, float] = Field(description="extract, search and total time on the server.")
+
+
+class QueryOut(PhotoAnswer):
+    hits: list[HitOut]
     shards: list[ShardOut] | None = Field(None, description="On a collection of shards: each shard, and whether it answered (a partial answer names those that did not).")
 
 
 class ObjectOut(BaseModel):
     label: str = Field(description="The object: the folder its views are indexed under (an image at the collection's top is its own).")
     score: float = Field(description="The significances of its best 3 views added up: the evidence of its views together.")
-    confident: bool | None = Field(description="One of its views is confident (null: not re-ranked).")
+    confident: bool | None = Field(description="Its best view is among the photo's leading confident hits (null: not re-ranked).")
     views: list[HitOut] = Field(description="Its views among the photo's hits, best first.")
 
 
-class IdentifyOut(BaseModel):
-    query_id: str | None = Field(description="Names the photo's features for /api/match while they are kept; null on a collection of shards.")
-    confident: bool = Field(description="Whether any object is confident: false means the object is probably not in the collection.")
+class IdentifyOut(PhotoAnswer):
     objects: list[ObjectOut]
-    keypoints: int = Field(description="Keypoints found in the photo (inside its mask).")
-    width: int
-    height: int
-    seconds: dict[str, float] = Field(description="extract, search and total time on the server.")
 
 
 class GroupOut(BaseModel):

@@ -15,8 +15,10 @@ import time
 import pytest
 from typer.testing import CliRunner
 
+from dalf_model.image_io import load_image
 from dalf_retrieval.cli import app
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
+from dalf_retrieval.errors import RetrievalError
 from dalf_retrieval.index import snapshot
 from dalf_retrieval.samples import make_sample_collection
 
@@ -148,3 +150,14 @@ def test_a_snapshot_killed_midway_leaves_no_destination_and_the_next_one_cleans_
     taken = snapshot.take_snapshot(tmp_path / "idx", tmp_path / "copy")
     assert taken.images == len(paths) and not list(tmp_path.glob(".copy.snapshot-*")) and passes_check(tmp_path / "copy")
     shutil.rmtree(tmp_path / "copy")
+
+
+def test_an_index_whose_first_update_has_not_finished_is_refused(collection, tmp_path):
+    root, _ = collection
+    with RetrievalEngine.create(tmp_path / "idx", CONFIG) as engine:
+        entries = engine.scan_folder(root).entries[:3]
+        features = {e.key: engine.extract(load_image(e.path), None) for e in entries}
+        engine.add_features(entries, features, root, finish=False)  # rows, no vocabulary yet
+        with pytest.raises(RetrievalError, match="is being built"):
+            engine.snapshot(tmp_path / "copy")
+    assert not (tmp_path / "copy").exists() and not list(tmp_path.glob(".copy.snapshot-*"))
