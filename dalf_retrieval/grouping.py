@@ -3,12 +3,14 @@ between them (``linking``: made at indexing, for every image, against its best c
 as connected components. Groups are computed from the links as they are, so adding or
 removing images changes them with no rebuild: an update links its new images, a removal
 deletes its images' links. ``agreement`` measures groups against labels where a collection
-has them."""
+has them; ``unlabelled_objects`` names the object of an image that has no label (``identify``)."""
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
+
+from .scan import label_for
 
 MIN_GROUP = 2  # views a group has at least: an image linked to nothing is an object of its own, not a group
 
@@ -49,3 +51,18 @@ def agreement(found: list[list[int]], labels: dict[int, str]) -> dict[str, float
     pairs_of_a_label = sum(pairs(n) for n in sizes.values())
     return {"precision": same / grouped if grouped else 1.0, "recall": same / pairs_of_a_label if pairs_of_a_label else 1.0,
             "groups": len(found), "objects": sum(1 for n in sizes.values() if n >= MIN_GROUP)}
+
+
+def unlabelled_objects(paths: Mapping[int, str], links: Iterable[tuple[int, int, int]]) -> dict[int, str]:
+    """The object of each image directly under its collection's root (``paths``: id -> key of
+    every image; such an image has no folder, so no label but its file name) that a group
+    joins to others: the most common label among the group's views in folders, else the
+    label of the group's first view. An image in no group stays an object of its own."""
+    names = {}
+    for group in groups(paths, links):
+        unlabelled = [i for i in group if "/" not in paths[i]]
+        if unlabelled:
+            labelled = Counter(label_for(paths[i]) for i in group if "/" in paths[i])
+            name = labelled.most_common(1)[0][0] if labelled else label_for(paths[group[0]])
+            names.update((i, name) for i in unlabelled)
+    return names

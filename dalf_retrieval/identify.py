@@ -13,11 +13,15 @@ sum is not, so the sum orders objects but never makes one confident, and a chanc
 view ranked below a weak first hit does not make its object confident either (measured: on
 the hard preset's seed 1 such a view made a wrong object confident; on the tuning seed the
 rule costs no confident right object).
+
+An image directly under the collection's root has no folder: unless told otherwise it is an
+object of its own. Given the collection's groups of linked views (``grouping``), it takes
+the object of its group instead, so a collection without labels still answers with objects.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 from .results import Hit
@@ -48,11 +52,19 @@ def view_evidence(hit: Hit) -> float:
     return hit.significance if hit.significance is not None else hit.score
 
 
-def objects(hits: Sequence[Hit]) -> list[ObjectMatch]:
-    """The hits' objects, best first (ties: the object with the better first view)."""
+def unlabelled(hits: Sequence[Hit]) -> bool:
+    """Whether a hit is an image directly under its collection's root (no folder: no label)."""
+    return any("/" not in hit.path for hit in hits)
+
+
+def objects(hits: Sequence[Hit], unlabelled_objects: Callable[[], Mapping[int, str]] | None = None) -> list[ObjectMatch]:
+    """The hits' objects, best first (ties: the object with the better first view).
+    ``unlabelled_objects`` gives the object of each grouped image without a folder
+    (``grouping.unlabelled_objects``); it is called only when such an image is among the hits."""
+    names = unlabelled_objects() if unlabelled_objects is not None and unlabelled(hits) else {}
     views: dict[str, list[Hit]] = {}
     for hit in hits:
-        views.setdefault(hit.label, []).append(hit)
+        views.setdefault(names.get(hit.id, hit.label), []).append(hit)
     leading = next((n for n, h in enumerate(hits) if not h.confident), len(hits))  # hits ranked before the first not confident
     position = {id(h): n for n, h in enumerate(hits)}
     found = []

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from dalf_retrieval.cli import app
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
-from dalf_retrieval.grouping import agreement, groups
+from dalf_retrieval.grouping import agreement, groups, unlabelled_objects
 from dalf_retrieval.samples import make_sample_collection
 
 runner = CliRunner()
@@ -31,6 +31,14 @@ def test_agreement_counts_pairs():
     assert figures["precision"] == pytest.approx(2 / 4) and figures["recall"] == pytest.approx(2 / 4)
     assert (figures["groups"], figures["objects"]) == (2, 2)
     assert agreement([], labels)["recall"] == 0.0 and agreement([], labels)["precision"] == 1.0
+
+
+def test_an_image_without_a_folder_takes_its_groups_object():
+    paths = {1: "bag/a.png", 2: "IMG_2.jpg", 3: "bag/b.png", 4: "IMG_4.jpg", 5: "IMG_5.jpg", 6: "IMG_6.jpg", 7: "cup/c.png"}
+    links = [(1, 2, 30), (2, 3, 20), (4, 5, 25), (5, 7, 9), (4, 1, 8)]  # {1,2,3,4,5,7}: bag twice, cup once
+    assert unlabelled_objects(paths, links) == {2: "bag", 4: "bag", 5: "bag"}  # 6, linked to nothing, stays its own
+    assert unlabelled_objects(paths, [(4, 5, 25), (6, 4, 11)]) == {4: "IMG_4.jpg", 5: "IMG_4.jpg", 6: "IMG_4.jpg"}  # named by its first view
+    assert unlabelled_objects(paths, [(1, 3, 40)]) == {}
 
 
 def listed(directory, *options: str) -> dict:

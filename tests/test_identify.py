@@ -70,3 +70,20 @@ def test_identify_names_the_object_of_each_photo(indexed):
     assert {o["label"] for o in json.loads(only.stdout)["objects"]} == {"china_1"}
     missing = runner.invoke(app, ["identify", str(photos / "nothing.png"), "--index-dir", str(directory)])
     assert missing.exit_code == 1 and "no such file" in missing.output
+
+
+def test_a_collection_without_folders_is_identified_by_its_groups(tmp_path):
+    """Views indexed loose at the collection's top: identify answers with the group of linked
+    views (named by its first view), not with one object per file."""
+    make_sample_collection(tmp_path / "sorted", objects_per_photo=2, views=3)
+    loose = tmp_path / "loose"
+    loose.mkdir()
+    for view in sorted((tmp_path / "sorted").glob("*/view*.png")):
+        (loose / f"{view.parent.name}-{view.name}").write_bytes(view.read_bytes())
+    with RetrievalEngine.create(tmp_path / "idx", IndexConfig(method="sift", vocab_size=20, sample=2000)) as engine:
+        engine.index_folder(loose)
+    result = runner.invoke(app, ["identify", str(loose / "flower_1-view2.png"), "--index-dir", str(tmp_path / "idx"), "--json"])
+    assert result.exit_code == 0, result.output
+    first = json.loads(result.stdout)["objects"][0]
+    assert first["confident"] and {v["path"] for v in first["views"]} == {f"flower_1-view{n}.png" for n in range(3)}
+    assert first["label"] == "flower_1-view0.png"  # the group's first view (files are indexed in name order)

@@ -173,6 +173,7 @@ def evaluate(
                     f" ({SAMPLES_PER_WORD} per word; the database images have {available})"
                 )
             rankings, query_ms, confident, lost, shortlisted, first_objects = {}, [], {}, [], 0, {}
+            unlabelled = grouping.unlabelled_objects({image.id: image.path for image in engine.images()}, engine.links())
             for query in dataset.queries:
                 entry = dataset.entries[query]
                 pixels = load_image(entry.path)  # decoding is not timed: the file may come from anywhere
@@ -187,7 +188,7 @@ def evaluate(
                 query_ms.append(1000 * (time.perf_counter() - start + replayed_seconds(method) - replayed))
                 rankings[query] = [hit.path for hit in hits or []][:K_MAX]
                 confident[query] = [bool(hit.confident) for hit in hits or []][:K_MAX]
-                first_objects[query] = next(iter(objects(hits or [])), None)
+                first_objects[query] = next(iter(objects(hits or [], lambda: unlabelled)), None)  # as identify groups them
                 views = set(dataset.relevant(query))
                 if hits is None:
                     lost += [stage_losses.Loss(query, view, "first stage", None, None, None) for view in sorted(views)]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Optional
@@ -31,8 +32,9 @@ def identify(
 ) -> None:
     """Which indexed object each PHOTO shows: its objects (labels) ranked by the evidence of all their views.
 
-    An object's score adds up the significance of its best 3 views' verified matches; it is confident when its best view is among the photo's leading confident hits. An image indexed at the top of its collection (no folder) is an object of its own."""
+    An object's score adds up the significance of its best 3 views' verified matches; it is confident when its best view is among the photo's leading confident hits. An image indexed at the top of its collection (no folder) takes the object of the views its links join it to (see groups), else it is an object of its own."""
     from dalf_retrieval.engine import RetrievalEngine
+    from dalf_retrieval.grouping import unlabelled_objects
     from dalf_retrieval.identify import IDENTIFY_HITS
 
     config = QueryConfig(k=max(IDENTIFY_HITS, k), labels=tuple(labels or ()), under=under, since=since).validate()
@@ -41,17 +43,19 @@ def identify(
     if mask is not None and several:
         raise DALFError("--mask goes with one photo; with several, each uses the <stem>.mask.png beside it")
     with RetrievalEngine.open(index_dir, weights=weights) as engine:
+        grouped = functools.cache(lambda: unlabelled_objects({image.id: image.path for image in engine.images()}, engine.links()))
         failed = run_queries(engine, queries, config, mask, as_json, quiet,
-                             show=lambda image, result, as_json, several, first: print_objects(image, result, k, as_json, several, first))
+                             show=lambda image, result, as_json, several, first: print_objects(image, result, k, as_json, several, first, grouped))
     if failed:
         raise typer.Exit(1)
 
 
-def print_objects(image: Path, result, most: int, as_json: bool, several: bool, first: bool) -> None:
-    """One photo's objects: a JSON line, or a line per object under a header when there are several."""
+def print_objects(image: Path, result, most: int, as_json: bool, several: bool, first: bool, grouped) -> None:
+    """One photo's objects (``grouped``: the objects of the images without a folder, on
+    demand): a JSON line, or a line per object under a header when there are several."""
     from dalf_retrieval.identify import objects
 
-    found = objects(result.hits)[:most]
+    found = objects(result.hits, grouped)[:most]
     confident = any(o.confident for o in found)
     if as_json:
         typer.echo(json.dumps({"query": str(image), "confident": confident, "objects": [o.as_json() for o in found]}))

@@ -26,7 +26,7 @@ from .. import __version__
 from ..errors import (DamagedIndexError, IncompatibleIndexError, IndexLockedError, IndexNotFoundError, NoFeaturesError,
                       VocabularyError)
 from ..config import QueryConfig
-from ..identify import IDENTIFY_HITS, objects
+from ..identify import IDENTIFY_HITS, objects, unlabelled
 from ..results import Hit
 from . import schemas
 from .collection import CollectionService, about_page
@@ -217,7 +217,11 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
     ) -> dict:
         config = QueryConfig(k=max(IDENTIFY_HITS, k), labels=tuple(label), under=under, since=since).validate()
         query_id, result = await answer(image, mask, config)
-        found = objects(result.hits)[:k]
+        grouped = None
+        if not settings.shards and unlabelled(result.hits):  # images without a folder take their group's object
+            names = await service.unlabelled_objects()
+            grouped = lambda: names  # noqa: E731
+        found = objects(result.hits, grouped)[:k]
         return {**query_facts(query_id, result), "confident": any(o.confident for o in found),
                 "objects": [{**o.as_json(), "views": [hit_out(h) for h in o.views]} for o in found]}
 

@@ -176,7 +176,7 @@ class RetrievalService:
         self._queries = QueryCache(settings.query_cache)
         self.queue = QueryQueue(settings.max_pending, settings.max_queued_bytes)  # queries queued or running
         self._summary: tuple[tuple, dict] | None = None
-        self._groups: tuple[tuple, dict] | None = None
+        self._per_change_cache: dict[str, tuple[tuple, object]] = {}  # kind -> (the change it was computed at, the answer)
         self._damage: tuple[tuple, str] | None = None  # the database file as it was when a request found it damaged, and why
         self.thumbnails = ThumbnailCache(settings.thumbnail_dir or cache_dir() / "thumbnails", settings.thumbnail_cache_bytes)
         self._search = _EnginePool("dalf-query", settings.workers, self._open_for_queries, self.directory)
@@ -332,16 +332,28 @@ class RetrievalService:
     async def groups(self, min_size: int) -> dict:
         """The collection's groups of views (``grouping``), computed once per change and size."""
 
-        def job(engine: RetrievalEngine) -> dict:
-            key = (_identity(self.directory), engine.generation(), min_size)
-            cached = self._groups
+        def answer(engine: RetrievalEngine) -> dict:
+            images = {image.id: image for image in engine.images()}
+            found = grouping.groups(images, engine.links(), min_size)
+            return {"images": len(images), "alone": len(images) - sum(len(g) for g in found), "groups": [
+                {"ids": group, "paths": [images[i].path for i in group],
+                 "labels": dict(Counter(images[i].label for i in group).most_common())} for group in found]}
+
+        return await self._per_change(("groups", min_size), answer)
+
+    async def unlabelled_objects(self) -> dict[int, str]:
+        """The object of each grouped image without a folder (``grouping.unlabelled_objects``), once per change."""
+        return await self._per_change(("unlabelled",), lambda engine: grouping.unlabelled_objects(
+            {image.id: image.path for image in engine.images()}, engine.links()))
+
+    async def _per_change(self, what: tuple, compute: Callable[[RetrievalEngine], T]) -> T:
+        """``compute(engine)``, kept until the index changes (the last answer of each kind)."""
+
+        def job(engine: RetrievalEngine) -> T:
+            key = (_identity(self.directory), engine.generation(), what)
+            cached = self._per_change_cache.get(what[0])
             if cached is None or cached[0] != key:
-                images = {image.id: image for image in engine.images()}
-                found = grouping.groups(images, engine.links(), min_size)
-                answer = {"images": len(images), "alone": len(images) - sum(len(g) for g in found), "groups": [
-                    {"ids": group, "paths": [images[i].path for i in group],
-                     "labels": dict(Counter(images[i].label for i in group).most_common())} for group in found]}
-                self._groups = cached = (key, answer)
+                self._per_change_cache[what[0]] = cached = (key, compute(engine))
             return cached[1]
 
         return await self._io.run(job)

@@ -306,6 +306,20 @@ def test_identify_answers_with_objects(shared_index, serve):
     refused(client.post("/api/identify", files=files, params={"k": 0}), 422, "k: Input should be greater than or equal to 1")
 
 
+def test_identify_on_loose_files_answers_with_their_groups(tmp_path, method, serve):
+    make_sample_collection(tmp_path / "sorted", objects_per_photo=2, views=2)
+    loose = tmp_path / "loose"
+    loose.mkdir()
+    for view in sorted((tmp_path / "sorted").glob("*/view*.png")):
+        (loose / f"{view.parent.name}-{view.name}").write_bytes(view.read_bytes())
+    with RetrievalEngine.create(tmp_path / "index", CONFIG, method) as engine:
+        engine.index_folder(loose)
+    client = serve(tmp_path / "index")
+    files = {"image": ("q.png", (loose / "china_1-view1.png").read_bytes(), "image/png")}
+    first = client.post("/api/identify", files=files).json()["objects"][0]
+    assert first["label"] == "china_1-view0.png" and {v["path"] for v in first["views"]} == {"china_1-view0.png", "china_1-view1.png"}
+
+
 def test_groups_are_the_objects_of_the_collection(shared_index, serve):
     _, index_dir = shared_index
     client = serve(index_dir)

@@ -116,6 +116,40 @@ def test_drawn_mask_narrows_the_query(browser, site):
     assert severe_console_errors(browser) == []
 
 
+def test_by_object_view_and_groups_tab_show_what_the_api_answers(browser, site):
+    import json
+    import urllib.request
+
+    server, photos = site
+    browser.get(server.url + "/")
+    wait = WebDriverWait(browser, 60)
+    wait.until(lambda d: "8 images" in d.find_element(By.ID, "index-badge").text)
+    browser.find_element(By.CSS_SELECTOR, "#answer-kind option[value=objects]").click()
+    assert not browser.find_element(By.ID, "rerank").is_enabled()  # identify's settings are the engine's
+    browser.find_element(By.ID, "image-input").send_keys(str(photos / "flower_1" / "view1.png"))
+    wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#results .object"))
+    rows = browser.find_elements(By.CSS_SELECTOR, "#results .object")
+    assert rows[0].get_attribute("data-label") == "flower_1" and "✓ confident" in rows[0].text
+    assert len(rows) == len({row.get_attribute("data-label") for row in rows}) == 4  # one row per object of the 4
+    views = rows[0].find_elements(By.CSS_SELECTOR, ".card")
+    assert {v.get_attribute("data-path") for v in views} == {"flower_1/view1.png", "flower_1/view0.png"}  # both its views
+    assert "objects" in browser.find_element(By.ID, "query-summary").text
+    views[1].click()  # a view opens its matches, as a hit does
+    wait.until(lambda d: "verified match" in d.find_element(By.ID, "match-info").text)
+    assert f"{int(browser.find_element(By.ID, 'match-info').text.split()[0])} verified" in views[1].text
+    browser.find_element(By.ID, "match-close").click()
+
+    answer = json.load(urllib.request.urlopen(server.url + "/api/groups"))
+    browser.find_element(By.CSS_SELECTOR, "nav button[data-tab=groups]").click()
+    wait.until(lambda d: "group" in d.find_element(By.ID, "groups-summary").text)
+    shown = browser.find_elements(By.CSS_SELECTOR, "#groups .group")
+    assert len(shown) == len(answer["groups"]) and answer["groups"], answer  # the two views of an object are linked
+    for row, group in zip(shown, answer["groups"]):
+        assert [c.get_attribute("data-path") for c in row.find_elements(By.CSS_SELECTOR, ".card")] == group["paths"]
+    assert f"{answer['alone']} of 8 images" in browser.find_element(By.ID, "groups-summary").text
+    assert severe_console_errors(browser) == []
+
+
 def open_index_tab(browser, url: str, cards: int) -> WebDriverWait:
     """Load the page, open its Index tab and wait until the gallery shows ``cards`` images."""
     browser.get(url + "/")

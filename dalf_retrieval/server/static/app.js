@@ -1,5 +1,6 @@
-// The dalf-retrieval page: search by photo (with an optional mask), the hits as a grid,
-// the verified correspondences of a hit, the index's summary and images, and writes.
+// The dalf-retrieval page: search by photo (with an optional mask), the hits as a grid or
+// grouped by object, the verified correspondences of a hit, the collection's groups of
+// linked views, the index's summary and images, and writes.
 // Plain JavaScript served by the package: no build step, nothing from elsewhere.
 "use strict";
 
@@ -70,6 +71,7 @@ function showTab(name) {
   for (const button of document.querySelectorAll("nav button")) button.classList.toggle("active", button.dataset.tab === name);
   for (const section of document.querySelectorAll(".tab")) section.hidden = section.id !== `tab-${name}`;
   if (name === "index") refreshIndexTab();
+  if (name === "groups") loadGroups();
   if (name === "api") showEndpoints();
 }
 
@@ -205,16 +207,18 @@ async function search(event) {
   form.append("image", state.file, state.file.name || "photo.png");
   const mask = state.maskFile || (state.maskDrawn ? await drawnMask() : null);
   if (mask) form.append("mask", mask, state.maskFile ? state.maskFile.name : "mask.png");
-  const params = new URLSearchParams({ k: $("k").value || 20, rerank: $("rerank").value || 0, expand: $("expand").checked });
+  const byObject = $("answer-kind").value === "objects";
+  const params = new URLSearchParams(byObject ? { k: $("k").value || 20 }
+    : { k: $("k").value || 20, rerank: $("rerank").value || 0, expand: $("expand").checked });
   $("search-button").disabled = true;
   $("query-summary").textContent = "searching…";
   try {
-    const result = await api(`/api/query?${params}`, { method: "POST", body: form });
+    const result = await api(`/api/${byObject ? "identify" : "query"}?${params}`, { method: "POST", body: form });
     state.lastQuery = { query_id: result.query_id, bitmap: state.bitmap, name: state.file.name || "query" };
     say("");
-    $("query-summary").textContent =
-      `${result.hits.length} hits · ${result.keypoints} keypoints in the query · ${result.seconds.total.toFixed(2)} s`;
-    showHits(result.hits);
+    const found = byObject ? `${result.objects.length} object${result.objects.length === 1 ? "" : "s"}` : `${result.hits.length} hits`;
+    $("query-summary").textContent = `${found} · ${result.keypoints} keypoints in the query · ${result.seconds.total.toFixed(2)} s`;
+    if (byObject) showObjects(result.objects); else showHits(result.hits);
     $("search-button").disabled = false;
   } catch (error) {
     $("query-summary").textContent = "";
@@ -234,29 +238,56 @@ function card(item, caption, onOpen) {
   return figure;
 }
 
+const NOT_THERE = "No confident match: nothing indexed shares more verified matches with this photo than unrelated images do. " +
+  "The object is probably not in the collection; the closest ";
+
 function showHits(hits) {
   const grid = $("results");
+  grid.className = "grid";
   grid.replaceChildren();
   if (!hits.length) { grid.append(el("p", { class: "hint", text: "No hits." })); return; }
-  const reranked = hits.some((hit) => hit.confident !== null);
-  if (reranked && !hits.some((hit) => hit.confident)) {
-    grid.append(el("p", { class: "notice", text: "No confident match: nothing indexed shares more verified matches with this photo " +
-      "than unrelated images do. The object is probably not in the collection; the closest images follow." }));
+  if (hits.some((hit) => hit.confident !== null) && !hits.some((hit) => hit.confident)) {
+    grid.append(el("p", { class: "notice", text: NOT_THERE + "images follow." }));
   }
-  for (const hit of hits) {
-    const confident = hit.confident && hit.verified > 0;  // green only for evidence there is
-    const verified = hit.verified === null ? el("span", { class: "verified none", text: "not re-ranked" })
-      : el("span", { class: confident ? "verified confident" : "verified weak",
-                     title: `significance ${hit.significance.toFixed(1)}: the chance that unrelated images match this well is 1 in 10^${hit.significance.toFixed(0)}`,
-                     text: confident ? `✓ ${hit.verified} verified` : hit.verified === 0 ? "no verified match" : `${hit.verified} verified, not confident` });
-    const caption = el("figcaption", {},
-      el("div", { class: "head" }, el("span", { class: "rank", text: `#${hit.rank}` }), el("span", { class: "score", text: hit.score.toFixed(3) })),
-      el("div", { class: "head" }, el("span", { class: "label", text: hit.label || "(top folder)" }), verified),
-      el("div", { class: "path", title: hit.absolute_path, text: hit.path }));
-    const shown = card(hit, caption, openMatch);
-    if (hit.confident !== null && !confident) shown.classList.add("unconfident");
-    grid.append(shown);
+  grid.append(...hits.map(hitCard));
+}
+
+// One hit as a card: its rank, score, label, verified count and whether it is confident; a click opens its matches.
+function hitCard(hit) {
+  const confident = hit.confident && hit.verified > 0;  // green only for evidence there is
+  const verified = hit.verified === null ? el("span", { class: "verified none", text: "not re-ranked" })
+    : el("span", { class: confident ? "verified confident" : "verified weak",
+                   title: `significance ${hit.significance.toFixed(1)}: the chance that unrelated images match this well is 1 in 10^${hit.significance.toFixed(0)}`,
+                   text: confident ? `✓ ${hit.verified} verified` : hit.verified === 0 ? "no verified match" : `${hit.verified} verified, not confident` });
+  const caption = el("figcaption", {},
+    el("div", { class: "head" }, el("span", { class: "rank", text: `#${hit.rank}` }), el("span", { class: "score", text: hit.score.toFixed(3) })),
+    el("div", { class: "head" }, el("span", { class: "label", text: hit.label || "(top folder)" }), verified),
+    el("div", { class: "path", title: hit.absolute_path, text: hit.path }));
+  const shown = card(hit, caption, openMatch);
+  if (hit.confident !== null && !confident) shown.classList.add("unconfident");
+  return shown;
+}
+
+// The "objects" answer: one row per object (label), its score and confident mark, then its views as cards.
+function showObjects(objects) {
+  const list = $("results");
+  list.className = "objects";
+  list.replaceChildren();
+  if (!objects.length) { list.append(el("p", { class: "hint", text: "No objects." })); return; }
+  if (objects.some((o) => o.confident !== null) && !objects.some((o) => o.confident)) {
+    list.append(el("p", { class: "notice", text: NOT_THERE + "objects follow." }));
   }
+  objects.forEach((object, i) => {
+    const mark = object.confident === null ? el("span", { class: "verified none", text: "not re-ranked" })
+      : el("span", { class: object.confident ? "verified confident" : "verified weak", text: object.confident ? "✓ confident" : "not confident" });
+    const views = `${object.views.length} view${object.views.length === 1 ? "" : "s"} among the hits`;
+    const row = el("section", { class: object.confident === false ? "object unconfident" : "object", "data-label": object.label },
+      el("header", { class: "head" }, el("span", { class: "rank", text: `#${i + 1}` }), el("span", { class: "label", text: object.label || "(top folder)" }),
+        el("span", { class: "score", title: "the significances of its best 3 views added up", text: `score ${object.score.toFixed(1)}` }), mark,
+        el("span", { class: "hint", text: views })),
+      el("div", { class: "grid" }, ...object.views.map(hitCard)));
+    list.append(row);
+  });
 }
 
 // ---------------------------------------------------------------------------- the match view
@@ -314,6 +345,46 @@ function drawMatches(canvas, left, right, match, lines) {
     context.stroke();
     for (const [x, y] of [a, b]) { context.beginPath(); context.arc(x, y, 2.5, 0, 2 * Math.PI); context.fill(); }
   });
+}
+
+// ---------------------------------------------------------------------------- the groups tab
+const GROUP_SHOWN = 12;  // thumbnails shown per group before "show all"
+
+async function loadGroups(event) {
+  if (event) event.preventDefault();
+  const minimum = $("groups-min").value || 2;
+  $("groups-summary").textContent = "grouping…";
+  try {
+    const found = await api(`/api/groups?${new URLSearchParams({ min_size: minimum })}`);
+    $("groups-summary").textContent = `${found.groups.length} group${found.groups.length === 1 ? "" : "s"} of ${minimum} views or more · ` +
+      `${found.alone.toLocaleString()} of ${found.images.toLocaleString()} images linked to no other`;
+    $("groups").replaceChildren(...found.groups.map(groupRow));
+    if (!found.groups.length) $("groups").append(el("p", { class: "hint", text: "No views are linked to each other yet." }));
+  } catch (error) {
+    $("groups-summary").textContent = "";
+    say(error.message);
+  }
+}
+
+function groupRow(group, i) {
+  const labels = Object.entries(group.labels).map(([label, count]) => `${label || "(top folder)"} (${count})`).join(", ");
+  const header = el("header", { class: "head" }, el("span", { class: "rank", text: `Group ${i + 1}` }),
+    el("span", { class: "hint", text: `${group.ids.length} views` }), el("span", { class: "label", text: labels }));
+  if (Object.keys(group.labels).length > 1) header.append(el("span", { class: "mixed", text: "several labels" }));
+  const grid = el("div", { class: "grid" });
+  const show = (count) => grid.replaceChildren(...group.ids.slice(0, count).map((id, j) => {
+    const item = { id, path: group.paths[j] };
+    return card(item, el("figcaption", {}, el("div", { class: "path", title: item.path, text: item.path })),
+      () => window.open(thumbnailUrl(id, 1024), "_blank", "noopener"));
+  }));
+  show(GROUP_SHOWN);
+  const row = el("section", { class: "object group" }, header, grid);
+  if (group.ids.length > GROUP_SHOWN) {
+    const all = el("button", { type: "button", text: `Show all ${group.ids.length}` });
+    all.addEventListener("click", () => { show(group.ids.length); all.remove(); });
+    row.append(all);
+  }
+  return row;
 }
 
 // ---------------------------------------------------------------------------- the index tab
@@ -458,6 +529,11 @@ document.addEventListener("DOMContentLoaded", () => {
   setupMaskDrawing();
   setupWrites();
   $("options").addEventListener("submit", search);
+  $("answer-kind").addEventListener("change", () => {  // objects are identified as the engine defaults say: no re-rank or expansion to choose
+    for (const id of ["rerank", "expand"]) $(id).disabled = $("answer-kind").value === "objects";
+    if (state.file) search();
+  });
+  $("groups-form").addEventListener("submit", loadGroups);
   $("match-close").addEventListener("click", () => $("match-view").close());
   $("match-all").addEventListener("change", redrawMatch);
   loadInfo();
