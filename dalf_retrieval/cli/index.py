@@ -13,11 +13,11 @@ from rich.markup import escape
 
 from dalf_model import DALFError, ImageError, MaskError
 from dalf_retrieval.errors import NoFeaturesError
-from dalf_retrieval.config import DEFAULT_BORDER_MARGIN, MATCH_LINES, SHARD_START_SECONDS, QueryConfig
+from dalf_retrieval.config import DEFAULT_BORDER_MARGIN, MATCH_LINES, QueryConfig
 
 from .app import (INDEX_DIR, LABELS, PRECISION_HELP, SINCE, UNDER, WEIGHTS, app, cli_errors, console, printable, progress_bar,
                   query_error_message, report_query_error)
-from .shards import RAY_ADDRESS_HELP, SHARDS_HELP, START_TIMEOUT_HELP
+from .shards import COLLECTION, RAY_ADDRESS, SHARDS, START_TIMEOUT, searched
 
 
 @app.command()
@@ -122,33 +122,24 @@ def query(
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per query, {"query": IMAGE, "confident": true|false, "hits": [...]}, or {"query": IMAGE, "error": why}; on a collection, each hit with its "shard" and the "shards" that answered or not.'),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown on stderr for several queries)."),
-    shards: Optional[list[Path]] = typer.Option(None, "--shards", metavar="PATH", help=SHARDS_HELP),
-    collection: Optional[Path] = typer.Option(None, "--collection", metavar="FILE", help="Search the collection of shards this file lists: one index directory per line (relative to the file), optionally followed by the address of the Ray node that holds it; # starts a comment."),
-    ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP),
-    start_timeout: float = typer.Option(SHARD_START_SECONDS, "--start-timeout", metavar="SECONDS", min=0.001, help=START_TIMEOUT_HELP),
+    shards: Optional[list[Path]] = SHARDS,
+    collection: Optional[Path] = COLLECTION,
+    ray_address: Optional[str] = RAY_ADDRESS,
+    start_timeout: float = START_TIMEOUT,
 ) -> None:
     """The K indexed images most similar to each IMAGE, the model loaded once.
 
     A query that fails (unreadable, no keypoints) is reported, on stderr and as an error line with --json, and the others go on; the exit code is then 1.
 
     On a collection of shards (--shards, --collection) the hits of all shards are merged by score, each naming its shard; a shard that does not answer is named on stderr (and in --json) and the others' hits still come, exit code 0; --explain is not available there."""
-    from dalf_retrieval.engine import RetrievalEngine
-
     config = QueryConfig(k=k, rerank=rerank, expand=expand, refine=refine, exclude_self=exclude_self,
                          confident_only=confident_only, regions=regions, labels=tuple(labels or ()), under=under, since=since).validate()
     queries = query_files(images)
     several = len(queries) > 1 or any(image.is_dir() for image in images)
     if mask is not None and several:
         raise DALFError("--mask goes with one query image; with several, each uses the <stem>.mask.png beside it")
-    if shards or collection:
-        from .shards import open_collection, refuse_with_shards, shard_specs
-
-        refuse_with_shards(**{"--explain": explain})
-        with open_collection(shard_specs(shards, collection), ray_address, weights, start_timeout) as searched:
-            failed = run_queries(searched, queries, config, mask, as_json, quiet)
-    else:
-        with RetrievalEngine.open(index_dir, weights=weights) as engine:
-            failed = run_queries(engine, queries, config, mask, as_json, quiet, explain)
+    with searched(index_dir, shards, collection, ray_address, weights, start_timeout, **{"--explain": explain}) as index:
+        failed = run_queries(index, queries, config, mask, as_json, quiet, explain)
     if failed and several:
         console.print(f"{failed} of {len(queries)} queries failed", highlight=False)
     if failed:

@@ -14,6 +14,7 @@ from dalf_retrieval.config import QueryConfig
 
 from .app import INDEX_DIR, LABELS, SINCE, UNDER, WEIGHTS, app, cli_errors, printable
 from .index import query_files, run_queries
+from .shards import COLLECTION, RAY_ADDRESS, SHARDS, START_TIMEOUT, searched
 
 
 @app.command()
@@ -29,11 +30,16 @@ def identify(
     weights: Optional[Path] = WEIGHTS,
     as_json: bool = typer.Option(False, "--json", help='JSON Lines: one object per photo, {"query": PHOTO, "confident": true|false, "objects": [{"label", "score", "confident", "views": [hits]}]}.'),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown on stderr for several photos)."),
+    shards: Optional[list[Path]] = SHARDS,
+    collection: Optional[Path] = COLLECTION,
+    ray_address: Optional[str] = RAY_ADDRESS,
+    start_timeout: float = START_TIMEOUT,
 ) -> None:
     """Which indexed object each PHOTO shows: its objects (labels) ranked by the evidence of all their views.
 
-    An object's score adds up the significance of its best 3 views' verified matches; it is confident when its best view is among the photo's leading confident hits. An image indexed at the top of its collection (no folder) takes the object of the views its links join it to (see groups), else it is an object of its own."""
-    from dalf_retrieval.engine import RetrievalEngine
+    An object's score adds up the significance of its best 3 views' verified matches; it is confident when its best view is among the photo's leading confident hits. An image indexed at the top of its collection (no folder) takes the object of the views its links join it to (see groups), else it is an object of its own.
+
+    On a collection of shards (--shards, --collection) the hits of all shards are grouped by label; a shard that does not answer is named on stderr and the others' objects still come."""
     from dalf_retrieval.grouping import unlabelled_objects
     from dalf_retrieval.identify import IDENTIFY_HITS
 
@@ -42,9 +48,10 @@ def identify(
     several = len(queries) > 1 or any(image.is_dir() for image in images)
     if mask is not None and several:
         raise DALFError("--mask goes with one photo; with several, each uses the <stem>.mask.png beside it")
-    with RetrievalEngine.open(index_dir, weights=weights) as engine:
-        grouped = functools.cache(lambda: unlabelled_objects({image.id: image.path for image in engine.images()}, engine.links()))
-        failed = run_queries(engine, queries, config, mask, as_json, quiet,
+    with searched(index_dir, shards, collection, ray_address, weights, start_timeout) as index:
+        grouped = None if shards or collection else functools.cache(  # a shard's ids are its own: no groups across shards
+            lambda: unlabelled_objects({image.id: image.path for image in index.images()}, index.links()))
+        failed = run_queries(index, queries, config, mask, as_json, quiet,
                              show=lambda image, result, as_json, several, first: print_objects(image, result, k, as_json, several, first, grouped))
     if failed:
         raise typer.Exit(1)

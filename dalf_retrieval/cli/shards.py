@@ -1,15 +1,19 @@
-"""What ``query`` and ``serve`` share on a collection of shards: the options, the shards they
-name, and opening the collection with feedback while Ray starts."""
+"""What ``query``, ``identify`` and ``serve`` share on a collection of shards: the options,
+the shards they name, and opening the collection with feedback while Ray starts."""
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Optional
 
+import typer
 from rich.markup import escape
 
 from dalf_model import DALFError
+from dalf_retrieval.config import SHARD_START_SECONDS
 
 from .app import console
 
@@ -17,6 +21,26 @@ SHARDS_HELP = ("Search a collection of shards instead of --index-dir: a shard's 
                "them (repeatable). The query is extracted here once; each shard is searched by a Ray actor where it lives.")
 START_TIMEOUT_HELP = "With --shards: seconds to wait for the shards to start; a slower one is down until it answers, then joins."
 RAY_ADDRESS_HELP = "With --shards: run the shards' actors on the Ray cluster at ADDRESS (its head's host:port, or auto; default: a new local Ray instance)."
+SHARDS = typer.Option(None, "--shards", metavar="PATH", help=SHARDS_HELP)
+COLLECTION = typer.Option(None, "--collection", metavar="FILE", help="Search the collection of shards this file lists: one index directory per line (relative to the file), optionally followed by the address of the Ray node that holds it; # starts a comment.")
+RAY_ADDRESS = typer.Option(None, "--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP)
+START_TIMEOUT = typer.Option(SHARD_START_SECONDS, "--start-timeout", metavar="SECONDS", min=0.001, help=START_TIMEOUT_HELP)
+
+
+@contextlib.contextmanager
+def searched(index_dir: Path, shards: Optional[list[Path]], collection: Optional[Path], address: Optional[str],
+             weights: Optional[Path], start_timeout: float, **single_only: object) -> Iterator:
+    """What a query command searches: the collection of shards it names (``single_only``:
+    its options a collection does not take, refused by name), else the index in ``index_dir``."""
+    if shards or collection:
+        refuse_with_shards(**single_only)
+        with open_collection(shard_specs(shards, collection), address, weights, start_timeout) as opened:
+            yield opened
+    else:
+        from dalf_retrieval.engine import RetrievalEngine
+
+        with RetrievalEngine.open(index_dir, weights=weights) as opened:
+            yield opened
 
 
 def shard_specs(paths: Optional[list[Path]], collection: Optional[Path] = None) -> list:

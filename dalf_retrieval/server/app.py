@@ -217,11 +217,9 @@ def create_app(settings: ServerSettings, service: RetrievalService | CollectionS
     ) -> dict:
         config = QueryConfig(k=max(IDENTIFY_HITS, k), labels=tuple(label), under=under, since=since).validate()
         query_id, result = await answer(image, mask, config)
-        grouped = None
-        if not settings.shards and unlabelled(result.hits):  # images without a folder take their group's object
-            names = await service.unlabelled_objects()
-            grouped = lambda: names  # noqa: E731
-        found = objects(result.hits, grouped)[:k]
+        # images without a folder take their group's object (a shard's ids are its own: not across shards)
+        names = await service.unlabelled_objects() if not settings.shards and unlabelled(result.hits) else {}
+        found = objects(result.hits, lambda: names)[:k]
         return {**query_facts(query_id, result), "confident": any(o.confident for o in found),
                 "objects": [{**o.as_json(), "views": [hit_out(h) for h in o.views]} for o in found]}
 

@@ -1,7 +1,7 @@
 """A collection of shards on a local Ray instance (``distributed.shards``): two shards answer
 as one index holding both halves, a shard that is down makes a partial answer that names it
 (all down: an error), shards whose features differ are refused, a shard runs on the Ray node
-it names, and ``query --shards`` / ``serve --shards`` on the command line.
+it names, and ``query --shards``, ``identify --shards`` / ``serve --shards`` on the command line.
 
 One Ray instance (2 CPUs) for the session, shared with tests/test_distributed.py (``local_ray``
 in tests/conftest.py); the command-line and service tests run in this process and use it too
@@ -278,6 +278,10 @@ def test_query_command_on_a_collection(local_ray, exact, dataset, method, tmp_pa
     header, *rows = text.stdout.splitlines()
     assert header.split() == ["rank", "score", "verified", "sig", "hit", "shard", "path", "[label]"] and len(rows) == 3
     assert rows[0].split()[5] in ("1", "2") and rows[0].split()[6] == lines[0]["hits"][0]["path"]
+    found = runner.invoke(cli, ["identify", "--shards", str(a), "--shards", str(b), queries[0], "--json", "-k", "2"])
+    assert found.exit_code == 0, found.output
+    first = json.loads(found.stdout)["objects"][0]  # the objects of the merged hits: the query's own first
+    assert first["label"] == dataset.labels[dataset.queries[0]] and first["confident"] and {v["shard"] for v in first["views"]} <= {str(a), str(b)}
 
 
 def test_serve_command_answers_queries_on_a_collection_over_http(local_ray, exact, dataset, monkeypatch):
