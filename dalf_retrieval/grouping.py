@@ -1,9 +1,12 @@
 """The objects of a collection without its labels: the views grouped by the verified links
-between them (``linking``: made at indexing, for every image, against its best candidates),
-as connected components. Groups are computed from the links as they are, so adding or
-removing images changes them with no rebuild: an update links its new images, a removal
-deletes its images' links. ``agreement`` measures groups against labels where a collection
-has them; ``unlabelled_objects`` names the object of an image that has no label (``identify``)."""
+between them (``linking``: made at indexing, for every image, against its best candidates).
+A view joins a group on one link; two groups of several views merge only when
+``JOIN_LINKS`` links join them, so that one wrong link between two objects (a chance match
+that passed verification) no longer merges them, as it did when groups were the links'
+connected components. Groups are computed from the links as they are, so adding or removing
+images changes them with no rebuild: an update links its new images, a removal deletes its
+images' links. ``agreement`` measures groups against labels where a collection has them;
+``unlabelled_objects`` names the object of an image that has no label (``identify``)."""
 
 from __future__ import annotations
 
@@ -13,12 +16,19 @@ from collections.abc import Iterable, Mapping
 from .scan import label_for
 
 MIN_GROUP = 2  # views a group has at least: an image linked to nothing is an object of its own, not a group
+JOIN_LINKS = 4  # links that must join two groups of several views before they merge (chosen on the hard preset's seed 0)
 
 
-def groups(ids: Iterable[int], links: Iterable[tuple[int, int, int]], min_size: int = MIN_GROUP) -> list[list[int]]:
-    """The connected components of ``links`` ((id, other id, verified) among ``ids``) with at
-    least ``min_size`` images, largest first (ties: by their first id), each sorted by id."""
+def groups(ids: Iterable[int], links: Iterable[tuple[int, int, int]], min_size: int = MIN_GROUP,
+           join: int = JOIN_LINKS) -> list[list[int]]:
+    """The groups of ``ids`` that ``links`` ((id, other id, verified) among ``ids``) make,
+    with at least ``min_size`` images, largest first (ties: by their first id), each sorted by
+    id. Links are taken strongest first: a link with a lone view on one side joins it; two
+    groups of several views merge once ``join`` links between them are seen (``join=1``:
+    the connected components). Passes repeat until one merges nothing, so links counted
+    between groups that merged later are counted again."""
     parent = {i: i for i in ids}
+    size = dict.fromkeys(parent, 1)
 
     def root(i: int) -> int:
         while parent[i] != i:
@@ -26,11 +36,20 @@ def groups(ids: Iterable[int], links: Iterable[tuple[int, int, int]], min_size: 
             i = parent[i]
         return i
 
-    for a, b, _ in links:
-        if a in parent and b in parent:
+    strongest_first = sorted((link for link in links if link[0] in parent and link[1] in parent), key=lambda link: -link[2])
+    merged = True
+    while merged:
+        merged, between = False, Counter()
+        for a, b, _ in strongest_first:
             ra, rb = root(a), root(b)
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
+            if ra == rb:
+                continue
+            pair = (min(ra, rb), max(ra, rb))
+            between[pair] += 1
+            if min(size[ra], size[rb]) == 1 or between[pair] >= join:
+                parent[pair[1]] = pair[0]
+                size[pair[0]] += size[pair[1]]
+                merged = True
     members: dict[int, list[int]] = {}
     for i in parent:
         members.setdefault(root(i), []).append(i)

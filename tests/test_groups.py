@@ -1,5 +1,6 @@
-"""``groups``: the objects of a collection from the links between its views, following the
-index as images are added and removed; their agreement with labels; contact sheets."""
+"""``groups``: the objects of a collection from the links between its views (a lone view joins
+on one link, groups merge on several), following the index as images are added and removed;
+their agreement with labels; contact sheets."""
 
 from __future__ import annotations
 
@@ -17,11 +18,20 @@ from dalf_retrieval.samples import make_sample_collection
 runner = CliRunner()
 
 
-def test_groups_are_the_connected_components_of_the_links():
+def test_lone_views_join_on_one_link_and_groups_merge_only_on_several():
     links = [(1, 2, 30), (2, 3, 12), (5, 6, 9), (7, 99, 40)]  # 99 is not an image any more: its link is ignored
     assert groups(range(1, 9), links) == [[1, 2, 3], [5, 6]]
     assert groups(range(1, 9), links, min_size=3) == [[1, 2, 3]]
     assert groups([], links) == []
+    bag, box = [(1, 2, 50), (2, 3, 40), (1, 3, 45)], [(4, 5, 50), (5, 6, 40), (4, 6, 45)]
+    chance = [(3, 4, 11)]  # one verified chance match between two objects
+    assert groups(range(1, 7), bag + box + chance) == [[1, 2, 3], [4, 5, 6]]
+    assert groups(range(1, 7), bag + box + chance, join=1) == [[1, 2, 3, 4, 5, 6]]  # connected components chain
+    across = [(1, 4, 20), (2, 5, 18), (3, 6, 15), (1, 5, 12)]  # one object's views in two groups, linked 4 times
+    assert groups(range(1, 7), bag + box + across) == [[1, 2, 3, 4, 5, 6]]
+    assert groups(range(1, 7), bag + box + across[:3]) == [[1, 2, 3], [4, 5, 6]]  # 3 < JOIN_LINKS
+    late = [(7, 8, 30), (8, 1, 5), (7, 2, 5), (8, 3, 4), (7, 1, 3)]  # {7, 8} forms after its links to the bag were first seen
+    assert groups(range(1, 9), bag + late) == [[1, 2, 3, 7, 8]]  # the next pass counts them again
 
 
 def test_agreement_counts_pairs():
@@ -35,9 +45,8 @@ def test_agreement_counts_pairs():
 
 def test_an_image_without_a_folder_takes_its_groups_object():
     paths = {1: "bag/a.png", 2: "IMG_2.jpg", 3: "bag/b.png", 4: "IMG_4.jpg", 5: "IMG_5.jpg", 6: "IMG_6.jpg", 7: "cup/c.png"}
-    links = [(1, 2, 30), (2, 3, 20), (4, 5, 25), (5, 7, 9), (4, 1, 8)]  # {1,2,3,4,5,7}: bag twice, cup once
-    assert unlabelled_objects(paths, links) == {2: "bag", 4: "bag", 5: "bag"}  # 6, linked to nothing, stays its own
-    assert unlabelled_objects(paths, [(4, 5, 25), (6, 4, 11)]) == {4: "IMG_4.jpg", 5: "IMG_4.jpg", 6: "IMG_4.jpg"}  # named by its first view
+    links = [(1, 4, 50), (4, 3, 40), (3, 7, 30), (5, 6, 25)]  # {1, 3, 4, 7}: bag twice, cup once; {5, 6}: no label
+    assert unlabelled_objects(paths, links) == {4: "bag", 5: "IMG_5.jpg", 6: "IMG_5.jpg"}  # 2, linked to nothing, stays its own
     assert unlabelled_objects(paths, [(1, 3, 40)]) == {}
 
 

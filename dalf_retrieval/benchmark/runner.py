@@ -336,7 +336,7 @@ def results_markdown(dataset: Dataset, results: list[MethodResult], settings: di
                 lines.append(f"| {r.name} | {encoding} | {100 * o['right'] / max(o['queries'], 1):.2f} | {v.accuracy_at_k[0]:.2f} | "
                              f"{o['confident_right']} / {o['confident_wrong']} of {o['queries']} |")
         if any(v.groups for r in results for v in r.encodings.values()):
-            lines += ["", "The database's groups (`groups`: connected components of the links made at indexing) against its labels:", "",
+            lines += ["", "The database's groups (`groups`: the links made at indexing, groups merging on several) against its labels:", "",
                       "| method | encoding | pairwise precision | pairwise recall | groups | objects (labels of 2+ images) |", "|---|---|---:|---:|---:|---:|"]
             for r in results:
                 for encoding, v in r.encodings.items():

@@ -91,7 +91,7 @@ def groups(
 ) -> None:
     """The objects of a collection, found without its labels: its views grouped by the verified links made at indexing.
 
-    A group is a set of views each linked, directly or through others, to the rest; an image linked to none is an object of its own ('alone'). The groups follow the index as images are added and removed, with no rebuild."""
+    Links are taken strongest first: a view joins a group on one link, two groups of several views merge once 4 links join them (one chance link between two objects does not merge them); an image linked to none is an object of its own ('alone'). The groups follow the index as images are added and removed, with no rebuild."""
     from collections import Counter
 
     from dalf_retrieval.engine import RetrievalEngine

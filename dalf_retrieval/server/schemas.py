@@ -77,7 +77,7 @@ class GroupOut(BaseModel):
 class GroupsOut(BaseModel):
     images: int = Field(description="Images in the index.")
     alone: int = Field(description="Images in no group: linked to no other view.")
-    groups: list[GroupOut] = Field(description="Groups of views linked to each other, directly or through others, largest first.")
+    groups: list[GroupOut] = Field(description="Groups of linked views (a view joins a group on one link, two groups merge on four), largest first.")
 
 
 class MatchOut(BaseModel):
