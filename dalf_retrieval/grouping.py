@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Mapping
 
+from .results import IndexedImage
 from .scan import label_for
 
 MIN_GROUP = 2  # views a group has at least: an image linked to nothing is an object of its own, not a group
@@ -55,6 +56,15 @@ def groups(ids: Iterable[int], links: Iterable[tuple[int, int, int]], min_size: 
         members.setdefault(root(i), []).append(i)
     found = [sorted(m) for m in members.values() if len(m) >= min_size]
     return sorted(found, key=lambda g: (-len(g), g[0]))
+
+
+def described(images: Mapping[int, IndexedImage], found: list[list[int]]) -> dict:
+    """``found`` (groups of ``images``' ids) as every interface shows them (``groups --json``,
+    ``GET /api/groups``): the images, those alone, and each group's ids, paths and labels
+    (how many images each, most first)."""
+    return {"images": len(images), "alone": len(images) - sum(len(g) for g in found), "groups": [
+        {"ids": group, "paths": [images[i].path for i in group], "labels": dict(Counter(images[i].label for i in group).most_common())}
+        for group in found]}
 
 
 def agreement(found: list[list[int]], labels: dict[int, str]) -> dict[str, float | int]:

@@ -171,6 +171,11 @@ class Search:
             cached = self._allowed = (key, self.store.ids_matching(kept))
         return cached[1]
 
+    def _candidates(self, vector: np.ndarray, count: int, rows: dict[int, ImageRow], request: QueryRequest) -> list[tuple[int, float]]:
+        """The first stage's ``count`` best for ``vector`` among the images ``request`` may return
+        (none it excludes, only those its filter keeps); ``rows`` gains their rows."""
+        return self.first_stage.search(vector, count, rows, request.exclude, request.allowed)
+
     def ranked(self, features: Features, request: QueryRequest, name: str = "", trace: QueryTrace | None = None,
                first_pass: bool = True) -> Ranking:
         """One pass: the first stage's candidates, the first ``rerank`` re-scored; ``trace``
@@ -179,7 +184,7 @@ class Search:
             raise NoFeaturesError(f"{name}no {self.method.upper()} keypoints found (inside the mask); cannot query")
         vector = self.first_stage.encode_query(features.descriptors)
         rows: dict[int, ImageRow] = {}
-        found = self.first_stage.search(vector, max(request.k, request.rerank), rows, request.exclude, request.allowed)
+        found = self._candidates(vector, max(request.k, request.rerank), rows, request)
         if request.regions and request.rerank:
             found = self._with_regions(features, found, rows, request)
         stage = self._recorder(trace, vector, found, request, first_pass)
@@ -207,8 +212,7 @@ class Search:
         """``found`` with its first ``rerank`` taken in turn from it and from the rankings of
         the photo's regions (``index.regions``); ``rows`` gains theirs."""
         rankings = [found[: request.rerank]] + [
-            self.first_stage.search(self.first_stage.encode_query(features.descriptors[inside]), request.rerank, rows, request.exclude,
-                                    request.allowed)
+            self._candidates(self.first_stage.encode_query(features.descriptors[inside]), request.rerank, rows, request)
             for inside in regions.region_masks(features.keypoints, features.image_size)
         ]
         shortlist = regions.interleaved(rankings, request.rerank)
@@ -224,7 +228,7 @@ class Search:
             return lambda name, head, rest: None
         ranked, rows = [i for i, _ in found], {}
         if len(found) < trace.depth:  # deeper, as the photo's vector ranks them
-            deep = self.first_stage.search(vector, trace.depth, rows, request.exclude, request.allowed)
+            deep = self._candidates(vector, trace.depth, rows, request)
             trace.paths.update({i: row["path"] for i, row in rows.items()})
             listed = set(ranked)
             ranked += [i for i, _ in deep if i not in listed][: trace.depth - len(ranked)]
@@ -288,7 +292,7 @@ class Search:
         them with the first shortlist ``head``. ``evidence`` and ``rows`` gain the new ones."""
         expanded = expansion.expanded_vector(vector, self.first_stage.exact_vectors(anchors, rows))
         shortlisted = [s.id for s in head]
-        more = self.first_stage.search(expanded, request.rerank + len(shortlisted), rows, request.exclude, request.allowed)
+        more = self._candidates(expanded, request.rerank + len(shortlisted), rows, request)
         new = [f for f in more if f[0] not in evidence][: request.rerank]
         candidates = dict(zip(shortlisted, (float(s) for s in self.first_stage.exact_vectors(shortlisted, rows) @ expanded[0])))
         candidates.update(new)

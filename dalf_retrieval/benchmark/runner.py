@@ -164,8 +164,9 @@ def evaluate(
                 engine.add_features(extra[1], features, extra[0])
             words = engine.quantiser.size if engine.quantiser else 0
             stored_per_image = engine.summary()["stored_bytes_per_image"]
-            labels = {image.id: dataset.labels.get(image.path, image.path) for image in engine.images()}
-            groups = grouping.agreement(grouping.groups(labels, engine.links()), labels)
+            images, links = list(engine.images()), list(engine.links())  # read once: the groups and identify's use them
+            labels = {image.id: dataset.labels.get(image.path, image.path) for image in images}
+            groups = grouping.agreement(grouping.groups(labels, links), labels)
             if exact_vocabulary and words != config.vocab_size:  # the engine sizes it by the descriptors it has
                 available = sum(len(features[k]) for k in dataset.database)
                 raise RetrievalError(
@@ -173,7 +174,7 @@ def evaluate(
                     f" ({SAMPLES_PER_WORD} per word; the database images have {available})"
                 )
             rankings, query_ms, confident, lost, shortlisted, first_objects = {}, [], {}, [], 0, {}
-            unlabelled = grouping.unlabelled_objects({image.id: image.path for image in engine.images()}, engine.links())
+            unlabelled = grouping.unlabelled_objects({image.id: image.path for image in images}, links)
             for query in dataset.queries:
                 entry = dataset.entries[query]
                 pixels = load_image(entry.path)  # decoding is not timed: the file may come from anywhere

@@ -86,6 +86,16 @@ def index(
     )
 
 
+def photos_to_query(images: list[Path], mask: Optional[Path], what: str) -> tuple[list[tuple[Path, str | None]], bool]:
+    """The photos ``images`` names (``query_files``), and whether they are several (or come
+    from folders), which a given ``mask`` cannot go with (``what``: how the command names a photo)."""
+    queries = query_files(images)
+    several = len(queries) > 1 or any(image.is_dir() for image in images)
+    if mask is not None and several:
+        raise DALFError(f"--mask goes with one {what}; with several, each uses the <stem>.mask.png beside it")
+    return queries, several
+
+
 def query_files(arguments: list[Path]) -> list[tuple[Path, str | None]]:
     """The query files the arguments name, each with why it cannot be queried (None: it
     can): a file as given, a folder's images as indexing finds them (masks left out)."""
@@ -134,10 +144,7 @@ def query(
     On a collection of shards (--shards, --collection) the hits of all shards are merged by score, each naming its shard; a shard that does not answer is named on stderr (and in --json) and the others' hits still come, exit code 0; --explain is not available there."""
     config = QueryConfig(k=k, rerank=rerank, expand=expand, refine=refine, exclude_self=exclude_self,
                          confident_only=confident_only, regions=regions, labels=tuple(labels or ()), under=under, since=since).validate()
-    queries = query_files(images)
-    several = len(queries) > 1 or any(image.is_dir() for image in images)
-    if mask is not None and several:
-        raise DALFError("--mask goes with one query image; with several, each uses the <stem>.mask.png beside it")
+    queries, several = photos_to_query(images, mask, "query image")
     with searched(index_dir, shards, collection, ray_address, weights, start_timeout, **{"--explain": explain}) as index:
         failed = run_queries(index, queries, config, mask, as_json, quiet, explain)
     if failed and several:

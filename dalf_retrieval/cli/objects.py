@@ -9,11 +9,10 @@ from typing import Optional
 
 import typer
 
-from dalf_model import DALFError
 from dalf_retrieval.config import QueryConfig
 
 from .app import INDEX_DIR, LABELS, SINCE, UNDER, WEIGHTS, app, cli_errors, printable
-from .index import query_files, run_queries
+from .index import photos_to_query, run_queries
 from .shards import COLLECTION, RAY_ADDRESS, SHARDS, START_TIMEOUT, searched
 
 
@@ -44,10 +43,7 @@ def identify(
     from dalf_retrieval.identify import IDENTIFY_HITS
 
     config = QueryConfig(k=max(IDENTIFY_HITS, k), labels=tuple(labels or ()), under=under, since=since).validate()
-    queries = query_files(images)
-    several = len(queries) > 1 or any(image.is_dir() for image in images)
-    if mask is not None and several:
-        raise DALFError("--mask goes with one photo; with several, each uses the <stem>.mask.png beside it")
+    queries, _ = photos_to_query(images, mask, "photo")
     with searched(index_dir, shards, collection, ray_address, weights, start_timeout) as index:
         grouped = None if shards or collection else functools.cache(  # a shard's ids are its own: no groups across shards
             lambda: unlabelled_objects({image.id: image.path for image in index.images()}, index.links()))
@@ -87,32 +83,28 @@ def groups(
     index_dir: Path = INDEX_DIR,
     min_size: int = typer.Option(2, "--min-size", metavar="N", min=2, help="Views a group has at least."),
     sheets: Optional[Path] = typer.Option(None, "--sheets", metavar="DIR", help="Also write a contact sheet per group into this folder (group_0001.jpg, ...)."),
-    as_json: bool = typer.Option(False, "--json", help='One JSON object: {"images", "alone", "groups": [{"paths", "ids", "labels": {label: images}}]}.'),
+    as_json: bool = typer.Option(False, "--json", help='One JSON object: {"images", "alone", "groups": [{"ids", "paths", "labels": {label: images}}]}.'),
 ) -> None:
     """The objects of a collection, found without its labels: its views grouped by the verified links made at indexing.
 
     Links are taken strongest first: a view joins a group on one link, two groups of several views merge once 4 links join them (one chance link between two objects does not merge them); an image linked to none is an object of its own ('alone'). The groups follow the index as images are added and removed, with no rebuild."""
-    from collections import Counter
-
     from dalf_retrieval.engine import RetrievalEngine
-    from dalf_retrieval.grouping import groups as grouped
+    from dalf_retrieval.grouping import described, groups as grouped
 
     with RetrievalEngine.open(index_dir) as engine:
         images = {image.id: image for image in engine.images()}
         found = grouped(images, engine.links(), min_size)
-    alone = len(images) - sum(len(g) for g in found)
     if sheets is not None:
         from dalf_retrieval.sheets import write_sheets
 
         write_sheets([[images[i].absolute_path for i in group] for group in found], sheets)
+    answer = described(images, found)
     if as_json:
-        typer.echo(json.dumps({"images": len(images), "alone": alone, "groups": [
-            {"paths": [images[i].path for i in group], "ids": group, "labels": dict(Counter(images[i].label for i in group).most_common())}
-            for group in found]}))
+        typer.echo(json.dumps(answer))
         return
-    typer.echo(f"{len(found)} groups of {min_size} views or more among {len(images)} images ({alone} alone)"
+    typer.echo(f"{len(found)} groups of {min_size} views or more among {answer['images']} images ({answer['alone']} alone)"
                + (f"; contact sheets -> {sheets}" if sheets is not None and found else ""))
-    for n, group in enumerate(found, 1):
-        labels = Counter(images[i].label for i in group).most_common()
+    for n, group in enumerate(answer["groups"], 1):
+        labels = list(group["labels"].items())
         named = ", ".join(f"{printable(label)} ({count})" for label, count in labels[:3]) + (", ..." if len(labels) > 3 else "")
-        typer.echo(f"{n:>5}  {len(group):>5} views  {named}")
+        typer.echo(f"{n:>5}  {len(group['ids']):>5} views  {named}")

@@ -157,10 +157,8 @@ def _copy_file(held: BinaryIO | None, path: Path, target: Path) -> bool:
         return False
     try:
         handle.seek(0)
-        with open(target, "wb") as out:
+        with open(target, "wb") as out:  # synced with the rest of the copy before it is published (_sync_folder)
             shutil.copyfileobj(handle, out, 1 << 20)
-            out.flush()
-            os.fsync(out.fileno())
     finally:
         if held is None:
             handle.close()

@@ -21,7 +21,7 @@ import errno
 import os
 import threading
 import uuid
-from collections import Counter, OrderedDict
+from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -334,10 +334,7 @@ class RetrievalService:
 
         def answer(engine: RetrievalEngine) -> dict:
             images = {image.id: image for image in engine.images()}
-            found = grouping.groups(images, engine.links(), min_size)
-            return {"images": len(images), "alone": len(images) - sum(len(g) for g in found), "groups": [
-                {"ids": group, "paths": [images[i].path for i in group],
-                 "labels": dict(Counter(images[i].label for i in group).most_common())} for group in found]}
+            return grouping.described(images, grouping.groups(images, engine.links(), min_size))
 
         return await self._per_change(("groups", min_size), answer)
 

@@ -238,18 +238,22 @@ function card(item, caption, onOpen) {
   return figure;
 }
 
-const NOT_THERE = "No confident match: nothing indexed shares more verified matches with this photo than unrelated images do. " +
-  "The object is probably not in the collection; the closest ";
+// The results area emptied for an answer of ``items`` ("hits" or "objects", laid out as ``layout``),
+// saying so when there are none and when none is confident; null when there is nothing to show.
+function answerArea(items, kind, layout) {
+  const area = $("results");
+  area.className = layout;
+  area.replaceChildren();
+  if (!items.length) { area.append(el("p", { class: "hint", text: `No ${kind}.` })); return null; }
+  if (items.some((item) => item.confident !== null) && !items.some((item) => item.confident)) {
+    area.append(el("p", { class: "notice", text: "No confident match: nothing indexed shares more verified matches with this photo " +
+      `than unrelated images do. The object is probably not in the collection; the closest ${kind === "hits" ? "images" : kind} follow.` }));
+  }
+  return area;
+}
 
 function showHits(hits) {
-  const grid = $("results");
-  grid.className = "grid";
-  grid.replaceChildren();
-  if (!hits.length) { grid.append(el("p", { class: "hint", text: "No hits." })); return; }
-  if (hits.some((hit) => hit.confident !== null) && !hits.some((hit) => hit.confident)) {
-    grid.append(el("p", { class: "notice", text: NOT_THERE + "images follow." }));
-  }
-  grid.append(...hits.map(hitCard));
+  answerArea(hits, "hits", "grid")?.append(...hits.map(hitCard));
 }
 
 // One hit as a card: its rank, score, label, verified count and whether it is confident; a click opens its matches.
@@ -270,19 +274,14 @@ function hitCard(hit) {
 
 // The "objects" answer: one row per object (label), its score and confident mark, then its views as cards.
 function showObjects(objects) {
-  const list = $("results");
-  list.className = "objects";
-  list.replaceChildren();
-  if (!objects.length) { list.append(el("p", { class: "hint", text: "No objects." })); return; }
-  if (objects.some((o) => o.confident !== null) && !objects.some((o) => o.confident)) {
-    list.append(el("p", { class: "notice", text: NOT_THERE + "objects follow." }));
-  }
+  const list = answerArea(objects, "objects", "objects");
+  if (!list) return;
   objects.forEach((object, i) => {
     const mark = object.confident === null ? el("span", { class: "verified none", text: "not re-ranked" })
       : el("span", { class: object.confident ? "verified confident" : "verified weak", text: object.confident ? "✓ confident" : "not confident" });
     const views = `${object.views.length} view${object.views.length === 1 ? "" : "s"} among the hits`;
     const row = el("section", { class: object.confident === false ? "object unconfident" : "object", "data-label": object.label },
-      el("header", { class: "head" }, el("span", { class: "rank", text: `#${i + 1}` }), el("span", { class: "label", text: object.label || "(top folder)" }),
+      el("header", { class: "head" }, el("span", { class: "rank", text: `#${i + 1}` }), el("span", { class: "label", text: object.label }),
         el("span", { class: "score", title: "the significances of its best 3 views added up", text: `score ${object.score.toFixed(1)}` }), mark,
         el("span", { class: "hint", text: views })),
       el("div", { class: "grid" }, ...object.views.map(hitCard)));
@@ -367,7 +366,7 @@ async function loadGroups(event) {
 }
 
 function groupRow(group, i) {
-  const labels = Object.entries(group.labels).map(([label, count]) => `${label || "(top folder)"} (${count})`).join(", ");
+  const labels = Object.entries(group.labels).map(([label, count]) => `${label} (${count})`).join(", ");
   const header = el("header", { class: "head" }, el("span", { class: "rank", text: `Group ${i + 1}` }),
     el("span", { class: "hint", text: `${group.ids.length} views` }), el("span", { class: "label", text: labels }));
   if (Object.keys(group.labels).length > 1) header.append(el("span", { class: "mixed", text: "several labels" }));
