@@ -3,8 +3,6 @@ answers queries, and resumes; queries run while another process indexes."""
 
 from __future__ import annotations
 
-import multiprocessing
-import os
 import shutil
 import signal
 import sqlite3
@@ -15,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from forked_command import ForkedCommand
+
 from dalf_retrieval.samples import make_sample_collection as make_collection
 from dalf_retrieval.engine import RetrievalEngine
 from dalf_retrieval.errors import VocabularyError
@@ -22,113 +22,9 @@ from dalf_retrieval.errors import VocabularyError
 pytestmark = pytest.mark.slow
 
 
-# ``dalf-retrieve`` in a forked child (``ForkedCommand``) with two test knobs, the indexing itself
-# untouched: each image read ``pace`` seconds slower, so that SIFT indexes at the pace of DALF
-# on a laptop (a batch an image or two, time to look and query in between); and SIGKILL at
-# an exact moment: the ``nth`` call of a step of an update (``KILL_POINTS``), whatever the
-# machine's speed
-KILL_POINTS = [("extraction", 5), ("rows", 1), ("vocabulary", 1), ("vectors", 1), ("links", 1)]  # in the order an update meets them
+# the kill points, in the order an update meets them (``forked_command.knobs``)
+KILL_POINTS = [("extraction", 5), ("rows", 1), ("vocabulary", 1), ("vectors", 1), ("links", 1)]
 PACE = 0.3  # s an image: SIFT then commits a batch of an image or two, as DALF does
-
-
-def kill_at(owner, name: str, nth: int, matches=lambda *args: True) -> None:
-    """SIGKILL this process at the ``nth`` call of ``owner.name`` whose arguments match."""
-    real, calls = getattr(owner, name), []
-
-    def hooked(*args, **kwargs):
-        if matches(*args):
-            calls.append(1)
-            if len(calls) == nth:
-                os.kill(os.getpid(), signal.SIGKILL)
-        return real(*args, **kwargs)
-
-    setattr(owner, name, hooked)
-
-
-def knobs(pace: float, kill: tuple[str, int]) -> None:
-    """In the child, before the command: the pace of its reads, and where it is killed."""
-    from dalf_retrieval import ingest
-    from dalf_retrieval.index.store import Store
-
-    if pace:
-        read = ingest.load_image
-        ingest.load_image = lambda path: (time.sleep(pace), read(path))[1]
-    point, nth = kill
-    if point == "extraction":  # reading the nth new image, the batch before it not committed
-        kill_at(ingest, "load_image", nth)
-    elif point == "rows":  # a batch's features stored, its rows not yet
-        kill_at(Store, "add_images", nth)
-    elif point == "vocabulary":  # the new vocabulary's file written, the histograms not switched to it
-        kill_at(Store, "set_words", nth)
-    elif point == "vectors":  # the checkpoint's FAISS file written, its state file complete but not renamed
-        kill_at(os, "replace", nth, lambda src, dst: Path(dst).name.startswith("vectors-") and str(dst).endswith(".npz"))
-    elif point == "links":  # every image indexed and searchable, the new images' links verified but not stored
-        kill_at(Store, "add_links", nth)
-    elif point != "none":
-        raise SystemExit(f"unknown kill point {point}")
-
-
-FORK = multiprocessing.get_context("fork")
-
-
-def _command_line(args: tuple[str, ...], output: Path, pace: float, kill: tuple[str, int]) -> None:
-    """The forked child: ``dalf-retrieve args`` with the knobs set, its stdout and stderr in
-    ``output``.out and .err; it exits with the command's code."""
-    from threadpoolctl import threadpool_limits
-
-    from dalf_retrieval.cli import app
-
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # a terminal's Ctrl-C, whatever the test process does with it
-    # the OpenMP threads stayed in the parent: GNU OpenMP hangs at a parallel region of two
-    # threads after a fork (PyTorch's DataLoader workers take one thread for the same reason).
-    # Fine for SIFT; DALF would look for the tuning of a one-thread machine, and measure it
-    threadpool_limits(1)
-    for fd, suffix in ((1, ".out"), (2, ".err")):
-        with open(output.with_suffix(suffix), "w") as file:
-            os.dup2(file.fileno(), fd)
-    sys.stdout, sys.stderr = open(1, "w", buffering=1, closefd=False), open(2, "w", buffering=1, closefd=False)
-    knobs(pace, kill)
-    app(list(args), prog_name="dalf-retrieve")
-
-
-class ForkedCommand:
-    """``dalf-retrieve args`` running in a forked child: what a fresh process is to the
-    command (its own stdout and stderr, Ctrl-C raising KeyboardInterrupt, the knobs set
-    there only), with everything imported already (a fresh interpreter spends seconds
-    importing scipy and FAISS again). Reads as a ``subprocess.Popen``."""
-
-    def __init__(self, output: Path, *args: str, pace: float = 0, kill: tuple[str, int] = ("none", 0)) -> None:
-        self.output = output
-        self.process = FORK.Process(target=_command_line, args=(args, output, pace, kill))
-        self.process.start()
-
-    @property
-    def returncode(self) -> int | None:
-        """As subprocess's: the exit code, minus the signal that killed it, None while it runs."""
-        return self.process.exitcode
-
-    @property
-    def stdout(self) -> str:
-        return self._written(".out")
-
-    @property
-    def stderr(self) -> str:
-        return self._written(".err")
-
-    def _written(self, suffix: str) -> str:
-        path = self.output.with_suffix(suffix)
-        return path.read_text() if path.exists() else ""  # not there: the child died before it was made
-
-    def send_signal(self, sig: int) -> None:
-        os.kill(self.process.pid, sig)
-
-    def wait(self, timeout: float) -> int | None:
-        self.process.join(timeout)
-        return self.returncode
-
-    def kill(self) -> None:
-        self.process.kill()
-        self.process.join()
 
 
 def run(output: Path, *args: str, kill: tuple[str, int] = ("none", 0)) -> ForkedCommand:
