@@ -6,20 +6,22 @@ it names, and ``query --shards``, ``identify --shards`` / ``serve --shards`` on 
 One Ray instance (2 CPUs) for the session, shared with tests/test_distributed.py (``local_ray``
 in tests/conftest.py); the command-line and service tests run in this process and use it too
 (a collection uses the Ray instance it finds), so that Ray starts once. Each collection starts
-an actor per shard (a few seconds). The collections made here are given the module's DALF
-method, loaded once (the command-line and service tests load it as the commands do).
+an actor per shard (a few seconds).
 
 The data: a ``make-dataset`` dataset of 6 objects (4 views, 200 x 150) and 4 distractors: 6
 queries (each object's first view, with its mask) and 22 database images, split in halves by
-object folder (a shard is a folder of images on a machine). DALF, the engine's method: its
-features of the 22 images are extracted once (a few seconds at this size) and every index
-is built from them (``add_features``), as ``dalf-retrieve index`` would build it.
+object folder (a shard is a folder of images on a machine). Every index is built from features
+extracted once (``add_features``), as ``dalf-retrieve index`` would build it. What a collection
+does with its shards' answers (merging, the second pass, links, shards down or refused) is the
+same whatever the features, so those tests run on SIFT, some thirty times cheaper; the
+command-line test runs on DALF, the engine's method, loaded as the command loads it.
 """
 
 from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +34,7 @@ from dalf_retrieval.cli import app as cli
 from dalf_retrieval.distributed import Collection, ShardsDownError, ShardSpec
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import IndexNotFoundError, RetrievalError
-from dalf_retrieval.methods import DALFMethod, bounded_features
+from dalf_retrieval.methods import DALFMethod, bounded_features, make_method
 from dalf_retrieval.server import create_app
 
 pytestmark = pytest.mark.slow  # Ray: a local instance, an actor process per shard
@@ -40,8 +42,9 @@ pytestmark = pytest.mark.slow  # Ray: a local instance, an actor process per sha
 # links off: the fused score is then exactly verified + cosine (see assert_same_ranking)
 # full stored features: compact shards would each train their own codec (docs/shards.md), and the
 # comparison below is exact
-EXACT = IndexConfig(vocab_size=64, sample=6000, precision="float32", links=0, stored_features="full")
-LINKED = IndexConfig(vocab_size=64, sample=6000, precision="float32", stored_features="full")  # the engine's default links
+EXACT = IndexConfig(method="sift", vocab_size=64, sample=6000, links=0, stored_features="full")
+LINKED = replace(EXACT, links=IndexConfig().links)  # the engine's default links
+DALF_EXACT = replace(EXACT, method="dalf", precision="float32")
 K = 20
 runner = CliRunner()
 
@@ -59,15 +62,19 @@ def dataset(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def method(extractor):
-    return DALFMethod(extractor, top_k=EXACT.top_k)
+def method():
+    return make_method("sift", EXACT.top_k)
+
+
+def features_of(dataset, method) -> dict:
+    """``method``'s features of the database images, as every index here stores them."""
+    return {key: bounded_features(method, load_image(dataset.entries[key].path), dataset.entries[key].mask, EXACT.mask_margin,
+                                  EXACT.max_side, EXACT.border_margin) for key in dataset.database}
 
 
 @pytest.fixture(scope="module")
 def features(dataset, method) -> dict:
-    """DALF's features of the database images, as every index here stores them."""
-    return {key: bounded_features(method, load_image(dataset.entries[key].path), dataset.entries[key].mask, EXACT.mask_margin,
-                                  EXACT.max_side, EXACT.border_margin) for key in dataset.database}
+    return features_of(dataset, method)
 
 
 def build(directory: Path, keys: list[str], config: IndexConfig, dataset, features, method) -> Path:
@@ -99,6 +106,13 @@ def exact(tmp_path_factory, dataset, features, method):
 @pytest.fixture(scope="module")
 def linked(tmp_path_factory, dataset, features, method):
     return indexes(tmp_path_factory, LINKED, dataset, features, method)
+
+
+@pytest.fixture(scope="module")
+def dalf_exact(tmp_path_factory, dataset, extractor):
+    """The same indexes on DALF's features (float32)."""
+    dalf = DALFMethod(extractor, top_k=DALF_EXACT.top_k)
+    return indexes(tmp_path_factory, DALF_EXACT, dataset, features_of(dataset, dalf), dalf), dalf
 
 
 def assert_same_ranking(one: list, collection: list, full: list) -> None:
@@ -178,7 +192,7 @@ def test_with_links_every_confident_hit_of_one_index_is_found(local_ray, linked,
             for name, h in expected.items():
                 assert (got[name].verified, got[name].significance, got[name].confident) == (h.verified, h.significance, True)
             found += len(expected)
-    assert found >= 6  # the queries do find their views
+    assert found >= 5  # the queries do find their views (5 confident hits of 6 queries on SIFT)
 
 
 def test_a_shard_that_is_down_gives_a_partial_answer_and_all_down_an_error(local_ray, exact, dataset, method):
@@ -244,12 +258,12 @@ def test_shards_that_are_not_indexes_or_differ_in_features_are_refused(local_ray
     one_dir, a, b = exact
     with pytest.raises(IndexNotFoundError, match=f"shard {tmp_path}: no index here"):
         Collection([a, tmp_path])  # refused before any actor starts
-    sift = tmp_path / "sift"
-    with RetrievalEngine.create(sift, IndexConfig(method="sift", vocab_size=8, sample=80, precision="float32")) as engine:
+    orb = tmp_path / "orb"
+    with RetrievalEngine.create(orb, IndexConfig(method="orb", vocab_size=8, sample=80)) as engine:
         engine.add([dataset.entries[k].path for k in dataset.database[:4]], root=dataset.root)
-    result = runner.invoke(cli, ["query", "--shards", str(a), "--shards", str(sift), str(dataset.entries[dataset.queries[0]].path)])
+    result = runner.invoke(cli, ["query", "--shards", str(a), "--shards", str(orb), str(dataset.entries[dataset.queries[0]].path)])
     assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
-    assert result.output.startswith(f"error: shard {sift}: built with other features")
+    assert result.output.startswith(f"error: shard {orb}: built with other features")
     for args, message in [(["--shards", str(tmp_path / "none")], f"shard {tmp_path / 'none'}: no index here"),  # found by its actor
                           (["--shards", str(tmp_path)], "no index here"), (["--collection", str(tmp_path / "x.txt")], "cannot read"),
                           (["--shards", str(a), "--explain", str(tmp_path)], "--explain is not available on a collection")]:
@@ -257,8 +271,9 @@ def test_shards_that_are_not_indexes_or_differ_in_features_are_refused(local_ray
         assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1 and message in result.output, result.output
 
 
-def test_query_command_on_a_collection(local_ray, exact, dataset, method, tmp_path):
-    one_dir, a, b = exact
+def test_query_command_on_a_collection(local_ray, dalf_exact, dataset, tmp_path):
+    """On DALF's shards: the command loads DALF as a user's would."""
+    (one_dir, a, b), method = dalf_exact
     listing = tmp_path / "collection.txt"
     listing.write_text(f"# two halves\n{a} {local_ray.util.get_node_ip_address()}\n{os.path.relpath(b, tmp_path)}\n")
     queries = [str(dataset.entries[k].path) for k in dataset.queries[:2]]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -55,12 +56,21 @@ def collection(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.fixture(scope="module")
+def built(collection, extractor, tmp_path_factory) -> Path:
+    """The collection indexed with links, once for the module."""
+    directory = tmp_path_factory.mktemp("linked") / "idx"
+    with RetrievalEngine.create(directory, CONFIG, extractor) as engine:
+        engine.index_folder(collection)
+    return directory
+
+
 @pytest.fixture
-def linked(collection, extractor, tmp_path):
-    engine = RetrievalEngine.create(tmp_path / "idx", CONFIG, extractor)
-    engine.index_folder(collection)
-    yield engine
-    engine.close()
+def linked(built, extractor, tmp_path):
+    """A copy of the linked index, this test's own to change."""
+    shutil.copytree(built, tmp_path / "idx")
+    with RetrievalEngine.open(tmp_path / "idx", extractor, read_only=False) as engine:
+        yield engine
 
 
 def test_indexing_links_views_of_one_object_and_nothing_else(linked):
