@@ -48,7 +48,9 @@ def made_once(tmp_path_factory, name: str) -> Iterator[Path]:
 
 @pytest.fixture(scope="session")
 def tuning_file(tmp_path_factory) -> Path:
-    """This machine's HardNet tuning, measured once per test run, in a private cache."""
+    """This machine's HardNet tuning, measured once per test run, in a private cache: each
+    candidate timed once after its warm-up, not twice (which precision is fastest is not
+    what the tests check, only that the tuning is read rather than measured again)."""
     from dalf_model import tuning
 
     with made_once(tmp_path_factory, "tuning") as cache:
@@ -58,6 +60,7 @@ def tuning_file(tmp_path_factory) -> Path:
         cache.mkdir(exist_ok=True)  # a worker that failed to measure may have made it
         with pytest.MonkeyPatch.context() as patch:
             patch.setenv("DALF_CACHE_DIR", str(cache))
+            patch.setattr(tuning, "PROBE_ROUNDS", 1)
             return tuning.keep_in_cache()
 
 
@@ -127,10 +130,18 @@ def weights_path() -> Path:
 
 
 def _load(weights_path: Path, cache: Path, precision: str):
-    from dalf_model import load_dalf
+    """DALF in ``precision`` with ``cache`` as the user cache. An int8 precision quantised
+    here (the run's first) is calibrated on 4 of the 10 bundled photos and their patches:
+    the same code in 29 s rather than 49 on 2 cores, and what the int8 tests measure moved
+    no more than rounding does (int8's keypoints within 1.5 px 98.1% vs 98.0% of the full
+    calibration's, the bag's verified matches 0.991 vs 0.989 of float32's, the HardNet's
+    median cosine 0.99957 vs 0.99963). The full calibration is what the benchmark measures."""
+    from dalf_model import load_dalf, openvino_runtime
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("DALF_CACHE_DIR", str(cache))
+        patch.setattr(openvino_runtime, "SKIMAGE_PHOTOS", openvino_runtime.SKIMAGE_PHOTOS[:3])
+        patch.setattr(openvino_runtime, "SKLEARN_PHOTOS", openvino_runtime.SKLEARN_PHOTOS[:1])
         return load_dalf(weights_path, precision=precision)
 
 

@@ -4,9 +4,11 @@ that SIFT indexes at the pace of DALF on a laptop (a batch an image or two, time
 query in between); and SIGKILL at an exact moment: the ``nth`` call of a step of an update,
 whatever the machine's speed.
 
-Why a fork server: a child forked from the test process itself inherits the state of thread
-pools that process has run (OpenCV's, OpenMP's, PyTorch's) without their threads, and about
-one run in ten such a child crashed (SIGSEGV) or its parent died. The fork server is a fresh
+Why a fork server: a child forked from the test process itself inherits the state of what
+that process has run: thread pools (OpenCV's, OpenMP's, PyTorch's) without their threads, and,
+in the worker that quantised the run's int8 models, NNCF's state, which leaves a process
+crashing (SIGSEGV) on its next SIGINT (``openvino_runtime.probe_seconds_apart``). About one
+full run in five, such a child crashed (the Ctrl-C test's exited -11) or its parent died. The fork server is a fresh
 interpreter that imports the command line once and never runs it; every child is forked from
 it, so it starts as a fresh process would, without the seconds of imports, and in a session
 of its own, which nothing signalling the test's process group reaches."""
