@@ -27,9 +27,14 @@ def _config(settings: ServerSettings, service: RetrievalService | CollectionServ
 
 
 def _bind(host: str, port: int) -> socket.socket:
-    """A listening socket on ``host``:``port`` (0: a free port), refused with one line."""
+    """A listening socket on ``host``:``port`` (0: a free port), refused with one line.
+
+    Its protocol is named: asyncio turns Nagle's algorithm off (TCP_NODELAY) only on sockets
+    whose ``proto`` says TCP, and the connections accepted here inherit it. Left at 0, every
+    response after the first on a keep-alive connection waited some 40 ms for the client's
+    delayed acknowledgement of its headers before its body went out."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host.strip("[]"), port))

@@ -16,7 +16,7 @@ import pytest
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.samples import make_sample_collection
 
-pytestmark = pytest.mark.slow  # a live server fuzzed for about half a minute
+pytestmark = pytest.mark.slow  # a live server fuzzed for some ten seconds
 
 # Per operation, in the fuzzing and stateful phases (the coverage phase sends all its boundary
 # cases whatever this says). 10 get every status code from every operation that 25 did (each

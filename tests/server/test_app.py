@@ -783,6 +783,28 @@ def test_query_workers_default_to_one_on_openvino_and_two_otherwise(shared_index
         openvino.close()
 
 
+def test_keep_alive_responses_do_not_wait_for_the_clients_acknowledgement(shared_index, method):
+    """Nagle's algorithm off on the server's connections: with it on, each response after the
+    first on a keep-alive connection held its body back until the client's delayed
+    acknowledgement of its headers, 40 ms or more (20 requests: at least 0.76 s); off, a
+    health check takes about a millisecond."""
+    import http.client
+    import time
+
+    from dalf_retrieval.server.run import ServerThread
+
+    settings = ServerSettings(shared_index[1], read_only=True)
+    with ServerThread(settings, RetrievalService(settings, method)) as server:
+        connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=10)
+        started = time.monotonic()
+        for _ in range(20):
+            connection.request("GET", "/healthz")
+            assert connection.getresponse().read()
+        elapsed = time.monotonic() - started
+        connection.close()
+    assert elapsed < 0.5
+
+
 def test_a_request_that_does_not_arrive_in_time_has_its_connection_closed(shared_index, method):
     """Slowloris: a client that sends nothing, or its headers a little at a time, is let go
     after ``request_seconds``; a request that arrives whole is answered."""
