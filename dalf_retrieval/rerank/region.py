@@ -13,7 +13,10 @@ too. Either way the second pass is one more extraction and re-ranking at up to t
 first pass's scale; a region (the best hit's or the mask's) is enlarged to no longer side
 than the first pass's image, so that it costs at most the first extraction (the median
 whole-photo query on the tuning seed: 3.85 -> 3.5 s, the same AUC), the whole photo to no
-longer side than the index's ``max_side``.
+longer side than the index's ``max_side``. The enlarged whole photo is extracted in tiles
+(``tiled_features``), each with the query's keypoint budget: a small object then gets the
+keypoints a large one would, where one extraction of the whole spends most of its budget on
+the clutter around it.
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ PAD_PIXELS = 24
 MAX_REGION_FRACTION = 0.5  # a region covering more of the photo is the photo: no second pass
 REGION_UPSCALE = 2.0  # the region is extracted enlarged up to this factor ...
 MIN_MATCHES = 8  # verified matches needed to place a region
+WHOLE_PHOTO_TILES = 2  # the enlarged whole photo, in a grid of this many tiles a side
+TILE_OVERLAP = 0.1  # of a tile's cell, on each inner side: a keypoint near a cut is found away from its tile's border
 
 
 @dataclass(frozen=True)
@@ -131,7 +136,31 @@ def second_pass(
     crop = enlarged(pixels[region.y0 : region.y1, region.x0 : region.x1], factor)
     inside_mask = None if mask is None else enlarged(
         mask[region.y0 : region.y1, region.x0 : region.x1].astype(np.uint8), factor, cv2.INTER_NEAREST) > 0
-    inside = extract(crop, inside_mask)
+    tiles = WHOLE_PHOTO_TILES if mask is None and region == whole else 1
+    inside = tiled_features(crop, lambda tile: extract(tile, None), tiles) if tiles > 1 else extract(crop, inside_mask)
     if len(inside) == 0:
         return None
     return to_image(inside, region, factor, image_size)
+
+
+def tiled_features(image: np.ndarray, extract: Callable[[np.ndarray], Features], tiles: int,
+                   overlap: float = TILE_OVERLAP) -> Features:
+    """The features of ``image`` extracted in a grid of ``tiles`` x ``tiles`` cells, each cell
+    widened by ``overlap`` on its inner sides and extracted on its own (its own keypoint
+    budget), keeping the keypoints that fall in the cell itself: none twice, none at a cut
+    (the extractor drops a tile's border, which the overlap covers), in ``image``'s pixels and
+    by descending score."""
+    height, width = image.shape[:2]
+    rows, columns = (np.linspace(0, side, tiles + 1).round().astype(int) for side in (height, width))
+    found = []
+    for y0, y1 in zip(rows[:-1], rows[1:]):
+        for x0, x1 in zip(columns[:-1], columns[1:]):
+            pad_y, pad_x = int(overlap * (y1 - y0)), int(overlap * (x1 - x0))
+            top, left = max(y0 - pad_y, 0), max(x0 - pad_x, 0)
+            tile = extract(np.ascontiguousarray(image[top : min(y1 + pad_y, height), left : min(x1 + pad_x, width)]))
+            points = tile.keypoints + np.array([left, top], np.float32)
+            mine = (points[:, 0] >= x0) & (points[:, 0] < x1) & (points[:, 1] >= y0) & (points[:, 1] < y1)
+            found.append((points[mine], tile.scores[mine], tile.descriptors[mine]))
+    points, scores, descriptors = (np.concatenate([part[n] for part in found]) for n in range(3))
+    order = np.argsort(-scores, kind="stable")
+    return Features(points[order].astype(np.float32), scores[order], descriptors[order], (height, width))

@@ -19,7 +19,10 @@ from dalf_retrieval.errors import NoFeaturesError
 from dalf_retrieval.rerank.confidence import (
     CONFIDENT_SIGNIFICANCE, MIN_CONFIDENT_VERIFIED, chance_pass_probability, is_confident, significance, away_from_border,
 )
-from dalf_retrieval.rerank.region import MAX_REGION_FRACTION, REGION_UPSCALE, Region, enlargement, verified_region, whole_photo
+from dalf_model import Features
+from dalf_retrieval.rerank.region import (
+    MAX_REGION_FRACTION, REGION_UPSCALE, Region, enlargement, tiled_features, verified_region, whole_photo,
+)
 from dalf_retrieval.rerank.verify import consistent_matches, shared_neighbours
 from dalf_retrieval.scan import scan_images
 
@@ -69,6 +72,36 @@ def test_a_region_is_enlarged_twice_but_never_past_the_first_pass_image():
     seen_at = 1600 / 3200  # a photo past max_side: the first pass saw it at half size
     assert enlargement(small, 3200, 1600, within_photo=True) == pytest.approx(REGION_UPSCALE * seen_at)
     assert enlargement(whole_photo((2400, 3200)), 3200, 1600, within_photo=False) == pytest.approx(seen_at)  # not enlarged
+
+
+def test_tiles_each_get_their_own_budget_and_their_keypoints_land_where_they_were_found():
+    """A fake extractor that keeps its ``budget`` best points of a lattice, away from the
+    tile's border, and describes each by the pixel it lies on: an image whose pixels say where
+    they are then shows every tiled keypoint mapped back to its own pixel, once."""
+    height, width, budget, border = 300, 400, 50, 6
+    ys, xs = np.mgrid[0:height, 0:width]
+    image = np.dstack([xs, ys]).astype(np.float32)
+    calls = []
+
+    def extract(tile: np.ndarray) -> Features:
+        calls.append(tile.shape[:2])
+        lattice = np.stack(np.meshgrid(np.arange(border, tile.shape[1] - border, 7), np.arange(border, tile.shape[0] - border, 7)), -1).reshape(-1, 2)
+        seen = tile[lattice[:, 1], lattice[:, 0]]
+        scores = np.sin(seen[:, 0] * 0.37 + seen[:, 1] * 0.11).astype(np.float32)  # the same point scores the same in any tile
+        best = np.argsort(-scores)[:budget]
+        descriptors = np.zeros((len(best), 128), np.float32)
+        descriptors[:, :2] = seen[best]
+        return Features(lattice[best].astype(np.float32), scores[best], descriptors, tile.shape[:2])
+
+    features = tiled_features(image, extract, 2)
+    assert len(calls) == 4 and all(h > height / 2 and w > width / 2 for h, w in calls)  # each cell widened by the overlap
+    assert budget < len(features) <= 4 * budget  # a budget per tile
+    assert np.array_equal(features.keypoints, features.descriptors[:, :2])  # each point at the pixel it was found on
+    assert len({tuple(point) for point in features.keypoints}) == len(features)  # none twice
+    assert (np.diff(features.scores) <= 0).all() and features.image_size == (height, width)
+    quadrants = {(int(x >= width // 2), int(y >= height // 2)) for x, y in features.keypoints}
+    assert quadrants == {(0, 0), (0, 1), (1, 0), (1, 1)}
+    assert len(tiled_features(np.zeros((60, 80, 2), np.float32), lambda tile: Features.empty(tile.shape[:2]), 2)) == 0
 
 
 @pytest.fixture(scope="module")
@@ -128,13 +161,14 @@ def test_a_photo_of_something_not_indexed_gets_no_confident_hit(collection, smal
 
 def test_the_second_pass_enlarges_the_photo_when_nothing_is_confident(collection, small_dataset, monkeypatch):
     """A whole photo without a confident best hit is extracted again enlarged twice (DALF is
-    not scale invariant and the object may be small); with one, the region of its matches is."""
+    not scale invariant and the object may be small), in 2 x 2 tiles widened by a tenth of a
+    cell; with one, the region of its matches is."""
     shapes = []
     bounded = engine_module.bounded_features  # every extraction of the engine goes through it
     monkeypatch.setattr(engine_module, "bounded_features", lambda method, pixels, *rest: shapes.append(pixels.shape[:2]) or bounded(method, pixels, *rest))
     lonely = load_image(sorted(small_dataset.glob("distractor_*/view00.png"))[0])  # pixels: no mask file beside them
     hits = collection.query(lonely, k=5)
-    assert shapes == [(240, 320), (480, 640)] and not any(h.confident for h in hits)
+    assert shapes == [(240, 320)] + [(264, 352)] * 4 and not any(h.confident for h in hits)
     shapes.clear()
     collection.query(lonely, k=5, refine=False)
     assert shapes == [(240, 320)]
