@@ -9,14 +9,14 @@ had masked it. When the first pass finds nothing confident, the object may be to
 the photo for DALF, which is not scale invariant: the whole photo is extracted enlarged
 (``whole_photo``) and queried again. A masked query's object is where its mask is, and is
 often as small: its second pass is the mask's box (``mask_region``), with the mask enlarged
-too. Either way the second pass is one more extraction and re-ranking at up to twice the
-first pass's scale; a region (the best hit's or the mask's) is enlarged to no longer side
-than the first pass's image, so that it costs at most the first extraction (the median
-whole-photo query on the tuning seed: 3.85 -> 3.5 s, the same AUC), the whole photo to no
-longer side than the index's ``max_side``. The enlarged whole photo is extracted in tiles
-(``tiled_features``), each with the query's keypoint budget: a small object then gets the
-keypoints a large one would, where one extraction of the whole spends most of its budget on
-the clutter around it.
+too. Either way the second pass is one more extraction (in four tiles, for the enlarged whole
+photo) and re-ranking at up to twice the first pass's scale; a region (the best hit's or the
+mask's) is enlarged to no longer side than the first pass's image, so that it costs at most
+the first extraction (the median whole-photo query on the tuning seed: 3.85 -> 3.5 s, the same
+AUC), the whole photo to no longer side than the index's ``max_side``. The enlarged whole
+photo is extracted in tiles (``tiled_features``), each with the query's keypoint budget: a
+small object then gets the keypoints a large one would, where one extraction of the whole
+spends most of its budget on the clutter around it.
 """
 
 from __future__ import annotations
