@@ -43,8 +43,9 @@ class DALFExtractor:
             of both networks quantised on OpenVINO (``openvino_runtime``), the heat map's
             path in float32: about 2x faster, nearly float32's keypoints; "int8-hardnet"
             runs the backbone in float32 on OpenVINO (float32's keypoints, up to rounding)
-            and the HardNet's middle layers in int8; both retrieve within the benchmark's
-            noise of float32 (docs/speed.md), so auto may pick them; "float32-openvino" runs
+            and the HardNet's middle layers in int8, retrieving within the benchmark's
+            noise of float32 (docs/speed.md), so auto may pick it (int8 lost 0.9 AUC: by
+            name only); "float32-openvino" runs
             both networks in float32 on OpenVINO: float32's features up to rounding, faster
             on some CPUs.
         threshold: minimum heat-map logit of a keypoint.

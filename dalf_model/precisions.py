@@ -24,9 +24,9 @@ def check_precision(precision: str) -> str:
 
 def resolve_precision(precision: str) -> str:
     """"auto" -> the fastest on this CPU of the precisions as accurate as float32
-    (``tuning.AUTO_PRECISIONS``): float32, bfloat16 where native, float32-openvino,
-    int8-hardnet and int8 where OpenVINO is installed (docs/speed.md). An explicit precision
-    is checked and returned."""
+    (``tuning.AUTO_PRECISIONS``): float32, bfloat16 where native, float32-openvino and
+    int8-hardnet where OpenVINO is installed (docs/speed.md; int8 by name only). An explicit
+    precision is checked and returned."""
     if check_precision(precision) == "auto":
         from .tuning import machine_tuning
 

@@ -13,10 +13,11 @@ ISA measured; it is timed too, since "float32-openvino" replaces it with OpenVIN
 ``precision="auto"`` then means the fastest of ``AUTO_PRECISIONS`` on this machine's two
 networks (backbone at 640x480 plus HardNet over 1,024 patches), so auto is never slower than
 float32. Those are the precisions whose retrieval the benchmark measured within 0.5 AUC of
-float32 (docs/speed.md), on average over seven runs: "int8-hardnet" (float32's keypoints,
-the HardNet's middle layers int8) and "int8" (the backbone's middle layers int8 too, its
-heat map's path float32, so that 98% of the keypoints stay within 1.5 pixels). The OpenVINO
-ones are timed only where OpenVINO is installed.
+float32 (docs/speed.md), on average over eight hard-preset cells: "int8-hardnet" (float32's
+keypoints, the HardNet's middle layers int8; -0.35). "int8" (the backbone's middle layers
+int8 too, 98% of the keypoints within 1.5 pixels) is faster still but lost 0.88 on the same
+cells, and 3 of 42 first hits confidently wrong on one of them, so it is chosen by name only.
+The OpenVINO ones are timed only where OpenVINO is installed.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ PATCH_BATCHES = (32, 64, 128)
 PROBE_PATCHES = 256
 PROBE_ROUNDS = 2  # timed rounds per candidate, after one warm-up round; the minimum counts
 TUNING_FORMAT = 4
-AUTO_PRECISIONS = ("float32", "bfloat16", "float32-openvino", "int8-hardnet", "int8")
+AUTO_PRECISIONS = ("float32", "bfloat16", "float32-openvino", "int8-hardnet")  # "int8" measured less accurate (above)
 PROBE_IMAGE = (480, 640)  # height, width the backbone is timed at
 
 

@@ -31,7 +31,7 @@ REMEDIES = {"repair": "dalf-retrieve check --repair", "index": "dalf-retrieve in
 VERBOSE = {"on": False}  # set by --verbose, read when an unexpected error is reported
 INDEX_DIR = typer.Option(Path("index_data"), "--index-dir", metavar="DIR", help="Index directory.")
 PRECISION_HELP = ("DALF precision: float32, bfloat16, float32-openvino, int8-hardnet, int8 (the last three on OpenVINO) "
-                  "or auto (the fastest on this CPU of those as accurate as float32).")
+                  "or auto (the fastest on this CPU of those as accurate as float32: all but int8).")
 WEIGHTS = typer.Option(None, "--weights", metavar="PATH", help="DALF checkpoint (default: $DALF_WEIGHTS, the cache, a checked download).")
 # a query's filters (``QueryConfig.labels``, ``under``, ``since``), the same on every command that searches
 LABELS = typer.Option(None, "--label", metavar="LABEL", help="Only images of this label (repeat for several: any of them).")

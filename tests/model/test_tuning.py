@@ -43,7 +43,8 @@ def test_measure_finds_a_plan_per_native_precision_and_times_openvino_where_inst
     (None, {"float32-openvino": 0.4}, "float32-openvino"), (None, {"float32-openvino": 0.6}, "float32"),
     (0.1, {"float32-openvino": 0.4}, "bfloat16"),  # 0.2 + 0.1 for bfloat16's backbone and HardNet
     (None, {"int8-hardnet": 0.3, "float32-openvino": 0.4}, "int8-hardnet"),
-    (None, {"int8": 0.25, "int8-hardnet": 0.3, "float32-openvino": 0.4}, "int8"),
+    (None, {"int8": 0.25, "int8-hardnet": 0.3, "float32-openvino": 0.4}, "int8-hardnet"),  # int8: by name only
+    (None, {"int8": 0.25, "float32-openvino": 0.4}, "float32-openvino"),
     (None, {"int8": 0.6, "int8-hardnet": 0.6, "float32-openvino": 0.6}, "float32"),
 ])
 def test_auto_precision_is_the_fastest_accurate_one(monkeypatch, bf16_seconds, openvino, expected):
