@@ -156,11 +156,11 @@ def tiled_features(image: np.ndarray, extract: Callable[[np.ndarray], Features],
     for y0, y1 in zip(rows[:-1], rows[1:]):
         for x0, x1 in zip(columns[:-1], columns[1:]):
             pad_y, pad_x = int(overlap * (y1 - y0)), int(overlap * (x1 - x0))
-            top, left = max(y0 - pad_y, 0), max(x0 - pad_x, 0)
-            tile = extract(np.ascontiguousarray(image[top : min(y1 + pad_y, height), left : min(x1 + pad_x, width)]))
-            points = tile.keypoints + np.array([left, top], np.float32)
-            mine = (points[:, 0] >= x0) & (points[:, 0] < x1) & (points[:, 1] >= y0) & (points[:, 1] < y1)
-            found.append((points[mine], tile.scores[mine], tile.descriptors[mine]))
+            cut = Region(max(x0 - pad_x, 0), max(y0 - pad_y, 0), min(x1 + pad_x, width), min(y1 + pad_y, height))
+            tile = to_image(extract(np.ascontiguousarray(image[cut.y0 : cut.y1, cut.x0 : cut.x1])), cut, 1.0, (height, width))
+            x, y = tile.keypoints[:, 0], tile.keypoints[:, 1]
+            mine = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+            found.append((tile.keypoints[mine], tile.scores[mine], tile.descriptors[mine]))
     points, scores, descriptors = (np.concatenate([part[n] for part in found]) for n in range(3))
     order = np.argsort(-scores, kind="stable")
-    return Features(points[order].astype(np.float32), scores[order], descriptors[order], (height, width))
+    return Features(points[order], scores[order], descriptors[order], (height, width))
