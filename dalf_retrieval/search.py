@@ -31,6 +31,7 @@ from .rerank import Evidence, Scored, match_evidence
 from .rerank import expansion
 from .rerank import links as view_links
 from .rerank import region as object_region
+from .rerank.confidence import crowding
 from .rerank import rerank as shortlist_rerank
 from .results import Hit, QueryTrace, ShardStatus
 from .scan import mask_for, row_file
@@ -194,15 +195,16 @@ class Search:
                 return self.load(rows[image_id])
 
             rest = found[request.rerank :]
-            head = shortlist_rerank(features, found[: request.rerank], load)
+            crowded = crowding(len(features), request.top_k)  # the tiled second pass's keypoints are several budgets
+            head = shortlist_rerank(features, found[: request.rerank], load, crowded)
             evidence = {s.id: s.evidence for s in head}
             stage("verification", head, rest)
             anchors = expansion.trusted(head) if request.expand else []
             if anchors:
-                head = self._expanded(features, vector, anchors, head, evidence, rows, request, load)
+                head = self._expanded(features, vector, anchors, head, evidence, rows, request, load, crowded)
                 stage("expansion", head, rest)
             if self.links:
-                head = self._linked(features, vector, head, evidence, rows, load, request)
+                head = self._linked(features, vector, head, evidence, rows, load, request, crowded)
                 stage("links", head, rest)
             found = [(s.id, s.score) for s in head] + [f for f in rest if f[0] not in evidence]
         return Ranking(found, evidence, dict.fromkeys(evidence, features), rows)
@@ -285,27 +287,28 @@ class Search:
 
     def _expanded(
         self, features: Features, vector: np.ndarray, anchors: list[int], head: list[Scored], evidence: dict[int, Evidence],
-        rows: dict[int, ImageRow], request: QueryRequest, load: Callable[[int], Features],
+        rows: dict[int, ImageRow], request: QueryRequest, load: Callable[[int], Features], crowded: float,
     ) -> list[Scored]:
         """Query expansion (``rerank.expansion``): search again with the trusted ``anchors``
         added to the query ``vector``, shortlist up to ``rerank`` new candidates, and re-score
-        them with the first shortlist ``head``. ``evidence`` and ``rows`` gain the new ones."""
+        them with the first shortlist ``head`` (the query's ``crowding``: ``crowded``).
+        ``evidence`` and ``rows`` gain the new ones."""
         expanded = expansion.expanded_vector(vector, self.first_stage.exact_vectors(anchors, rows))
         shortlisted = [s.id for s in head]
         more = self._candidates(expanded, request.rerank + len(shortlisted), rows, request)
         new = [f for f in more if f[0] not in evidence][: request.rerank]
         candidates = dict(zip(shortlisted, (float(s) for s in self.first_stage.exact_vectors(shortlisted, rows) @ expanded[0])))
         candidates.update(new)
-        return expansion.rescore(features, list(candidates.items()), evidence, anchors[0], load)
+        return expansion.rescore(features, list(candidates.items()), evidence, anchors[0], load, crowded)
 
     def _linked(
         self, features: Features, vector: np.ndarray, head: list[Scored], evidence: dict[int, Evidence],
-        rows: dict[int, ImageRow], load: Callable[[int], Features], request: QueryRequest,
+        rows: dict[int, ImageRow], load: Callable[[int], Features], request: QueryRequest, crowded: float,
     ) -> list[Scored]:
         """``head`` re-scored with the views linked to its confident first hits
         (``rerank.links``): each scores the better of its own verified matches and those it
         shares through an anchor; linked views the shortlist missed are matched with the
-        query and join. ``evidence`` and ``rows`` gain them."""
+        query (of crowding ``crowded``) and join. ``evidence`` and ``rows`` gain them."""
         anchored = view_links.anchors(head)
         if not anchored:
             return head
@@ -315,7 +318,7 @@ class Search:
         rows.update(self.store.images_by_id([i for i in new if i not in rows]))
         new = [i for i in new if i in rows]  # removed meanwhile: left out
         scored = [Scored(s.id, max(s.score, through.get(s.id, 0.0)), s.evidence) for s in head]
-        matched = map_candidates(partial(match_evidence, features), (load(image_id) for image_id in new))
+        matched = map_candidates(partial(match_evidence, features, crowding=crowded), (load(image_id) for image_id in new))
         for image_id, cosine, found in zip(new, self.first_stage.exact_vectors(new, rows) @ vector[0], matched):
             evidence[image_id] = found
             scored.append(Scored(image_id, max(float(evidence[image_id].verified), through[image_id]) + float(cosine), evidence[image_id]))

@@ -33,6 +33,7 @@ class Evidence:
     pairs: np.ndarray  # K x 2 (query row, candidate row) verified correspondences
     matches: int  # the mutual matches the verifier looked at
     interior: int = 0  # verified pairs whose two keypoints lie away from their image's border (``confidence``)
+    crowding: float = 1.0  # the query's keypoints over its budget (``confidence.crowding``)
 
     @property
     def verified(self) -> int:
@@ -44,7 +45,7 @@ class Evidence:
 
     @property
     def confident(self) -> bool:
-        return is_confident(self.interior, self.matches)
+        return is_confident(self.interior, self.matches, self.crowding)
 
 
 @dataclass(frozen=True)
@@ -56,14 +57,14 @@ class Scored:
     evidence: Evidence
 
 
-def match_evidence(query: Features, candidate: Features) -> Evidence:
+def match_evidence(query: Features, candidate: Features, crowding: float = 1.0) -> Evidence:
     """The verified correspondences between two images' features, and how many mutual
-    matches they were drawn from."""
+    matches they were drawn from; ``crowding``: the query's (``confidence.crowding``)."""
     pairs = mutual_matches(query.descriptors, candidate.descriptors)
     in_query, in_candidate = query.keypoints[pairs[:, 0]], candidate.keypoints[pairs[:, 1]]
     keep = consistent_matches(in_query, in_candidate)
     interior = away_from_border(in_query[keep], query.image_size) & away_from_border(in_candidate[keep], candidate.image_size)
-    return Evidence(pairs[keep], len(pairs), int(interior.sum()))
+    return Evidence(pairs[keep], len(pairs), int(interior.sum()), crowding)
 
 
 def verified_matches(query: Features, candidate: Features) -> np.ndarray:
@@ -71,11 +72,12 @@ def verified_matches(query: Features, candidate: Features) -> np.ndarray:
     return match_evidence(query, candidate).pairs
 
 
-def rerank(query: Features, shortlist: Sequence[tuple[int, float]], load: Callable[[int], Features]) -> list[Scored]:
+def rerank(query: Features, shortlist: Sequence[tuple[int, float]], load: Callable[[int], Features],
+           crowding: float = 1.0) -> list[Scored]:
     """The shortlist of (id, first-stage score) re-scored, best first; ``load`` gives a
     candidate's stored features (called in this thread; the matching runs on the cores'
-    worker threads, ``threads.map_candidates``)."""
-    found = map_candidates(partial(match_evidence, query), (load(image_id) for image_id, _ in shortlist))
+    worker threads, ``threads.map_candidates``); ``crowding``: the query's."""
+    found = map_candidates(partial(match_evidence, query, crowding=crowding), (load(image_id) for image_id, _ in shortlist))
     scored = [Scored(image_id, evidence.verified + score, evidence) for (image_id, score), evidence in zip(shortlist, found)]
     return sorted(scored, key=lambda item: -item.score)
 

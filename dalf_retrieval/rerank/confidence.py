@@ -12,7 +12,12 @@ model: how unlikely its count is for a chance pair of its size, in powers of ten
 comparable across queries, collections and shards. Real unrelated pairs are not random
 (repeated textures and print regions cluster their matches), so the line for ``confident``
 is set on measured unrelated pairs: ``CONFIDENT_SIGNIFICANCE`` keeps at most 1% of them
-confident on the hard benchmark (docs/how-it-works.md).
+confident on the hard benchmark (docs/how-it-works.md). A query extracted with more keypoints
+than its budget (the whole photo's second pass, in tiles) crowds its keypoints: more of them
+lie close together, chance matches cluster more, and the verifier passes more of them than
+the model says (on the hard preset's tuning seed, unrelated pairs of that pass reached 17 at
+3.4 times the budget). Its line is ``CONFIDENT_SIGNIFICANCE`` times the square root of its
+``crowding`` (``confidence_line``).
 """
 
 from __future__ import annotations
@@ -65,7 +70,19 @@ def away_from_border(points: np.ndarray, image_size: tuple[int, int]) -> np.ndar
     return (x >= BORDER) & (y >= BORDER) & (x <= width - 1 - BORDER) & (y <= height - 1 - BORDER)
 
 
-def is_confident(verified: int, matches: int) -> bool:
+def crowding(keypoints: int, budget: int) -> float:
+    """How crowded a query's keypoints are: their number over the query's keypoint budget, at least 1."""
+    return max(1.0, keypoints / budget) if budget > 0 else 1.0
+
+
+def confidence_line(crowding: float = 1.0) -> float:
+    """The significance a confident pair needs, for a query of this ``crowding``: the square
+    root, the mildest of the forms tried (a power of 0.5, 0.75 or 1, or a logarithm) that left
+    no unrelated pair of the tiled pass confident on the tuning seed (docs/how-it-works.md)."""
+    return CONFIDENT_SIGNIFICANCE * math.sqrt(max(crowding, 1.0))
+
+
+def is_confident(verified: int, matches: int, crowding: float = 1.0) -> bool:
     """Whether a pair's verified matches (away from the border) are beyond what unrelated
-    images reach: enough of them, and unlikely by chance."""
-    return verified >= MIN_CONFIDENT_VERIFIED and significance(verified, matches) >= CONFIDENT_SIGNIFICANCE
+    images reach: enough of them, and unlikely by chance for a query of this ``crowding``."""
+    return verified >= MIN_CONFIDENT_VERIFIED and significance(verified, matches) >= confidence_line(crowding)

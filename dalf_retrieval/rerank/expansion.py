@@ -43,15 +43,16 @@ def rescore(
     direct: dict[int, Evidence],
     anchor: int,
     load: Callable[[int], Features],
+    crowding: float = 1.0,
 ) -> list[Scored]:
     """The (id, expanded-query score) ``candidates`` scored by their evidence, best first.
-    ``direct`` holds what matching with the query found already (and gains the rest);
-    ``anchor`` is the best trusted result."""
+    ``direct`` holds what matching with the query (of this ``crowding``) found already (and
+    gains the rest); ``anchor`` is the best trusted result."""
     anchor_features = load(anchor)
     scored = []
     for image_id, score in candidates:
         if image_id not in direct:
-            direct[image_id] = match_evidence(query, load(image_id))
+            direct[image_id] = match_evidence(query, load(image_id), crowding)
         weight = float(direct[image_id].verified)
         if image_id != anchor:
             through = min(direct[anchor].verified, len(verified_matches(anchor_features, load(image_id))))
