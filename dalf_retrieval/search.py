@@ -250,16 +250,30 @@ class Search:
         """The second pass of a query (``rerank.region``), merged with the first: each image
         keeps its better score and the evidence with more verified matches. It extracts a
         masked query's ``mask`` box enlarged; a whole photo's region of the confident best
-        hit's matches, or with no confident best hit the whole photo enlarged (nothing when
-        it cannot be enlarged: it is at ``max_side`` already)."""
+        hit's matches, or with no confident best hit the whole photo enlarged, in tiles, and
+        again more enlarged in more tiles while the merged ranking's first hit is still not
+        confident (``WHOLE_PHOTO_PASSES``; nothing when it cannot be enlarged: it is at
+        ``max_side`` already)."""
         best = first.evidence.get(first.found[0][0]) if first.found and mask is None else None
         points = features.keypoints[best.pairs[:, 0]] if best is not None and best.confident else None
-        inside = object_region.second_pass(
-            pixels, features.image_size, points, self.max_side, lambda crop, inside: self.extract(crop, inside, request.top_k), mask,
-        )
-        if inside is None:
-            return first
-        second = self.ranked(inside, request, trace=trace, first_pass=False)
+        ranking = first
+        for attempt in range(len(object_region.WHOLE_PHOTO_PASSES)):  # a region's or a mask's: one
+            inside = object_region.second_pass(
+                pixels, features.image_size, points, self.max_side, lambda crop, inside: self.extract(crop, inside, request.top_k),
+                mask, attempt,
+            )
+            if inside is None:
+                break
+            ranking = self._merged(ranking, self.ranked(inside, request, trace=trace, first_pass=False), trace)
+            top = ranking.evidence.get(ranking.found[0][0]) if ranking.found else None
+            if top is not None and top.confident:
+                break
+        return ranking
+
+    @staticmethod
+    def _merged(first: Ranking, second: Ranking, trace: QueryTrace | None) -> Ranking:
+        """Two passes' rankings as one: each image its better score and the evidence with more
+        verified matches (and that pass's query side); ``trace`` records the merge as a stage."""
         scores = dict(first.found)
         for image_id, score in second.found:
             scores[image_id] = max(score, scores.get(image_id, score))

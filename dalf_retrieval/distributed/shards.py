@@ -35,7 +35,7 @@ from ..methods import FeatureMethod
 from ..rerank import region as object_region
 from ..config import SHARD_START_SECONDS, QueryConfig
 from ..removal import query_itself
-from ..results import ShardStatus
+from ..results import Hit, ShardStatus
 from ..search import QueryResult, query_input
 from .merge import better_of_passes, merged
 from .session import first_line, import_ray, start_ray
@@ -257,14 +257,19 @@ class Collection:
                         confident_only=False, keypoints=top_k,  # what the engine merges its two passes from; itself: the bytes
                         regions=config.regions and (pixels is None or mask is None))  # a whole photo's, as the engine's
         answers = self._ask(features, asked, itself, refining and mask is None)  # a whole photo's region comes from its best hit
-        if refining:
-            best = merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], 1)
+        if refining:  # the engine's passes (``Search.refined``), each shard merging its own
+            best = self._first_hit(answers)
             points = answers[self._position(best[0].shard)].best_points if best and best[0].confident else None
-            inside = object_region.second_pass(pixels, features.image_size, points, self.settings.max_side,
-                                               lambda crop, inside: self.extract(crop, inside, top_k), mask)
-            if inside is not None:
+            for attempt in range(len(object_region.WHOLE_PHOTO_PASSES)):
+                inside = object_region.second_pass(pixels, features.image_size, points, self.settings.max_side,
+                                                   lambda crop, inside: self.extract(crop, inside, top_k), mask, attempt)
+                if inside is None:
+                    break
                 second = self._ask(inside, asked, itself, False)
                 answers = [_both(a, b) for a, b in zip(answers, second)]
+                top = self._first_hit(answers)
+                if top and top[0].confident:
+                    break
         statuses = [ShardStatus(s.spec.directory, s.node, isinstance(a, ShardAnswer), None if isinstance(a, ShardAnswer) else a,
                                 a.seconds if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)]
         if not any(s.answered for s in statuses):
@@ -274,6 +279,10 @@ class Collection:
             hits = [h for h in hits if h.confident]
         return QueryResult(hits, features, extract_seconds=extracted - start, search_seconds=time.perf_counter() - extracted,
                            shards=statuses)
+
+    def _first_hit(self, answers: list[ShardAnswer | str]) -> list[Hit]:
+        """The collection's first hit in the shards' answers (none: no hit)."""
+        return merged([(s.spec.directory, a.hits if isinstance(a, ShardAnswer) else None) for s, a in zip(self.shards, answers)], 1)
 
     def _position(self, directory: str) -> int:
         return next(i for i, s in enumerate(self.shards) if s.spec.directory == directory)

@@ -16,7 +16,12 @@ the first extraction (the median whole-photo query on the tuning seed: 3.85 -> 3
 AUC), the whole photo to no longer side than the index's ``max_side``. The enlarged whole
 photo is extracted in tiles (``tiled_features``), each with the query's keypoint budget: a
 small object then gets the keypoints a large one would, where one extraction of the whole
-spends most of its budget on the clutter around it.
+spends most of its budget on the clutter around it. When that still leaves the first hit not
+confident, the photo is extracted once more, three times enlarged in 3 x 3 tiles
+(``WHOLE_PHOTO_PASSES``): a copy of an object at a third of its indexed size reaches the scale
+DALF was trained at (the pasted probe's tilted copies: 5 -> 8 of 12 found first, float32).
+A tiled pass has several budgets of keypoints, so its pairs need a higher significance to be
+confident (``confidence.confidence_line``).
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ PAD_PIXELS = 24
 MAX_REGION_FRACTION = 0.5  # a region covering more of the photo is the photo: no second pass
 REGION_UPSCALE = 2.0  # the region is extracted enlarged up to this factor ...
 MIN_MATCHES = 8  # verified matches needed to place a region
-WHOLE_PHOTO_TILES = 2  # the enlarged whole photo, in a grid of this many tiles a side
+WHOLE_PHOTO_PASSES = ((2.0, 2), (3.0, 3))  # the whole photo's (enlargement, tiles a side), each pass when those before left the first hit not confident
 TILE_OVERLAP = 0.1  # of a tile's cell, on each inner side: a keypoint near a cut is found away from its tile's border
 
 
@@ -88,14 +93,14 @@ def first_pass_scale(photo_longer: int, max_side: int) -> float:
     return min(1.0, max_side / photo_longer) if max_side else 1.0
 
 
-def enlargement(region: Region, photo_longer: int, max_side: int, within_photo: bool) -> float:
-    """The factor a region's pixels are resized by for the second pass: ``REGION_UPSCALE``
+def enlargement(region: Region, photo_longer: int, max_side: int, within_photo: bool, upscale: float = REGION_UPSCALE) -> float:
+    """The factor a region's pixels are resized by for the second pass: ``upscale``
     times the first pass's scale, the longer side no longer than ``max_side``, nor,
     ``within_photo``, than the first pass's image (so that the second extraction costs at
     most the first)."""
     first_scale = first_pass_scale(photo_longer, max_side)
     limit = first_scale * photo_longer if within_photo else (max_side or np.inf)
-    return min(REGION_UPSCALE * first_scale, limit / max(region.x1 - region.x0, region.y1 - region.y0))
+    return min(upscale * first_scale, limit / max(region.x1 - region.x0, region.y1 - region.y0))
 
 
 def enlarged(crop: np.ndarray, factor: float, interpolation: int = cv2.INTER_CUBIC) -> np.ndarray:
@@ -113,30 +118,34 @@ def to_image(features: Features, region: Region, factor: float, image_size: tupl
 
 def second_pass(
     pixels: np.ndarray, image_size: tuple[int, int], best_points: np.ndarray | None, max_side: int,
-    extract: Callable[[np.ndarray, np.ndarray | None], Features], mask: np.ndarray | None = None,
+    extract: Callable[[np.ndarray, np.ndarray | None], Features], mask: np.ndarray | None = None, attempt: int = 0,
 ) -> Features | None:
     """The features of a query's second pass, in its pixels, or None when it gets none.
     ``mask``: a masked query's (H x W bool), whose box is enlarged with it; else a whole photo:
     ``best_points``, the query points of the confident best hit's verified matches (None: no
-    confident best hit, so the whole photo, enlarged). ``extract`` gives the query's features
+    confident best hit, so the whole photo, enlarged and tiled as ``WHOLE_PHOTO_PASSES`` says
+    for this ``attempt``; a region or a mask has one attempt). ``extract`` gives the query's features
     of an image inside a mask (or none). None when no region is placed, when the mask's box
     or the whole photo cannot be enlarged (the photo is at ``max_side`` already, or the box is
-    the photo's size), or when nothing is found inside."""
+    the photo's size), or more than the attempt before, or when nothing is found inside."""
     whole = whole_photo(image_size)
     if mask is not None:
         region = mask_region(mask)
     else:
         region = whole if best_points is None else verified_region(best_points, image_size)
-    if region is None:
+    whole_query = mask is None and region == whole
+    if region is None or attempt >= (len(WHOLE_PHOTO_PASSES) if whole_query else 1):
         return None
+    upscale, tiles = WHOLE_PHOTO_PASSES[attempt] if whole_query else (REGION_UPSCALE, 1)
     photo_longer = max(image_size)
-    factor = enlargement(region, photo_longer, max_side, within_photo=mask is not None or region != whole)
-    if (mask is not None or region == whole) and factor <= 1.01 * first_pass_scale(photo_longer, max_side):
-        return None  # the first pass again
+    factor = enlargement(region, photo_longer, max_side, within_photo=not whole_query, upscale=upscale)
+    before = first_pass_scale(photo_longer, max_side) if attempt == 0 else enlargement(
+        region, photo_longer, max_side, within_photo=False, upscale=WHOLE_PHOTO_PASSES[attempt - 1][0])
+    if (mask is not None or region == whole) and factor <= 1.01 * before:
+        return None  # the pass before again (the photo is at max_side already)
     crop = enlarged(pixels[region.y0 : region.y1, region.x0 : region.x1], factor)
     inside_mask = None if mask is None else enlarged(
         mask[region.y0 : region.y1, region.x0 : region.x1].astype(np.uint8), factor, cv2.INTER_NEAREST) > 0
-    tiles = WHOLE_PHOTO_TILES if mask is None and region == whole else 1
     inside = tiled_features(crop, lambda tile: extract(tile, None), tiles) if tiles > 1 else extract(crop, inside_mask)
     if len(inside) == 0:
         return None

@@ -55,7 +55,7 @@ def test_the_engine_traces_every_stage_and_its_last_is_the_answer(tmp_path):
             assert [trace.paths[i] for i in trace.stages[-1][1][:3]] == [h.path for h in result]
             assert sorted(trace.first_stage[0]) == sorted(trace.paths) == list(range(1, 9))  # depth beyond the 8 images
             assert all(trace.verified[h.id] == h.verified for h in result)
-            assert ("second pass" in names) == (len(trace.first_stage) == 2) and ("second pass" in names) <= refine
+            assert names.count("second pass") == len(trace.first_stage) - 1 and ("second pass" in names) <= refine  # a stage a pass
 
 
 @pytest.fixture(scope="module")

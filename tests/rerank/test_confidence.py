@@ -14,14 +14,17 @@ from conftest import SHARED, require
 from dalf_retrieval.benchmark.synth import DatasetSpec, make_dataset
 from dalf_model.image_io import load_image
 from dalf_retrieval import engine as engine_module
+from dalf_retrieval import rerank as rerank_module
 from dalf_retrieval.engine import IndexConfig, RetrievalEngine
 from dalf_retrieval.errors import NoFeaturesError
 from dalf_retrieval.rerank.confidence import (
-    CONFIDENT_SIGNIFICANCE, MIN_CONFIDENT_VERIFIED, chance_pass_probability, is_confident, significance, away_from_border,
+    CONFIDENT_SIGNIFICANCE, MIN_CONFIDENT_VERIFIED, chance_pass_probability, confidence_line, crowding, is_confident,
+    significance, away_from_border,
 )
 from dalf_model import Features
 from dalf_retrieval.rerank.region import (
-    MAX_REGION_FRACTION, REGION_UPSCALE, Region, enlargement, tiled_features, verified_region, whole_photo,
+    MAX_REGION_FRACTION, REGION_UPSCALE, WHOLE_PHOTO_PASSES, Region, enlargement, second_pass, tiled_features, verified_region,
+    whole_photo,
 )
 from dalf_retrieval.rerank.verify import consistent_matches, shared_neighbours
 from dalf_retrieval.scan import scan_images
@@ -46,6 +49,17 @@ def test_significance_grows_with_the_count_and_a_chance_count_is_not_significant
         typical = max(1, round(matches * chance_pass_probability(matches)))
         assert significance(typical, matches) < 1.0
     assert is_confident(100, 200) and not is_confident(MIN_CONFIDENT_VERIFIED - 1, 20)
+
+
+def test_a_query_crowded_past_its_budget_needs_a_higher_line():
+    """Four budgets of keypoints (the tiled second pass) double the line; at or under the
+    budget it is the calibrated one."""
+    assert crowding(700, 1024) == crowding(1024, 1024) == 1.0 and crowding(4096, 1024) == 4.0
+    assert confidence_line(1.0) == CONFIDENT_SIGNIFICANCE and confidence_line(4.0) == pytest.approx(2 * CONFIDENT_SIGNIFICANCE)
+    verified = next(v for v in range(MIN_CONFIDENT_VERIFIED, 200) if significance(v, 150) >= CONFIDENT_SIGNIFICANCE)
+    assert is_confident(verified, 150) and is_confident(verified, 150, crowding=1.0)
+    assert not is_confident(verified, 150, crowding=4.0)  # the same count, four times the query's keypoints
+    assert is_confident(next(v for v in range(verified, 300) if significance(v, 150) >= 2 * CONFIDENT_SIGNIFICANCE), 150, crowding=4.0)
 
 
 def test_points_near_the_border_are_no_evidence():
@@ -102,6 +116,33 @@ def test_tiles_each_get_their_own_budget_and_their_keypoints_land_where_they_wer
     quadrants = {(int(x >= width // 2), int(y >= height // 2)) for x, y in features.keypoints}
     assert quadrants == {(0, 0), (0, 1), (1, 0), (1, 1)}
     assert len(tiled_features(np.zeros((60, 80, 2), np.float32), lambda tile: Features.empty(tile.shape[:2]), 2)) == 0
+
+
+def test_each_whole_photo_pass_enlarges_further_or_is_not_made():
+    """A whole photo's passes enlarge it twice in 2 x 2 tiles, then three times in 3 x 3, each
+    capped at ``max_side``; a pass that would enlarge no more than the one before is not made,
+    nor a third, and a region or a mask has one pass."""
+    def passes(size: tuple[int, int], max_side: int = 1600, points=None, mask=None) -> list[list[tuple[int, int]]]:
+        made = []
+        for attempt in range(len(WHOLE_PHOTO_PASSES) + 1):
+            shapes = []
+            inside = second_pass(np.zeros((*size, 3), np.uint8), size, points, max_side,
+                                 lambda crop, _: shapes.append(crop.shape[:2]) or Features(np.full((1, 2), 5, np.float32), np.ones(1, np.float32),
+                                                                                          np.zeros((1, 128), np.float32), crop.shape[:2]), mask, attempt)
+            if inside is None:
+                break
+            made.append(shapes)
+        return made
+
+    small = passes((480, 640))
+    assert [len(shapes) for shapes in small] == [4, 9] and max(max(shape) for shape in small[1]) < 1600 / 2
+    assert [len(shapes) for shapes in passes((900, 1200))] == [4]  # 1.33x twice over: the cap, reached at once
+    assert passes((1200, 1700)) == []  # past max_side already
+    mask = np.zeros((480, 640), bool)
+    mask[100:200, 100:200] = True
+    assert [len(shapes) for shapes in passes((480, 640), mask=mask)] == [1]
+    points = np.array([[100, 100], [180, 100], [100, 160], [180, 160]] * 3, np.float32)
+    assert [len(shapes) for shapes in passes((480, 640), points=points)] == [1]
 
 
 @pytest.fixture(scope="module")
@@ -162,13 +203,22 @@ def test_a_photo_of_something_not_indexed_gets_no_confident_hit(collection, smal
 def test_the_second_pass_enlarges_the_photo_when_nothing_is_confident(collection, small_dataset, monkeypatch):
     """A whole photo without a confident best hit is extracted again enlarged twice (DALF is
     not scale invariant and the object may be small), in 2 x 2 tiles widened by a tenth of a
-    cell; with one, the region of its matches is."""
+    cell, and, still without one, three times in 3 x 3 tiles, its pairs judged by the line of
+    their crowding; with one, the region of its matches is."""
     shapes = []
     bounded = engine_module.bounded_features  # every extraction of the engine goes through it
     monkeypatch.setattr(engine_module, "bounded_features", lambda method, pixels, *rest: shapes.append(pixels.shape[:2]) or bounded(method, pixels, *rest))
     lonely = load_image(sorted(small_dataset.glob("distractor_*/view00.png"))[0])  # pixels: no mask file beside them
     hits = collection.query(lonely, k=5)
-    assert shapes == [(240, 320)] + [(264, 352)] * 4 and not any(h.confident for h in hits)
+    three_times = [(height, width) for height in (264, 288, 264) for width in (352, 384, 352)]  # 960 x 720 in 3 x 3, inner sides widened
+    assert shapes == [(240, 320)] + [(264, 352)] * 4 + three_times and not any(h.confident for h in hits)
+    shapes.clear()
+    matched, match = [], rerank_module.match_evidence
+    monkeypatch.setattr(rerank_module, "match_evidence",
+                        lambda query, *rest, **kw: matched.append((len(query), match(query, *rest, **kw))) or matched[-1][1])
+    collection.query(lonely, k=5, keypoints=200)  # each tile its 200: together several budgets, each pair's line the higher
+    assert len(shapes) == 14 and matched[0][0] <= 200 and matched[-1][0] > 300
+    assert all(seen.crowding == pytest.approx(max(1.0, keypoints / 200)) for keypoints, seen in matched)
     shapes.clear()
     collection.query(lonely, k=5, refine=False)
     assert shapes == [(240, 320)]
