@@ -26,7 +26,7 @@ from dalf_model.image_io import load_image
 from dalf_model.precisions import resolve_precision
 from dalf_model.weights import cache_dir
 
-from ..atomic import save_npz, write_atomically
+from ..atomic import write_atomically
 from ..config import TRACE_DEPTH
 from ..engine import IndexConfig, RetrievalEngine
 from ..errors import NoFeaturesError, RetrievalError
@@ -36,6 +36,7 @@ from ..index.vocabulary import SAMPLES_PER_WORD
 from ..methods import DEFAULT_MAX_SIDE, FeatureMethod, bounded_features
 from ..rerank import DEFAULT_SHORTLIST
 from ..scan import ImageEntry, is_mask
+from . import feature_cache
 from . import losses as stage_losses
 from . import properties
 from .config import BenchmarkConfig
@@ -106,36 +107,34 @@ def extract_all(
     """Features of the images ``keys`` (default: all) as an index keeps them
     (``bounded_features``): inside their masks shrunk by ``mask_margin`` unless
     ``use_masks`` is off, none within ``border_margin`` of the border, at most ``max_side``;
-    seconds per image, and whether they came from the cache."""
+    seconds per image, and whether they came from the cache. Cached in chunks as they are
+    extracted (``feature_cache``): a run cut short goes on from its last chunk."""
     masks = f"m{mask_margin}" if use_masks else "unmasked"
     name = f"{method.name}-{method.config}-{masks}-s{max_side}-b{border_margin}-features.npz"
     cache_file = None if cache is None else cache / dataset_fingerprint(dataset) / name
     keys = sorted(dataset.entries) if keys is None else sorted(keys)
-    if cache_file is not None and cache_file.is_file():
-        with np.load(cache_file) as stored:
-            position = {k: i for i, k in enumerate(stored["keys"])}
-            if all(k in position for k in keys):  # the cache may hold more (an earlier run's queries)
-                features = {
-                    k: Features(stored[f"k{i}"], stored[f"s{i}"], stored[f"d{i}"], tuple(int(v) for v in stored["sizes"][i]))
-                    for k, i in ((k, position[k]) for k in keys)
-                }
-                return features, float(stored["seconds_per_image"]), True
-    features, seconds = {}, 0.0
+    stored = None if cache_file is None else feature_cache.complete(cache_file, keys)
+    if stored is not None:
+        return stored[0], stored[1], True
+    features, seconds = ({}, 0.0) if cache_file is None else feature_cache.resumed(cache_file, keys)
+    chunk, chunk_seconds = [], 0.0  # extracted since the last chunk was saved
     for done, key in enumerate(keys, 1):
-        entry = dataset.entries[key]
-        rgb = load_image(entry.path)
-        start = time.perf_counter()
-        features[key] = bounded_features(method, rgb, entry.mask if use_masks else None, mask_margin, max_side, border_margin)
-        seconds += time.perf_counter() - start
+        if key not in features:
+            entry = dataset.entries[key]
+            rgb = load_image(entry.path)
+            start = time.perf_counter()
+            features[key] = bounded_features(method, rgb, entry.mask if use_masks else None, mask_margin, max_side, border_margin)
+            spent = time.perf_counter() - start
+            seconds, chunk_seconds = seconds + spent, chunk_seconds + spent
+            chunk.append(key)
+        if cache_file is not None and (len(chunk) == feature_cache.CHUNK_IMAGES or (chunk and done == len(keys))):
+            feature_cache.save_chunk(cache_file, features, chunk, chunk_seconds)
+            chunk, chunk_seconds = [], 0.0
         if progress:
             progress(done, len(keys), key)
     per_image = seconds / max(len(keys), 1)
     if cache_file is not None:
-        arrays = {}
-        for i, k in enumerate(keys):
-            arrays.update({f"k{i}": features[k].keypoints, f"s{i}": features[k].scores, f"d{i}": features[k].descriptors})
-        sizes = np.array([features[k].image_size for k in keys], np.int64).reshape(-1, 2)
-        save_npz(cache_file, keys=np.array(keys), seconds_per_image=per_image, sizes=sizes, **arrays)
+        feature_cache.save_complete(cache_file, features, keys, per_image)
     return features, per_image, False
 
 
