@@ -257,13 +257,9 @@ class Search:
         best = first.evidence.get(first.found[0][0]) if first.found and mask is None else None
         points = features.keypoints[best.pairs[:, 0]] if best is not None and best.confident else None
         ranking = first
-        for attempt in range(len(object_region.WHOLE_PHOTO_PASSES)):  # a region's or a mask's: one
-            inside = object_region.second_pass(
-                pixels, features.image_size, points, self.max_side, lambda crop, inside: self.extract(crop, inside, request.top_k),
-                mask, attempt,
-            )
-            if inside is None:
-                break
+        for inside in object_region.passes(
+            pixels, features.image_size, points, self.max_side, lambda crop, inside: self.extract(crop, inside, request.top_k), mask,
+        ):
             ranking = self._merged(ranking, self.ranked(inside, request, trace=trace, first_pass=False), trace)
             top = ranking.evidence.get(ranking.found[0][0]) if ranking.found else None
             if top is not None and top.confident:

@@ -26,12 +26,10 @@ def _arrays(features: dict[str, Features], keys: list[str], seconds: float) -> d
     return arrays
 
 
-def _read(path: Path, wanted: set[str] | None) -> tuple[dict[str, Features], float]:
-    """The features in one file (those of ``wanted`` keys, or all) and its extraction seconds."""
-    with np.load(path) as stored:
-        seconds = float(stored["seconds"]) if "seconds" in stored else float(stored["seconds_per_image"]) * len(stored["keys"])
-        return {str(k): Features(stored[f"k{i}"], stored[f"s{i}"], stored[f"d{i}"], tuple(int(v) for v in stored["sizes"][i]))
-                for i, k in enumerate(stored["keys"]) if wanted is None or str(k) in wanted}, seconds
+def _features(stored: np.lib.npyio.NpzFile, wanted: set[str]) -> dict[str, Features]:
+    """The features of the ``wanted`` keys in an opened cache file."""
+    return {str(k): Features(stored[f"k{i}"], stored[f"s{i}"], stored[f"d{i}"], tuple(int(v) for v in stored["sizes"][i]))
+            for i, k in enumerate(stored["keys"]) if str(k) in wanted}
 
 
 def complete(cache_file: Path, keys: list[str]) -> tuple[dict[str, Features], float] | None:
@@ -42,9 +40,7 @@ def complete(cache_file: Path, keys: list[str]) -> tuple[dict[str, Features], fl
     with np.load(cache_file) as stored:
         if not set(keys) <= {str(k) for k in stored["keys"]}:
             return None
-        per_image = float(stored["seconds_per_image"]) if "seconds_per_image" in stored else float(stored["seconds"]) / max(len(stored["keys"]), 1)
-    features, _ = _read(cache_file, set(keys))
-    return features, per_image
+        return _features(stored, set(keys)), float(stored["seconds_per_image"])
 
 
 def parts_folder(cache_file: Path) -> Path:
@@ -55,9 +51,9 @@ def resumed(cache_file: Path, keys: list[str]) -> tuple[dict[str, Features], flo
     """The features of ``keys`` that chunks of a stopped extraction hold, and their seconds."""
     found, seconds, wanted = {}, 0.0, set(keys)
     for chunk in sorted(parts_folder(cache_file).glob("chunk-*.npz")):
-        features, spent = _read(chunk, wanted)
-        found.update(features)
-        seconds += spent
+        with np.load(chunk) as stored:
+            found.update(_features(stored, wanted))
+            seconds += float(stored["seconds"])
     return found, seconds
 
 

@@ -260,11 +260,8 @@ class Collection:
         if refining:  # the engine's passes (``Search.refined``), each shard merging its own
             best = self._first_hit(answers)
             points = answers[self._position(best[0].shard)].best_points if best and best[0].confident else None
-            for attempt in range(len(object_region.WHOLE_PHOTO_PASSES)):
-                inside = object_region.second_pass(pixels, features.image_size, points, self.settings.max_side,
-                                                   lambda crop, inside: self.extract(crop, inside, top_k), mask, attempt)
-                if inside is None:
-                    break
+            for inside in object_region.passes(pixels, features.image_size, points, self.settings.max_side,
+                                               lambda crop, inside: self.extract(crop, inside, top_k), mask):
                 second = self._ask(inside, asked, itself, False)
                 answers = [_both(a, b) for a, b in zip(answers, second)]
                 top = self._first_hit(answers)

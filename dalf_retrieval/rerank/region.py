@@ -26,7 +26,7 @@ confident (``confidence.confidence_line``).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -150,6 +150,21 @@ def second_pass(
     if len(inside) == 0:
         return None
     return to_image(inside, region, factor, image_size)
+
+
+def passes(
+    pixels: np.ndarray, image_size: tuple[int, int], best_points: np.ndarray | None, max_side: int,
+    extract: Callable[[np.ndarray, np.ndarray | None], Features], mask: np.ndarray | None = None,
+) -> Iterator[Features]:
+    """A query's second passes (``second_pass``, attempt by attempt), each extracted only when
+    the caller asks for it (after the one before left its first hit not confident): one for a
+    region or a mask, up to one per ``WHOLE_PHOTO_PASSES`` for a whole photo, ending at the
+    first that gets none."""
+    for attempt in range(len(WHOLE_PHOTO_PASSES)):
+        inside = second_pass(pixels, image_size, best_points, max_side, extract, mask, attempt)
+        if inside is None:
+            return
+        yield inside
 
 
 def tiled_features(image: np.ndarray, extract: Callable[[np.ndarray], Features], tiles: int,

@@ -23,7 +23,7 @@ from dalf_retrieval.rerank.confidence import (
 )
 from dalf_model import Features
 from dalf_retrieval.rerank.region import (
-    MAX_REGION_FRACTION, REGION_UPSCALE, WHOLE_PHOTO_PASSES, Region, enlargement, second_pass, tiled_features, verified_region,
+    MAX_REGION_FRACTION, REGION_UPSCALE, WHOLE_PHOTO_PASSES, Region, enlargement, passes, second_pass, tiled_features, verified_region,
     whole_photo,
 )
 from dalf_retrieval.rerank.verify import consistent_matches, shared_neighbours
@@ -122,27 +122,25 @@ def test_each_whole_photo_pass_enlarges_further_or_is_not_made():
     """A whole photo's passes enlarge it twice in 2 x 2 tiles, then three times in 3 x 3, each
     capped at ``max_side``; a pass that would enlarge no more than the one before is not made,
     nor a third, and a region or a mask has one pass."""
-    def passes(size: tuple[int, int], max_side: int = 1600, points=None, mask=None) -> list[list[tuple[int, int]]]:
-        made = []
-        for attempt in range(len(WHOLE_PHOTO_PASSES) + 1):
-            shapes = []
-            inside = second_pass(np.zeros((*size, 3), np.uint8), size, points, max_side,
-                                 lambda crop, _: shapes.append(crop.shape[:2]) or Features(np.full((1, 2), 5, np.float32), np.ones(1, np.float32),
-                                                                                          np.zeros((1, 128), np.float32), crop.shape[:2]), mask, attempt)
-            if inside is None:
-                break
-            made.append(shapes)
+    def made_passes(size: tuple[int, int], max_side: int = 1600, points=None, mask=None) -> list[list[tuple[int, int]]]:
+        made, shapes = [], []
+        for _ in passes(np.zeros((*size, 3), np.uint8), size, points, max_side,
+                        lambda crop, _: shapes.append(crop.shape[:2]) or Features(np.full((1, 2), 5, np.float32), np.ones(1, np.float32),
+                                                                                 np.zeros((1, 128), np.float32), crop.shape[:2]), mask):
+            made.append(shapes[:])
+            shapes.clear()
+        assert second_pass(np.zeros((*size, 3), np.uint8), size, points, max_side, lambda crop, _: None, mask, len(WHOLE_PHOTO_PASSES)) is None
         return made
 
-    small = passes((480, 640))
+    small = made_passes((480, 640))
     assert [len(shapes) for shapes in small] == [4, 9] and max(max(shape) for shape in small[1]) < 1600 / 2
-    assert [len(shapes) for shapes in passes((900, 1200))] == [4]  # 1.33x twice over: the cap, reached at once
-    assert passes((1200, 1700)) == []  # past max_side already
+    assert [len(shapes) for shapes in made_passes((900, 1200))] == [4]  # 1.33x twice over: the cap, reached at once
+    assert made_passes((1200, 1700)) == []  # past max_side already
     mask = np.zeros((480, 640), bool)
     mask[100:200, 100:200] = True
-    assert [len(shapes) for shapes in passes((480, 640), mask=mask)] == [1]
+    assert [len(shapes) for shapes in made_passes((480, 640), mask=mask)] == [1]
     points = np.array([[100, 100], [180, 100], [100, 160], [180, 160]] * 3, np.float32)
-    assert [len(shapes) for shapes in passes((480, 640), points=points)] == [1]
+    assert [len(shapes) for shapes in made_passes((480, 640), points=points)] == [1]
 
 
 @pytest.fixture(scope="module")
